@@ -1,0 +1,1 @@
+//! HTTP API (axum): the only module that knows HTTP and JSON request shapes.

@@ -1,0 +1,62 @@
+//! Command-line front end: one module per subcommand, each with its clap `Args` and a `run`
+//! returning the process exit code. `src/main.rs` only parses and dispatches. This is the one
+//! library module that uses `anyhow`: it is the binary's edge.
+
+pub mod bench;
+pub mod hdr;
+pub mod inspect;
+pub mod motor;
+pub mod predict;
+pub mod serve;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "gonio",
+    version,
+    about = "Reflectance lab: AFM-based reflectance prediction and gonioreflectometer control"
+)]
+pub struct Cli {
+    /// Log as JSON lines instead of human-readable text.
+    #[arg(long, global = true)]
+    pub log_json: bool,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Predict in-plane reflectance from AFM profile files (MACF route).
+    Predict(predict::PredictArgs),
+    /// Show the detected format and the channels of an AFM file.
+    Inspect(inspect::InspectArgs),
+    /// Bench commands for the TDC001 rotation stage: identify, home, move, status, stop.
+    Motor(motor::MotorArgs),
+    /// Run the TDC001 emulator on a pseudo-terminal and print its path.
+    EmulateMotor(motor::EmulateMotorArgs),
+    /// Combine raw frames (NEF or DNG) at several exposures into a flux over a region of interest.
+    Hdr(hdr::HdrArgs),
+    /// Run the service: job queue, instruments, HTTP API.
+    Serve(serve::ServeArgs),
+    /// Benchmarks whose numbers go into BENCHMARKS.md.
+    Bench(bench::BenchArgs),
+}
+
+/// Runs one parsed command line; errors are printed to stderr and give exit code 2.
+pub fn run(cli: Cli) -> ExitCode {
+    let result = match cli.command {
+        Command::Predict(a) => predict::run(a),
+        Command::Inspect(a) => inspect::run(a),
+        Command::Motor(a) => motor::run(a),
+        Command::EmulateMotor(a) => motor::run_emulator(a),
+        Command::Hdr(a) => hdr::run(a),
+        Command::Serve(a) => serve::run(a),
+        Command::Bench(a) => bench::run(a),
+    };
+    result.unwrap_or_else(|e| {
+        eprintln!("error: {e:#}");
+        ExitCode::from(2)
+    })
+}

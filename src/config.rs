@@ -1,0 +1,1 @@
+//! Service configuration: `config/default.toml`, overridable by environment variables.

@@ -1,0 +1,1 @@
+//! Camera capture (libgphoto2 or simulated) and HDR radiometry (raw frames to flux).

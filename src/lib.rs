@@ -1,0 +1,19 @@
+//! gonio: predicts the in-plane reflectance of rough metal surfaces from AFM profiles alone
+//! (Kirchhoff approximation, MACF route of the thesis, ch. 8) and runs the gonioreflectometer
+//! that measures it (TDC001 rotation stage, Nikon DSLR), behind a durable job queue and an
+//! HTTP API.
+//!
+//! Layers, from the bottom: [`physics`] (pure numerics, no I/O), [`afm`] (profile files),
+//! [`instrument`] (motor and camera: codec, transport, device actor, emulators), [`sweep`]
+//! (plans as data, the executor), [`store`] (SQLite), [`queue`] (jobs), [`api`] (HTTP).
+//! [`cli`] holds the command-line front end used by `src/main.rs`. See ARCHITECTURE.md.
+
+pub mod afm;
+pub mod api;
+pub mod cli;
+pub mod config;
+pub mod instrument;
+pub mod physics;
+pub mod queue;
+pub mod store;
+pub mod sweep;

@@ -1,0 +1,1 @@
+//! SQLite store (sqlx): samples, AFM batches, sweeps and points, predictions, calibrations, jobs.

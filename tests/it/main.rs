@@ -1,0 +1,8 @@
+//! Integration tests, one binary with a module per area (ripgrep's layout). Shared AFM sample
+//! files live in `tests/data/afm` (see its README for their origin and licence).
+
+mod afm;
+mod camera;
+mod motor;
+mod physics;
+mod server;
