@@ -4,6 +4,7 @@
 pub mod fresnel;
 pub mod geometry;
 pub mod material;
+pub mod mpsd;
 pub mod profile;
 pub mod synth;
 pub mod truth;
