@@ -3,6 +3,7 @@
 
 pub mod fresnel;
 pub mod geometry;
+pub mod macf;
 pub mod material;
 pub mod mpsd;
 pub mod profile;
