@@ -32,20 +32,25 @@ pub fn pooled_macf(parts: &[(&[Complex64], usize, usize, bool)]) -> Vec<Complex6
 
 /// The coherent plateau `c = |E[m]|²` of a MACF, estimated as the mean of `Re r` over lags well
 /// beyond its decay (thesis §8.4; PHYSICS.md §4). Kept only if it stands above the tail's own
-/// scatter, so rough surfaces, whose tail is noise around 0, get c = 0.
+/// scatter, so rough surfaces, whose tail is noise around 0, get c = 0, and if the tail is flat.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Plateau {
     /// Accepted plateau (0 if not detected).
     pub c: f64,
-    /// Mean and standard deviation of `Re r` over the tail lags.
+    /// Mean of `Re r` over the tail lags, the scatter about a fitted line, and that line's
+    /// change across the tail.
     pub tail_mean: f64,
     pub tail_std: f64,
+    pub tail_drift: f64,
     /// Tail lags used, [from, to) in samples.
     pub tail: (usize, usize),
 }
 
 /// A plateau counts only if its mean exceeds this many standard deviations of the tail.
 const PLATEAU_SIGMAS: f64 = 3.0;
+/// ... and if it changes by less than this fraction of itself across the tail (a MACF still
+/// decaying slowly there is not a plateau: the window is too short for it).
+const PLATEAU_MAX_DRIFT: f64 = 0.1;
 
 impl Plateau {
     /// From an unbiased MACF over lags 0..L (only lags up to L/2 are used: beyond, too few
@@ -59,10 +64,36 @@ impl Plateau {
         let tail = &r[from..to];
         let n = tail.len() as f64;
         let mean = tail.iter().map(|v| v.re).sum::<f64>() / n;
-        let var = tail.iter().map(|v| (v.re - mean).powi(2)).sum::<f64>() / n;
+        // Least-squares line through the tail: a true plateau is flat, a slow decay is not.
+        let xm = (n - 1.0) / 2.0;
+        let (mut sxy, mut sxx) = (0.0, 0.0);
+        for (i, v) in tail.iter().enumerate() {
+            let x = i as f64 - xm;
+            sxy += x * (v.re - mean);
+            sxx += x * x;
+        }
+        let slope = if sxx > 0.0 { sxy / sxx } else { 0.0 };
+        let drift = slope * (n - 1.0);
+        let var = tail
+            .iter()
+            .enumerate()
+            .map(|(i, v)| (v.re - mean - slope * (i as f64 - xm)).powi(2))
+            .sum::<f64>()
+            / n;
         let std = var.sqrt();
-        let c = if mean > 0.0 && mean > PLATEAU_SIGMAS * std { mean.min(1.0) } else { 0.0 };
-        Plateau { c, tail_mean: mean, tail_std: std, tail: (from, to) }
+        let flat = drift.abs() <= PLATEAU_MAX_DRIFT * mean;
+        let c = if mean > 0.0 && mean > PLATEAU_SIGMAS * std && flat {
+            mean.min(1.0)
+        } else {
+            0.0
+        };
+        Plateau {
+            c,
+            tail_mean: mean,
+            tail_std: std,
+            tail_drift: drift,
+            tail: (from, to),
+        }
     }
 }
 
@@ -96,10 +127,18 @@ impl DiffuseSlice {
     /// # Panics
     /// If `cut` is 0 or exceeds `r.len()`.
     pub fn new(azimuth: f64, dx: f64, r: &[Complex64], c: f64, cut: usize) -> Self {
-        assert!(cut >= 1 && cut <= r.len(), "bandlimit {cut} outside 1..={}", r.len());
+        assert!(
+            cut >= 1 && cut <= r.len(),
+            "bandlimit {cut} outside 1..={}",
+            r.len()
+        );
         let mut values: Vec<Complex64> = r[..cut].iter().map(|v| v - c).collect();
         values.push(Complex64::new(0.0, 0.0));
-        DiffuseSlice { azimuth, dx, values }
+        DiffuseSlice {
+            azimuth,
+            dx,
+            values,
+        }
     }
     /// Support radius (the bandlimit), um.
     pub fn radius(&self) -> f64 {
@@ -149,7 +188,11 @@ impl Macf2d {
             }
             rays.sort_by(|a, b| a.0.total_cmp(&b.0));
         }
-        Macf2d { slices, rays, radius }
+        Macf2d {
+            slices,
+            rays,
+            radius,
+        }
     }
 
     /// Radius outside which the diffuse MACF is zero, um.
@@ -164,7 +207,10 @@ impl Macf2d {
 
     /// Smallest lag spacing of the slices, um.
     pub fn min_dx(&self) -> f64 {
-        self.slices.iter().map(|s| s.dx).fold(f64::INFINITY, f64::min)
+        self.slices
+            .iter()
+            .map(|s| s.dx)
+            .fold(f64::INFINITY, f64::min)
     }
 
     /// Diffuse MACF at lag (x, y), um.
@@ -209,7 +255,9 @@ mod tests {
 
     #[test]
     fn bandlimit_is_the_first_increase() {
-        let r: Vec<Complex64> = [1.0, 0.5, 0.2, 0.1, 0.12, 0.05, 0.0, 0.0, 0.0, 0.0].map(c).to_vec();
+        let r: Vec<Complex64> = [1.0, 0.5, 0.2, 0.1, 0.12, 0.05, 0.0, 0.0, 0.0, 0.0]
+            .map(c)
+            .to_vec();
         assert_eq!(bandlimit(&r, 0.0), Some(4));
         // Monotone over the searched half: the window is too short.
         let r: Vec<Complex64> = (0..10).map(|i| c(1.0 - i as f64 * 0.01)).collect();
@@ -221,10 +269,14 @@ mod tests {
         // Smooth: decays from 1 to 0.6, then noise of 1e-3 around it.
         let n = 4000;
         let noise = |i: usize| 1e-3 * ((i as f64 * 12.9898).sin() * 43758.5453).fract();
-        let smooth: Vec<Complex64> = (0..n).map(|i| c(0.6 + 0.4 * (-(i as f64) / 30.0).exp() + noise(i))).collect();
+        let smooth: Vec<Complex64> = (0..n)
+            .map(|i| c(0.6 + 0.4 * (-(i as f64) / 30.0).exp() + noise(i)))
+            .collect();
         let p = Plateau::estimate(&smooth);
         assert!((p.c - 0.6).abs() < 2e-3, "{p:?}");
-        let rough: Vec<Complex64> = (0..n).map(|i| c((-(i as f64) / 10.0).exp() + noise(i) - 5e-4)).collect();
+        let rough: Vec<Complex64> = (0..n)
+            .map(|i| c((-(i as f64) / 10.0).exp() + noise(i) - 5e-4))
+            .collect();
         assert_eq!(Plateau::estimate(&rough).c, 0.0);
     }
 
@@ -233,7 +285,9 @@ mod tests {
         // Two sets of one line each, sums for a constant r = e^{iθ d}: A(d) = N (L − d) r(d).
         let theta = 0.1;
         let make = |l: usize| -> Vec<Complex64> {
-            (0..l).map(|d| Complex64::from_polar((l - d) as f64, theta * d as f64)).collect()
+            (0..l)
+                .map(|d| Complex64::from_polar((l - d) as f64, theta * d as f64))
+                .collect()
         };
         let (a, b) = (make(16), make(12));
         let bc: Vec<Complex64> = b.iter().map(|v| v.conj()).collect();
@@ -246,11 +300,16 @@ mod tests {
 
     #[test]
     fn slices_interpolate_radially_and_circumferentially() {
-        let r: Vec<Complex64> = (0..5).map(|i| Complex64::new(1.0 - 0.2 * i as f64, 0.1 * i as f64)).collect();
+        let r: Vec<Complex64> = (0..5)
+            .map(|i| Complex64::new(1.0 - 0.2 * i as f64, 0.1 * i as f64))
+            .collect();
         let s = DiffuseSlice::new(0.0, 0.5, &r, 0.0, 4);
         assert_eq!(s.radius(), 2.0);
         assert!((s.eval(0.25) - Complex64::new(0.9, 0.05)).norm() < 1e-12);
-        assert!((s.eval(1.75) - r[3] * 0.5).norm() < 1e-12, "tapers to 0 at the bandlimit");
+        assert!(
+            (s.eval(1.75) - r[3] * 0.5).norm() < 1e-12,
+            "tapers to 0 at the bandlimit"
+        );
         assert_eq!(s.eval(2.5), Complex64::new(0.0, 0.0));
         // Isotropic: Re r revolved.
         let iso = Macf2d::new(vec![s.clone()]);

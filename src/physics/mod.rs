@@ -6,8 +6,12 @@ pub mod geometry;
 pub mod macf;
 pub mod material;
 pub mod mpsd;
+pub mod predict;
 pub mod profile;
 pub mod synth;
 pub mod truth;
 
+pub use predict::{
+    AzimuthCurve, Method, PhysicsError, PredictRequest, Prediction, PredictionReport, predict,
+};
 pub use profile::{ProfileError, ProfileSet};
