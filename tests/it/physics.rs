@@ -1,1 +1,272 @@
-//! Integration tests: physics.
+//! Integration tests: physics. The predictor against independent truth (Beckmann–Kirchhoff
+//! series, numerical Hankel transforms), on synthetic scan lines with drift and head tilt,
+//! fixed seeds. Sizes follow the specification (1024 lines × 4096 points over 80 um) where the
+//! accuracy claim is about them; smaller elsewhere to keep CI fast.
+
+use gonio::physics::macf::pooled_macf;
+use gonio::physics::mpsd::{self, Plans};
+use gonio::physics::synth::{self, Acf};
+use gonio::physics::truth;
+use gonio::physics::{Method, PredictRequest, Prediction, ProfileSet, predict};
+use num_complex::Complex64;
+
+const THETA_V_DEG: f64 = 24.6;
+const AL: Complex64 = Complex64::new(0.8126, 6.0481);
+
+/// θl = −60:10:0.5 degrees, inclusive.
+fn sweep() -> Vec<f64> {
+    (0..=140)
+        .map(|i| (-60.0 + 0.5 * i as f64).to_radians())
+        .collect()
+}
+
+fn request(theta_l: Vec<f64>, index: Complex64) -> PredictRequest {
+    PredictRequest {
+        method: Method::Macf,
+        theta_v: THETA_V_DEG.to_radians(),
+        theta_l,
+        wavelength: 0.5,
+        index,
+        azimuths: vec![0.0],
+    }
+}
+
+/// One best-fitting slope for the whole batch with a free offset per line (thesis §5.3.3),
+/// solved directly: an obviously-correct reference for the tilt step of the pipeline.
+fn remove_batch_tilt(lines: &mut [Vec<f64>], dx: f64) {
+    let n = lines[0].len();
+    let xm = (n - 1) as f64 / 2.0;
+    let sxx: f64 = (0..n).map(|i| (i as f64 - xm).powi(2)).sum();
+    let mut sxz = 0.0;
+    for l in lines.iter() {
+        let mean = l.iter().sum::<f64>() / n as f64;
+        sxz += l
+            .iter()
+            .enumerate()
+            .map(|(i, z)| (i as f64 - xm) * (z - mean))
+            .sum::<f64>();
+    }
+    let slope_per_sample = sxz / (lines.len() as f64 * sxx);
+    for l in lines.iter_mut() {
+        l.iter_mut()
+            .enumerate()
+            .for_each(|(i, z)| *z -= slope_per_sample * i as f64);
+    }
+    let _ = dx;
+}
+
+/// Synthetic lines of `acf`, with per-line drift and a batch tilt added and the tilt removed
+/// again as the CLI does, as one profile set.
+fn surface(
+    acf: Acf,
+    sigma: f64,
+    t: f64,
+    lines: usize,
+    points: usize,
+    length: f64,
+    seed: u64,
+) -> ProfileSet {
+    let dx = length / points as f64;
+    let mut z = synth::profiles(acf, sigma, t, lines, points, length, seed);
+    synth::add_drift(&mut z, 0.5, seed + 1);
+    synth::add_tilt(&mut z, 0.003, dx);
+    remove_batch_tilt(&mut z, dx);
+    ProfileSet::new(format!("synthetic σ={sigma} T={t}"), 0.0, "batch", dx, &z).unwrap()
+}
+
+fn nrmse(got: &[f64], want: &[f64]) -> f64 {
+    let peak = want.iter().cloned().fold(0.0, f64::max);
+    let ms = got
+        .iter()
+        .zip(want)
+        .map(|(a, b)| (a - b).powi(2))
+        .sum::<f64>()
+        / want.len() as f64;
+    ms.sqrt() / peak
+}
+
+fn gaussian_truth(p: &Prediction, sigma: f64, t: f64, window: f64) -> Vec<f64> {
+    let tv = THETA_V_DEG.to_radians();
+    p.theta_l
+        .iter()
+        .map(|&tl| truth::beckmann_flux(sigma, t, tv, tl, 0.5, AL, window))
+        .collect()
+}
+
+#[test]
+fn gaussian_surfaces_match_the_series_with_one_common_scale() {
+    // g at specular (hz = cos θv): 11.7, 32.6, 56.9.
+    let cases = [(0.15, 2.0, 21), (0.25, 2.5, 22), (0.33, 2.0, 23)];
+    let (lines, points, length) = (1024, 4096, 80.0);
+    let mut runs = Vec::new();
+    for &(sigma, t, seed) in &cases {
+        let set = surface(Acf::Gaussian, sigma, t, lines, points, length, seed);
+        let p = predict(&[set], &request(sweep(), AL)).unwrap();
+        assert_eq!(p.theta_l.len(), 141);
+        let want = gaussian_truth(&p, sigma, t, length);
+        let peak = want.iter().cloned().fold(0.0, f64::max);
+        runs.push((p.curves[0].intensity.clone(), want, peak));
+    }
+    // One scale for all three, least squares on peak-normalised curves.
+    let (mut num, mut den) = (0.0, 0.0);
+    for (got, want, peak) in &runs {
+        for (g, w) in got.iter().zip(want) {
+            num += g * w / (peak * peak);
+            den += g * g / (peak * peak);
+        }
+    }
+    let scale = num / den;
+    for ((got, want, _), (sigma, t, _)) in runs.iter().zip(&cases) {
+        let scaled: Vec<f64> = got.iter().map(|g| g * scale).collect();
+        let e = nrmse(&scaled, want);
+        eprintln!(
+            "σ={sigma} T={t}: NRMSE {e:.4} (unscaled {:.4}), scale {scale:.4}",
+            nrmse(got, want)
+        );
+        assert!(e <= 0.02, "σ={sigma} T={t}: NRMSE {e}");
+    }
+    assert!((scale - 1.0).abs() <= 0.05, "common scale {scale}");
+}
+
+#[test]
+fn smooth_surface_has_the_coherent_fraction_and_diffuse_of_the_series() {
+    let (sigma, t) = (0.03, 1.5);
+    let (lines, points, length) = (1024, 4096, 80.0);
+    let set = surface(Acf::Gaussian, sigma, t, lines, points, length, 31);
+    let p = predict(&[set], &request(sweep(), AL)).unwrap();
+    for h in &p.report.hz {
+        let want = (-truth::roughness_g(sigma, h.hz, 0.5)).exp();
+        assert!(
+            (h.coherent_fraction / want - 1.0).abs() < 0.05,
+            "hz {}: c {} vs {want}",
+            h.hz,
+            h.coherent_fraction
+        );
+    }
+    let c = &p.curves[0];
+    assert!(
+        c.intensity
+            .iter()
+            .chain(&c.diffuse)
+            .chain(&c.coherent)
+            .all(|v| v.is_finite())
+    );
+    // Diffuse column against the diffuse series, away from specular (θl = −24.6°).
+    let tv = THETA_V_DEG.to_radians();
+    let (mut got, mut want) = (Vec::new(), Vec::new());
+    for (i, &tl) in p.theta_l.iter().enumerate() {
+        if (tl.to_degrees() + THETA_V_DEG).abs() < 1.0 {
+            continue;
+        }
+        got.push(c.diffuse[i]);
+        want.push(truth::beckmann_flux(sigma, t, tv, tl, 0.5, AL, 0.0));
+    }
+    let e = nrmse(&got, &want);
+    eprintln!("smooth σ=30 nm: diffuse NRMSE {e:.4}");
+    assert!(e <= 0.05, "diffuse NRMSE {e}");
+}
+
+#[test]
+fn exponential_surface_matches_a_numerical_hankel_transform() {
+    let (sigma, t) = (0.3, 3.0);
+    let (lines, points, length) = (1024, 4096, 80.0);
+    let set = surface(Acf::Exponential, sigma, t, lines, points, length, 41);
+    let req = request(sweep(), AL);
+    let p = predict(&[set], &req).unwrap();
+    let k = 2.0 * std::f64::consts::PI / 0.5;
+    let want: Vec<f64> = p
+        .theta_l
+        .iter()
+        .map(|&tl| {
+            let geo = gonio::physics::geometry::InPlane::new(req.theta_v, tl);
+            let g = truth::roughness_g(sigma, geo.half.hz, 0.5);
+            let f = |r: f64| truth::diffuse_macf(g, Acf::Exponential.rho(r, t));
+            let pbar = truth::hankel(f, geo.frequency(k), 6.0, t / g / 20.0);
+            geo.geometric_factor()
+                * gonio::physics::fresnel::unpolarised(geo.cos_incidence(), AL)
+                * pbar
+        })
+        .collect();
+    let e = nrmse(&p.curves[0].intensity, &want);
+    eprintln!("exponential σ=0.3 T=3: NRMSE {e:.4}");
+    assert!(e <= 0.05, "NRMSE {e}");
+}
+
+#[test]
+fn per_line_offsets_do_not_change_the_prediction() {
+    let (points, length) = (1024, 20.0);
+    let dx = length / points as f64;
+    let z = synth::gaussian_profiles(0.2, 1.0, 64, points, length, 51);
+    let mut shifted = z.clone();
+    synth::add_drift(&mut shifted, 10.0, 52);
+    let a = ProfileSet::new("a", 0.0, "b", dx, &z).unwrap();
+    let b = ProfileSet::new("b", 0.0, "b", dx, &shifted).unwrap();
+    let req = request(sweep(), AL);
+    let (pa, pb) = (predict(&[a], &req).unwrap(), predict(&[b], &req).unwrap());
+    let peak = pa.curves[0].intensity.iter().cloned().fold(0.0, f64::max);
+    for (x, y) in pa.curves[0].intensity.iter().zip(&pb.curves[0].intensity) {
+        assert!((x - y).abs() <= 1e-9 * peak, "{x} vs {y}");
+    }
+}
+
+#[test]
+fn macf_is_one_at_zero_lag_and_mpsd_integrates_to_one() {
+    let z = synth::exponential_profiles(0.3, 3.0, 32, 1000, 20.0, 61);
+    let set = ProfileSet::new("e", 0.0, "b", 0.02, &z).unwrap();
+    let k = 2.0 * std::f64::consts::PI / 0.5;
+    let mut plans = Plans::new();
+    for hz in [0.5, 0.95] {
+        let p = mpsd::mpsd_1d(&set, k, hz);
+        assert!((p.integral() - 1.0).abs() < 1e-12);
+        let ifft = plans.inverse(p.fft_len());
+        let sums = p.autocorrelation_sums(ifft.as_ref(), &mut Vec::new());
+        let r = pooled_macf(&[(&sums, set.len(), set.points(), false)]);
+        assert!(
+            (r[0] - Complex64::new(1.0, 0.0)).norm() < 1e-12,
+            "r(0) = {}",
+            r[0]
+        );
+        assert!(r.iter().all(|v| v.norm() <= 1.0 + 1e-9));
+    }
+}
+
+#[test]
+fn extreme_roughness_and_indices_give_finite_results() {
+    let (lines, points, length) = (64, 1024, 40.0);
+    let hz_spec = THETA_V_DEG.to_radians().cos();
+    let a = 4.0 * std::f64::consts::PI / 0.5 * hz_spec;
+    for g in [1e-4_f64, 1e3] {
+        let sigma = g.sqrt() / a;
+        let set = surface(Acf::Gaussian, sigma, 2.0, lines, points, length, 71);
+        for index in [
+            AL,
+            Complex64::new(0.05, 10.0),
+            Complex64::new(0.5, 0.0),
+            Complex64::new(0.2, 0.3),
+        ] {
+            let p = predict(std::slice::from_ref(&set), &request(sweep(), index)).unwrap();
+            let c = &p.curves[0];
+            assert!(
+                c.intensity
+                    .iter()
+                    .chain(&c.diffuse)
+                    .chain(&c.coherent)
+                    .all(|v| v.is_finite() && *v >= 0.0),
+                "g={g} m={index}"
+            );
+        }
+    }
+}
+
+#[test]
+fn bad_profiles_are_refused_with_their_position() {
+    let mut l = vec![vec![0.0; 16]; 3];
+    l[2][7] = f64::INFINITY;
+    let err = ProfileSet::new("scan.gsf", 0.0, "b", 0.1, &l).unwrap_err();
+    assert!(err.to_string().contains("line 2, point 7"), "{err}");
+    let err =
+        ProfileSet::new("scan.gsf", 0.0, "b", 0.1, &[vec![0.0; 16], vec![0.0; 15]]).unwrap_err();
+    assert!(err.to_string().contains("line 1 has 15 points"), "{err}");
+    let err = ProfileSet::new("scan.gsf", 0.0, "b", f64::NAN, &[vec![0.0; 16]]).unwrap_err();
+    assert!(err.to_string().contains("spacing"), "{err}");
+}
