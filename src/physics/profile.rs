@@ -11,12 +11,28 @@ use thiserror::Error;
 pub enum ProfileError {
     #[error("{label}: no profiles")]
     Empty { label: String },
-    #[error("{label}: line {line} has {got} points, expected {expected} (lines must have equal length)")]
-    UnequalLength { label: String, line: usize, got: usize, expected: usize },
+    #[error(
+        "{label}: line {line} has {got} points, expected {expected} (lines must have equal length)"
+    )]
+    UnequalLength {
+        label: String,
+        line: usize,
+        got: usize,
+        expected: usize,
+    },
     #[error("{label}: line {line} has only {got} points; at least 4 are needed")]
-    TooShort { label: String, line: usize, got: usize },
+    TooShort {
+        label: String,
+        line: usize,
+        got: usize,
+    },
     #[error("{label}: line {line}, point {point} is {value} (NaN/Inf heights are not allowed)")]
-    NonFinite { label: String, line: usize, point: usize, value: f64 },
+    NonFinite {
+        label: String,
+        line: usize,
+        point: usize,
+        value: f64,
+    },
     #[error("{label}: sample spacing {dx} um is not a positive finite number")]
     BadSpacing { label: String, dx: f64 },
 }
@@ -56,17 +72,38 @@ impl ProfileSet {
         let mut heights = Vec::with_capacity(points * lines.len());
         for (line, l) in lines.iter().enumerate() {
             if l.len() != points {
-                return Err(ProfileError::UnequalLength { label, line, got: l.len(), expected: points });
+                return Err(ProfileError::UnequalLength {
+                    label,
+                    line,
+                    got: l.len(),
+                    expected: points,
+                });
             }
             if l.len() < 4 {
-                return Err(ProfileError::TooShort { label, line, got: l.len() });
+                return Err(ProfileError::TooShort {
+                    label,
+                    line,
+                    got: l.len(),
+                });
             }
             if let Some((point, &value)) = l.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-                return Err(ProfileError::NonFinite { label, line, point, value });
+                return Err(ProfileError::NonFinite {
+                    label,
+                    line,
+                    point,
+                    value,
+                });
             }
             heights.extend_from_slice(l);
         }
-        Ok(ProfileSet { label, azimuth, batch: batch.into(), dx, points, heights })
+        Ok(ProfileSet {
+            label,
+            azimuth,
+            batch: batch.into(),
+            dx,
+            points,
+            heights,
+        })
     }
 
     /// Sample spacing, um.
@@ -112,8 +149,17 @@ mod tests {
 
     #[test]
     fn rejects_unequal_lines_naming_the_line() {
-        let err = ProfileSet::new("a.gsf", 0.0, "b", 0.1, &[vec![0.0; 8], vec![0.0; 7]]).unwrap_err();
-        assert_eq!(err, ProfileError::UnequalLength { label: "a.gsf".into(), line: 1, got: 7, expected: 8 });
+        let err =
+            ProfileSet::new("a.gsf", 0.0, "b", 0.1, &[vec![0.0; 8], vec![0.0; 7]]).unwrap_err();
+        assert_eq!(
+            err,
+            ProfileError::UnequalLength {
+                label: "a.gsf".into(),
+                line: 1,
+                got: 7,
+                expected: 8
+            }
+        );
         assert!(err.to_string().contains("line 1 has 7 points"));
     }
 
@@ -122,7 +168,14 @@ mod tests {
         let mut l = vec![0.0; 8];
         l[5] = f64::NAN;
         let err = ProfileSet::new("x", 0.0, "b", 0.1, &[vec![0.0; 8], l]).unwrap_err();
-        assert!(matches!(err, ProfileError::NonFinite { line: 1, point: 5, .. }));
+        assert!(matches!(
+            err,
+            ProfileError::NonFinite {
+                line: 1,
+                point: 5,
+                ..
+            }
+        ));
     }
 
     #[test]
