@@ -141,6 +141,7 @@ impl Plans {
 /// Per-thread buffers for [`mpsd_1d_with`]; reused across calls so the hot loop never allocates.
 #[derive(Default)]
 pub struct Workspace {
+    phase: Vec<f64>,
     buf: Vec<Complex64>,
     scratch: Vec<Complex64>,
     acc: Vec<f64>,
@@ -176,22 +177,16 @@ pub fn mpsd_1d_with(
     ws.acc.clear();
     ws.acc.resize(m, 0.0);
     let a = 2.0 * wavenumber * hz;
-    // A step above π/2 in phase is a height step above π/(2a).
-    let step_limit = std::f64::consts::FRAC_PI_2 / a;
-    let (mut max_dz, mut above) = (0.0_f64, 0usize);
+    ws.phase.resize(points, 0.0);
+    let (mut max_step, mut above) = (0.0_f64, 0usize);
     for line in set.lines() {
         let mean = line.iter().sum::<f64>() / points as f64;
-        for w in line.windows(2) {
-            let dz = (w[1] - w[0]).abs();
-            max_dz = max_dz.max(dz);
-            above += usize::from(dz > step_limit);
-        }
-        fill_modulation(line, mean, a, &mut ws.buf[..points]);
+        let (line_max, line_above) = modulate(line, mean, a, &mut ws.phase, &mut ws.buf[..points]);
+        max_step = max_step.max(line_max);
+        above += line_above;
         ws.buf[points..].fill(zero);
         fft.process_with_scratch(&mut ws.buf, &mut ws.scratch);
-        for (acc, f) in ws.acc.iter_mut().zip(&ws.buf) {
-            *acc += f.re * f.re + f.im * f.im;
-        }
+        accumulate_power(&ws.buf, &mut ws.acc);
     }
     let lines = set.len();
     let dx = set.dx();
@@ -199,43 +194,73 @@ pub fn mpsd_1d_with(
     let scale = dx * dx / (lines as f64 * points as f64 * dx);
     let p = ws.acc.iter().map(|v| v * scale).collect();
     let steps = (lines * (points - 1)) as f64;
-    let phase = PhaseSampling {
-        max_step: a * max_dz,
-        fraction_above_half_pi: above as f64 / steps,
-    };
-    Mpsd1d {
-        dx,
-        points,
-        lines,
-        p,
-        phase,
-    }
+    let phase = PhaseSampling { max_step, fraction_above_half_pi: above as f64 / steps };
+    Mpsd1d { dx, points, lines, p, phase }
 }
 
-/// `out[n] = exp(−i a (z[n] − mean))`, the surface modulation function (Eq. 3.28).
-fn fill_modulation(z: &[f64], mean: f64, a: f64, out: &mut [Complex64]) {
+/// Fills `out[n] = exp(−i a (z[n] − mean))`, the surface modulation function (Eq. 3.28), via
+/// the phases in `phase`; returns the largest phase step and the number of steps above π/2.
+/// Dispatches to an AVX2 build of the same code when the CPU has it (the default x86-64
+/// target only vectorises for SSE2).
+fn modulate(z: &[f64], mean: f64, a: f64, phase: &mut [f64], out: &mut [Complex64]) -> (f64, usize) {
     #[cfg(target_arch = "x86_64")]
     {
         if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
             // SAFETY: the CPU supports AVX2 and FMA (checked just above).
-            unsafe { fill_modulation_avx2(z, mean, a, out) };
-            return;
+            return unsafe { modulate_avx2(z, mean, a, phase, out) };
         }
     }
-    fill_modulation_generic(z, mean, a, out);
+    modulate_generic(z, mean, a, phase, out)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn fill_modulation_avx2(z: &[f64], mean: f64, a: f64, out: &mut [Complex64]) {
-    fill_modulation_generic(z, mean, a, out);
+fn modulate_avx2(z: &[f64], mean: f64, a: f64, phase: &mut [f64], out: &mut [Complex64]) -> (f64, usize) {
+    modulate_generic(z, mean, a, phase, out)
 }
 
 #[inline(always)]
-fn fill_modulation_generic(z: &[f64], mean: f64, a: f64, out: &mut [Complex64]) {
-    for (o, &zi) in out.iter_mut().zip(z) {
-        let (s, c) = fast_sincos(a * (zi - mean));
+fn modulate_generic(z: &[f64], mean: f64, a: f64, phase: &mut [f64], out: &mut [Complex64]) -> (f64, usize) {
+    for (p, &zi) in phase.iter_mut().zip(z) {
+        *p = a * (zi - mean);
+    }
+    let (mut max, mut above) = (0.0_f64, 0usize);
+    for w in phase.windows(2) {
+        let d = (w[1] - w[0]).abs();
+        // `if` rather than f64::max: same result for finite input, and it vectorises.
+        max = if d > max { d } else { max };
+        above += usize::from(d > std::f64::consts::FRAC_PI_2);
+    }
+    for (o, &p) in out.iter_mut().zip(phase.iter()) {
+        let (s, c) = fast_sincos(p);
         *o = Complex64::new(c, -s);
+    }
+    (max, above)
+}
+
+/// `acc[q] += |f[q]|²`.
+fn accumulate_power(f: &[Complex64], acc: &mut [f64]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            unsafe { accumulate_power_avx2(f, acc) };
+            return;
+        }
+    }
+    accumulate_power_generic(f, acc);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn accumulate_power_avx2(f: &[Complex64], acc: &mut [f64]) {
+    accumulate_power_generic(f, acc);
+}
+
+#[inline(always)]
+fn accumulate_power_generic(f: &[Complex64], acc: &mut [f64]) {
+    for (a, v) in acc.iter_mut().zip(f) {
+        *a += v.re * v.re + v.im * v.im;
     }
 }
 
