@@ -1,1 +1,231 @@
-//! Integration tests: afm.
+//! Integration tests: afm. Every shared sample file and every channel in it is compared with
+//! `tests/data/afm/EXPECTED.json`, written by an independent reader (SurfaceTopography).
+
+use gonio::afm::{self, Channel, units};
+use serde_json::Value;
+use std::path::PathBuf;
+
+fn data_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/afm")
+}
+
+fn expected() -> Vec<Value> {
+    let text = std::fs::read_to_string(data_dir().join("EXPECTED.json")).expect("EXPECTED.json");
+    serde_json::from_str::<Value>(&text)
+        .expect("EXPECTED.json is JSON")
+        .as_array()
+        .unwrap()
+        .clone()
+}
+
+fn close(got: f64, want: f64, what: &str) {
+    let tol = 1e-6 * want.abs().max(1e-300);
+    assert!(
+        (got - want).abs() <= tol,
+        "{what}: got {got}, expected {want}"
+    );
+}
+
+/// Compares one channel with its EXPECTED entry.
+///
+/// EXPECTED gives heights and sizes in one unit `U` when the channel is a height; then ours
+/// are converted from the channel's unit to `U`. For other channels its unit is the pair
+/// `[lateral unit, null]` and the values are as the file stores them, which for NanoScope
+/// means raw counts: ours carry the file's scale to physical units (V, deg). Those are compared
+/// up to one positive factor fitted from `h[0,0]`, so grid, orientation and every value still
+/// have to agree.
+fn check_channel(file: &str, c: &Channel, e: &Value) {
+    let what = |s: &str| format!("{file} `{}`: {s}", c.name);
+    assert_eq!(
+        c.name,
+        e["name"].as_str().unwrap(),
+        "{file}: channel {} name",
+        e["index"]
+    );
+    let grid = [
+        e["nb_grid_pts"][0].as_u64().unwrap() as usize,
+        e["nb_grid_pts"][1].as_u64().unwrap() as usize,
+    ];
+    assert_eq!([c.nx, c.ny], grid, "{}", what("grid"));
+    let sizes = [
+        e["physical_sizes"][0].as_f64().unwrap(),
+        e["physical_sizes"][1].as_f64().unwrap(),
+    ];
+    let (size_unit, k) = match &e["unit"] {
+        Value::String(u) if c.is_height() => (
+            u.clone(),
+            units::length_factor(&c.unit, u).unwrap_or_else(|| panic!("{}", what("unit"))),
+        ),
+        Value::String(u) => {
+            // The independent reader labels a non-length channel with the lateral unit.
+            assert_eq!(
+                units::length_factor(&c.xy_unit, u),
+                Some(1.0),
+                "{}",
+                what("lateral unit")
+            );
+            (u.clone(), 1.0)
+        }
+        Value::Array(pair) => {
+            assert!(
+                pair[1].is_null() && !c.is_height(),
+                "{}",
+                what("non-height channel")
+            );
+            (
+                pair[0].as_str().unwrap().to_string(),
+                e["h[0,0]"].as_f64().unwrap() / c.at(0, 0),
+            )
+        }
+        other => panic!("{}: unexpected unit {other}", what("unit")),
+    };
+    assert!(k > 0.0 && k.is_finite(), "{}: scale {k}", what("values"));
+    let f = units::length_factor(&c.xy_unit, &size_unit)
+        .unwrap_or_else(|| panic!("{}", what("lateral unit")));
+    close(c.size_x * f, sizes[0], &what("physical size x"));
+    close(c.size_y * f, sizes[1], &what("physical size y"));
+    let s = c.stats();
+    assert_eq!(s.non_finite, 0, "{}", what("non-finite values"));
+    close(s.max * k, e["max"].as_f64().unwrap(), &what("max"));
+    close(s.min * k, e["min"].as_f64().unwrap(), &what("min"));
+    close(s.rms * k, e["rms"].as_f64().unwrap(), &what("rms"));
+    // The mean can sit near zero (Park TIFF): compare it on the scale of the rms.
+    let mean = e["mean"].as_f64().unwrap();
+    assert!(
+        (s.mean * k - mean).abs() <= 1e-6 * (mean.abs() + s.rms * k),
+        "{}: {} vs {mean}",
+        what("mean"),
+        s.mean * k
+    );
+    for (key, i, j) in [("h[0,0]", 0, 0), ("h[1,0]", 1, 0), ("h[0,1]", 0, 1)] {
+        close(c.at(i, j) * k, e[key].as_f64().unwrap(), &what(key));
+    }
+}
+
+/// Every channel EXPECTED lists must be read, by name, and agree. The independent reader drops
+/// some non-height channels (Nanosurf deflection and friction); any extra channel of ours must
+/// therefore not be a height, so no topography can be missed or invented.
+fn check_file(file: &str) {
+    let all = expected();
+    let entry = all
+        .iter()
+        .find(|e| e["file"] == file)
+        .unwrap_or_else(|| panic!("{file} not in EXPECTED.json"));
+    let scan = afm::open(data_dir().join(file)).unwrap_or_else(|e| panic!("{e}"));
+    let chans = entry["channels"].as_array().unwrap();
+    let mut matched = vec![false; scan.channels.len()];
+    for e in chans {
+        let name = e["name"].as_str().unwrap();
+        let k = scan
+            .channels
+            .iter()
+            .position(|c| c.name == name)
+            .unwrap_or_else(|| panic!("{file}: no channel `{name}`"));
+        check_channel(file, &scan.channels[k], e);
+        matched[k] = true;
+    }
+    for (c, m) in scan.channels.iter().zip(matched) {
+        assert!(
+            m || !c.is_height(),
+            "{file}: height channel `{}` [{}] is not in EXPECTED",
+            c.name,
+            c.unit
+        );
+    }
+}
+
+#[test]
+fn expected_matrix_3() {
+    check_file("matrix-3.txt");
+}
+
+#[test]
+fn expected_gwyddion_export_english() {
+    check_file("gwyddion-export-english.txt");
+}
+
+#[test]
+fn expected_nanoscope_di_3() {
+    check_file("di-3.di");
+}
+
+#[test]
+fn expected_nanoscope_di_5() {
+    check_file("di-5.di");
+}
+
+#[test]
+fn expected_park_tiff() {
+    check_file("example_ps.tiff");
+}
+
+#[test]
+fn expected_nanosurf_nid() {
+    check_file("nid-1.nid");
+}
+
+#[test]
+fn expected_igor_ibw() {
+    check_file("spot_1-1000nm.ibw");
+}
+
+#[test]
+fn expected_x3p() {
+    check_file("x3p-2.x3p");
+}
+
+#[test]
+fn every_shared_file_is_checked() {
+    let tested = [
+        "di-3.di",
+        "di-5.di",
+        "example_ps.tiff",
+        "gwyddion-export-english.txt",
+        "matrix-3.txt",
+        "nid-1.nid",
+        "spot_1-1000nm.ibw",
+        "x3p-2.x3p",
+    ];
+    for e in expected() {
+        assert!(
+            tested.contains(&e["file"].as_str().unwrap()),
+            "{} has no test",
+            e["file"]
+        );
+    }
+}
+
+#[test]
+fn gsf_round_trip_of_a_shared_file() {
+    let scan = afm::open(data_dir().join("matrix-3.txt")).unwrap();
+    let c = &scan.channels[0];
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("m.gsf");
+    afm::gsf::save(&path, c).unwrap();
+    let back = afm::open(&path).unwrap();
+    assert_eq!(back.format, afm::Format::GwyddionSimpleField);
+    let b = &back.channels[0];
+    assert_eq!(
+        (b.nx, b.ny, b.size_x, b.size_y),
+        (c.nx, c.ny, c.size_x, c.size_y)
+    );
+    let (p, q) = (
+        c.profile_set("a", 0.0, "b").unwrap(),
+        b.profile_set("a", 0.0, "b").unwrap(),
+    );
+    assert_eq!(p.dx(), q.dx());
+    for (x, y) in p.lines().flatten().zip(q.lines().flatten()) {
+        assert!((x - y).abs() <= 1e-7 * x.abs().max(1e-12), "{x} vs {y}");
+    }
+}
+
+#[test]
+fn unknown_content_names_the_formats_tried() {
+    let e = afm::read_bytes("junk.spm", b"\x01\x02 definitely not AFM data").unwrap_err();
+    let msg = e.to_string();
+    assert!(
+        msg.starts_with("junk.spm: not a recognised AFM file")
+            && msg.contains("Gwyddion Simple Field"),
+        "{msg}"
+    );
+}

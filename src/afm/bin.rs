@@ -1,0 +1,159 @@
+//! Bounds-checked reads of fixed-size numbers from a byte buffer, shared by the binary parsers.
+//! Every read past the end is a [`Malformed`] naming the offset, so no parser can panic on a
+//! truncated file.
+
+use super::error::Malformed;
+
+/// A byte buffer read with one byte order.
+#[derive(Clone, Copy)]
+pub struct Bytes<'a> {
+    pub data: &'a [u8],
+    pub big_endian: bool,
+}
+
+macro_rules! read_num {
+    ($name:ident, $t:ty, $n:expr) => {
+        pub fn $name(&self, offset: usize) -> Result<$t, Malformed> {
+            let s: [u8; $n] = self
+                .slice(offset, $n, stringify!($name))?
+                .try_into()
+                .expect("slice has the length asked");
+            Ok(if self.big_endian {
+                <$t>::from_be_bytes(s)
+            } else {
+                <$t>::from_le_bytes(s)
+            })
+        }
+    };
+}
+
+impl<'a> Bytes<'a> {
+    pub fn le(data: &'a [u8]) -> Self {
+        Bytes {
+            data,
+            big_endian: false,
+        }
+    }
+
+    /// `len` bytes at `offset`, or an error saying what was being read.
+    pub fn slice(&self, offset: usize, len: usize, what: &str) -> Result<&'a [u8], Malformed> {
+        offset
+            .checked_add(len)
+            .filter(|&end| end <= self.data.len())
+            .map(|end| &self.data[offset..end])
+            .ok_or_else(|| {
+                Malformed::at_offset(
+                    offset,
+                    format!(
+                        "{what}: {len} bytes needed, the file ends at {}",
+                        self.data.len()
+                    ),
+                )
+            })
+    }
+
+    read_num!(u8, u8, 1);
+    read_num!(i16, i16, 2);
+    read_num!(u16, u16, 2);
+    read_num!(i32, i32, 4);
+    read_num!(u32, u32, 4);
+    read_num!(u64, u64, 8);
+    read_num!(f64, f64, 8);
+
+    /// A NUL-terminated (or padded) Latin-1/UTF-8 string in a fixed field.
+    pub fn fixed_str(&self, offset: usize, len: usize, what: &str) -> Result<String, Malformed> {
+        let s = self.slice(offset, len, what)?;
+        let end = s.iter().position(|&b| b == 0).unwrap_or(s.len());
+        Ok(String::from_utf8_lossy(&s[..end]).trim().to_string())
+    }
+}
+
+/// Element types of binary images.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Num {
+    I8,
+    U8,
+    I16,
+    U16,
+    I32,
+    U32,
+    F32,
+    F64,
+}
+
+impl Num {
+    pub fn size(self) -> usize {
+        match self {
+            Num::I8 | Num::U8 => 1,
+            Num::I16 | Num::U16 => 2,
+            Num::I32 | Num::U32 | Num::F32 => 4,
+            Num::F64 => 8,
+        }
+    }
+
+    /// Decodes `count` values at `offset`, after checking they lie inside the buffer.
+    pub fn read_all(
+        self,
+        b: Bytes<'_>,
+        offset: usize,
+        count: usize,
+        what: &str,
+    ) -> Result<Vec<f64>, Malformed> {
+        let len = count.checked_mul(self.size()).ok_or_else(|| {
+            Malformed::at_offset(offset, format!("{what}: {count} values is too many"))
+        })?;
+        let raw = b.slice(offset, len, what)?;
+        let be = b.big_endian;
+        macro_rules! conv {
+            ($t:ty, $n:expr) => {
+                raw.chunks_exact($n)
+                    .map(|c| {
+                        let a: [u8; $n] = c.try_into().expect("chunk has the element size");
+                        (if be {
+                            <$t>::from_be_bytes(a)
+                        } else {
+                            <$t>::from_le_bytes(a)
+                        }) as f64
+                    })
+                    .collect()
+            };
+        }
+        Ok(match self {
+            Num::I8 => raw.iter().map(|&v| v as i8 as f64).collect(),
+            Num::U8 => raw.iter().map(|&v| v as f64).collect(),
+            Num::I16 => conv!(i16, 2),
+            Num::U16 => conv!(u16, 2),
+            Num::I32 => conv!(i32, 4),
+            Num::U32 => conv!(u32, 4),
+            Num::F32 => conv!(f32, 4),
+            Num::F64 => conv!(f64, 8),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reads_both_orders_and_refuses_past_the_end() {
+        let d = [1u8, 0, 0, 2];
+        assert_eq!(Bytes::le(&d).u16(0).unwrap(), 1);
+        assert_eq!(
+            Bytes {
+                data: &d,
+                big_endian: true
+            }
+            .u16(2)
+            .unwrap(),
+            2
+        );
+        let e = Bytes::le(&d).u32(1).unwrap_err();
+        assert!(e.what.contains("4 bytes needed, the file ends at 4"));
+        assert!(
+            Num::F64
+                .read_all(Bytes::le(&d), 0, usize::MAX, "x")
+                .is_err()
+        );
+    }
+}

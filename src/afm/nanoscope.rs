@@ -1,0 +1,413 @@
+//! Bruker / Digital Instruments NanoScope (`.spm`, `.000`–`.999`, `.di`): a Latin-1 text header
+//! of `\Key: value` lines in sections (`\*File list`, `\*Ciao scan list`, one
+//! `\*Ciao image list` per channel, `\*File list end`), then the images as little-endian
+//! integers (2 or 4 bytes) at each image's `Data offset`.
+//!
+//! Scaling (as Gwyddion and SurfaceTopography do it): the image's
+//! `@2:Z scale: V [Sens. NAME] (soft V/LSB) HARD UNIT` gives `HARD / 2^(8·bytes)` per count,
+//! times the sensitivity `@Sens. NAME: V VALUE NUM/DEN` (e.g. nm/V), so a height in nm is
+//! `count · HARD / 2^(8·bytes) · VALUE`. The `Z offset` is not added (it is a display offset).
+//! Lines are stored bottom first: row 0 of the file is the last line (largest y).
+
+use super::error::Malformed;
+use super::scan::Channel;
+use super::units;
+
+/// Whether `bytes` start like a NanoScope header.
+pub fn detect(bytes: &[u8]) -> bool {
+    [
+        &b"\\*File list"[..],
+        b"\\*EC File list",
+        b"?*File list",
+        b"\\*Force file list",
+    ]
+    .iter()
+    .any(|m| bytes.starts_with(m))
+}
+
+struct Entry {
+    key: String,
+    value: String,
+    line: usize,
+}
+
+struct Section {
+    name: String,
+    entries: Vec<Entry>,
+}
+
+impl Section {
+    fn get(&self, key: &str) -> Option<&Entry> {
+        self.entries.iter().find(|e| e.key == key)
+    }
+    fn req(&self, key: &str) -> Result<&Entry, Malformed> {
+        self.get(key)
+            .ok_or_else(|| Malformed::field(key, format!("missing in section `{}`", self.name)))
+    }
+    fn number(&self, key: &str) -> Result<f64, Malformed> {
+        let e = self.req(key)?;
+        first_number(&e.value).ok_or_else(|| {
+            Malformed::at_line(e.line, format!("`{key}`: `{}` is not a number", e.value))
+        })
+    }
+    fn count(&self, key: &str) -> Result<usize, Malformed> {
+        let e = self.req(key)?;
+        match e.value.trim().parse::<usize>() {
+            Ok(n) if n > 0 => Ok(n),
+            _ => Err(Malformed::at_line(
+                e.line,
+                format!("`{key}`: `{}` is not a positive integer", e.value),
+            )),
+        }
+    }
+}
+
+fn first_number(s: &str) -> Option<f64> {
+    s.split_whitespace()
+        .next()?
+        .parse()
+        .ok()
+        .filter(|v: &f64| v.is_finite())
+}
+
+/// Latin-1 decoding, with Bruker's 0xBA as the degree sign.
+fn latin1(bytes: &[u8]) -> String {
+    bytes
+        .iter()
+        .map(|&b| if b == 0xba { '\u{b0}' } else { b as char })
+        .collect()
+}
+
+fn parse_header(bytes: &[u8]) -> Result<(Vec<Section>, usize), Malformed> {
+    let end_marker = b"\\*File list end";
+    let end = bytes
+        .windows(end_marker.len())
+        .position(|w| w == end_marker)
+        .ok_or_else(|| {
+            Malformed::at_offset(
+                bytes.len(),
+                "no `\\*File list end`: the header is truncated",
+            )
+        })?;
+    let text = latin1(&bytes[..end]);
+    let mut sections: Vec<Section> = Vec::new();
+    for (k, raw) in text.split('\n').enumerate() {
+        let line = raw.trim_end_matches(['\r', '\u{1a}']);
+        let Some(body) = line.strip_prefix('\\').or_else(|| line.strip_prefix('?')) else {
+            if line.trim().is_empty() {
+                continue;
+            }
+            return Err(Malformed::at_line(
+                k + 1,
+                format!("header line does not start with `\\`: `{line}`"),
+            ));
+        };
+        if let Some(name) = body.strip_prefix('*') {
+            sections.push(Section {
+                name: name.trim().to_string(),
+                entries: Vec::new(),
+            });
+            continue;
+        }
+        let (key, value) = match body.split_once(": ") {
+            Some((k, v)) => (k, v),
+            None => (body.trim_end_matches(':'), ""),
+        };
+        let Some(section) = sections.last_mut() else {
+            return Err(Malformed::at_line(
+                k + 1,
+                "header entry before the first section",
+            ));
+        };
+        section.entries.push(Entry {
+            key: key.trim().to_string(),
+            value: value.trim().to_string(),
+            line: k + 1,
+        });
+    }
+    Ok((sections, end))
+}
+
+/// `V [Sens. ZsensSens] (0.000375 V/LSB) 24.57563 V` → (`Some("ZsensSens")`, 24.57563, `V`).
+fn parse_z_scale(value: &str) -> Option<(Option<String>, f64, String)> {
+    let mut rest = value.trim();
+    // The leading type letter (V, C, S).
+    if rest.len() > 1 && rest.as_bytes()[1] == b' ' {
+        rest = rest[2..].trim_start();
+    }
+    let mut sens = None;
+    if let Some(r) = rest.strip_prefix('[') {
+        let (name, r) = r.split_once(']')?;
+        sens = Some(name.trim().trim_start_matches("Sens.").trim().to_string());
+        rest = r.trim_start();
+    }
+    if let Some(r) = rest.strip_prefix('(') {
+        rest = r.split_once(')')?.1.trim_start();
+    }
+    let mut parts = rest.split_whitespace();
+    let hard: f64 = parts.next()?.parse().ok().filter(|v: &f64| v.is_finite())?;
+    let unit = parts.collect::<Vec<_>>().join(" ");
+    Some((sens, hard, unit))
+}
+
+const PREFIXES: [(&str, f64); 6] = [
+    ("p", 1e-12),
+    ("n", 1e-9),
+    ("u", 1e-6),
+    ("\u{b5}", 1e-6),
+    ("m", 1e-3),
+    ("k", 1e3),
+];
+
+/// Combines the hard value's unit with a sensitivity unit `NUM/DEN`: returns the factor to
+/// apply and the resulting unit (`V` × `nm/V` → `nm`; `mV` × `nm/V` → 1e-3 `nm`).
+fn combine_units(hard_unit: &str, sens_unit: &str) -> (f64, String) {
+    let Some((num, den)) = sens_unit.split_once('/') else {
+        return if sens_unit.is_empty() {
+            (1.0, hard_unit.to_string())
+        } else {
+            (1.0, format!("{sens_unit}\u{b7}{hard_unit}"))
+        };
+    };
+    if hard_unit == den {
+        return (1.0, num.to_string());
+    }
+    for (p, f) in PREFIXES {
+        if hard_unit.strip_prefix(p) == Some(den) {
+            return (f, num.to_string());
+        }
+    }
+    (1.0, format!("{num}\u{b7}{hard_unit}/{den}"))
+}
+
+/// Parses every image of a NanoScope file.
+pub fn parse(bytes: &[u8]) -> Result<Vec<Channel>, Malformed> {
+    let (sections, header_end) = parse_header(bytes)?;
+    let find_sens = |name: &str| {
+        let key = format!("@Sens. {name}");
+        sections.iter().find_map(|s| s.get(&key))
+    };
+    let mut channels = Vec::new();
+    for s in sections.iter().filter(|s| s.name == "Ciao image list") {
+        let offset = s
+            .count("Data offset")
+            .or_else(|_| s.number("Data offset").map(|v| v as usize))?;
+        let bpp = s.count("Bytes/pixel")?;
+        if bpp != 2 && bpp != 4 {
+            let e = s.req("Bytes/pixel")?;
+            return Err(Malformed::at_line(
+                e.line,
+                format!("{bpp} bytes per pixel; only 2 and 4 are defined"),
+            ));
+        }
+        let nx = s.count("Samps/line")?;
+        let ny = s.count("Number of lines")?;
+        let need = nx.checked_mul(ny).and_then(|n| n.checked_mul(bpp));
+        let Some(need) =
+            need.filter(|&n| offset.checked_add(n).is_some_and(|end| end <= bytes.len()))
+        else {
+            return Err(Malformed::at_offset(
+                offset,
+                format!(
+                    "image of {nx} × {ny} × {bpp} bytes at offset {offset} runs past the end of the file ({} bytes)",
+                    bytes.len()
+                ),
+            ));
+        };
+        if offset < header_end {
+            return Err(Malformed::at_offset(
+                offset,
+                "image data offset lies inside the text header",
+            ));
+        }
+        let name_entry = s
+            .get("@2:Image Data")
+            .or_else(|| s.get("@Image Data"))
+            .or_else(|| s.get("Image Data"));
+        let name = name_entry
+            .and_then(|e| {
+                e.value
+                    .split_once('[')
+                    .and_then(|(_, r)| r.split_once(']'))
+                    .map(|(n, _)| n.trim().to_string())
+            })
+            .or_else(|| {
+                name_entry.map(|e| e.value.trim_matches(|c| c == '"' || c == ' ').to_string())
+            })
+            .unwrap_or_else(|| format!("Image {}", channels.len()));
+        let z = s
+            .get("@2:Z scale")
+            .or_else(|| s.get("@Z scale"))
+            .ok_or_else(|| Malformed::field("@2:Z scale", format!("missing for image `{name}`")))?;
+        let (sens_name, hard, hard_unit) = parse_z_scale(&z.value).ok_or_else(|| {
+            Malformed::at_line(z.line, format!("cannot read the Z scale `{}`", z.value))
+        })?;
+        let (sens, sens_unit) = match &sens_name {
+            None => (1.0, String::new()),
+            Some(n) => {
+                let e = find_sens(n).ok_or_else(|| {
+                    Malformed::at_line(
+                        z.line,
+                        format!("Z scale refers to `Sens. {n}`, which the header lacks"),
+                    )
+                })?;
+                let mut parts = e.value.split_whitespace();
+                // Drop the type letter if present.
+                let first = parts.next().unwrap_or("");
+                let number = if first.parse::<f64>().is_ok() {
+                    first
+                } else {
+                    parts.next().unwrap_or("")
+                };
+                let v: f64 = number
+                    .parse()
+                    .ok()
+                    .filter(|v: &f64| v.is_finite())
+                    .ok_or_else(|| {
+                        Malformed::at_line(
+                            e.line,
+                            format!("sensitivity `{}` is not a number", e.value),
+                        )
+                    })?;
+                (v, parts.collect::<Vec<_>>().join(" "))
+            }
+        };
+        let (prefix, unit) = combine_units(&hard_unit, &sens_unit);
+        let per_count = hard / 2f64.powi(8 * bpp as i32) * sens * prefix;
+        let size = s.req("Scan Size")?;
+        let words: Vec<&str> = size.value.split_whitespace().collect();
+        let nums: Vec<f64> = words.iter().map_while(|w| w.parse::<f64>().ok()).collect();
+        let xy_unit = units::canonical(words.get(nums.len()).copied().unwrap_or(""));
+        let (size_x, size_y) = match nums[..] {
+            [x, y] => (x, y),
+            [x] => (x, x * ny as f64 / nx as f64),
+            _ => {
+                return Err(Malformed::at_line(
+                    size.line,
+                    format!("`Scan Size: {}` is not `X Y unit`", size.value),
+                ));
+            }
+        };
+        let raw = &bytes[offset..offset + need];
+        let mut data = vec![0.0; nx * ny];
+        for (row, line) in raw.chunks_exact(nx * bpp).enumerate() {
+            // Stored bottom line first.
+            let out = &mut data[(ny - 1 - row) * nx..(ny - row) * nx];
+            for (o, c) in out.iter_mut().zip(line.chunks_exact(bpp)) {
+                let count = if bpp == 2 {
+                    i16::from_le_bytes([c[0], c[1]]) as f64
+                } else {
+                    i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f64
+                };
+                *o = count * per_count;
+            }
+        }
+        channels.push(Channel {
+            name,
+            unit,
+            nx,
+            ny,
+            size_x,
+            size_y,
+            xy_unit,
+            data,
+        });
+    }
+    if channels.is_empty() {
+        return Err(Malformed::field(
+            "Ciao image list",
+            "the header lists no image",
+        ));
+    }
+    Ok(channels)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A two-image file built by hand: a height in nm (via a sensitivity) and a phase in degrees.
+    fn file() -> Vec<u8> {
+        let header_len = 2048;
+        let img = |off: usize, name: &str, scale: &str| {
+            format!(
+                "\\*Ciao image list\r\n\\Data offset: {off}\r\n\\Data length: 12\r\n\\Bytes/pixel: 2\r\n\\Samps/line: 3\r\n\
+                 \\Number of lines: 2\r\n\\Scan Size: 6 3 ~m\r\n\\@2:Image Data: S [{name}] \"{name}\"\r\n\\@2:Z scale: {scale}\r\n"
+            )
+        };
+        let mut h = format!(
+            "\\*File list\r\n\\Version: 0x09010201\r\n\\Data length: {header_len}\r\n\\*Ciao scan list\r\n\\@Sens. Zsens: V 10.0 nm/V\r\n"
+        );
+        h += &img(
+            header_len,
+            "Height",
+            "V [Sens. Zsens] (0.001 V/LSB) 65.536 V",
+        );
+        h += &img(
+            header_len + 12,
+            "Phase",
+            "V (0.001 \u{b0}/LSB) 655.36 \u{b0}",
+        );
+        h += "\\*File list end\r\n\u{1a}";
+        let mut b: Vec<u8> = h
+            .chars()
+            .map(|c| if c == '\u{b0}' { 0xba } else { c as u8 })
+            .collect();
+        b.resize(header_len, 0);
+        for v in [1i16, 2, 3, 4, 5, -6, 7, 8, 9, 10, 11, 12] {
+            b.extend_from_slice(&v.to_le_bytes());
+        }
+        b
+    }
+
+    #[test]
+    fn applies_hard_value_and_sensitivity_and_flips_rows() {
+        let ch = parse(&file()).unwrap();
+        assert_eq!(ch.len(), 2);
+        let h = &ch[0];
+        assert_eq!(
+            (
+                h.name.as_str(),
+                h.unit.as_str(),
+                h.nx,
+                h.ny,
+                h.size_x,
+                h.size_y
+            ),
+            ("Height", "nm", 3, 2, 6.0, 3.0)
+        );
+        // 65.536 V / 2^16 = 1 mV per count, × 10 nm/V = 0.01 nm per count; first stored row is y = 1.
+        let want = [4.0, 5.0, -6.0, 1.0, 2.0, 3.0].map(|c| c * 0.01);
+        for (a, b) in h.data.iter().zip(want) {
+            assert!((a - b).abs() < 1e-15, "{a} vs {b}");
+        }
+        assert_eq!(ch[1].unit, "\u{b0}");
+        // Stored rows (7, 8, 9), (10, 11, 12): y = 0 is the second.
+        assert!((ch[1].at(0, 0) - 10.0 * 0.01).abs() < 1e-12);
+        assert_eq!(ch[0].xy_unit, "\u{b5}m");
+    }
+
+    #[test]
+    fn data_past_the_end_is_refused() {
+        let mut f = file();
+        f.truncate(f.len() - 1);
+        let e = parse(&f).unwrap_err();
+        assert!(e.what.contains("runs past the end"), "{}", e.what);
+    }
+
+    #[test]
+    fn missing_sensitivity_is_named() {
+        let mut f = file();
+        let at = f.windows(12).position(|w| w == b"Sens. Zsens:").unwrap();
+        f[at + 6..at + 11].copy_from_slice(b"Other");
+        let e = parse(&f).unwrap_err();
+        assert!(e.what.contains("Sens. Zsens"), "{}", e.what);
+    }
+
+    #[test]
+    fn units_combine_with_prefixes() {
+        assert_eq!(combine_units("V", "nm/V"), (1.0, "nm".to_string()));
+        assert_eq!(combine_units("mV", "nm/V"), (1e-3, "nm".to_string()));
+        assert_eq!(combine_units("mV", ""), (1.0, "mV".to_string()));
+    }
+}

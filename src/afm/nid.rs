@@ -1,0 +1,226 @@
+//! Nanosurf NID (`.nid`): an INI-style Latin-1 header, the marker `#!`, then the images as
+//! raw integers in the order the `[DataSet]` section lists them (group by group, channel by
+//! channel). Each image's section `[DataSet-G:C]` gives `Points`, `Lines`, the lateral ranges
+//! `Dim0Range`/`Dim1Range` with units, and the value scaling `Dim2Min`, `Dim2Range`,
+//! `Dim2Unit` over the full integer range of `SaveBits`: value = min + range · u / 2^bits with
+//! `u` the count shifted to be unsigned. Lines are stored bottom first.
+
+use super::bin::{Bytes, Num};
+use super::error::Malformed;
+use super::scan::Channel;
+use std::collections::HashMap;
+
+/// Whether `bytes` start like a NID header.
+pub fn detect(bytes: &[u8]) -> bool {
+    let head = &bytes[..bytes.len().min(64)];
+    let head = head.strip_prefix(b"\xef\xbb\xbf").unwrap_or(head);
+    head.starts_with(b"[DataSet]")
+}
+
+/// `key → (line, value)` of one section.
+type Entries = HashMap<String, (usize, String)>;
+
+struct Ini {
+    sections: HashMap<String, (usize, Entries)>,
+}
+
+impl Ini {
+    fn parse(text: &str) -> Result<Ini, Malformed> {
+        let mut sections: HashMap<String, (usize, Entries)> = HashMap::new();
+        let mut current: Option<String> = None;
+        for (k, raw) in text.lines().enumerate() {
+            let line = raw.trim();
+            if line.is_empty() {
+                continue;
+            }
+            if let Some(name) = line.strip_prefix('[').and_then(|l| l.strip_suffix(']')) {
+                sections
+                    .entry(name.to_string())
+                    .or_insert((k + 1, HashMap::new()));
+                current = Some(name.to_string());
+                continue;
+            }
+            let (Some(sec), Some((key, value))) = (&current, line.split_once('=')) else {
+                return Err(Malformed::at_line(
+                    k + 1,
+                    format!("expected `[Section]` or `Key=Value`, found `{line}`"),
+                ));
+            };
+            if let Some((_, map)) = sections.get_mut(sec) {
+                map.insert(key.trim().to_string(), (k + 1, value.trim().to_string()));
+            }
+        }
+        Ok(Ini { sections })
+    }
+
+    fn get(&self, sec: &str, key: &str) -> Result<&(usize, String), Malformed> {
+        let (_, map) = self
+            .sections
+            .get(sec)
+            .ok_or_else(|| Malformed::field(sec, "section missing"))?;
+        map.get(key)
+            .ok_or_else(|| Malformed::field(&format!("[{sec}] {key}"), "missing"))
+    }
+
+    fn str(&self, sec: &str, key: &str) -> Result<&str, Malformed> {
+        Ok(self.get(sec, key)?.1.as_str())
+    }
+
+    fn num<T: std::str::FromStr>(&self, sec: &str, key: &str) -> Result<T, Malformed> {
+        let (line, v) = self.get(sec, key)?;
+        v.parse()
+            .map_err(|_| Malformed::at_line(*line, format!("[{sec}] {key}: `{v}` is not a number")))
+    }
+}
+
+/// Parses every image of a NID file.
+pub fn parse(bytes: &[u8]) -> Result<Vec<Channel>, Malformed> {
+    let marker = bytes.windows(2).position(|w| w == b"#!").ok_or_else(|| {
+        Malformed::at_offset(
+            bytes.len(),
+            "no `#!` marker: the header is truncated or the data missing",
+        )
+    })?;
+    let text: String = bytes[..marker].iter().map(|&b| b as char).collect();
+    // The header is Latin-1 except that units are UTF-8 (`Âµm`): re-decode when it is valid UTF-8.
+    let text = std::str::from_utf8(&bytes[..marker])
+        .map(str::to_string)
+        .unwrap_or(text);
+    let ini = Ini::parse(text.trim_start_matches('\u{feff}'))?;
+    let groups: usize = ini.num("DataSet", "GroupCount")?;
+    let mut offset = marker + 2;
+    let b = Bytes::le(bytes);
+    let mut channels = Vec::new();
+    for g in 0..groups.min(1024) {
+        let group_name = ini
+            .str("DataSet", &format!("Gr{g}-Name"))
+            .unwrap_or("")
+            .to_string();
+        let count: usize = ini.num("DataSet", &format!("Gr{g}-Count"))?;
+        for c in 0..count.min(1024) {
+            let Ok(sec) = ini.str("DataSet", &format!("Gr{g}-Ch{c}")) else {
+                continue;
+            };
+            let sec = sec.to_string();
+            let nx: usize = ini.num(&sec, "Points")?;
+            let ny: usize = ini.num(&sec, "Lines")?;
+            let bits: usize = ini.num(&sec, "SaveBits")?;
+            let signed = ini.str(&sec, "SaveSign").unwrap_or("Signed") == "Signed";
+            let be = match ini.str(&sec, "SaveOrder").unwrap_or("Intel") {
+                "Intel" => false,
+                "Motorola" => true,
+                other => {
+                    return Err(Malformed::field(
+                        &format!("[{sec}] SaveOrder"),
+                        format!("unknown byte order `{other}`"),
+                    ));
+                }
+            };
+            let num = match (bits, signed) {
+                (16, true) => Num::I16,
+                (16, false) => Num::U16,
+                (32, true) => Num::I32,
+                (32, false) => Num::U32,
+                _ => {
+                    return Err(Malformed::field(
+                        &format!("[{sec}] SaveBits"),
+                        format!("{bits} bits is not 16 or 32"),
+                    ));
+                }
+            };
+            if nx == 0 || ny == 0 {
+                return Err(Malformed::field(&sec, format!("empty image {nx} × {ny}")));
+            }
+            let n = nx
+                .checked_mul(ny)
+                .ok_or_else(|| Malformed::field(&sec, "image size overflows"))?;
+            let raw = num.read_all(
+                Bytes {
+                    big_endian: be,
+                    ..b
+                },
+                offset,
+                n,
+                &format!("image {sec}"),
+            )?;
+            offset += n * num.size();
+            let zmin: f64 = ini.num(&sec, "Dim2Min")?;
+            let zrange: f64 = ini.num(&sec, "Dim2Range")?;
+            let shift = if signed {
+                2f64.powi(bits as i32 - 1)
+            } else {
+                0.0
+            };
+            let scale = zrange / 2f64.powi(bits as i32);
+            let mut data = vec![0.0; n];
+            for (row, line) in raw.chunks_exact(nx).enumerate() {
+                for (o, v) in data[(ny - 1 - row) * nx..(ny - row) * nx]
+                    .iter_mut()
+                    .zip(line)
+                {
+                    *o = zmin + (v + shift) * scale;
+                }
+            }
+            let dim2 = ini.str(&sec, "Dim2Name").unwrap_or("").to_string();
+            channels.push(Channel {
+                name: if group_name.is_empty() {
+                    dim2
+                } else {
+                    format!("{group_name} ({dim2})")
+                },
+                unit: ini.str(&sec, "Dim2Unit").unwrap_or("").to_string(),
+                nx,
+                ny,
+                size_x: ini.num(&sec, "Dim0Range")?,
+                size_y: ini.num(&sec, "Dim1Range")?,
+                xy_unit: ini.str(&sec, "Dim0Unit").unwrap_or("").to_string(),
+                data,
+            });
+        }
+    }
+    Ok(channels)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn file(extra: usize) -> Vec<u8> {
+        let mut h = String::from(
+            "[DataSet]\r\nVersion=2\r\nGroupCount=1\r\nGr0-Name=Scan forward\r\nGr0-Count=2\r\nGr0-Ch1=DataSet-0:1\r\n\r\n",
+        );
+        h += "[DataSet-0:1]\r\nPoints=2\r\nLines=2\r\nDim0Range=4e-06\r\nDim0Unit=m\r\nDim1Range=2e-06\r\nDim2Name=Z-Axis\r\nDim2Unit=m\r\n\
+              Dim2Min=-1e-06\r\nDim2Range=2e-06\r\nSaveBits=16\r\nSaveSign=Signed\r\nSaveOrder=Intel\r\n\r\n#!";
+        let mut b = h.into_bytes();
+        for v in [i16::MIN, 0, 16384, i16::MAX] {
+            b.extend_from_slice(&v.to_le_bytes());
+        }
+        b.extend(std::iter::repeat_n(0, extra));
+        b
+    }
+
+    #[test]
+    fn scales_counts_over_the_full_range_and_flips_rows() {
+        let c = parse(&file(0)).unwrap().remove(0);
+        assert_eq!(c.name, "Scan forward (Z-Axis)");
+        assert_eq!((c.nx, c.ny, c.size_x, c.size_y), (2, 2, 4e-6, 2e-6));
+        // Stored row 0 (MIN, 0) is y = 1: -1e-6 + 2e-6·(0 or 2^15)/2^16.
+        let want = [
+            -1e-6 + 2e-6 * 0.75,
+            -1e-6 + 2e-6 * (65535.0 / 65536.0),
+            -1e-6,
+            0.0,
+        ];
+        for (a, b) in c.data.iter().zip(want) {
+            assert!((a - b).abs() < 1e-18, "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn truncated_data_names_the_image() {
+        let mut f = file(0);
+        f.pop();
+        let e = parse(&f).unwrap_err();
+        assert!(e.what.contains("image DataSet-0:1"), "{}", e.what);
+    }
+}

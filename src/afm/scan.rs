@@ -1,0 +1,406 @@
+//! The reader-independent result of opening an AFM file: a [`Scan`] of [`Channel`]s, each one
+//! regular grid of values with its units and physical size.
+
+use super::error::AfmError;
+use super::units;
+use crate::physics::ProfileSet;
+use serde::Serialize;
+use std::fmt;
+
+/// The file formats `afm` reads.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize)]
+pub enum Format {
+    GwyddionSimpleField,
+    AsciiMatrix,
+    GwyddionXyz,
+    NanoScope,
+    IgorBinaryWave,
+    NanosurfNid,
+    ParkTiff,
+    GwyddionNative,
+    X3p,
+}
+
+impl Format {
+    /// Every format, in the order detection tries them.
+    pub const ALL: [Format; 9] = [
+        Format::GwyddionSimpleField,
+        Format::GwyddionNative,
+        Format::X3p,
+        Format::ParkTiff,
+        Format::IgorBinaryWave,
+        Format::NanoScope,
+        Format::NanosurfNid,
+        Format::AsciiMatrix,
+        Format::GwyddionXyz,
+    ];
+}
+
+impl fmt::Display for Format {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Format::GwyddionSimpleField => "Gwyddion Simple Field",
+            Format::AsciiMatrix => "ASCII matrix",
+            Format::GwyddionXyz => "Gwyddion XYZ text",
+            Format::NanoScope => "Bruker/DI NanoScope",
+            Format::IgorBinaryWave => "Igor binary wave (Asylum Research)",
+            Format::NanosurfNid => "Nanosurf NID",
+            Format::ParkTiff => "Park Systems TIFF",
+            Format::GwyddionNative => "Gwyddion native",
+            Format::X3p => "ISO 25178-72 X3P",
+        })
+    }
+}
+
+/// One image of a scan: `nx × ny` values on a regular grid.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Channel {
+    pub name: String,
+    /// Unit of the values as the file gives it (`nm`, `m`, `V`, `deg`; empty if unknown).
+    pub unit: String,
+    /// Points along x, the fast-scan direction (one scan line).
+    pub nx: usize,
+    /// Points along y (number of scan lines).
+    pub ny: usize,
+    /// Physical size along x and y, in `xy_unit`; the sample spacing is `size_x / nx`.
+    pub size_x: f64,
+    pub size_y: f64,
+    pub xy_unit: String,
+    /// Row-major values, `data[j * nx + i]` with `i` along x and `j` along y; row `j = 0` is
+    /// the top line of the image as Gwyddion shows it (readers of bottom-first formats flip).
+    pub data: Vec<f64>,
+}
+
+/// Summary statistics of a channel, in its own unit. `rms` is about the mean.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Stats {
+    pub mean: f64,
+    pub rms: f64,
+    pub min: f64,
+    pub max: f64,
+    /// Values that are NaN or infinite (left out of the other figures).
+    pub non_finite: usize,
+}
+
+impl Channel {
+    /// Value at grid point `(i, j)`, `i` along x.
+    ///
+    /// # Panics
+    /// If `i >= nx` or `j >= ny`.
+    pub fn at(&self, i: usize, j: usize) -> f64 {
+        assert!(
+            i < self.nx && j < self.ny,
+            "({i}, {j}) outside {}×{}",
+            self.nx,
+            self.ny
+        );
+        self.data[j * self.nx + i]
+    }
+
+    /// Whether the values are heights (their unit is a length).
+    pub fn is_height(&self) -> bool {
+        units::um_per(&self.unit).is_some()
+    }
+
+    /// The values converted to micrometres; an error if the unit is not a length.
+    pub fn heights_um(&self) -> Result<Vec<f64>, AfmError> {
+        let f = units::um_per(&self.unit).ok_or_else(|| AfmError::NotALength {
+            channel: self.name.clone(),
+            unit: self.unit.clone(),
+        })?;
+        Ok(self.data.iter().map(|v| v * f).collect())
+    }
+
+    /// Sample spacing along x in micrometres; an error if the lateral unit is not a length.
+    pub fn dx_um(&self) -> Result<f64, AfmError> {
+        let f = units::um_per(&self.xy_unit).ok_or_else(|| AfmError::LateralNotALength {
+            channel: self.name.clone(),
+            unit: self.xy_unit.clone(),
+        })?;
+        Ok(self.size_x * f / self.nx as f64)
+    }
+
+    /// Mean, rms about the mean, min and max over the finite values.
+    pub fn stats(&self) -> Stats {
+        let finite = || self.data.iter().copied().filter(|v| v.is_finite());
+        let n = finite().count();
+        let mean = finite().sum::<f64>() / n as f64;
+        let var = finite().map(|v| (v - mean) * (v - mean)).sum::<f64>() / n as f64;
+        Stats {
+            mean,
+            rms: var.sqrt(),
+            min: finite().fold(f64::INFINITY, f64::min),
+            max: finite().fold(f64::NEG_INFINITY, f64::max),
+            non_finite: self.data.len() - n,
+        }
+    }
+
+    /// The scan lines (rows, one per y) as profiles in micrometres, spacing `size_x / nx`.
+    pub fn profile_set(
+        &self,
+        label: impl Into<String>,
+        azimuth_rad: f64,
+        batch: impl Into<String>,
+    ) -> Result<ProfileSet, AfmError> {
+        let heights = self.heights_um()?;
+        let dx = self.dx_um()?;
+        let lines: Vec<Vec<f64>> = heights
+            .chunks_exact(self.nx.max(1))
+            .map(<[f64]>::to_vec)
+            .collect();
+        Ok(ProfileSet::new(label, azimuth_rad, batch, dx, &lines)?)
+    }
+}
+
+/// How the caller names a channel.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ChannelSelector {
+    /// Exact name (case-insensitive).
+    Name(String),
+    /// 0-based position in the file.
+    Index(usize),
+}
+
+impl fmt::Display for ChannelSelector {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ChannelSelector::Name(n) => write!(f, "named `{n}`"),
+            ChannelSelector::Index(i) => write!(f, "at index {i}"),
+        }
+    }
+}
+
+/// Why a channel was taken as the height channel.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ChoiceReason {
+    /// The caller named it.
+    ByName,
+    /// The caller gave its index.
+    ByIndex,
+    /// No selector: its name is a topography name (Height, ZSensor, HeightTrace, Z, …).
+    TopographyName,
+    /// No selector and no topography name: the first channel whose unit is a length.
+    FirstLengthChannel,
+}
+
+/// The channel chosen for heights and why, for upload results and reports.
+#[derive(Clone, Debug)]
+pub struct ChannelChoice<'a> {
+    pub index: usize,
+    pub channel: &'a Channel,
+    pub reason: ChoiceReason,
+}
+
+impl fmt::Display for ChannelChoice<'_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let why = match self.reason {
+            ChoiceReason::ByName => "selected by name",
+            ChoiceReason::ByIndex => "selected by index",
+            ChoiceReason::TopographyName => "default: topography channel",
+            ChoiceReason::FirstLengthChannel => "default: first channel with a length unit",
+        };
+        write!(f, "channel {} `{}` ({why})", self.index, self.channel.name)
+    }
+}
+
+/// An opened AFM file: its format and every channel in file order.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Scan {
+    pub format: Format,
+    /// File name as given to `open`/`read_bytes`, for messages.
+    pub file: String,
+    pub channels: Vec<Channel>,
+}
+
+/// Channel names that mean topography, compared lower-case without spaces, `-`, `_`, `()`.
+/// Order is preference: a closed-loop sensor height before the piezo command.
+const TOPOGRAPHY_NAMES: [&str; 10] = [
+    "height",
+    "heighttrace",
+    "zsensor",
+    "zsensortrace",
+    "topography",
+    "zheight",
+    "z",
+    "scanforwardzaxis",
+    "forwardtopography",
+    "default",
+];
+
+fn squash(name: &str) -> String {
+    name.chars()
+        .filter(|c| c.is_alphanumeric())
+        .flat_map(char::to_lowercase)
+        .collect()
+}
+
+impl Scan {
+    /// The height channel: the one selected, or by default the topography channel.
+    pub fn height_channel(&self, selector: Option<&ChannelSelector>) -> Result<&Channel, AfmError> {
+        Ok(self.choose_height_channel(selector)?.channel)
+    }
+
+    /// Like [`Scan::height_channel`], also saying which channel and why.
+    pub fn choose_height_channel(
+        &self,
+        selector: Option<&ChannelSelector>,
+    ) -> Result<ChannelChoice<'_>, AfmError> {
+        let choice = |index: usize, reason| ChannelChoice {
+            index,
+            channel: &self.channels[index],
+            reason,
+        };
+        let found = match selector {
+            Some(ChannelSelector::Name(name)) => self
+                .channels
+                .iter()
+                .position(|c| c.name.eq_ignore_ascii_case(name.trim()))
+                .map(|i| choice(i, ChoiceReason::ByName)),
+            Some(ChannelSelector::Index(i)) => {
+                (*i < self.channels.len()).then(|| choice(*i, ChoiceReason::ByIndex))
+            }
+            None => {
+                let heights: Vec<usize> = (0..self.channels.len())
+                    .filter(|&i| self.channels[i].is_height())
+                    .collect();
+                let by_name = TOPOGRAPHY_NAMES.iter().find_map(|t| {
+                    heights
+                        .iter()
+                        .copied()
+                        .find(|&i| squash(&self.channels[i].name) == *t)
+                });
+                let loose = || {
+                    heights.iter().copied().find(|&i| {
+                        let n = squash(&self.channels[i].name);
+                        (n.contains("height")
+                            || n.contains("topograph")
+                            || n.contains("zaxis")
+                            || n.contains("zsensor"))
+                            && !n.contains("retrace")
+                            && !n.contains("backward")
+                    })
+                };
+                match by_name.or_else(loose) {
+                    Some(i) => Some(choice(i, ChoiceReason::TopographyName)),
+                    None => match heights.first() {
+                        Some(&i) => Some(choice(i, ChoiceReason::FirstLengthChannel)),
+                        None => {
+                            return Err(AfmError::NoHeightChannel {
+                                file: self.file.clone(),
+                                available: self.channel_list(),
+                            });
+                        }
+                    },
+                }
+            }
+        };
+        let Some(chosen) = found else {
+            return Err(AfmError::NoSuchChannel {
+                file: self.file.clone(),
+                wanted: selector.map(ToString::to_string).unwrap_or_default(),
+                available: self.channel_list(),
+            });
+        };
+        if !chosen.channel.is_height() {
+            return Err(AfmError::NotALength {
+                channel: chosen.channel.name.clone(),
+                unit: chosen.channel.unit.clone(),
+            });
+        }
+        Ok(chosen)
+    }
+
+    fn channel_list(&self) -> String {
+        let names: Vec<String> = self
+            .channels
+            .iter()
+            .enumerate()
+            .map(|(i, c)| format!("{i}: `{}` [{}]", c.name, c.unit))
+            .collect();
+        names.join(", ")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn chan(name: &str, unit: &str) -> Channel {
+        Channel {
+            name: name.into(),
+            unit: unit.into(),
+            nx: 4,
+            ny: 2,
+            size_x: 2.0,
+            size_y: 1.0,
+            xy_unit: "um".into(),
+            data: vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0],
+        }
+    }
+
+    fn scan(chs: Vec<Channel>) -> Scan {
+        Scan {
+            format: Format::GwyddionSimpleField,
+            file: "t.gsf".into(),
+            channels: chs,
+        }
+    }
+
+    #[test]
+    fn stats_use_rms_about_the_mean() {
+        let s = chan("Height", "nm").stats();
+        assert_eq!(s.mean, 3.5);
+        // Population variance of 0..8 is (8² − 1)/12 = 5.25.
+        assert!((s.rms - 5.25f64.sqrt()).abs() < 1e-12);
+        assert_eq!((s.min, s.max, s.non_finite), (0.0, 7.0, 0));
+    }
+
+    #[test]
+    fn profile_set_takes_rows_as_lines_in_um() {
+        let p = chan("Height", "nm").profile_set("t", 0.0, "b").unwrap();
+        assert_eq!(p.len(), 2);
+        assert_eq!(p.dx(), 0.5);
+        assert!((p.line(1)[2] - 6e-3).abs() < 1e-15);
+    }
+
+    #[test]
+    fn default_prefers_topography_and_skips_non_lengths() {
+        let s = scan(vec![
+            chan("Phase", "deg"),
+            chan("Amplitude", "V"),
+            chan("ZSensor", "nm"),
+            chan("Height", "nm"),
+        ]);
+        let c = s.choose_height_channel(None).unwrap();
+        assert_eq!(
+            (c.index, c.reason.clone()),
+            (3, ChoiceReason::TopographyName)
+        );
+        let c = s
+            .choose_height_channel(Some(&ChannelSelector::Name("zsensor".into())))
+            .unwrap();
+        assert_eq!((c.index, c.reason), (2, ChoiceReason::ByName));
+        let e = s
+            .height_channel(Some(&ChannelSelector::Index(0)))
+            .unwrap_err();
+        assert!(e.to_string().contains("not a length"), "{e}");
+        let e = s
+            .height_channel(Some(&ChannelSelector::Index(9)))
+            .unwrap_err();
+        assert!(e.to_string().contains("no channel at index 9"), "{e}");
+        assert!(
+            scan(vec![chan("Phase", "deg")])
+                .height_channel(None)
+                .is_err()
+        );
+    }
+
+    #[test]
+    fn heights_in_volts_are_refused() {
+        assert!(matches!(
+            chan("Amp", "V").heights_um(),
+            Err(AfmError::NotALength { .. })
+        ));
+    }
+}
