@@ -1,11 +1,313 @@
-//! `gonio bench`.
+//! `gonio bench`: benchmarks whose numbers go into BENCHMARKS.md.
+//!
+//! `gonio bench predict` writes synthetic rough-surface scans as .gsf files (afm's writer),
+//! times the `gonio predict` pipeline in-process per stage (read + tilt, MPSD, MACF,
+//! evaluation), runs the NumPy peer (`--python`, `--peer`) on the same files and compares the
+//! curves, and times the raw FFTs alone (same count and size, same two-core pattern) to show
+//! how close the pipeline comes to raw FFT throughput. Build with `--release`.
 
-use clap::Args;
-use std::process::ExitCode;
+use super::predict::{InputSpec, load, parse_sweep};
+use crate::afm::{self, Channel};
+use crate::physics::mpsd::{Plans, fft_len_for};
+use crate::physics::{self, Method, PredictRequest, synth};
+use anyhow::{Context, bail};
+use clap::{Args, Subcommand};
+use num_complex::Complex64;
+use rayon::prelude::*;
+use std::path::{Path, PathBuf};
+use std::process::{Command, ExitCode};
+use std::time::Instant;
 
 #[derive(Debug, Args)]
-pub struct BenchArgs {}
+pub struct BenchArgs {
+    #[command(subcommand)]
+    pub what: BenchWhat,
+}
 
-pub fn run(_args: BenchArgs) -> anyhow::Result<ExitCode> {
-    anyhow::bail!("`gonio bench` is not built yet")
+#[derive(Debug, Subcommand)]
+pub enum BenchWhat {
+    /// `gonio predict` against the NumPy peer and against raw FFT throughput.
+    Predict(PredictBench),
+}
+
+#[derive(Debug, Args)]
+pub struct PredictBench {
+    /// Scan lines in total (split evenly over --files files).
+    #[arg(long, default_value_t = 1024)]
+    pub lines: usize,
+    /// Points per line.
+    #[arg(long, default_value_t = 4096)]
+    pub points: usize,
+    /// Scan length, um.
+    #[arg(long, default_value_t = 80.0)]
+    pub length: f64,
+    /// Number of .gsf files the lines are written to (one tilt batch).
+    #[arg(long, default_value_t = 4)]
+    pub files: usize,
+    /// Light angles FROM:TO:STEP, degrees.
+    #[arg(long, default_value = "-60:10:0.5", allow_hyphen_values = true)]
+    pub theta_l: String,
+    /// Python interpreter with numpy and scipy for the peer; the peer is skipped without it.
+    #[arg(long)]
+    pub python: Option<PathBuf>,
+    /// The peer script (numpy_macf.py).
+    #[arg(long)]
+    pub peer: Option<PathBuf>,
+    /// Directory for the generated files (default: a fresh temporary directory).
+    #[arg(long)]
+    pub dir: Option<PathBuf>,
+    /// Timed repetitions of the gonio pipeline (the best is reported).
+    #[arg(long, default_value_t = 3)]
+    pub repeat: usize,
+}
+
+pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
+    match args.what {
+        BenchWhat::Predict(b) => bench_predict(b),
+    }
+}
+
+const THETA_V_DEG: f64 = 24.6;
+const WAVELENGTH: f64 = 0.5;
+const INDEX: Complex64 = Complex64::new(0.8126, 6.0481);
+
+/// Writes the synthetic batch: Gaussian surface σ = 0.25 um, T = 2.5 um (g ≈ 33 at specular,
+/// like the thesis's rough samples), with per-line drift and a head tilt.
+fn write_files(b: &PredictBench, dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    if b.files == 0 || b.lines % b.files != 0 {
+        bail!(
+            "--lines {} must split evenly over --files {}",
+            b.lines,
+            b.files
+        );
+    }
+    let dx = b.length / b.points as f64;
+    let mut z = synth::gaussian_profiles(0.25, 2.5, b.lines, b.points, b.length, 2026);
+    synth::add_drift(&mut z, 0.3, 2027);
+    synth::add_tilt(&mut z, 0.002, dx);
+    let per = b.lines / b.files;
+    let mut paths = Vec::new();
+    for (f, chunk) in z.chunks(per).enumerate() {
+        let channel = Channel {
+            name: "Height".into(),
+            unit: "um".into(),
+            nx: b.points,
+            ny: per,
+            size_x: b.length,
+            size_y: b.length * per as f64 / b.lines as f64,
+            xy_unit: "um".into(),
+            data: chunk.concat(),
+        };
+        let path = dir.join(format!("bench-{f}.gsf"));
+        afm::gsf::save(&path, &channel).with_context(|| format!("writing {}", path.display()))?;
+        paths.push(path);
+    }
+    Ok(paths)
+}
+
+/// Best-of-`repeat` run of the in-process pipeline, with its prediction and stage times.
+struct GonioRun {
+    total_s: f64,
+    read_tilt_s: f64,
+    prediction: physics::Prediction,
+}
+
+fn run_gonio(paths: &[PathBuf], theta_l_deg: &[f64], repeat: usize) -> anyhow::Result<GonioRun> {
+    let inputs: Vec<InputSpec> = paths
+        .iter()
+        .map(|p| InputSpec {
+            path: p.clone(),
+            azimuth_deg: 0.0,
+            batch: "bench".into(),
+        })
+        .collect();
+    let req = PredictRequest {
+        method: Method::Macf,
+        theta_v: THETA_V_DEG.to_radians(),
+        theta_l: theta_l_deg.iter().map(|d| d.to_radians()).collect(),
+        wavelength: WAVELENGTH,
+        index: INDEX,
+        azimuths: vec![0.0],
+    };
+    let mut best: Option<GonioRun> = None;
+    for _ in 0..repeat.max(1) {
+        let t0 = Instant::now();
+        let (sets, _) = load(&inputs, None)?;
+        let read_tilt_s = t0.elapsed().as_secs_f64();
+        let prediction = physics::predict(&sets, &req)?;
+        let total_s = t0.elapsed().as_secs_f64();
+        if best.as_ref().is_none_or(|b| total_s < b.total_s) {
+            best = Some(GonioRun {
+                total_s,
+                read_tilt_s,
+                prediction,
+            });
+        }
+    }
+    Ok(best.expect("at least one repetition"))
+}
+
+/// Times `count` forward FFTs of length `len` on both cores, as the pipeline runs them.
+fn raw_fft_seconds(count: usize, len: usize) -> f64 {
+    let mut plans = Plans::new();
+    let fft = plans.forward(len);
+    let t0 = Instant::now();
+    (0..count).into_par_iter().for_each_init(
+        || {
+            let buf: Vec<Complex64> = (0..len)
+                .map(|i| Complex64::from_polar(1.0, i as f64 * 0.37))
+                .collect();
+            (
+                buf,
+                vec![Complex64::new(0.0, 0.0); fft.get_inplace_scratch_len()],
+            )
+        },
+        |(buf, scratch), _| fft.process_with_scratch(buf, scratch),
+    );
+    t0.elapsed().as_secs_f64()
+}
+
+/// Runs the peer; `None` (with a message) when no interpreter or script was given or found.
+fn run_peer(
+    b: &PredictBench,
+    paths: &[PathBuf],
+    dir: &Path,
+) -> anyhow::Result<Option<(f64, Vec<(f64, f64)>)>> {
+    let (Some(python), Some(peer)) = (&b.python, &b.peer) else {
+        eprintln!("peer skipped: give --python PATH and --peer numpy_macf.py to compare");
+        return Ok(None);
+    };
+    if !python.exists() || !peer.exists() {
+        eprintln!(
+            "peer skipped: {} or {} does not exist",
+            python.display(),
+            peer.display()
+        );
+        return Ok(None);
+    }
+    let out = dir.join("peer.csv");
+    let t0 = Instant::now();
+    let status = Command::new(python)
+        .arg(peer)
+        .args([
+            "--theta-v",
+            &THETA_V_DEG.to_string(),
+            &format!("--theta-l={}", b.theta_l),
+        ])
+        .args([
+            "--wavelength",
+            &WAVELENGTH.to_string(),
+            "--index",
+            "0.8126+6.0481j",
+            "--out",
+        ])
+        .arg(&out)
+        .args(paths)
+        .status()
+        .with_context(|| format!("running {}", python.display()))?;
+    let seconds = t0.elapsed().as_secs_f64();
+    if !status.success() {
+        bail!("the peer failed ({status})");
+    }
+    let text =
+        std::fs::read_to_string(&out).with_context(|| format!("reading {}", out.display()))?;
+    let mut rows = Vec::new();
+    for (n, line) in text.lines().enumerate().skip(1) {
+        let (t, v) = line
+            .split_once(',')
+            .with_context(|| format!("peer CSV line {}: {line:?}", n + 1))?;
+        rows.push((t.trim().parse()?, v.trim().parse()?));
+    }
+    Ok(Some((seconds, rows)))
+}
+
+fn bench_predict(b: PredictBench) -> anyhow::Result<ExitCode> {
+    let theta_l_deg = parse_sweep(&b.theta_l)?;
+    let tmp;
+    let dir = match &b.dir {
+        Some(d) => {
+            std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+            d.clone()
+        }
+        None => {
+            tmp = std::env::temp_dir().join(format!("gonio-bench-{}", std::process::id()));
+            std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+            tmp
+        }
+    };
+    eprintln!(
+        "writing {} lines × {} points over {} um to {} file(s) in {}",
+        b.lines,
+        b.points,
+        b.length,
+        b.files,
+        dir.display()
+    );
+    let paths = write_files(&b, &dir)?;
+
+    let g = run_gonio(&paths, &theta_l_deg, b.repeat)?;
+    let t = &g.prediction.report.timings;
+    let n_hz = g.prediction.report.hz.len();
+    let fft_len = fft_len_for(b.points);
+    let raw = raw_fft_seconds(b.lines * n_hz, fft_len);
+    let peer = run_peer(&b, &paths, &dir)?;
+
+    let threads = rayon::current_num_threads();
+    println!("| quantity | value |");
+    println!("|---|---|");
+    println!(
+        "| input | {} lines × {} points, {} angles, {} distinct hz |",
+        b.lines,
+        b.points,
+        theta_l_deg.len(),
+        n_hz
+    );
+    println!("| threads | {threads} |");
+    println!(
+        "| gonio total (best of {}) | {:.3} s |",
+        b.repeat.max(1),
+        g.total_s
+    );
+    println!("| · read + tilt | {:.3} s |", g.read_tilt_s);
+    println!(
+        "| · MPSD (phases + FFTs + autocorrelation) | {:.3} s |",
+        t.mpsd_s
+    );
+    println!(
+        "| · MACF (plateau, bandlimit, slices) | {:.3} s |",
+        t.macf_s
+    );
+    println!(
+        "| · evaluation (projection + transform) | {:.3} s |",
+        t.evaluate_s
+    );
+    println!(
+        "| raw FFTs alone ({} × {fft_len}, same pattern) | {raw:.3} s |",
+        b.lines * n_hz
+    );
+    println!("| MPSD stage / raw FFTs | {:.2} |", t.mpsd_s / raw);
+    if let Some((peer_s, rows)) = peer {
+        let ours = &g.prediction.curves[0].intensity;
+        let peak = ours.iter().cloned().fold(0.0, f64::max);
+        let (mut max_rel, mut max_peak) = (0.0_f64, 0.0_f64);
+        let mut compared = 0;
+        for ((td, v), (ot, o)) in rows.iter().zip(g.prediction.theta_l.iter().zip(ours)) {
+            if (td - ot.to_degrees()).abs() > 1e-3 {
+                bail!("peer angle {td} does not match ours {}", ot.to_degrees());
+            }
+            compared += 1;
+            max_peak = max_peak.max((o - v).abs() / peak);
+            if *v > 1e-3 * peak {
+                max_rel = max_rel.max((o - v).abs() / v.abs());
+            }
+        }
+        println!("| numpy peer | {peer_s:.3} s |");
+        println!("| speed-up over the peer | {:.1}× |", peer_s / g.total_s);
+        println!(
+            "| max relative difference (points above 1e-3 of peak, {compared} angles) | {:.2} % |",
+            100.0 * max_rel
+        );
+        println!("| max difference / peak | {:.2} % |", 100.0 * max_peak);
+    }
+    Ok(ExitCode::SUCCESS)
 }

@@ -1,11 +1,365 @@
-//! `gonio predict`.
+//! `gonio predict`: in-plane reflectance Φ(θl) from AFM files (MACF route).
+//!
+//! Flow: parse `FILE[@AZIMUTH_DEG[:BATCH]]` inputs → open each file (`afm::open`), take its
+//! height channel as a [`ProfileSet`] → remove one tilt per batch (`afm::batch::remove_tilt`;
+//! files sharing an azimuth, or an explicit `:BATCH`, form a batch) → [`physics::predict`] →
+//! CSV on stdout or `--out`, JSON report on `--report`. Progress and warnings on stderr.
 
-use clap::Args;
+use crate::afm::{self, ChannelSelector};
+use crate::physics::{self, Method, PredictRequest, ProfileSet, material};
+use anyhow::{Context, bail};
+use clap::{Args, ValueEnum};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::PathBuf;
 use std::process::ExitCode;
 
-#[derive(Debug, Args)]
-pub struct PredictArgs {}
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum MethodArg {
+    /// Modulated autocorrelation, circumferential interpolation (thesis ch. 8).
+    Macf,
+}
 
-pub fn run(_args: PredictArgs) -> anyhow::Result<ExitCode> {
-    anyhow::bail!("`gonio predict` is not built yet")
+#[derive(Debug, Args)]
+pub struct PredictArgs {
+    /// Prediction method.
+    #[arg(long, value_enum, default_value = "macf")]
+    pub method: MethodArg,
+    /// Camera polar angle θv, degrees.
+    #[arg(long, default_value_t = 24.6, allow_hyphen_values = true)]
+    pub theta_v: f64,
+    /// Light angles FROM:TO:STEP in degrees, inclusive (or a single angle).
+    #[arg(long, default_value = "-60:10:0.5", allow_hyphen_values = true)]
+    pub theta_l: String,
+    /// Wavelength, um.
+    #[arg(long, default_value_t = 0.5)]
+    pub wavelength: f64,
+    /// Complex refractive index n+κi (default: aluminium at the wavelength).
+    #[arg(long, conflicts_with = "material", allow_hyphen_values = true)]
+    pub index: Option<String>,
+    /// Material by name (al, ag, au) instead of --index.
+    #[arg(long)]
+    pub material: Option<String>,
+    /// Sample azimuth of the plane of incidence, degrees; repeat for several curves.
+    #[arg(long = "azimuth", allow_hyphen_values = true)]
+    pub azimuths: Vec<String>,
+    /// Add diffuse and coherent columns (intensity = diffuse + coherent).
+    #[arg(long)]
+    pub components: bool,
+    /// CSV output file (default: stdout).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// JSON report file: profiles, bandlimits, coherent fractions, phase sampling, timings.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Height channel by name or 0-based index (default: the topography channel).
+    #[arg(long)]
+    pub channel: Option<String>,
+    /// AFM files, each optionally FILE@AZIMUTH_DEG or FILE@AZIMUTH_DEG:BATCH.
+    #[arg(required = true, value_name = "FILE[@AZIMUTH_DEG[:BATCH]]")]
+    pub files: Vec<String>,
+}
+
+/// One input as the user wrote it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InputSpec {
+    pub path: PathBuf,
+    pub azimuth_deg: f64,
+    /// Tilt batch: the explicit name, or one per azimuth.
+    pub batch: String,
+}
+
+/// Parses `FILE[@AZIMUTH_DEG[:BATCH]]`. A file name that itself contains `@` is kept whole
+/// when what follows the last `@` is not an angle.
+pub fn parse_input(spec: &str) -> anyhow::Result<InputSpec> {
+    if let Some((file, rest)) = spec.rsplit_once('@') {
+        let (angle, batch) = match rest.split_once(':') {
+            Some((a, b)) => (a, Some(b)),
+            None => (rest, None),
+        };
+        if let Ok(deg) = angle.trim().parse::<f64>() {
+            if !deg.is_finite() {
+                bail!("{spec}: azimuth {angle} is not a finite angle");
+            }
+            if file.is_empty() {
+                bail!("{spec}: no file name before '@'");
+            }
+            let batch = match batch {
+                Some("") => bail!("{spec}: empty batch name after ':'"),
+                Some(b) => b.to_string(),
+                None => format!("azimuth {}", angle.trim()),
+            };
+            return Ok(InputSpec {
+                path: file.into(),
+                azimuth_deg: deg,
+                batch,
+            });
+        }
+    }
+    Ok(InputSpec {
+        path: spec.into(),
+        azimuth_deg: 0.0,
+        batch: "azimuth 0".into(),
+    })
+}
+
+/// Parses `FROM:TO:STEP` (degrees, inclusive) or a single angle into degrees.
+pub fn parse_sweep(text: &str) -> anyhow::Result<Vec<f64>> {
+    let parts: Vec<&str> = text.split(':').map(str::trim).collect();
+    let num = |s: &str| -> anyhow::Result<f64> {
+        let v: f64 = s
+            .parse()
+            .with_context(|| format!("--theta-l {text:?}: {s:?} is not a number"))?;
+        if !v.is_finite() {
+            bail!("--theta-l {text:?}: {s} is not finite");
+        }
+        Ok(v)
+    };
+    match parts.as_slice() {
+        [one] => Ok(vec![num(one)?]),
+        [from, to, step] => {
+            let (from, to, step) = (num(from)?, num(to)?, num(step)?);
+            if step == 0.0 || (to - from) * step < 0.0 {
+                bail!("--theta-l {text:?}: step {step} does not lead from {from} to {to}");
+            }
+            let n = ((to - from) / step + 1e-9).floor() as usize + 1;
+            if n > 1_000_000 {
+                bail!("--theta-l {text:?}: {n} angles is too many");
+            }
+            // Computed from the index, not accumulated, so -60 + 120·0.5 is exactly 0.
+            Ok((0..n).map(|i| from + i as f64 * step).collect())
+        }
+        _ => bail!("--theta-l {text:?}: expected FROM:TO:STEP in degrees, e.g. -60:10:0.5"),
+    }
+}
+
+fn selector(text: &str) -> ChannelSelector {
+    match text.trim().parse::<usize>() {
+        Ok(i) => ChannelSelector::Index(i),
+        Err(_) => ChannelSelector::Name(text.trim().to_string()),
+    }
+}
+
+/// A batch and the tilt removed from it, for the report.
+#[derive(Debug, Serialize)]
+pub(crate) struct BatchReport {
+    batch: String,
+    files: Vec<String>,
+    tilt: afm::batch::TiltEstimate,
+    description: String,
+}
+
+#[derive(Debug, Serialize)]
+struct CliReport<'a> {
+    files: Vec<String>,
+    batches: Vec<BatchReport>,
+    /// Reading the files and removing the batch tilts, seconds.
+    read_and_tilt_s: f64,
+    #[serde(flatten)]
+    prediction: &'a physics::PredictionReport,
+}
+
+/// Reads every input and removes one tilt per batch, as `gonio predict` does. Returns the
+/// sets (in input order) and what was done per batch.
+pub(crate) fn load(
+    inputs: &[InputSpec],
+    channel: Option<&ChannelSelector>,
+) -> anyhow::Result<(Vec<ProfileSet>, Vec<BatchReport>)> {
+    let mut sets = Vec::with_capacity(inputs.len());
+    for input in inputs {
+        let name = input.path.display().to_string();
+        let scan = afm::open(&input.path).with_context(|| format!("reading {name}"))?;
+        let ch = scan
+            .height_channel(channel)
+            .with_context(|| format!("{name}: choosing the height channel"))?;
+        let set = ch
+            .profile_set(&name, input.azimuth_deg.to_radians(), &input.batch)
+            .with_context(|| format!("{name}: channel `{}`", ch.name))?;
+        eprintln!(
+            "read {name}: {}, channel `{}`, {} lines × {} points, dx = {:.4} um, azimuth {}°, batch {:?}",
+            scan.format,
+            ch.name,
+            set.len(),
+            set.points(),
+            set.dx(),
+            input.azimuth_deg,
+            input.batch
+        );
+        sets.push(set);
+    }
+    let mut by_batch: BTreeMap<String, Vec<usize>> = BTreeMap::new();
+    for (i, input) in inputs.iter().enumerate() {
+        by_batch.entry(input.batch.clone()).or_default().push(i);
+    }
+    let mut reports = Vec::new();
+    for (batch, idx) in by_batch {
+        let mut members: Vec<ProfileSet> = idx.iter().map(|&i| sets[i].clone()).collect();
+        let tilt = afm::batch::remove_tilt(&mut members);
+        for (&i, s) in idx.iter().zip(members) {
+            sets[i] = s;
+        }
+        let description = tilt.describe();
+        eprintln!("batch {batch:?}: {description}");
+        reports.push(BatchReport {
+            batch,
+            files: idx
+                .iter()
+                .map(|&i| inputs[i].path.display().to_string())
+                .collect(),
+            tilt,
+            description,
+        });
+    }
+    Ok((sets, reports))
+}
+
+pub fn run(args: PredictArgs) -> anyhow::Result<ExitCode> {
+    let inputs: Vec<InputSpec> = args
+        .files
+        .iter()
+        .map(|f| parse_input(f))
+        .collect::<anyhow::Result<_>>()?;
+    let theta_l_deg = parse_sweep(&args.theta_l)?;
+    let index = match (&args.index, &args.material) {
+        (Some(text), _) => material::parse_index(text)?,
+        (None, Some(name)) => material::lookup(name)
+            .with_context(|| {
+                let known: Vec<&str> = material::all().iter().map(|m| m.name).collect();
+                format!(
+                    "--material {name:?} is not known (known: {}); give --index n+κi",
+                    known.join(", ")
+                )
+            })?
+            .index_at(args.wavelength)?,
+        (None, None) => material::lookup("al")
+            .expect("aluminium is built in")
+            .index_at(args.wavelength)?,
+    };
+    let labels: Vec<String> = if args.azimuths.is_empty() {
+        vec!["0".into()]
+    } else {
+        args.azimuths.clone()
+    };
+    let azimuths: Vec<f64> = labels
+        .iter()
+        .map(|a| {
+            let v: f64 = a
+                .trim()
+                .parse()
+                .with_context(|| format!("--azimuth {a:?} is not a number of degrees"))?;
+            anyhow::ensure!(v.is_finite(), "--azimuth {a:?} is not finite");
+            Ok(v.to_radians())
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let channel = args.channel.as_deref().map(selector);
+
+    let t0 = std::time::Instant::now();
+    let (sets, batches) = load(&inputs, channel.as_ref())?;
+    let read_and_tilt = t0.elapsed().as_secs_f64();
+    let req = PredictRequest {
+        method: match args.method {
+            MethodArg::Macf => Method::Macf,
+        },
+        theta_v: args.theta_v.to_radians(),
+        theta_l: theta_l_deg.iter().map(|d| d.to_radians()).collect(),
+        wavelength: args.wavelength,
+        index,
+        azimuths,
+    };
+    eprintln!(
+        "predicting {} angle(s) × {} azimuth(s) from {} line(s), index {}",
+        req.theta_l.len(),
+        req.azimuths.len(),
+        sets.iter().map(ProfileSet::len).sum::<usize>(),
+        index
+    );
+    let prediction = physics::predict(&sets, &req)?;
+    for w in &prediction.report.warnings {
+        eprintln!("warning: {w}");
+    }
+    eprintln!(
+        "done in {:.2} s (reading and tilt {:.2} s)",
+        prediction.report.timings.total_s, read_and_tilt
+    );
+
+    match &args.out {
+        Some(path) => {
+            let file = std::fs::File::create(path)
+                .with_context(|| format!("creating {}", path.display()))?;
+            let mut w = std::io::BufWriter::new(file);
+            prediction
+                .write_csv(&mut w, args.components, &labels)
+                .with_context(|| format!("writing {}", path.display()))?;
+            w.flush()
+                .with_context(|| format!("writing {}", path.display()))?;
+        }
+        None => {
+            let stdout = std::io::stdout();
+            let mut w = stdout.lock();
+            prediction
+                .write_csv(&mut w, args.components, &labels)
+                .context("writing CSV to stdout")?;
+            w.flush().context("writing CSV to stdout")?;
+        }
+    }
+    if let Some(path) = &args.report {
+        let report = CliReport {
+            files: inputs
+                .iter()
+                .map(|i| i.path.display().to_string())
+                .collect(),
+            batches,
+            read_and_tilt_s: read_and_tilt,
+            prediction: &prediction.report,
+        };
+        let json = serde_json::to_string_pretty(&report).context("encoding the report")?;
+        std::fs::write(path, json + "\n").with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn inputs_carry_azimuth_and_batch() {
+        assert_eq!(
+            parse_input("a.gsf").unwrap(),
+            InputSpec {
+                path: "a.gsf".into(),
+                azimuth_deg: 0.0,
+                batch: "azimuth 0".into()
+            }
+        );
+        let s = parse_input("dir/b.gsf@90").unwrap();
+        assert_eq!(
+            (s.path, s.azimuth_deg, s.batch.as_str()),
+            (PathBuf::from("dir/b.gsf"), 90.0, "azimuth 90")
+        );
+        let s = parse_input("c@x.gsf@-45:head2").unwrap();
+        assert_eq!(
+            (s.path, s.azimuth_deg, s.batch.as_str()),
+            (PathBuf::from("c@x.gsf"), -45.0, "head2")
+        );
+        assert_eq!(
+            parse_input("me@home.gsf").unwrap().path,
+            PathBuf::from("me@home.gsf")
+        );
+        assert!(parse_input("@90").is_err());
+        assert!(parse_input("a.gsf@90:").is_err());
+    }
+
+    #[test]
+    fn sweeps_are_inclusive_and_exact() {
+        let v = parse_sweep("-60:10:0.5").unwrap();
+        assert_eq!(v.len(), 141);
+        assert_eq!((v[0], v[120], v[140]), (-60.0, 0.0, 10.0));
+        assert_eq!(parse_sweep("5").unwrap(), vec![5.0]);
+        assert_eq!(parse_sweep("10:0:-5").unwrap(), vec![10.0, 5.0, 0.0]);
+        assert!(parse_sweep("0:10:-1").is_err());
+        assert!(parse_sweep("0:10").is_err());
+        assert!(parse_sweep("a:1:1").is_err());
+    }
 }

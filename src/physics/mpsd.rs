@@ -194,15 +194,30 @@ pub fn mpsd_1d_with(
     let scale = dx * dx / (lines as f64 * points as f64 * dx);
     let p = ws.acc.iter().map(|v| v * scale).collect();
     let steps = (lines * (points - 1)) as f64;
-    let phase = PhaseSampling { max_step, fraction_above_half_pi: above as f64 / steps };
-    Mpsd1d { dx, points, lines, p, phase }
+    let phase = PhaseSampling {
+        max_step,
+        fraction_above_half_pi: above as f64 / steps,
+    };
+    Mpsd1d {
+        dx,
+        points,
+        lines,
+        p,
+        phase,
+    }
 }
 
 /// Fills `out[n] = exp(−i a (z[n] − mean))`, the surface modulation function (Eq. 3.28), via
 /// the phases in `phase`; returns the largest phase step and the number of steps above π/2.
 /// Dispatches to an AVX2 build of the same code when the CPU has it (the default x86-64
 /// target only vectorises for SSE2).
-fn modulate(z: &[f64], mean: f64, a: f64, phase: &mut [f64], out: &mut [Complex64]) -> (f64, usize) {
+fn modulate(
+    z: &[f64],
+    mean: f64,
+    a: f64,
+    phase: &mut [f64],
+    out: &mut [Complex64],
+) -> (f64, usize) {
     #[cfg(target_arch = "x86_64")]
     {
         if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
@@ -215,12 +230,24 @@ fn modulate(z: &[f64], mean: f64, a: f64, phase: &mut [f64], out: &mut [Complex6
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn modulate_avx2(z: &[f64], mean: f64, a: f64, phase: &mut [f64], out: &mut [Complex64]) -> (f64, usize) {
+fn modulate_avx2(
+    z: &[f64],
+    mean: f64,
+    a: f64,
+    phase: &mut [f64],
+    out: &mut [Complex64],
+) -> (f64, usize) {
     modulate_generic(z, mean, a, phase, out)
 }
 
 #[inline(always)]
-fn modulate_generic(z: &[f64], mean: f64, a: f64, phase: &mut [f64], out: &mut [Complex64]) -> (f64, usize) {
+fn modulate_generic(
+    z: &[f64],
+    mean: f64,
+    a: f64,
+    phase: &mut [f64],
+    out: &mut [Complex64],
+) -> (f64, usize) {
     for (p, &zi) in phase.iter_mut().zip(z) {
         *p = a * (zi - mean);
     }
