@@ -51,6 +51,8 @@ const PLATEAU_SIGMAS: f64 = 3.0;
 /// ... and if it changes by less than this fraction of itself across the tail (a MACF still
 /// decaying slowly there is not a plateau: the window is too short for it).
 const PLATEAU_MAX_DRIFT: f64 = 0.1;
+/// A drift within this many tail standard deviations is indistinguishable from noise.
+const PLATEAU_DRIFT_SIGMAS: f64 = 4.0;
 
 impl Plateau {
     /// From an unbiased MACF over lags 0..L (only lags up to L/2 are used: beyond, too few
@@ -81,7 +83,9 @@ impl Plateau {
             .sum::<f64>()
             / n;
         let std = var.sqrt();
-        let flat = drift.abs() <= PLATEAU_MAX_DRIFT * mean;
+        // Noise alone tilts the fitted line too; only a drift well above the scatter counts.
+        let flat =
+            drift.abs() <= PLATEAU_MAX_DRIFT * mean || drift.abs() <= PLATEAU_DRIFT_SIGMAS * std;
         let c = if mean > 0.0 && mean > PLATEAU_SIGMAS * std && flat {
             mean.min(1.0)
         } else {

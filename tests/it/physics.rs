@@ -270,3 +270,202 @@ fn bad_profiles_are_refused_with_their_position() {
     let err = ProfileSet::new("scan.gsf", 0.0, "b", f64::NAN, &[vec![0.0; 16]]).unwrap_err();
     assert!(err.to_string().contains("spacing"), "{err}");
 }
+
+// ---- `gonio predict` end to end: the built binary on .gsf files written by afm's writer ----
+
+/// Runs the gonio binary with `args`, killing it if it takes longer than two minutes.
+fn gonio(args: &[&str]) -> (std::process::ExitStatus, String, String) {
+    use std::io::Read;
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_gonio"))
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("gonio runs");
+    let (mut out, mut err) = (child.stdout.take().unwrap(), child.stderr.take().unwrap());
+    let reader = std::thread::spawn(move || {
+        let mut s = String::new();
+        out.read_to_string(&mut s).unwrap();
+        s
+    });
+    let mut stderr = String::new();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        if std::time::Instant::now() > deadline {
+            child.kill().unwrap();
+            panic!("gonio {args:?} did not finish within 120 s");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    err.read_to_string(&mut stderr).unwrap();
+    (status, reader.join().unwrap(), stderr)
+}
+
+/// Writes `lines` as a GSF height channel (um) of scan length `length` um.
+fn write_gsf(path: &std::path::Path, lines: &[Vec<f64>], length: f64) {
+    let channel = gonio::afm::Channel {
+        name: "Height".into(),
+        unit: "um".into(),
+        nx: lines[0].len(),
+        ny: lines.len(),
+        size_x: length,
+        size_y: length,
+        xy_unit: "um".into(),
+        data: lines.concat(),
+    };
+    gonio::afm::gsf::save(path, &channel).unwrap();
+}
+
+fn parse_csv(text: &str) -> (String, Vec<Vec<f64>>) {
+    let mut lines = text.lines();
+    let header = lines.next().expect("a header").to_string();
+    let rows = lines
+        .map(|l| l.split(',').map(|v| v.parse::<f64>().unwrap()).collect())
+        .collect();
+    (header, rows)
+}
+
+#[test]
+fn cli_predicts_from_gsf_files_exactly_as_the_library_does() {
+    let dir = tempfile::tempdir().unwrap();
+    let (points, length) = (512, 20.0);
+    let dx = length / points as f64;
+    let mut z = synth::gaussian_profiles(0.2, 1.0, 64, points, length, 81);
+    synth::add_drift(&mut z, 0.2, 82);
+    synth::add_tilt(&mut z, 0.004, dx);
+    let file = dir.path().join("scan.gsf");
+    write_gsf(&file, &z, length);
+    let f = file.to_str().unwrap();
+    let (status, stdout, stderr) =
+        gonio(&["predict", "--theta-l", "-60:10:0.5", "--material", "al", f]);
+    assert!(status.success(), "{stderr}");
+    let (header, rows) = parse_csv(&stdout);
+    assert_eq!(header, "theta_l_deg,intensity");
+    assert_eq!(rows.len(), 141);
+    assert_eq!((rows[0][0], rows[140][0]), (-60.0, 10.0));
+    // Same pipeline in-process: read back (f32 on disk), one batch tilt, predict.
+    let scan = gonio::afm::open(&file).unwrap();
+    let mut sets = vec![
+        scan.height_channel(None)
+            .unwrap()
+            .profile_set(f, 0.0, "azimuth 0")
+            .unwrap(),
+    ];
+    gonio::afm::batch::remove_tilt(&mut sets);
+    let p = predict(&sets, &request(sweep(), AL)).unwrap();
+    for (row, want) in rows.iter().zip(&p.curves[0].intensity) {
+        assert!(
+            (row[1] - want).abs() <= 1e-7 * want.abs() + 1e-300,
+            "{} vs {want}",
+            row[1]
+        );
+    }
+}
+
+#[test]
+fn cli_writes_components_per_azimuth_and_a_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let (points, length) = (512, 20.0);
+    let a = dir.path().join("a.gsf");
+    let b = dir.path().join("b.gsf");
+    write_gsf(
+        &a,
+        &synth::gaussian_profiles(0.05, 1.0, 64, points, length, 91),
+        length,
+    );
+    write_gsf(
+        &b,
+        &synth::gaussian_profiles(0.05, 1.0, 64, points, length, 92),
+        length,
+    );
+    let out = dir.path().join("out.csv");
+    let report = dir.path().join("report.json");
+    let a_arg = format!("{}@0", a.display());
+    let b_arg = format!("{}@90:head", b.display());
+    let (status, stdout, stderr) = gonio(&[
+        "predict",
+        "--theta-l=-30:0:1",
+        "--index",
+        "0.8126+6.0481i",
+        "--azimuth",
+        "0",
+        "--azimuth",
+        "90",
+        "--components",
+        "--out",
+        out.to_str().unwrap(),
+        "--report",
+        report.to_str().unwrap(),
+        &a_arg,
+        &b_arg,
+    ]);
+    assert!(status.success(), "{stderr}");
+    assert!(stdout.is_empty(), "CSV goes to --out");
+    let (header, rows) = parse_csv(&std::fs::read_to_string(&out).unwrap());
+    assert_eq!(
+        header,
+        "theta_l_deg,intensity_az0,diffuse_az0,coherent_az0,intensity_az90,diffuse_az90,coherent_az90"
+    );
+    assert_eq!(rows.len(), 31);
+    for r in &rows {
+        assert!(r.iter().all(|v| v.is_finite()));
+        for az in 0..2 {
+            let (i, d, c) = (r[1 + 3 * az], r[2 + 3 * az], r[3 + 3 * az]);
+            assert!(
+                (i - d - c).abs() <= 1e-7 * i.abs(),
+                "intensity = diffuse + coherent"
+            );
+        }
+    }
+    // σ = 50 nm: a visible coherent part; g at θl = 0 is (2k hz σ)² ≈ 1.4.
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(
+        json["batches"].as_array().unwrap().len(),
+        2,
+        "explicit :BATCH makes its own batch"
+    );
+    assert_eq!(json["isotropic"], false);
+    let hz = json["hz"].as_array().unwrap();
+    assert_eq!(hz.len(), 31);
+    let c = hz.last().unwrap()["coherent_fraction"].as_f64().unwrap();
+    let g = truth::roughness_g(0.05, hz.last().unwrap()["hz"].as_f64().unwrap(), 0.5);
+    assert!(
+        (c / (-g).exp() - 1.0).abs() < 0.2,
+        "c = {c}, e^-g = {}",
+        (-g).exp()
+    );
+    for key in ["bandlimit_um", "plateau", "phase"] {
+        assert!(hz[0]["slices"][0].get(key).is_some(), "report lacks {key}");
+    }
+    assert!(json["timings"]["total_s"].as_f64().unwrap() > 0.0);
+    assert!(json["warnings"].is_array());
+}
+
+#[test]
+fn cli_errors_name_what_is_wrong() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("nope.gsf");
+    let (status, _, stderr) = gonio(&["predict", missing.to_str().unwrap()]);
+    assert!(!status.success());
+    assert!(stderr.contains("nope.gsf"), "{stderr}");
+    let file = dir.path().join("s.gsf");
+    write_gsf(
+        &file,
+        &synth::gaussian_profiles(0.1, 1.0, 8, 64, 4.0, 3),
+        4.0,
+    );
+    let f = file.to_str().unwrap();
+    let (status, _, stderr) = gonio(&["predict", "--theta-l", "-60:10", f]);
+    assert!(
+        !status.success() && stderr.contains("FROM:TO:STEP"),
+        "{stderr}"
+    );
+    let (status, _, stderr) = gonio(&["predict", "--material", "au", "--wavelength", "0.6", f]);
+    assert!(!status.success() && stderr.contains("Johnson"), "{stderr}");
+    let (status, _, stderr) = gonio(&["predict", "--index", "0.8-6i", f]);
+    assert!(!status.success() && stderr.contains("κ"), "{stderr}");
+}
