@@ -74,7 +74,7 @@ const INDEX: Complex64 = Complex64::new(0.8126, 6.0481);
 /// Writes the synthetic batch: Gaussian surface σ = 0.25 um, T = 2.5 um (g ≈ 33 at specular,
 /// like the thesis's rough samples), with per-line drift and a head tilt.
 fn write_files(b: &PredictBench, dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
-    if b.files == 0 || b.lines % b.files != 0 {
+    if b.files == 0 || !b.lines.is_multiple_of(b.files) {
         bail!(
             "--lines {} must split evenly over --files {}",
             b.lines,
@@ -167,12 +167,11 @@ fn raw_fft_seconds(count: usize, len: usize) -> f64 {
     t0.elapsed().as_secs_f64()
 }
 
+/// The peer's wall time, s, and its (θl degrees, intensity) rows.
+type PeerRun = (f64, Vec<(f64, f64)>);
+
 /// Runs the peer; `None` (with a message) when no interpreter or script was given or found.
-fn run_peer(
-    b: &PredictBench,
-    paths: &[PathBuf],
-    dir: &Path,
-) -> anyhow::Result<Option<(f64, Vec<(f64, f64)>)>> {
+fn run_peer(b: &PredictBench, paths: &[PathBuf], dir: &Path) -> anyhow::Result<Option<PeerRun>> {
     let (Some(python), Some(peer)) = (&b.python, &b.peer) else {
         eprintln!("peer skipped: give --python PATH and --peer numpy_macf.py to compare");
         return Ok(None);
