@@ -238,14 +238,34 @@ fn extreme_roughness_and_indices_give_finite_results() {
     for g in [1e-4_f64, 1e3] {
         let sigma = g.sqrt() / a;
         let set = surface(Acf::Gaussian, sigma, 2.0, lines, points, length, 71);
+        // Every 2°: the MACF work per hz, not the number of angles, is what this is about.
+        let coarse: Vec<f64> = sweep().into_iter().step_by(4).collect();
         for index in [
             AL,
             Complex64::new(0.05, 10.0),
             Complex64::new(0.5, 0.0),
             Complex64::new(0.2, 0.3),
         ] {
-            let p = predict(std::slice::from_ref(&set), &request(sweep(), index)).unwrap();
+            let p = predict(std::slice::from_ref(&set), &request(coarse.clone(), index)).unwrap();
             let c = &p.curves[0];
+            if g > 1.0 {
+                // Phase steps of ~1 rad per sample: warned about, with numbers.
+                assert!(
+                    p.report
+                        .warnings
+                        .iter()
+                        .any(|w| w.contains("phase undersampled")),
+                    "{:?}",
+                    p.report.warnings
+                );
+            } else {
+                assert!(
+                    p.report
+                        .hz
+                        .iter()
+                        .all(|h| (h.coherent_fraction - 1.0).abs() < 1e-3)
+                );
+            }
             assert!(
                 c.intensity
                     .iter()
