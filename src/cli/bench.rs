@@ -248,7 +248,10 @@ fn bench_predict(b: PredictBench) -> anyhow::Result<ExitCode> {
     let t = &g.prediction.report.timings;
     let n_hz = g.prediction.report.hz.len();
     let fft_len = fft_len_for(b.points);
-    let raw = raw_fft_seconds(b.lines * n_hz, fft_len);
+    let sampling = &g.prediction.report.mpsd_sampling;
+    let ran = b.lines * sampling.transforms_per_set;
+    let raw_ran = raw_fft_seconds(ran, fft_len);
+    let raw_direct = raw_fft_seconds(b.lines * n_hz, fft_len);
     let peer = run_peer(&b, &paths, &dir)?;
 
     let threads = rayon::current_num_threads();
@@ -281,10 +284,18 @@ fn bench_predict(b: PredictBench) -> anyhow::Result<ExitCode> {
         t.evaluate_s
     );
     println!(
-        "| raw FFTs alone ({} × {fft_len}, same pattern) | {raw:.3} s |",
+        "| MPSD sampling | {} ({} transforms per line, MACF error bound {:.1e}) |",
+        sampling.scheme, sampling.transforms_per_set, sampling.macf_error_bound
+    );
+    println!("| raw FFTs alone, the {ran} × {fft_len} actually run | {raw_ran:.3} s |");
+    println!(
+        "| MPSD stage / those raw FFTs | {:.2} |",
+        t.mpsd_s / raw_ran
+    );
+    println!(
+        "| raw FFTs a per-hz method needs ({} × {fft_len}) | {raw_direct:.3} s |",
         b.lines * n_hz
     );
-    println!("| MPSD stage / raw FFTs | {:.2} |", t.mpsd_s / raw);
     if let Some((peer_s, rows)) = peer {
         let ours = &g.prediction.curves[0].intensity;
         let peak = ours.iter().cloned().fold(0.0, f64::max);
