@@ -3,7 +3,8 @@
 //! separated by blanks or tabs, x along the row.
 //!
 //! The lateral size must be given by the header: a matrix without it has no physical scale, and
-//! guessing one would give a plausible but wrong spacing.
+//! guessing one would give a plausible but wrong spacing. A row cut short is an error; a file
+//! cut exactly at a line end cannot be told from a complete one (the format has no row count).
 
 use super::error::Malformed;
 use super::scan::Channel;
@@ -114,10 +115,12 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<Channel>, Malformed> {
         }
         rows += 1;
     }
-    if rows == 0 {
+    if rows < 2 || nx < 2 {
         return Err(Malformed::at_line(
             text.lines().count().max(1),
-            "no data rows",
+            format!(
+                "{rows} rows of {nx} values; a surface needs at least 2 × 2 (is the file truncated?)"
+            ),
         ));
     }
     let ((size_x, xy_unit), _) =

@@ -214,7 +214,8 @@ pub struct Scan {
 }
 
 /// Channel names that mean topography, compared lower-case without spaces, `-`, `_`, `()`.
-/// Order is preference: a closed-loop sensor height before the piezo command.
+/// Order is preference: the channel instruments label as height (the feedback signal, what
+/// users mean by topography) before the Z sensor reading, trace before retrace.
 const TOPOGRAPHY_NAMES: [&str; 10] = [
     "height",
     "heighttrace",

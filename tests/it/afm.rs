@@ -229,3 +229,113 @@ fn unknown_content_names_the_formats_tried() {
         "{msg}"
     );
 }
+
+#[test]
+fn inspect_json_reports_heights_in_their_own_unit() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_gonio"))
+        .args(["inspect", "--json"])
+        .arg(data_dir().join("di-3.di"))
+        .output()
+        .expect("run gonio");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: Value = serde_json::from_slice(&out.stdout).expect("inspect --json prints JSON");
+    let keys: Vec<&String> = v.as_object().unwrap().keys().collect();
+    assert_eq!(keys, ["channels", "format"]);
+    assert_eq!(v["format"], "Bruker/DI NanoScope");
+    let all = expected();
+    let want = &all.iter().find(|e| e["file"] == "di-3.di").unwrap()["channels"][0];
+    let got = &v["channels"][0];
+    assert_eq!(got.as_object().unwrap().len(), 8);
+    for key in ["name", "unit", "nb_grid_pts"] {
+        assert_eq!(got[key], want[key], "{key}");
+    }
+    for key in ["mean", "rms", "min", "max"] {
+        close(got[key].as_f64().unwrap(), want[key].as_f64().unwrap(), key);
+    }
+    close(
+        got["physical_sizes"][0].as_f64().unwrap(),
+        10000.0,
+        "size x in nm",
+    );
+}
+
+#[test]
+fn inspect_of_a_bad_file_fails_with_the_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("cut.di");
+    let bytes = std::fs::read(data_dir().join("di-3.di")).unwrap();
+    std::fs::write(&path, &bytes[..100_000]).unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_gonio"))
+        .arg("inspect")
+        .arg(&path)
+        .output()
+        .expect("run gonio");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("cut.di: Bruker/DI NanoScope") && err.contains("runs past the end"),
+        "{err}"
+    );
+}
+
+/// Random truncations and byte flips of every shared file through `read_bytes`: the result
+/// is `Ok` or `Err`, never a panic (proptest turns a panic into a failure). A truncated
+/// binary file must be an error: its declared sizes no longer fit the bytes. Fixed seed,
+/// bounded cases, so CI time stays small.
+#[test]
+fn truncations_and_byte_flips_never_panic() {
+    use proptest::prelude::*;
+    use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
+    let text_formats = ["matrix-3.txt", "gwyddion-export-english.txt"];
+    for e in expected() {
+        let name = e["file"].as_str().unwrap().to_string();
+        let bytes = std::fs::read(data_dir().join(&name)).unwrap();
+        let original = afm::read_bytes(&name, &bytes).unwrap();
+        let len = bytes.len();
+        let config = Config {
+            cases: 24,
+            failure_persistence: None,
+            ..Config::default()
+        };
+        let mut runner =
+            TestRunner::new_with_rng(config, TestRng::deterministic_rng(RngAlgorithm::ChaCha));
+        let is_text = text_formats.contains(&name.as_str());
+        runner
+            .run(&(0..len), |cut| {
+                let r = afm::read_bytes(&name, &bytes[..cut]);
+                if !is_text {
+                    prop_assert!(
+                        r.is_err(),
+                        "{name} cut to {cut} bytes was read as {:?}",
+                        r.map(|s| s.channels.len())
+                    );
+                } else if let Ok(s) = r {
+                    // Text cut at a row boundary is a smaller matrix; never a different width.
+                    prop_assert_eq!(s.channels[0].nx, original.channels[0].nx);
+                }
+                Ok(())
+            })
+            .unwrap_or_else(|f| panic!("{name}: {f}"));
+        // Flips land in the header half of the time: that is where parsers make decisions.
+        let header = len.min(4096);
+        let flips = prop_oneof![(0..header, 1u8..=255), (0..len, 1u8..=255)];
+        runner
+            .run(&proptest::collection::vec(flips, 1..8), |flips| {
+                let mut b = bytes.clone();
+                for (at, x) in flips {
+                    b[at] ^= x;
+                }
+                if let Ok(s) = afm::read_bytes(&name, &b) {
+                    for c in &s.channels {
+                        prop_assert_eq!(c.data.len(), c.nx * c.ny);
+                    }
+                }
+                Ok(())
+            })
+            .unwrap_or_else(|f| panic!("{name}: {f}"));
+    }
+}
