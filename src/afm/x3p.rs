@@ -44,9 +44,16 @@ fn read_member(
             ),
         ));
     }
-    let mut out = Vec::with_capacity(f.size() as usize);
+    // Deflate expands at most ~1032-fold: a larger declared size is a corrupt header, and must
+    // not decide how much memory is reserved up front.
+    let plausible = f
+        .compressed_size()
+        .saturating_mul(1032)
+        .saturating_add(1024);
+    let mut out = Vec::with_capacity(f.size().min(plausible) as usize);
+    let limit = f.size().min(MAX_MEMBER);
     f.by_ref()
-        .take(MAX_MEMBER)
+        .take(limit)
         .read_to_end(&mut out)
         .map_err(|e| member(name, format!("cannot inflate: {e}")))?;
     Ok(out)

@@ -339,3 +339,88 @@ fn truncations_and_byte_flips_never_panic() {
             .unwrap_or_else(|f| panic!("{name}: {f}"));
     }
 }
+
+#[test]
+fn format_comes_from_content_not_the_extension() {
+    use afm::Format::*;
+    let cases = [
+        ("di-3.di", "scan.txt", NanoScope),
+        ("matrix-3.txt", "scan.gsf", AsciiMatrix),
+        ("x3p-2.x3p", "scan.bin", X3p),
+        ("spot_1-1000nm.ibw", "scan.dat", IgorBinaryWave),
+        ("nid-1.nid", "scan.spm", NanosurfNid),
+        ("example_ps.tiff", "scan", ParkTiff),
+    ];
+    for (file, disguise, format) in cases {
+        let bytes = std::fs::read(data_dir().join(file)).unwrap();
+        let scan = afm::read_bytes(disguise, &bytes).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(scan.format, format, "{file} as {disguise}");
+    }
+}
+
+#[test]
+fn default_height_channel_is_stated() {
+    let scan = afm::open(data_dir().join("nid-1.nid")).unwrap();
+    let choice = scan.choose_height_channel(None).unwrap();
+    assert_eq!(choice.channel.name, "Scan forward (Z-Axis)");
+    assert_eq!(
+        choice.to_string(),
+        "channel 1 `Scan forward (Z-Axis)` (default: topography channel)"
+    );
+    let by_name = afm::ChannelSelector::Name("scan backward (z-axissensor)".into());
+    assert_eq!(
+        scan.height_channel(Some(&by_name)).unwrap().name,
+        "Scan backward (Z-AxisSensor)"
+    );
+    let phase = afm::ChannelSelector::Name("PhaseTrace".into());
+    let ibw = afm::open(data_dir().join("spot_1-1000nm.ibw")).unwrap();
+    let e = ibw.height_channel(Some(&phase)).unwrap_err().to_string();
+    assert!(
+        e.contains("`PhaseTrace` has unit `deg`, which is not a length"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_shared_scan_becomes_one_tilt_corrected_batch() {
+    let scan = afm::open(data_dir().join("di-5.di")).unwrap();
+    let ch = scan.height_channel(None).unwrap();
+    let input = afm::batch::BatchInput {
+        label: "di-5.di".into(),
+        azimuth_rad: 0.0,
+        channel: ch,
+    };
+    let b = afm::batch::prepare("b", &[input]).unwrap();
+    assert_eq!(b.stats.lines_total, 512);
+    assert_eq!(b.sets[0].points(), 512);
+    assert!((b.sets[0].dx() - 1.0 / 512.0).abs() < 1e-15);
+    // Slow reference for the batch slope: Σ_j Σ_n (x−x̄)(z−z̄_j) / Σ_j Σ_n (x−x̄)² over the raw lines.
+    let h = ch.heights_um().unwrap();
+    let dx = 1.0 / 512.0;
+    let (mut num, mut den) = (0.0, 0.0);
+    for row in h.chunks_exact(512) {
+        let zbar = row.iter().sum::<f64>() / 512.0;
+        for (k, z) in row.iter().enumerate() {
+            let xc = (k as f64 - 255.5) * dx;
+            num += xc * (z - zbar);
+            den += xc * xc;
+        }
+    }
+    assert!(b.stats.rejected.is_empty(), "{:?}", b.stats.rejected);
+    let slope = num / den;
+    close(b.stats.tilt.slopes[0], slope, "batch slope");
+    // RMS about line means after removing that one slope.
+    let mut sq = 0.0;
+    for row in h.chunks_exact(512) {
+        let zbar = row.iter().sum::<f64>() / 512.0;
+        for (k, z) in row.iter().enumerate() {
+            let r = z - zbar - slope * (k as f64 - 255.5) * dx;
+            sq += r * r;
+        }
+    }
+    close(
+        b.stats.rms_height_um,
+        (sq / h.len() as f64).sqrt(),
+        "rms height",
+    );
+}
