@@ -20,7 +20,8 @@
 //! `status_stale_s` the actor restarts them (HW_START_UPDATEMSGS); if nothing at all arrives
 //! for four times that, the link is declared dead. Every request, move, home and stop has a
 //! deadline; a move or home that times out is followed by a profiled MOVE_STOP so the stage is
-//! left at rest. When the port fails (USB unplug) every waiter gets
+//! left at rest. A motion requested while any stop awaits its MOVE_STOPPED starts only after
+//! it, so a late MOVE_STOPPED is never taken for the interruption of the new motion. When the port fails (USB unplug) every waiter gets
 //! [`MotorError::Disconnected`] and the actor reopens the port with exponential backoff,
 //! repeating the connect sequence (the controller keeps its homed state).
 //!
@@ -168,6 +169,7 @@ impl MotorHandle {
             requests: VecDeque::new(),
             motion: None,
             stops: Vec::new(),
+            deferred: None,
         };
         tokio::spawn(actor.run());
         Ok(MotorHandle {
@@ -466,10 +468,12 @@ struct Motion {
     confirm: Option<Confirm>,
 }
 
+/// A MOVE_STOP sent, waiting for MOVE_STOPPED; `reply` is None for the driver's own safety
+/// stops (after a timeout or a motion error).
 struct StopWait {
     deadline: Instant,
     timeout: Duration,
-    reply: Reply<MotorStatus>,
+    reply: Option<Reply<MotorStatus>>,
 }
 
 struct Actor {
@@ -491,6 +495,9 @@ struct Actor {
     requests: VecDeque<Request>,
     motion: Option<Motion>,
     stops: Vec<StopWait>,
+    /// A motion asked for while a stop is outstanding: started once MOVE_STOPPED arrived, so
+    /// that MOVE_STOPPED cannot be taken for the new motion's interruption.
+    deferred: Option<(MotionKind, Reply<MotorStatus>)>,
 }
 
 async fn recv_on(link: &mut Option<Transport>) -> Result<codec::Frame, TransportError> {
@@ -637,12 +644,21 @@ impl Actor {
             drop(reply.send(Err(self.disconnected())));
             return;
         }
-        if let Some(m) = &self.motion {
+        let running = self
+            .motion
+            .as_ref()
+            .map(|m| m.kind)
+            .or(self.deferred.as_ref().map(|d| d.0));
+        if let Some(running) = running {
             let e = MotorError::Busy {
                 command: kind.command(),
-                running: m.kind.command(),
+                running: running.command(),
             };
             drop(reply.send(Err(e)));
+            return;
+        }
+        if !self.stops.is_empty() {
+            self.deferred = Some((kind, reply));
             return;
         }
         let t = &self.cfg.timeouts;
@@ -686,13 +702,25 @@ impl Actor {
             drop(reply.send(Err(self.disconnected())));
             return;
         }
-        match self
-            .send(Message::MotMoveStop {
-                chan: CHAN,
-                mode: StopMode::Profiled,
-            })
-            .await
-        {
+        // A motion not yet started is simply not started.
+        if let Some((kind, r)) = self.deferred.take() {
+            let status = self.status();
+            drop(r.send(Err(MotorError::Interrupted {
+                command: kind.command(),
+                position_deg: status.position_deg,
+                flags: status.flags,
+            })));
+        }
+        self.issue_stop(Some(reply)).await;
+    }
+
+    /// Sends a profiled MOVE_STOP and registers the wait for MOVE_STOPPED.
+    async fn issue_stop(&mut self, reply: Option<Reply<MotorStatus>>) {
+        let msg = Message::MotMoveStop {
+            chan: CHAN,
+            mode: StopMode::Profiled,
+        };
+        match self.send(msg).await {
             Ok(()) => {
                 let decel_s = self.cfg.velocity_deg_s / self.cfg.acceleration_deg_s2;
                 let timeout = secs(self.cfg.timeouts.stop_s + decel_s);
@@ -702,7 +730,20 @@ impl Actor {
                     reply,
                 });
             }
-            Err(e) => drop(reply.send(Err(e))),
+            Err(e) => {
+                if let Some(r) = reply {
+                    drop(r.send(Err(e)));
+                }
+            }
+        }
+    }
+
+    /// Starts the deferred motion once no stop is outstanding.
+    async fn resume_deferred(&mut self) {
+        if self.stops.is_empty() {
+            if let Some((kind, reply)) = self.deferred.take() {
+                self.start_motion(kind, reply).await;
+            }
         }
     }
 
@@ -734,7 +775,9 @@ impl Actor {
             Message::MotMoveStopped(s) => {
                 let status = self.update_status(s);
                 for stop in self.stops.drain(..) {
-                    drop(stop.reply.send(Ok(status)));
+                    if let Some(r) = stop.reply {
+                        drop(r.send(Ok(status)));
+                    }
                 }
                 if let Some(m) = self.motion.take() {
                     let (command, position_deg, flags) =
@@ -755,6 +798,7 @@ impl Actor {
                     };
                     drop(m.reply.send(Err(e)));
                 }
+                self.resume_deferred().await;
             }
             Message::MotMoveHomed { .. } => {
                 if matches!(&self.motion, Some(m) if m.kind == MotionKind::Home) {
@@ -894,12 +938,7 @@ impl Actor {
                 };
                 drop(m.reply.send(Err(e)));
             }
-            let _ = self
-                .send(Message::MotMoveStop {
-                    chan: CHAN,
-                    mode: StopMode::Profiled,
-                })
-                .await;
+            self.issue_stop(None).await;
             return;
         }
         if m.confirm.is_none() {
@@ -1013,12 +1052,7 @@ impl Actor {
                 };
                 tracing::warn!(error = %e, "motion timed out; stopping the stage");
                 drop(m.reply.send(Err(e)));
-                let _ = self
-                    .send(Message::MotMoveStop {
-                        chan: CHAN,
-                        mode: StopMode::Profiled,
-                    })
-                    .await;
+                self.issue_stop(None).await;
             } else if let Some(c) = m.confirm.as_mut() {
                 if now >= c.deadline {
                     if c.attempts >= t.attempts {
@@ -1055,8 +1089,12 @@ impl Actor {
                 command: "stop",
                 after: s.timeout,
             };
-            drop(s.reply.send(Err(e)));
+            match s.reply {
+                Some(r) => drop(r.send(Err(e))),
+                None => tracing::warn!(error = %e, "safety stop not confirmed"),
+            }
         }
+        self.resume_deferred().await;
     }
 
     /// The port failed: fail every waiter and schedule a reconnect.
@@ -1076,7 +1114,14 @@ impl Actor {
             })));
         }
         for s in self.stops.drain(..) {
-            drop(s.reply.send(Err(MotorError::Disconnected {
+            if let Some(r) = s.reply {
+                drop(r.send(Err(MotorError::Disconnected {
+                    port: self.port.clone(),
+                })));
+            }
+        }
+        if let Some((_, r)) = self.deferred.take() {
+            drop(r.send(Err(MotorError::Disconnected {
                 port: self.port.clone(),
             })));
         }
