@@ -261,10 +261,10 @@ async fn exchange<T>(
                     if let Some(v) = pick(&frame.msg) {
                         return Ok(v);
                     }
-                    if let Message::HwRichResponse(r) = &frame.msg {
-                        if r.msg_ident == msg.id() {
-                            return Err(controller_error("connect", r));
-                        }
+                    if let Message::HwRichResponse(r) = &frame.msg
+                        && r.msg_ident == msg.id()
+                    {
+                        return Err(controller_error("connect", r));
                     }
                 }
                 Ok(Err(e)) => return Err(e.into()),
@@ -740,10 +740,10 @@ impl Actor {
 
     /// Starts the deferred motion once no stop is outstanding.
     async fn resume_deferred(&mut self) {
-        if self.stops.is_empty() {
-            if let Some((kind, reply)) = self.deferred.take() {
-                self.start_motion(kind, reply).await;
-            }
+        if self.stops.is_empty()
+            && let Some((kind, reply)) = self.deferred.take()
+        {
+            self.start_motion(kind, reply).await;
         }
     }
 
@@ -857,10 +857,9 @@ impl Actor {
             .motion
             .as_ref()
             .is_some_and(|m| m.kind.message_id() == r.msg_ident)
+            && let Some(m) = self.motion.take()
         {
-            if let Some(m) = self.motion.take() {
-                drop(m.reply.send(Err(controller_error(m.kind.command(), r))));
-            }
+            drop(m.reply.send(Err(controller_error(m.kind.command(), r))));
         }
     }
 
@@ -899,10 +898,9 @@ impl Actor {
         if let Err(e) = self
             .send(Message::MotReqDcStatusUpdate { chan: CHAN })
             .await
+            && let Some(m) = self.motion.take()
         {
-            if let Some(m) = self.motion.take() {
-                drop(m.reply.send(Err(e)));
-            }
+            drop(m.reply.send(Err(e)));
         }
     }
 
@@ -969,10 +967,10 @@ impl Actor {
                 }
             }
         };
-        if let Some(result) = outcome {
-            if let Some(m) = self.motion.take() {
-                drop(m.reply.send(result));
-            }
+        if let Some(result) = outcome
+            && let Some(m) = self.motion.take()
+        {
+            drop(m.reply.send(result));
         }
     }
 
@@ -1013,63 +1011,70 @@ impl Actor {
             }
         }
         // The request in flight.
-        if let Some(deadline) = self.requests.front().and_then(|q| q.deadline) {
-            if now >= deadline {
-                let exhausted = self
-                    .requests
-                    .front()
-                    .is_some_and(|q| q.attempts >= t.attempts);
-                if exhausted {
-                    if let Some(q) = self.requests.pop_front() {
-                        let e = MotorError::NoReply {
-                            port: self.port.clone(),
-                            command: q.command(),
-                            expected: q.expected(),
-                            attempts: q.attempts,
-                        };
-                        q.fail(e);
-                    }
-                } else if let Some(q) = self.requests.front_mut() {
-                    tracing::debug!(
-                        request = q.command(),
-                        attempt = q.attempts,
-                        "no reply, retrying"
-                    );
-                    q.deadline = None;
+        if self
+            .requests
+            .front()
+            .and_then(|q| q.deadline)
+            .is_some_and(|deadline| now >= deadline)
+        {
+            let exhausted = self
+                .requests
+                .front()
+                .is_some_and(|q| q.attempts >= t.attempts);
+            if exhausted {
+                if let Some(q) = self.requests.pop_front() {
+                    let e = MotorError::NoReply {
+                        port: self.port.clone(),
+                        command: q.command(),
+                        expected: q.expected(),
+                        attempts: q.attempts,
+                    };
+                    q.fail(e);
                 }
-                self.pump_requests().await;
+            } else if let Some(q) = self.requests.front_mut() {
+                tracing::debug!(
+                    request = q.command(),
+                    attempt = q.attempts,
+                    "no reply, retrying"
+                );
+                q.deadline = None;
             }
+            self.pump_requests().await;
         }
         // The motion in flight, and its confirmation.
         let mut resend_confirm = false;
-        if let Some(m) = self.motion.as_mut() {
-            if now >= m.deadline {
-                let m = self.motion.take().expect("checked above");
-                let e = MotorError::Timeout {
+        let timed_out = self.motion.as_ref().is_some_and(|m| now >= m.deadline);
+        let confirm_due = self
+            .motion
+            .as_ref()
+            .and_then(|m| m.confirm.as_ref())
+            .is_some_and(|c| now >= c.deadline);
+        if timed_out && let Some(m) = self.motion.take() {
+            let e = MotorError::Timeout {
+                port: self.port.clone(),
+                command: m.kind.command(),
+                after: m.timeout,
+            };
+            tracing::warn!(error = %e, "motion timed out; stopping the stage");
+            drop(m.reply.send(Err(e)));
+            self.issue_stop(None).await;
+        } else if confirm_due && let Some(mut m) = self.motion.take() {
+            let attempts = m.confirm.as_ref().map_or(0, |c| c.attempts);
+            if attempts >= t.attempts {
+                let e = MotorError::NoReply {
                     port: self.port.clone(),
                     command: m.kind.command(),
-                    after: m.timeout,
+                    expected: "MOT_GET_DCSTATUSUPDATE",
+                    attempts,
                 };
-                tracing::warn!(error = %e, "motion timed out; stopping the stage");
                 drop(m.reply.send(Err(e)));
-                self.issue_stop(None).await;
-            } else if let Some(c) = m.confirm.as_mut() {
-                if now >= c.deadline {
-                    if c.attempts >= t.attempts {
-                        let m = self.motion.take().expect("checked above");
-                        let e = MotorError::NoReply {
-                            port: self.port.clone(),
-                            command: m.kind.command(),
-                            expected: "MOT_GET_DCSTATUSUPDATE",
-                            attempts: t.attempts,
-                        };
-                        drop(m.reply.send(Err(e)));
-                    } else {
-                        c.attempts += 1;
-                        c.deadline = now + secs(t.reply_s);
-                        resend_confirm = true;
-                    }
-                }
+            } else {
+                m.confirm = Some(Confirm {
+                    deadline: now + secs(t.reply_s),
+                    attempts: attempts + 1,
+                });
+                self.motion = Some(m);
+                resend_confirm = true;
             }
         }
         if resend_confirm {

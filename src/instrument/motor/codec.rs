@@ -523,10 +523,10 @@ pub fn decode(buf: &[u8], side: Side) -> Decoded {
     };
     if buf.len() < HEADER_LEN {
         // Check what we can already see so that garbage is dropped without waiting.
-        if let (Shape::Long(len), true) = (shape, buf.len() >= 4) {
-            if usize::from(u16::from_le_bytes([buf[2], buf[3]])) != len {
-                return Decoded::Garbage(1);
-            }
+        if let (Shape::Long(len), true) = (shape, buf.len() >= 4)
+            && usize::from(u16::from_le_bytes([buf[2], buf[3]])) != len
+        {
+            return Decoded::Garbage(1);
         }
         if buf.len() >= 5 {
             let long_flag = buf[4] & LONG_FLAG != 0;

@@ -678,9 +678,8 @@ static INSTANCE: AtomicU64 = AtomicU64::new(0);
 impl Emulator {
     /// Opens the PTY and starts the emulator thread.
     pub fn spawn(cfg: EmulatorConfig) -> io::Result<EmulatorHandle> {
-        if !(cfg.counts_per_degree.is_finite() && cfg.counts_per_degree > 0.0)
-            || !(cfg.time_scale.is_finite() && cfg.time_scale > 0.0)
-        {
+        let positive = |x: f64| x.is_finite() && x > 0.0;
+        if !(positive(cfg.counts_per_degree) && positive(cfg.time_scale)) {
             return Err(io::Error::new(
                 io::ErrorKind::InvalidInput,
                 "emulator: counts_per_degree and time_scale must be finite and > 0",
