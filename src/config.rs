@@ -1,1 +1,318 @@
-//! Service configuration: `config/default.toml`, overridable by environment variables.
+//! Service configuration: `config/default.toml` (compiled in), then an optional file, then
+//! environment variables, each layer overriding the one before.
+//!
+//! Flow: [`Config::load`] merges the layers as TOML tables ([`merge_tables`], [`apply_env`]) and
+//! deserialises the result once, so a bad value anywhere is reported with the layer it came
+//! from. The motor and camera sections keep their driver settings as raw tables: the instrument
+//! modules own those types and parse them themselves.
+
+use serde::{Deserialize, Serialize};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use thiserror::Error;
+
+/// The documented defaults, also the reference for which keys exist.
+pub const DEFAULT_TOML: &str = include_str!("../config/default.toml");
+
+/// Prefix of environment overrides: `GONIO_LISTEN`, `GONIO_MOTOR__PORT`.
+pub const ENV_PREFIX: &str = "GONIO_";
+
+/// Why a configuration cannot be used.
+#[derive(Debug, Error)]
+pub enum ConfigError {
+    #[error("cannot read config file {path}: {source}")]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("config file {path} is not valid TOML: {source}")]
+    Parse { path: PathBuf, source: toml::de::Error },
+    #[error("configuration (after applying {origin}) is invalid: {source}")]
+    Invalid { origin: String, source: toml::de::Error },
+    #[error("{key}: {message}")]
+    Value { key: String, message: String },
+}
+
+/// The whole service configuration. Field docs live in `config/default.toml`.
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub listen: SocketAddr,
+    pub data_dir: PathBuf,
+    pub log_json: bool,
+    pub api: ApiConfig,
+    pub workers: WorkersConfig,
+    pub motor: MotorSection,
+    pub camera: CameraSection,
+    pub optics: OpticsConfig,
+    pub sweep: SweepDefaults,
+    pub sim: SimConfig,
+}
+
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct ApiConfig {
+    pub keys: Vec<String>,
+    pub read_only_open: bool,
+    pub cors_origins: Vec<String>,
+    pub max_upload_mib: u64,
+}
+
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct WorkersConfig {
+    pub compute: usize,
+    pub max_attempts: u32,
+    pub retry_backoff_s: f64,
+}
+
+/// `[motor]`: the port, and the driver's own settings passed through untouched.
+#[derive(Clone, Debug, Deserialize, Serialize)]
+pub struct MotorSection {
+    /// A serial device path, or `sim` for the PTY emulator.
+    pub port: String,
+    #[serde(flatten)]
+    pub driver: toml::Table,
+}
+
+impl MotorSection {
+    pub fn is_sim(&self) -> bool {
+        self.port == "sim"
+    }
+}
+
+/// `[camera]`: the backend, the duration-estimate overhead and the backend's own settings.
+#[derive(Clone, Debug, Deserialize, Serialize)]
+pub struct CameraSection {
+    pub backend: CameraBackendKind,
+    pub overhead_s: f64,
+    #[serde(flatten)]
+    pub driver: toml::Table,
+}
+
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum CameraBackendKind {
+    Sim,
+    Gphoto2,
+}
+
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct OpticsConfig {
+    pub wavelength_um: f64,
+    pub setup: String,
+}
+
+/// `[sweep]`: default plan values, in degrees and seconds.
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct SweepDefaults {
+    pub theta_v_deg: f64,
+    pub theta_l_from_deg: f64,
+    pub theta_l_to_deg: f64,
+    pub fine_step_deg: f64,
+    pub coarse_step_deg: f64,
+    pub fine_half_width_deg: f64,
+    pub blocked_deg: Vec<(f64, f64)>,
+    pub azimuths_deg: Vec<f64>,
+    pub repeats: u32,
+    pub settle_s: f64,
+    pub pause_between_azimuths: bool,
+}
+
+/// `[sim]`: the synthetic surface seen by the simulated camera.
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimConfig {
+    pub sigma_um: f64,
+    pub correlation_um: f64,
+    pub material: String,
+    pub gain: f64,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        // The compiled-in file is covered by a unit test, so this cannot fail at run time.
+        Config::from_table(default_table(), "built-in defaults").expect("config/default.toml is valid")
+    }
+}
+
+fn default_table() -> toml::Table {
+    DEFAULT_TOML.parse().expect("config/default.toml is valid TOML")
+}
+
+impl Config {
+    /// Defaults, then `file` (if any), then `GONIO_*` variables from `env`.
+    /// Returns the configuration and the environment keys that matched nothing (to warn about).
+    pub fn load(
+        file: Option<&Path>,
+        env: impl IntoIterator<Item = (String, String)>,
+    ) -> Result<(Config, Vec<String>), ConfigError> {
+        let mut table = default_table();
+        let mut origin = "built-in defaults".to_string();
+        if let Some(path) = file {
+            let text = std::fs::read_to_string(path)
+                .map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
+            let overlay: toml::Table =
+                text.parse().map_err(|source| ConfigError::Parse { path: path.to_path_buf(), source })?;
+            merge_tables(&mut table, overlay);
+            origin = format!("config file {}", path.display());
+        }
+        let (applied, ignored) = apply_env(&mut table, env);
+        if !applied.is_empty() {
+            origin = format!("{origin} and environment {}", applied.join(", "));
+        }
+        Ok((Config::from_table(table, &origin)?, ignored))
+    }
+
+    fn from_table(table: toml::Table, origin: &str) -> Result<Config, ConfigError> {
+        let cfg: Config = toml::Value::Table(table)
+            .try_into()
+            .map_err(|source| ConfigError::Invalid { origin: origin.to_string(), source })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks that cannot be expressed in types.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |key: &str, message: String| Err(ConfigError::Value { key: key.into(), message });
+        if self.workers.compute == 0 {
+            return bad("workers.compute", "must be at least 1".into());
+        }
+        if self.workers.max_attempts == 0 {
+            return bad("workers.max_attempts", "must be at least 1".into());
+        }
+        if !(self.workers.retry_backoff_s.is_finite() && self.workers.retry_backoff_s >= 0.0) {
+            return bad("workers.retry_backoff_s", "must be a non-negative number of seconds".into());
+        }
+        if !(self.optics.wavelength_um.is_finite() && self.optics.wavelength_um > 0.0) {
+            return bad("optics.wavelength_um", format!("{} is not a positive wavelength", self.optics.wavelength_um));
+        }
+        if self.api.keys.iter().any(|k| k.len() < 8) {
+            return bad("api.keys", "every key must have at least 8 characters".into());
+        }
+        if self.motor.port.is_empty() {
+            return bad("motor.port", "give a serial device path or \"sim\"".into());
+        }
+        if !(self.sim.sigma_um > 0.0 && self.sim.correlation_um > 0.0 && self.sim.gain > 0.0) {
+            return bad("sim", "sigma_um, correlation_um and gain must be positive".into());
+        }
+        Ok(())
+    }
+}
+
+/// Recursively overlays `overlay` on `base`: tables merge key by key, anything else replaces.
+pub fn merge_tables(base: &mut toml::Table, overlay: toml::Table) {
+    for (key, value) in overlay {
+        match (base.get_mut(&key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge_tables(b, o),
+            (_, v) => {
+                base.insert(key, v);
+            }
+        }
+    }
+}
+
+/// Applies `GONIO_KEY` / `GONIO_SECTION__KEY` overrides for keys that exist in `table`.
+/// Returns (applied variable names, ignored variable names). `GONIO_LOG` is the log filter,
+/// not a config key, and is skipped silently.
+pub fn apply_env(
+    table: &mut toml::Table,
+    env: impl IntoIterator<Item = (String, String)>,
+) -> (Vec<String>, Vec<String>) {
+    let mut applied = Vec::new();
+    let mut ignored = Vec::new();
+    let mut vars: Vec<(String, String)> =
+        env.into_iter().filter(|(k, _)| k.starts_with(ENV_PREFIX) && k != "GONIO_LOG").collect();
+    vars.sort();
+    for (name, raw) in vars {
+        let path: Vec<String> =
+            name[ENV_PREFIX.len()..].split("__").map(|s| s.to_ascii_lowercase()).collect();
+        let (last, sections) = path.split_last().expect("split yields at least one part");
+        let mut t = &mut *table;
+        let mut found = true;
+        for s in sections {
+            match t.get_mut(s) {
+                Some(toml::Value::Table(inner)) => t = inner,
+                _ => {
+                    found = false;
+                    break;
+                }
+            }
+        }
+        if !found || !t.contains_key(last) {
+            ignored.push(name);
+            continue;
+        }
+        t.insert(last.clone(), parse_env_value(&raw));
+        applied.push(name);
+    }
+    (applied, ignored)
+}
+
+/// A TOML value if the text parses as one (`8`, `true`, `["a"]`), else the text as a string, so
+/// that `GONIO_MOTOR__PORT=/dev/ttyUSB0` needs no quoting.
+fn parse_env_value(raw: &str) -> toml::Value {
+    let doc = format!("v = {raw}");
+    match doc.parse::<toml::Table>() {
+        Ok(mut t) => t.remove("v").unwrap_or_else(|| toml::Value::String(raw.to_string())),
+        Err(_) => toml::Value::String(raw.to_string()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn env(pairs: &[(&str, &str)]) -> Vec<(String, String)> {
+        pairs.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect()
+    }
+
+    #[test]
+    fn defaults_parse_and_run_on_simulated_hardware() {
+        let cfg = Config::default();
+        assert!(cfg.motor.is_sim());
+        assert_eq!(cfg.camera.backend, CameraBackendKind::Sim);
+        assert_eq!(cfg.sweep.theta_v_deg, 24.6);
+        assert_eq!(cfg.motor.driver.get("counts_per_degree").and_then(|v| v.as_float()), Some(1638.4));
+    }
+
+    #[test]
+    fn env_overrides_top_level_and_section_keys_with_typed_values() {
+        let (cfg, ignored) = Config::load(
+            None,
+            env(&[
+                ("GONIO_LISTEN", "0.0.0.0:9000"),
+                ("GONIO_MOTOR__PORT", "/dev/ttyUSB0"),
+                ("GONIO_WORKERS__COMPUTE", "4"),
+                ("GONIO_API__KEYS", r#"["0123456789"]"#),
+                ("GONIO_API__READ_ONLY_OPEN", "false"),
+                ("GONIO_LOG", "debug"),
+                ("GONIO_NO_SUCH", "1"),
+                ("PATH", "/bin"),
+            ]),
+        )
+        .unwrap();
+        assert_eq!(cfg.listen.to_string(), "0.0.0.0:9000");
+        assert_eq!(cfg.motor.port, "/dev/ttyUSB0");
+        assert_eq!(cfg.workers.compute, 4);
+        assert_eq!(cfg.api.keys, vec!["0123456789".to_string()]);
+        assert!(!cfg.api.read_only_open);
+        assert_eq!(ignored, vec!["GONIO_NO_SUCH".to_string()]);
+    }
+
+    #[test]
+    fn file_overlays_defaults_and_bad_values_name_their_origin() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("lab.toml");
+        std::fs::write(&path, "[sweep]\nsettle_s = 2.0\n").unwrap();
+        let (cfg, _) = Config::load(Some(&path), Vec::new()).unwrap();
+        assert_eq!(cfg.sweep.settle_s, 2.0);
+        assert_eq!(cfg.sweep.fine_step_deg, 0.5, "untouched keys keep their defaults");
+
+        std::fs::write(&path, "[workers]\ncompute = \"many\"\n").unwrap();
+        let err = Config::load(Some(&path), Vec::new()).unwrap_err().to_string();
+        assert!(err.contains("lab.toml") && err.contains("compute"), "{err}");
+
+        let err = Config::load(None, env(&[("GONIO_WORKERS__COMPUTE", "0")])).unwrap_err().to_string();
+        assert!(err.contains("workers.compute"), "{err}");
+    }
+}

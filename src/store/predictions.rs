@@ -1,0 +1,182 @@
+//! Predictions: the request as submitted, then (once the compute job ran) the curves, the
+//! physics report and the CSV renderings.
+
+use super::{Result, Store, StoreError, from_json, now_ms, to_json};
+use serde::{Deserialize, Serialize};
+use sqlx::Row;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PredictionState {
+    Pending,
+    Done,
+    Failed,
+}
+
+impl PredictionState {
+    fn as_str(self) -> &'static str {
+        match self {
+            PredictionState::Pending => "pending",
+            PredictionState::Done => "done",
+            PredictionState::Failed => "failed",
+        }
+    }
+    fn parse(s: &str) -> Option<Self> {
+        [PredictionState::Pending, PredictionState::Done, PredictionState::Failed].into_iter().find(|v| v.as_str() == s)
+    }
+}
+
+/// Predicted curves in interface units: angles in degrees, flux in um² (G = 1).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct PredictedCurves {
+    pub theta_l_deg: Vec<f64>,
+    pub curves: Vec<PredictedCurve>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct PredictedCurve {
+    pub azimuth_deg: f64,
+    pub intensity: Vec<f64>,
+    pub diffuse: Vec<f64>,
+    pub coherent: Vec<f64>,
+}
+
+impl PredictedCurves {
+    /// Mean over azimuths (the thesis averages the measured azimuths, §5.2).
+    pub fn mean_intensity(&self) -> Vec<f64> {
+        let n = self.curves.len().max(1) as f64;
+        (0..self.theta_l_deg.len()).map(|i| self.curves.iter().map(|c| c.intensity[i]).sum::<f64>() / n).collect()
+    }
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct PredictionRow {
+    pub id: i64,
+    pub sample_id: i64,
+    pub method: String,
+    pub params: serde_json::Value,
+    pub batch_ids: Vec<i64>,
+    pub state: PredictionState,
+    pub result: Option<PredictedCurves>,
+    pub report: Option<serde_json::Value>,
+    pub error: Option<String>,
+    pub created_at: i64,
+    pub finished_at: Option<i64>,
+}
+
+/// Which CSV rendering to fetch.
+#[derive(Clone, Copy, Debug)]
+pub enum CsvKind {
+    Intensity,
+    Components,
+}
+
+fn row_to_prediction(r: &sqlx::sqlite::SqliteRow) -> Result<PredictionRow> {
+    let state: String = r.get("state");
+    Ok(PredictionRow {
+        id: r.get("id"),
+        sample_id: r.get("sample_id"),
+        method: r.get("method"),
+        params: from_json("prediction params", r.get::<&str, _>("params"))?,
+        batch_ids: from_json("prediction batches", r.get::<&str, _>("batch_ids"))?,
+        state: PredictionState::parse(&state)
+            .ok_or_else(|| StoreError::Conflict(format!("unknown prediction state {state}")))?,
+        result: r.get::<Option<&str>, _>("result").map(|t| from_json("prediction result", t)).transpose()?,
+        report: r.get::<Option<&str>, _>("report").map(|t| from_json("prediction report", t)).transpose()?,
+        error: r.get("error"),
+        created_at: r.get("created_at"),
+        finished_at: r.get("finished_at"),
+    })
+}
+
+impl Store {
+    pub async fn prediction_create(
+        &self,
+        sample_id: i64,
+        method: &str,
+        params: &serde_json::Value,
+        batch_ids: &[i64],
+    ) -> Result<PredictionRow> {
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO predictions (sample_id, method, params, batch_ids, state, created_at)
+             VALUES (?, ?, ?, ?, 'pending', ?) RETURNING id",
+        )
+        .bind(sample_id)
+        .bind(method)
+        .bind(to_json("prediction params", params)?)
+        .bind(to_json("prediction batches", &batch_ids)?)
+        .bind(now_ms())
+        .fetch_one(self.pool())
+        .await
+        .map_err(StoreError::db("create prediction"))?;
+        self.prediction_get(id).await
+    }
+
+    pub async fn prediction_get(&self, id: i64) -> Result<PredictionRow> {
+        let r = sqlx::query("SELECT * FROM predictions WHERE id = ?")
+            .bind(id)
+            .fetch_optional(self.pool())
+            .await
+            .map_err(StoreError::db("get prediction"))?
+            .ok_or(StoreError::NotFound { what: "prediction", id })?;
+        row_to_prediction(&r)
+    }
+
+    pub async fn prediction_list(&self, sample_id: Option<i64>) -> Result<Vec<PredictionRow>> {
+        let rows = sqlx::query("SELECT * FROM predictions WHERE (?1 IS NULL OR sample_id = ?1) ORDER BY id DESC")
+            .bind(sample_id)
+            .fetch_all(self.pool())
+            .await
+            .map_err(StoreError::db("list predictions"))?;
+        rows.iter().map(row_to_prediction).collect()
+    }
+
+    pub async fn prediction_finish(
+        &self,
+        id: i64,
+        result: &PredictedCurves,
+        report: &serde_json::Value,
+        csv: &str,
+        csv_components: &str,
+    ) -> Result<()> {
+        sqlx::query(
+            "UPDATE predictions SET state = 'done', result = ?, report = ?, csv = ?, csv_components = ?,
+             error = NULL, finished_at = ? WHERE id = ?",
+        )
+        .bind(to_json("prediction result", result)?)
+        .bind(to_json("prediction report", report)?)
+        .bind(csv)
+        .bind(csv_components)
+        .bind(now_ms())
+        .bind(id)
+        .execute(self.pool())
+        .await
+        .map_err(StoreError::db("store prediction result"))?;
+        Ok(())
+    }
+
+    pub async fn prediction_fail(&self, id: i64, error: &str) -> Result<()> {
+        sqlx::query("UPDATE predictions SET state = 'failed', error = ?, finished_at = ? WHERE id = ?")
+            .bind(error)
+            .bind(now_ms())
+            .bind(id)
+            .execute(self.pool())
+            .await
+            .map_err(StoreError::db("store prediction failure"))?;
+        Ok(())
+    }
+
+    /// The stored CSV text, `None` while the prediction is not done.
+    pub async fn prediction_csv(&self, id: i64, kind: CsvKind) -> Result<Option<String>> {
+        let sql = match kind {
+            CsvKind::Intensity => "SELECT csv FROM predictions WHERE id = ?",
+            CsvKind::Components => "SELECT csv_components FROM predictions WHERE id = ?",
+        };
+        let row: Option<Option<String>> = sqlx::query_scalar(sql)
+            .bind(id)
+            .fetch_optional(self.pool())
+            .await
+            .map_err(StoreError::db("get prediction CSV"))?;
+        row.ok_or(StoreError::NotFound { what: "prediction", id })
+    }
+}

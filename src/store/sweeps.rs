@@ -1,0 +1,297 @@
+//! Sweeps and their measured points. Points go through the `synchronous=FULL` measurement
+//! connection; `UNIQUE(sweep_id, step_index)` makes a duplicate point a hard error rather than
+//! a silent second row, and resumption starts after the stored steps.
+
+use super::{Result, Store, StoreError, from_json, now_ms, to_json};
+use serde::{Deserialize, Serialize};
+use sqlx::Row;
+
+/// Life of a sweep as the operator sees it (the job that runs it has its own states).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SweepState {
+    Queued,
+    Running,
+    Paused,
+    Completed,
+    Aborted,
+    Failed,
+    Interrupted,
+}
+
+impl SweepState {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            SweepState::Queued => "queued",
+            SweepState::Running => "running",
+            SweepState::Paused => "paused",
+            SweepState::Completed => "completed",
+            SweepState::Aborted => "aborted",
+            SweepState::Failed => "failed",
+            SweepState::Interrupted => "interrupted",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<SweepState> {
+        [
+            SweepState::Queued,
+            SweepState::Running,
+            SweepState::Paused,
+            SweepState::Completed,
+            SweepState::Aborted,
+            SweepState::Failed,
+            SweepState::Interrupted,
+        ]
+        .into_iter()
+        .find(|v| v.as_str() == s)
+    }
+
+    pub fn is_final(self) -> bool {
+        matches!(self, SweepState::Completed | SweepState::Aborted | SweepState::Failed)
+    }
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Sweep {
+    pub id: i64,
+    pub sample_id: i64,
+    pub plan: serde_json::Value,
+    pub theta_v_deg: f64,
+    pub azimuths_deg: Vec<f64>,
+    pub total_steps: i64,
+    pub points_stored: i64,
+    pub state: SweepState,
+    pub last_error: Option<String>,
+    pub created_at: i64,
+    pub started_at: Option<i64>,
+    pub finished_at: Option<i64>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct SweepPoint {
+    pub step_index: i64,
+    pub azimuth_deg: f64,
+    pub repeat_index: i64,
+    pub theta_l_deg: f64,
+    pub position_deg: f64,
+    pub exposures_s: Vec<f64>,
+    /// Counts per second summed over the ROI.
+    pub flux: f64,
+    pub sigma: f64,
+    pub valid_pixels: i64,
+    pub roi: serde_json::Value,
+    pub frame_paths: Vec<String>,
+    pub map_path: Option<String>,
+    pub moved_at: i64,
+    pub captured_at: i64,
+}
+
+fn row_to_sweep(r: &sqlx::sqlite::SqliteRow) -> Result<Sweep> {
+    let state: String = r.get("state");
+    Ok(Sweep {
+        id: r.get("id"),
+        sample_id: r.get("sample_id"),
+        plan: from_json("sweep plan", r.get::<&str, _>("plan"))?,
+        theta_v_deg: r.get("theta_v_deg"),
+        azimuths_deg: from_json("sweep azimuths", r.get::<&str, _>("azimuths_deg"))?,
+        total_steps: r.get("total_steps"),
+        points_stored: r.get("points_stored"),
+        state: SweepState::parse(&state).ok_or_else(|| StoreError::Conflict(format!("unknown sweep state {state}")))?,
+        last_error: r.get("last_error"),
+        created_at: r.get("created_at"),
+        started_at: r.get("started_at"),
+        finished_at: r.get("finished_at"),
+    })
+}
+
+
+impl Store {
+    pub async fn sweep_create(
+        &self,
+        sample_id: i64,
+        plan: &serde_json::Value,
+        theta_v_deg: f64,
+        azimuths_deg: &[f64],
+        total_steps: usize,
+    ) -> Result<Sweep> {
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO sweeps (sample_id, plan, theta_v_deg, azimuths_deg, total_steps, state, created_at)
+             VALUES (?, ?, ?, ?, ?, 'queued', ?) RETURNING id",
+        )
+        .bind(sample_id)
+        .bind(to_json("sweep plan", plan)?)
+        .bind(theta_v_deg)
+        .bind(to_json("sweep azimuths", &azimuths_deg)?)
+        .bind(total_steps as i64)
+        .bind(now_ms())
+        .fetch_one(self.pool())
+        .await
+        .map_err(StoreError::db("create sweep"))?;
+        self.sweep_get(id).await
+    }
+
+    pub async fn sweep_get(&self, id: i64) -> Result<Sweep> {
+        let r = sqlx::query(SWEEP_BY_ID)
+            .bind(id)
+            .fetch_optional(self.pool())
+            .await
+            .map_err(StoreError::db("get sweep"))?
+            .ok_or(StoreError::NotFound { what: "sweep", id })?;
+        row_to_sweep(&r)
+    }
+
+    /// All sweeps, or those of one sample, newest first.
+    pub async fn sweep_list(&self, sample_id: Option<i64>) -> Result<Vec<Sweep>> {
+        let rows = sqlx::query(SWEEP_LIST)
+            .bind(sample_id)
+            .fetch_all(self.pool())
+            .await
+            .map_err(StoreError::db("list sweeps"))?;
+        rows.iter().map(row_to_sweep).collect()
+    }
+
+    pub async fn sweep_set_state(&self, id: i64, state: SweepState, error: Option<&str>) -> Result<()> {
+        let now = now_ms();
+        let done = sqlx::query(
+            "UPDATE sweeps SET state = ?, last_error = coalesce(?, last_error),
+             started_at = CASE WHEN ? = 'running' THEN coalesce(started_at, ?) ELSE started_at END,
+             finished_at = CASE WHEN ? IN ('completed','aborted','failed') THEN ? ELSE NULL END
+             WHERE id = ?",
+        )
+        .bind(state.as_str())
+        .bind(error)
+        .bind(state.as_str())
+        .bind(now)
+        .bind(state.as_str())
+        .bind(now)
+        .bind(id)
+        .execute(self.pool())
+        .await
+        .map_err(StoreError::db("set sweep state"))?;
+        if done.rows_affected() == 0 {
+            return Err(StoreError::NotFound { what: "sweep", id });
+        }
+        Ok(())
+    }
+
+    /// Stores one point durably (FULL sync) before the executor moves on.
+    pub async fn sweep_point_insert(&self, sweep_id: i64, p: &SweepPoint) -> Result<()> {
+        sqlx::query(
+            "INSERT INTO sweep_points (sweep_id, step_index, azimuth_deg, repeat_index, theta_l_deg, position_deg,
+             exposures_s, flux, sigma, valid_pixels, roi, frame_paths, map_path, moved_at, captured_at, stored_at)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        )
+        .bind(sweep_id)
+        .bind(p.step_index)
+        .bind(p.azimuth_deg)
+        .bind(p.repeat_index)
+        .bind(p.theta_l_deg)
+        .bind(p.position_deg)
+        .bind(to_json("exposures", &p.exposures_s)?)
+        .bind(p.flux)
+        .bind(p.sigma)
+        .bind(p.valid_pixels)
+        .bind(to_json("roi", &p.roi)?)
+        .bind(to_json("frame paths", &p.frame_paths)?)
+        .bind(&p.map_path)
+        .bind(p.moved_at)
+        .bind(p.captured_at)
+        .bind(now_ms())
+        .execute(self.measure_pool())
+        .await
+        .map_err(StoreError::db("store sweep point"))?;
+        Ok(())
+    }
+
+    pub async fn sweep_points(&self, sweep_id: i64) -> Result<Vec<SweepPoint>> {
+        let rows = sqlx::query("SELECT * FROM sweep_points WHERE sweep_id = ? ORDER BY step_index")
+            .bind(sweep_id)
+            .fetch_all(self.pool())
+            .await
+            .map_err(StoreError::db("list sweep points"))?;
+        rows.iter()
+            .map(|r| {
+                Ok(SweepPoint {
+                    step_index: r.get("step_index"),
+                    azimuth_deg: r.get("azimuth_deg"),
+                    repeat_index: r.get("repeat_index"),
+                    theta_l_deg: r.get("theta_l_deg"),
+                    position_deg: r.get("position_deg"),
+                    exposures_s: from_json("exposures", r.get::<&str, _>("exposures_s"))?,
+                    flux: r.get("flux"),
+                    sigma: r.get("sigma"),
+                    valid_pixels: r.get("valid_pixels"),
+                    roi: from_json("roi", r.get::<&str, _>("roi"))?,
+                    frame_paths: from_json("frame paths", r.get::<&str, _>("frame_paths"))?,
+                    map_path: r.get("map_path"),
+                    moved_at: r.get("moved_at"),
+                    captured_at: r.get("captured_at"),
+                })
+            })
+            .collect()
+    }
+
+    /// Step indices already stored, ascending: what a resumed sweep skips.
+    pub async fn sweep_stored_steps(&self, sweep_id: i64) -> Result<Vec<i64>> {
+        sqlx::query_scalar("SELECT step_index FROM sweep_points WHERE sweep_id = ? ORDER BY step_index")
+            .bind(sweep_id)
+            .fetch_all(self.measure_pool())
+            .await
+            .map_err(StoreError::db("list stored steps"))
+    }
+}
+
+const SWEEP_BY_ID: &str = "SELECT s.*, (SELECT count(*) FROM sweep_points p WHERE p.sweep_id = s.id) AS points_stored
+     FROM sweeps s WHERE s.id = ?";
+
+const SWEEP_LIST: &str = "SELECT s.*, (SELECT count(*) FROM sweep_points p WHERE p.sweep_id = s.id) AS points_stored
+     FROM sweeps s WHERE (?1 IS NULL OR s.sample_id = ?1) ORDER BY s.id DESC";
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::samples::NewSample;
+    use crate::store::testutil::temp_store;
+
+    fn point(step: i64) -> SweepPoint {
+        SweepPoint {
+            step_index: step,
+            azimuth_deg: 0.0,
+            repeat_index: 0,
+            theta_l_deg: -24.6 + step as f64,
+            position_deg: -24.6 + step as f64,
+            exposures_s: vec![0.01, 0.1],
+            flux: 100.0 * step as f64,
+            sigma: 1.0,
+            valid_pixels: 400,
+            roi: serde_json::json!({"x": 0, "y": 0, "size": 20}),
+            frame_paths: vec![format!("frames/{step}.dng")],
+            map_path: None,
+            moved_at: 1,
+            captured_at: 2,
+        }
+    }
+
+    #[tokio::test]
+    async fn a_step_can_be_stored_only_once() {
+        let (store, _dir) = temp_store().await;
+        let s = store
+            .sample_create(NewSample { name: "s".into(), material: "Al".into(), notes: "".into() })
+            .await
+            .unwrap();
+        let sw = store.sweep_create(s.id, &serde_json::json!({}), 24.6, &[0.0], 3).await.unwrap();
+        store.sweep_point_insert(sw.id, &point(0)).await.unwrap();
+        store.sweep_point_insert(sw.id, &point(1)).await.unwrap();
+        let dup = store.sweep_point_insert(sw.id, &point(1)).await.unwrap_err();
+        assert!(matches!(dup, StoreError::Conflict(_)), "{dup}");
+        assert_eq!(store.sweep_stored_steps(sw.id).await.unwrap(), vec![0, 1]);
+        assert_eq!(store.sweep_points(sw.id).await.unwrap()[1], point(1));
+        assert_eq!(store.sweep_get(sw.id).await.unwrap().points_stored, 2);
+        store.sweep_set_state(sw.id, SweepState::Running, None).await.unwrap();
+        let got = store.sweep_get(sw.id).await.unwrap();
+        assert_eq!(got.state, SweepState::Running);
+        assert!(got.started_at.is_some() && got.finished_at.is_none());
+        assert_eq!(store.sweep_list(Some(s.id)).await.unwrap().len(), 1);
+        assert_eq!(store.sweep_list(Some(s.id + 1)).await.unwrap().len(), 0);
+    }
+}
