@@ -227,25 +227,22 @@ pub fn apply_env(
         let path: Vec<String> =
             name[ENV_PREFIX.len()..].split("__").map(|s| s.to_ascii_lowercase()).collect();
         let (last, sections) = path.split_last().expect("split yields at least one part");
-        let mut t = &mut *table;
-        let mut found = true;
-        for s in sections {
-            match t.get_mut(s) {
-                Some(toml::Value::Table(inner)) => t = inner,
-                _ => {
-                    found = false;
-                    break;
-                }
-            }
-        }
-        if !found || !t.contains_key(last) {
+        let Some(t) = section_mut(table, sections).filter(|t| t.contains_key(last)) else {
             ignored.push(name);
             continue;
-        }
+        };
         t.insert(last.clone(), parse_env_value(&raw));
         applied.push(name);
     }
     (applied, ignored)
+}
+
+fn section_mut<'a>(table: &'a mut toml::Table, path: &[String]) -> Option<&'a mut toml::Table> {
+    let mut t = table;
+    for s in path {
+        t = t.get_mut(s)?.as_table_mut()?;
+    }
+    Some(t)
 }
 
 /// A TOML value if the text parses as one (`8`, `true`, `["a"]`), else the text as a string, so

@@ -11,6 +11,7 @@
 //! queued with backoff for a transient failure). On start-up [`Queue::recover`] marks jobs left
 //! running as interrupted; [`Queue::resume`] puts them back in the queue.
 
+pub mod compute;
 pub mod state;
 pub mod worker;
 
