@@ -427,6 +427,10 @@ impl Queue {
     /// Puts an interrupted job back in the queue (a sweep then resumes after its stored points).
     pub async fn resume(&self, id: i64) -> Result<Job, QueueError> {
         let job = self.get(id).await?;
+        // Running → queued is in the table for retries only; resuming is for interrupted jobs.
+        if job.state != JobState::Interrupted {
+            return Err(QueueError::Transition { id, state: job.state, to: JobState::Queued });
+        }
         self.transition(&job, JobState::Queued, "resumed by the operator", |q| {
             q.bind(None::<String>).bind(None::<i64>).bind(None::<String>)
         })
