@@ -125,7 +125,7 @@ pub struct SimConfig {
     pub sigma_um: f64,
     pub correlation_um: f64,
     pub material: String,
-    pub gain: f64,
+    pub time_scale: f64,
 }
 
 impl Default for Config {
@@ -192,8 +192,8 @@ impl Config {
         if self.motor.port.is_empty() {
             return bad("motor.port", "give a serial device path or \"sim\"".into());
         }
-        if !(self.sim.sigma_um > 0.0 && self.sim.correlation_um > 0.0 && self.sim.gain > 0.0) {
-            return bad("sim", "sigma_um, correlation_um and gain must be positive".into());
+        if !(self.sim.sigma_um > 0.0 && self.sim.correlation_um > 0.0 && self.sim.time_scale > 0.0) {
+            return bad("sim", "sigma_um, correlation_um and time_scale must be positive".into());
         }
         Ok(())
     }

@@ -10,5 +10,6 @@ pub mod compare;
 pub mod devices;
 pub mod executor;
 pub mod plan;
+pub mod rig;
 
 pub use devices::{Detector, InstrumentStatus, Instruments, Stage};

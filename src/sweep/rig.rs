@@ -1,0 +1,258 @@
+//! The real device actors behind the executor's capability traits, and how the service opens
+//! them: the TDC001 [`MotorHandle`] as a [`Stage`], the [`CameraHandle`] with bracketing and
+//! HDR as a [`Detector`]. With `motor.port = "sim"` the APT emulator runs on a pseudo-terminal
+//! and the driver talks to it over the real protocol; with `camera.backend = "sim"` the
+//! simulated camera sees the emulator's angle and a synthetic Gaussian surface's Φ (Eq. 4.6,
+//! `physics::truth::beckmann_flux`).
+
+use super::devices::{Acquirer, Acquisition, BoxFut, Detector, DeviceError, FrameFile, Instruments, Stage, StageReading};
+use crate::config::{CameraBackendKind, Config};
+use crate::instrument::camera::bracket::BracketPolicy;
+use crate::instrument::camera::hdr::{self, FluxEstimate, HdrOptions, Roi};
+use crate::instrument::camera::sim::{SimCamera, SimCameraConfig};
+use crate::instrument::camera::{CameraConfig, CameraError, CameraHandle, RawFrame};
+use crate::instrument::motor::emulator::{Emulator, EmulatorConfig, EmulatorHandle};
+use crate::instrument::motor::{MotorConfig, MotorError, MotorHandle, MotorStatus};
+use crate::physics::{material, truth};
+use std::sync::Arc;
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum RigError {
+    #[error("[motor] settings: {0}")]
+    MotorConfig(String),
+    #[error("[camera] settings: {0}")]
+    CameraConfig(String),
+    #[error("cannot start the motor emulator: {0}")]
+    Emulator(std::io::Error),
+    #[error("cannot connect to the motor on {port}: {source}")]
+    Motor { port: String, source: MotorError },
+    #[error("[sim] settings: {0}")]
+    Sim(String),
+    #[error("camera: {0}")]
+    Camera(String),
+}
+
+fn motor_err(e: MotorError) -> DeviceError {
+    let transient = matches!(e, MotorError::Transport(_) | MotorError::NoReply { .. } | MotorError::Timeout { .. });
+    DeviceError { message: e.to_string(), transient }
+}
+
+fn camera_err(e: CameraError) -> DeviceError {
+    let transient = matches!(e, CameraError::Timeout { .. } | CameraError::Busy { .. } | CameraError::Io { .. });
+    DeviceError { message: e.to_string(), transient }
+}
+
+fn reading(s: MotorStatus) -> StageReading {
+    StageReading { position_deg: s.position_deg, homed: s.homed, moving: s.moving, at: s.at }
+}
+
+/// The rotation stage through its device actor.
+pub struct MotorStage {
+    motor: MotorHandle,
+    /// Keeps the PTY emulator alive in simulation.
+    _emulator: Option<Arc<EmulatorHandle>>,
+}
+
+impl Stage for MotorStage {
+    fn move_to(&self, deg: f64) -> BoxFut<'_, Result<StageReading, DeviceError>> {
+        Box::pin(async move { self.motor.move_to(deg).await.map(reading).map_err(motor_err) })
+    }
+    fn home(&self) -> BoxFut<'_, Result<StageReading, DeviceError>> {
+        Box::pin(async move { self.motor.home().await.map(reading).map_err(motor_err) })
+    }
+    fn stop(&self) -> BoxFut<'_, Result<StageReading, DeviceError>> {
+        Box::pin(async move { self.motor.stop().await.map(reading).map_err(motor_err) })
+    }
+    fn status(&self) -> BoxFut<'_, Result<StageReading, DeviceError>> {
+        Box::pin(async move { self.motor.status().await.map(reading).map_err(motor_err) })
+    }
+}
+
+/// The camera with the configured bracketing and HDR options.
+pub struct CameraDetector {
+    camera: CameraHandle,
+    cfg: CameraConfig,
+    overhead_s: f64,
+}
+
+impl CameraDetector {
+    /// The configured policy with the plan's overrides (a JSON object of policy fields).
+    fn policy(&self, bracket: Option<&serde_json::Value>) -> Result<BracketPolicy, String> {
+        let Some(over) = bracket else {
+            return Ok(self.cfg.bracket.clone());
+        };
+        let mut base = serde_json::to_value(&self.cfg.bracket).map_err(|e| e.to_string())?;
+        let (Some(b), Some(o)) = (base.as_object_mut(), over.as_object()) else {
+            return Err("plan field bracket must be a JSON object of bracket policy fields".into());
+        };
+        for (k, v) in o {
+            b.insert(k.clone(), v.clone());
+        }
+        let p: BracketPolicy = serde_json::from_value(base).map_err(|e| format!("plan field bracket: {e}"))?;
+        p.validate().map_err(|e| format!("plan field bracket: {e}"))?;
+        Ok(p)
+    }
+}
+
+struct CameraAcquirer {
+    camera: CameraHandle,
+    policy: BracketPolicy,
+    opts: HdrOptions,
+    roi: Option<Roi>,
+    prev: Option<(FluxEstimate, Vec<f64>)>,
+}
+
+impl Acquirer for CameraAcquirer {
+    fn acquire(&mut self) -> BoxFut<'_, Result<Acquisition, DeviceError>> {
+        Box::pin(async move {
+            let exposures = match &self.prev {
+                Some((est, ex)) => self.policy.next(est, ex, est.saturated_fraction()),
+                None => self.policy.first(),
+            };
+            let mut frames: Vec<RawFrame> = Vec::with_capacity(exposures.len());
+            for &t in &exposures {
+                frames.push(self.camera.capture(t).await.map_err(camera_err)?);
+            }
+            let captured_at = frames.last().map(|f| f.captured_at).unwrap_or_else(std::time::SystemTime::now);
+            let (roi, opts) = (self.roi, self.opts.clone());
+            let for_hdr = frames.clone();
+            // Raw decoding and HDR are CPU work: a blocking thread.
+            let (est, map, roi) = tokio::task::spawn_blocking(move || hdr::measure_with(&for_hdr, roi, &opts))
+                .await
+                .map_err(|e| DeviceError { message: format!("HDR worker panicked: {e}"), transient: false })?
+                .map_err(|e| DeviceError { message: format!("HDR: {e}"), transient: false })?;
+            self.roi = Some(roi);
+            self.prev = Some((est, exposures.clone()));
+            let mut npy = Vec::new();
+            let map = match map.write_npy(&mut npy) {
+                Ok(()) => Some(FrameFile { file_name: "intensity.npy".into(), bytes: npy }),
+                Err(e) => {
+                    tracing::warn!(error = %e, "could not encode the intensity map; the point is kept without it");
+                    None
+                }
+            };
+            Ok(Acquisition {
+                exposures_s: exposures,
+                flux: est.phi,
+                sigma: est.sigma,
+                valid_pixels: est.valid_pixels as i64,
+                roi: serde_json::to_value(roi).unwrap_or_default(),
+                frames: frames.into_iter().map(|f| FrameFile { file_name: f.file_name, bytes: f.bytes }).collect(),
+                map,
+                captured_at,
+            })
+        })
+    }
+}
+
+impl Detector for CameraDetector {
+    fn start(&self, bracket: Option<&serde_json::Value>, roi: Option<serde_json::Value>) -> Result<Box<dyn Acquirer>, DeviceError> {
+        let bad = |message: String| DeviceError { message, transient: false };
+        let policy = self.policy(bracket).map_err(bad)?;
+        let roi = match roi {
+            Some(v) => Some(serde_json::from_value::<Roi>(v).map_err(|e| bad(format!("stored ROI unreadable: {e}")))?),
+            None => None,
+        };
+        Ok(Box::new(CameraAcquirer { camera: self.camera.clone(), policy, opts: self.cfg.hdr_options(), roi, prev: None }))
+    }
+
+    fn capture_time_s(&self, bracket: Option<&serde_json::Value>) -> Result<f64, String> {
+        let first = self.policy(bracket)?.first();
+        Ok(first.iter().sum::<f64>() + first.len() as f64 * self.overhead_s)
+    }
+
+    fn describe(&self) -> BoxFut<'_, Result<serde_json::Value, DeviceError>> {
+        Box::pin(async move {
+            let info = self.camera.identify().await.map_err(camera_err)?;
+            let health = self.camera.health().await.map_err(camera_err)?;
+            Ok(serde_json::json!({ "info": info, "health": health }))
+        })
+    }
+}
+
+/// Φ of the simulated surface, normalised to 1 at specular so the simulated camera's
+/// `peak_dn_per_s` sets the brightness. Angles in degrees at this interface.
+fn sim_reflectance(cfg: &Config) -> Result<Arc<dyn Fn(f64) -> f64 + Send + Sync>, RigError> {
+    let sim = cfg.sim.clone();
+    let wavelength = cfg.optics.wavelength_um;
+    let mat = material::lookup(&sim.material).ok_or_else(|| RigError::Sim(format!("unknown material {:?}", sim.material)))?;
+    let index = mat.index_at(wavelength).map_err(|e| RigError::Sim(e.to_string()))?;
+    let theta_v = cfg.sweep.theta_v_deg.to_radians();
+    // Eq. 4.6 via the Beckmann-Kirchhoff series; the coherent window is left out (window 0).
+    let phi = move |theta_l_deg: f64| {
+        truth::beckmann_flux(sim.sigma_um, sim.correlation_um, theta_v, theta_l_deg.to_radians(), wavelength, index, 0.0)
+    };
+    let peak = phi(-cfg.sweep.theta_v_deg);
+    if !(peak.is_finite() && peak > 0.0) {
+        return Err(RigError::Sim(format!("the simulated surface gives Φ = {peak} at specular")));
+    }
+    Ok(Arc::new(move |t: f64| {
+        // The light cannot be behind the sample: nothing reaches the camera beyond grazing.
+        if t.abs() >= 89.9 { 0.0 } else { (phi(t) / peak).max(0.0) }
+    }))
+}
+
+/// Opens the configured motor and camera (emulated / simulated ones for `sim`).
+pub async fn open(cfg: &Config) -> Result<Instruments, RigError> {
+    let motor_cfg: MotorConfig = toml::Value::Table(cfg.motor.driver.clone())
+        .try_into()
+        .map_err(|e: toml::de::Error| RigError::MotorConfig(e.to_string()))?;
+    motor_cfg.validate().map_err(|e| RigError::MotorConfig(e.to_string()))?;
+    let mut camera_table = cfg.camera.driver.clone();
+    let sim_table = camera_table.remove("sim");
+    let cam_cfg: CameraConfig = toml::Value::Table(camera_table)
+        .try_into()
+        .map_err(|e: toml::de::Error| RigError::CameraConfig(e.to_string()))?;
+    cam_cfg.validate().map_err(|e| RigError::CameraConfig(e.to_string()))?;
+
+    let (port, emulator) = if cfg.motor.is_sim() {
+        let emu = Emulator::spawn(EmulatorConfig {
+            counts_per_degree: motor_cfg.counts_per_degree,
+            time_scale: cfg.sim.time_scale,
+            ..EmulatorConfig::default()
+        })
+        .map_err(RigError::Emulator)?;
+        let path = emu.pty_path().to_string_lossy().into_owned();
+        tracing::info!(pty = %path, "motor: APT emulator on a pseudo-terminal");
+        (path, Some(Arc::new(emu)))
+    } else {
+        (cfg.motor.port.clone(), None)
+    };
+    let motor = MotorHandle::connect(&port, motor_cfg).await.map_err(|source| RigError::Motor { port: port.clone(), source })?;
+
+    let camera = match cfg.camera.backend {
+        CameraBackendKind::Sim => {
+            let sim_cfg: SimCameraConfig = match sim_table {
+                Some(t) => t.try_into().map_err(|e: toml::de::Error| RigError::CameraConfig(format!("camera.sim: {e}")))?,
+                None => SimCameraConfig::default(),
+            };
+            // The camera sees the stage angle: the emulator's in simulation, else the driver's
+            // last report (a real stage in front of a simulated camera, for bench checks).
+            let angle: Arc<dyn Fn() -> f64 + Send + Sync> = match &emulator {
+                Some(e) => {
+                    let e = e.clone();
+                    Arc::new(move || e.position_deg())
+                }
+                None => {
+                    let m = motor.clone();
+                    Arc::new(move || m.last_status().map(|s| s.position_deg).unwrap_or(f64::NAN))
+                }
+            };
+            let backend = SimCamera::new(sim_cfg, angle, sim_reflectance(cfg)?);
+            CameraHandle::spawn_with(Box::new(backend), &cam_cfg)
+        }
+        CameraBackendKind::Gphoto2 => {
+            return Err(RigError::Camera(
+                "camera.backend = \"gphoto2\" is not available in this build; use \"sim\" or rebuild with the \
+                 camera-gphoto2 feature once its backend is present"
+                    .into(),
+            ));
+        }
+    };
+    camera.configure(&cam_cfg).await.map_err(|e| RigError::Camera(e.to_string()))?;
+    let simulated = emulator.is_some() || cfg.camera.backend == CameraBackendKind::Sim;
+    let stage = MotorStage { motor, _emulator: emulator };
+    let detector = CameraDetector { camera, cfg: cam_cfg, overhead_s: cfg.camera.overhead_s };
+    Ok(Instruments::new(Arc::new(stage), Arc::new(detector), simulated))
+}
