@@ -36,7 +36,6 @@ pub enum ConfigError {
 pub struct Config {
     pub listen: SocketAddr,
     pub data_dir: PathBuf,
-    pub log_json: bool,
     pub api: ApiConfig,
     pub workers: WorkersConfig,
     pub motor: MotorSection,

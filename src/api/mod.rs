@@ -10,6 +10,7 @@
 //! Routes under `/api/v1`: samples, AFM uploads, sweeps, predictions, calibrations, jobs,
 //! instrument. Outside it: `/healthz`, `/metrics` (Prometheus text), `/api/docs`.
 
+pub mod afm;
 pub mod auth;
 pub mod error;
 pub mod instrument;
@@ -18,6 +19,7 @@ pub mod metrics;
 pub mod plot;
 pub mod predictions;
 pub mod samples;
+pub mod server;
 pub mod sweeps;
 
 pub use error::{ApiError, ApiResult};
@@ -52,6 +54,7 @@ pub struct AppState {
     info(title = "gonio", description = "Reflectance lab service: AFM uploads, goniometric sweeps, predictions, calibration."),
     paths(
         samples::samples_create, samples::samples_list, samples::sample_get, samples::sample_update, samples::sample_delete,
+        afm::afm_upload, afm::afm_list, afm::afm_get,
         sweeps::sweeps_create, sweeps::sweeps_list, sweeps::sweep_get, sweeps::sweep_points,
         sweeps::sweep_pause, sweeps::sweep_resume, sweeps::sweep_abort,
         predictions::predictions_create, predictions::predictions_list, predictions::prediction_get,
@@ -103,7 +106,11 @@ pub fn router(state: AppState) -> Router {
             "/samples/{id}",
             get(samples::sample_get).patch(samples::sample_update).delete(samples::sample_delete),
         )
-        // AFM-ROUTES
+        .route(
+            "/samples/{id}/afm",
+            get(afm::afm_list).post(afm::afm_upload).layer(DefaultBodyLimit::max(upload_limit)),
+        )
+        .route("/afm/{id}", get(afm::afm_get))
         .route("/sweeps", get(sweeps::sweeps_list).post(sweeps::sweeps_create))
         .route("/sweeps/{id}", get(sweeps::sweep_get))
         .route("/sweeps/{id}/points", get(sweeps::sweep_points))
