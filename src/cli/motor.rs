@@ -16,7 +16,7 @@ use std::time::Duration;
 #[derive(Debug, Args)]
 pub struct MotorArgs {
     /// Serial port of the TDC001 (e.g. /dev/ttyUSB0, or the path `gonio emulate-motor` printed).
-    #[arg(long)]
+    #[arg(long, env = "GONIO_MOTOR_PORT")]
     pub port: String,
     /// Encoder counts per degree of the stage (CR1-Z7: 1638.4; see the bench check in the docs).
     #[arg(long)]

@@ -405,9 +405,23 @@ async fn lost_move_completed_times_out_then_a_retry_succeeds() {
 async fn stalled_motion_times_out_and_the_stage_is_stopped() {
     let emu = Emulator::spawn(fast_emulator()).unwrap();
     bounded(30, async {
-        let m = connected_and_homed(&emu).await;
+        let cfg = MotorConfig {
+            timeouts: Timeouts {
+                home_s: 2.0,
+                ..driver_config().timeouts
+            },
+            ..driver_config()
+        };
+        let m = MotorHandle::connect(emu.pty_path().to_str().unwrap(), cfg)
+            .await
+            .unwrap();
+        m.home().await.unwrap();
+        // 5° at 10°/s, 20°/s²: 1 s of motion, so the timeout is 1.5 s + 1 s margin.
         emu.inject(Fault::Stall);
-        let e = m.move_to(30.0).await.unwrap_err();
+        let t0 = std::time::Instant::now();
+        let e = m.move_to(5.0).await.unwrap_err();
+        let took = t0.elapsed().as_secs_f64();
+        assert!((2.5..6.0).contains(&took), "timed out after {took} s");
         assert!(
             matches!(
                 e,
@@ -420,8 +434,8 @@ async fn stalled_motion_times_out_and_the_stage_is_stopped() {
         );
         // The driver sent a stop after the timeout.
         until(|| !emu.is_moving()).await;
-        let s = m.move_to(30.0).await.unwrap();
-        assert_eq!(s.position_counts, counts(30.0));
+        let s = m.move_to(5.0).await.unwrap();
+        assert_eq!(s.position_counts, counts(5.0));
         // HOMED never arriving.
         emu.inject(Fault::Stall);
         let e = m.home().await.unwrap_err();
@@ -665,4 +679,70 @@ async fn hardware_tdc001_identify_home_and_move() {
         assert_eq!(s.position_counts, 0);
     })
     .await;
+}
+
+#[test]
+fn handles_can_be_shared_across_threads() {
+    fn send_sync<T: Send + Sync + 'static>() {}
+    send_sync::<MotorHandle>();
+    send_sync::<EmulatorHandle>();
+}
+
+#[test]
+fn cli_emulate_motor_prints_a_port_the_driver_can_use_and_stops_on_ctrl_c() {
+    use std::io::BufRead;
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_gonio"))
+        .args([
+            "emulate-motor",
+            "--time-scale",
+            "50",
+            "--status-interval-ms",
+            "20",
+        ])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let pid = nix::unistd::Pid::from_raw(child.id() as i32);
+    let stdout = child.stdout.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let mut line = String::new();
+        let _ = std::io::BufReader::new(stdout).read_line(&mut line);
+        let _ = tx.send(line);
+    });
+    let path = match rx.recv_timeout(Duration::from_secs(10)) {
+        Ok(line) => line.trim().to_string(),
+        Err(_) => {
+            let _ = child.kill();
+            panic!("gonio emulate-motor printed no path");
+        }
+    };
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_gonio"))
+        .args(["motor", "--port", &path, "identify"])
+        .output()
+        .unwrap();
+    let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGINT);
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        if std::time::Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("gonio emulate-motor did not stop on SIGINT");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("TDC001"));
+    assert!(status.success(), "emulate-motor exited with {status}");
+    assert!(
+        !std::path::Path::new(&path).exists(),
+        "the PTY link outlived the emulator"
+    );
 }
