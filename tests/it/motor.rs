@@ -504,6 +504,29 @@ async fn unplug_fails_commands_then_the_driver_reconnects() {
 }
 
 #[tokio::test]
+async fn a_hung_controller_is_declared_dead_and_reconnected_when_it_answers_again() {
+    let emu = Emulator::spawn(fast_emulator()).unwrap();
+    bounded(30, async {
+        let mut m = connected_and_homed(&emu).await;
+        m.move_to(7.0).await.unwrap();
+        emu.inject(Fault::Hang);
+        // Nothing arrives for 4 × status_stale_s (1.2 s): the link is declared dead.
+        m.wait_for_link(LinkState::Reconnecting).await.unwrap();
+        let e = m.identify().await.unwrap_err();
+        assert!(matches!(e, MotorError::Disconnected { .. }), "{e}");
+        // Reconnect attempts fail while it stays silent, and succeed once it answers.
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        assert_eq!(m.link_state(), LinkState::Reconnecting);
+        emu.inject(Fault::Clear);
+        m.wait_for_link(LinkState::Connected).await.unwrap();
+        let s = m.status().await.unwrap();
+        assert_eq!(s.position_counts, counts(7.0));
+        assert!(s.homed);
+    })
+    .await;
+}
+
+#[tokio::test]
 async fn unplug_during_a_move_ends_it_with_disconnected() {
     let emu = Emulator::spawn(EmulatorConfig {
         time_scale: 1.0,

@@ -601,7 +601,8 @@ impl Actor {
                 }
             }
             Err(e) => {
-                // link_lost already failed the queue; only a request still queued remains.
+                // A failed write took the link down and link_lost has failed the whole queue
+                // already; this only guards against a request left behind.
                 if let Some(front) = self.requests.pop_front() {
                     front.fail(e);
                 }

@@ -102,6 +102,9 @@ pub enum Fault {
     IgnoreAcks { count: u32 },
     /// The current or next motion freezes: no MOVE_COMPLETED / MOVE_HOMED until a stop.
     Stall,
+    /// The controller's firmware hangs: it neither answers nor sends anything (the motion in
+    /// progress runs on) until [`Fault::Clear`].
+    Hang,
     /// Disarms every fault.
     Clear,
 }
@@ -163,6 +166,7 @@ struct Sim {
     home_params: HomeParams,
     stalled: bool,
     stall_armed: bool,
+    hung: bool,
     updates_on: bool,
     unacked: u32,
     next_status_at: Instant,
@@ -207,6 +211,7 @@ impl Sim {
             vel_params_set: false,
             stalled: false,
             stall_armed: false,
+            hung: false,
             updates_on: false,
             unacked: 0,
             next_status_at: now,
@@ -308,6 +313,9 @@ impl Sim {
     /// Handles one command from the host; returns the frames to send back.
     fn handle(&mut self, msg: Message, out: &mut Vec<Message>) {
         self.stats.frames_received += 1;
+        if self.hung {
+            return;
+        }
         if msg == Message::MotAckDcStatusUpdate {
             if self.ignore_acks > 0 {
                 self.ignore_acks -= 1;
@@ -411,7 +419,10 @@ impl Sim {
             remaining -= dt;
             self.step(dt, out);
         }
-        if self.updates_on && self.unacked < self.cfg.keepalive_limit && now >= self.next_status_at
+        if self.updates_on
+            && !self.hung
+            && self.unacked < self.cfg.keepalive_limit
+            && now >= self.next_status_at
         {
             out.push(Message::MotGetDcStatusUpdate(self.dc_status()));
             self.stats.status_updates_sent += 1;
@@ -545,7 +556,9 @@ impl Sim {
                     self.stalled = true;
                 }
             }
+            Fault::Hang => self.hung = true,
             Fault::Clear => {
+                self.hung = false;
                 self.faults.clear();
                 self.no_reply = 0;
                 self.ignore_acks = 0;
@@ -558,6 +571,9 @@ impl Sim {
     /// Wire bytes for outgoing messages, with armed wire faults applied.
     fn wire_bytes(&mut self, msgs: Vec<Message>) -> Vec<u8> {
         let mut bytes = Vec::new();
+        if self.hung {
+            return bytes;
+        }
         for msg in msgs {
             let id = msg.id();
             let mut frame = encode(&Frame::to_host(self.cfg.source_address, msg));
