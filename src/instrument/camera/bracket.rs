@@ -7,7 +7,9 @@
 //! the ROI mean `headroom` times above `noise_floor_dn`, and exposures in between are spaced by
 //! at most `step_ratio`, so every site has an unsaturated exposure that is within a factor
 //! `step_ratio` of saturating. Exposures are clamped to the shutter range and snapped to the
-//! Nikon 1/3-stop shutter speeds.
+//! Nikon 1/3-stop shutter speeds. When Φ jumps by more than `headroom` between two angles,
+//! [`BracketPolicy::retake_shorter`] and [`BracketPolicy::retake_longer`] name the exposure to
+//! add at the same angle.
 
 use super::hdr::FluxEstimate;
 use serde::{Deserialize, Serialize};
@@ -75,7 +77,8 @@ pub const NIKON_SHUTTER_SPEEDS: [f64; 55] = [
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct BracketPolicy {
-    /// Exposures for the first angle, s.
+    /// Exposures for the first angle, s: 1/4000 s keeps a specular peak unsaturated, 1 s lifts
+    /// a 10⁻⁴ diffuse floor above read noise.
     pub initial: Vec<f64>,
     /// Shortest and longest shutter time the camera offers, s.
     pub shutter_min_s: f64,
@@ -97,7 +100,7 @@ pub struct BracketPolicy {
 impl Default for BracketPolicy {
     fn default() -> Self {
         BracketPolicy {
-            initial: vec![1.0 / 4000.0, 1.0 / 500.0, 1.0 / 60.0, 1.0 / 8.0],
+            initial: vec![1.0 / 4000.0, 1.0 / 500.0, 1.0 / 60.0, 1.0 / 8.0, 1.0],
             shutter_min_s: 1.0 / 8000.0,
             shutter_max_s: 30.0,
             target_peak_fraction: 0.8,
@@ -221,6 +224,49 @@ impl BracketPolicy {
         ts.sort_by(f64::total_cmp);
         ts.dedup();
         ts
+    }
+
+    /// After a step whose ROI still has `saturated_pixels` green sites saturated in every
+    /// exposure (Φ changed by more than `headroom` since the previous angle; from
+    /// [`FluxEstimate::saturated_pixels`], or from [`HdrError::NoValidPixels`] when the whole ROI
+    /// clipped), the extra, shorter exposure to take at the same angle before measuring again.
+    /// `None` when nothing is saturated or the shutter is already at its shortest (then the step
+    /// must be flagged).
+    ///
+    /// [`HdrError::NoValidPixels`]: super::hdr::HdrError::NoValidPixels
+    pub fn retake_shorter(&self, saturated_pixels: usize, exposures: &[f64]) -> Option<f64> {
+        if saturated_pixels == 0 {
+            return None;
+        }
+        let t_min = exposures
+            .iter()
+            .copied()
+            .filter(|t| *t > 0.0)
+            .fold(f64::INFINITY, f64::min);
+        if !t_min.is_finite() || t_min <= self.shutter_min_s * (1.0 + 1e-9) {
+            return None;
+        }
+        Some(self.clamp_snap_down(t_min / self.step_ratio))
+    }
+
+    /// After a step whose ROI mean stayed below `noise_floor_dn` even in the longest exposure
+    /// (Φ fell by more than `headroom`), the extra, longer exposure to take at the same angle;
+    /// `None` when the floor was reached or the shutter is already at its longest.
+    pub fn retake_longer(&self, est: &FluxEstimate, exposures: &[f64]) -> Option<f64> {
+        let t_max = exposures.iter().copied().fold(0.0f64, f64::max);
+        if est.mean_rate * t_max >= self.noise_floor_dn
+            || t_max >= self.shutter_max_s * (1.0 - 1e-9)
+        {
+            return None;
+        }
+        // Twice the floor, so that noise in this estimate of the mean does not force a third take.
+        let want = if est.mean_rate > 0.0 {
+            2.0 * self.noise_floor_dn / est.mean_rate
+        } else {
+            t_max * self.step_ratio
+        };
+        let t = self.clamp_snap(want.max(t_max * 1.5));
+        (t > t_max).then_some(t)
     }
 
     fn clamp_snap(&self, t: f64) -> f64 {

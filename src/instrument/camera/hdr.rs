@@ -31,18 +31,13 @@ pub enum HdrError {
         "{file}: exposure time {exposure_s} s is not a positive number of seconds (give FILE@SECONDS)"
     )]
     Exposure { file: String, exposure_s: f64 },
-    #[error(
-        "{file}: {width}×{height} with CFA {cfa} differs from {first_file} ({first_width}×{first_height}, {first_cfa})"
-    )]
+    /// Frames of one angle must come from the same sensor layout.
+    #[error("{file} is {found}, but {first_file} is {expected}")]
     Mismatch {
         file: String,
-        width: usize,
-        height: usize,
-        cfa: String,
+        found: String,
         first_file: String,
-        first_width: usize,
-        first_height: usize,
-        first_cfa: String,
+        expected: String,
     },
     #[error("{file}: the CFA pattern {cfa} has no green sites")]
     NoGreen { file: String, cfa: String },
@@ -60,8 +55,10 @@ pub enum HdrError {
     },
     #[error("no beam highlight found: the intensity map has no positive value")]
     NoHighlight,
-    #[error("ROI {roi} has no valid green site (all saturated in every exposure)")]
-    NoValidPixels { roi: Roi },
+    #[error(
+        "ROI {roi}: none of its green sites has a value ({saturated} saturated in every exposure); add shorter exposures"
+    )]
+    NoValidPixels { roi: Roi, saturated: usize },
     #[error("invalid HDR option `{field}`: {reason}")]
     Options { field: String, reason: String },
     #[error("writing {path}: {source}")]
@@ -275,13 +272,9 @@ pub fn combine(frames: &[GreenFrame], noise: &NoiseModel) -> Result<IntensityMap
         if f.width != first.width || f.height != first.height || f.cfa != first.cfa {
             return Err(HdrError::Mismatch {
                 file: f.file_name.clone(),
-                width: f.width,
-                height: f.height,
-                cfa: f.cfa.clone(),
+                found: format!("{}×{} {}", f.width, f.height, f.cfa),
                 first_file: first.file_name.clone(),
-                first_width: first.width,
-                first_height: first.height,
-                first_cfa: first.cfa.clone(),
+                expected: format!("{}×{} {}", first.width, first.height, first.cfa),
             });
         }
     }
@@ -406,7 +399,10 @@ pub fn flux(map: &IntensityMap, roi: &Roi) -> Result<FluxEstimate, HdrError> {
         }
     }
     if valid == 0 {
-        return Err(HdrError::NoValidPixels { roi: *roi });
+        return Err(HdrError::NoValidPixels {
+            roi: *roi,
+            saturated: sat,
+        });
     }
     Ok(FluxEstimate {
         phi,
@@ -440,7 +436,7 @@ pub fn find_roi(map: &IntensityMap, size: usize) -> Result<Roi, HdrError> {
         .copied()
         .filter(|r| r.is_finite())
         .fold(f32::NEG_INFINITY, f32::max);
-    if !(max_valid > 0.0) && !map.site.contains(&Site::Saturated) {
+    if max_valid <= 0.0 && !map.site.contains(&Site::Saturated) {
         return Err(HdrError::NoHighlight);
     }
     let bright = if max_valid.is_finite() {
@@ -474,7 +470,7 @@ pub fn find_roi(map: &IntensityMap, size: usize) -> Result<Roi, HdrError> {
         }
     }
     let top = means.iter().copied().fold(0.0f64, f64::max);
-    if !(top > 0.0) {
+    if top <= 0.0 {
         return Err(HdrError::NoHighlight);
     }
     let (mut sw, mut sx, mut sy) = (0.0f64, 0.0f64, 0.0f64);

@@ -330,7 +330,7 @@ mod tests {
         tags.sort_by_key(|t| t.0);
         let ifd_offset = 8u32;
         let ifd_len = 2 + 12 * tags.len() as u32 + 4;
-        let mut extra = Vec::new(); // out-of-line values
+        let mut extra: Vec<u8> = Vec::new(); // out-of-line values
         let extra_base = ifd_offset + ifd_len;
         let mut entries = Vec::new();
         for t in &tags {

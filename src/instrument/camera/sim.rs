@@ -96,7 +96,7 @@ impl SimCamera {
         reflectance: Reflectance,
     ) -> SimCamera {
         assert!(
-            cfg.width >= 4 && cfg.height >= 4 && cfg.width % 2 == 0 && cfg.height % 2 == 0,
+            cfg.width >= 4 && cfg.height >= 4 && cfg.width.is_multiple_of(2) && cfg.height.is_multiple_of(2),
             "sim size"
         );
         assert!(cfg.white > cfg.black, "sim white level above black");
