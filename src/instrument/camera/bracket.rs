@@ -329,7 +329,7 @@ mod tests {
         let p = BracketPolicy::default();
         assert_eq!(
             p.first(),
-            vec![1.0 / 4000.0, 1.0 / 500.0, 1.0 / 60.0, 1.0 / 8.0]
+            vec![1.0 / 4000.0, 1.0 / 500.0, 1.0 / 60.0, 1.0 / 8.0, 1.0]
         );
     }
 

@@ -96,7 +96,10 @@ impl SimCamera {
         reflectance: Reflectance,
     ) -> SimCamera {
         assert!(
-            cfg.width >= 4 && cfg.height >= 4 && cfg.width.is_multiple_of(2) && cfg.height.is_multiple_of(2),
+            cfg.width >= 4
+                && cfg.height >= 4
+                && cfg.width.is_multiple_of(2)
+                && cfg.height.is_multiple_of(2),
             "sim size"
         );
         assert!(cfg.white > cfg.black, "sim white level above black");
