@@ -365,3 +365,111 @@ fn gonio_hdr_cli_prints_flux_sigma_and_valid_pixels() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("junk.nef"));
 }
+
+/// libgphoto2's "Directory Browse" driver (port `disk:PATH`) stands in for a camera's storage:
+/// the backend lists and downloads through the real library, and camera settings it lacks turn
+/// into clear errors instead of hangs.
+#[cfg(feature = "camera-gphoto2")]
+#[tokio::test]
+async fn gphoto_directory_browse_lists_and_downloads_frames() {
+    use gonio::instrument::camera::CameraError;
+    use gonio::instrument::camera::gphoto::{GphotoBackend, GphotoTarget};
+
+    let stage = Stage::default();
+    stage.set(-THETA_V);
+    let mut cam = sim(&stage, 21);
+    let dir = tempfile::tempdir().unwrap();
+    let folder = dir.path().join("DCIM").join("100NIKON");
+    std::fs::create_dir_all(&folder).unwrap();
+    let frames: Vec<RawFrame> = [1.0 / 2000.0, 1.0 / 250.0]
+        .iter()
+        .map(|&t| cam.capture(t).unwrap())
+        .collect();
+    for (k, f) in frames.iter().enumerate() {
+        std::fs::write(folder.join(format!("DSC_000{}.DNG", k + 1)), &f.bytes).unwrap();
+    }
+    let target = GphotoTarget::Port {
+        model: "Directory Browse".into(),
+        port: format!("disk:{}", dir.path().display()),
+    };
+    // libgphoto2 calls block: run them off the async runtime, under a deadline.
+    let listed = tokio::time::timeout(
+        Duration::from_secs(60),
+        tokio::task::spawn_blocking(move || {
+            let mut b = GphotoBackend::new(target.clone()).unwrap();
+            let info = b.identify().unwrap();
+            let files = b.list_files().unwrap();
+            let mut got = Vec::new();
+            for (folder, name) in &files {
+                if name.starts_with("DSC_") {
+                    got.push((name.clone(), b.download(folder, name).unwrap()));
+                }
+            }
+            let missing = b.download("/DCIM/100NIKON", "DSC_9999.DNG").unwrap_err();
+            (info, files, got, missing, target)
+        }),
+    )
+    .await
+    .expect("libgphoto2 hung")
+    .unwrap();
+    let (info, files, got, missing, target) = listed;
+    assert_eq!(info.model, "Directory Browse");
+    assert!(
+        files
+            .iter()
+            .any(|(f, n)| f.ends_with("DCIM/100NIKON") && n == "DSC_0001.DNG"),
+        "{files:?}"
+    );
+    assert_eq!(got.len(), 2, "{files:?}");
+    for (name, bytes) in &got {
+        let k: usize = name[4..8].parse().unwrap();
+        assert!(
+            bytes == &frames[k - 1].bytes,
+            "{name} downloaded differs from the file"
+        );
+    }
+    assert!(
+        matches!(
+            missing,
+            CameraError::Download { .. } | CameraError::Driver { .. }
+        ),
+        "{missing:?}"
+    );
+    // The downloaded frames go through the HDR pipeline like captures.
+    let downloaded: Vec<RawFrame> = got
+        .iter()
+        .zip(&frames)
+        .map(|((name, bytes), f)| RawFrame {
+            bytes: bytes.clone(),
+            file_name: name.clone(),
+            ..f.clone()
+        })
+        .collect();
+    let (est, _, _) = hdr::measure_with(
+        &downloaded,
+        Some(Roi {
+            x: 112,
+            y: 80,
+            w: 32,
+            h: 32,
+        }),
+        &options(),
+    )
+    .unwrap();
+    assert!(est.phi > 0.0 && est.saturated_pixels == 0);
+
+    // Through the actor: a "camera" without Nikon widgets gives a setting error naming the widget.
+    let handle = CameraHandle::spawn(Box::new(GphotoBackend::new(target).unwrap()));
+    let err = bounded(handle.configure(&CameraConfig::default()))
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(err, CameraError::Setting { ref widget, .. } if widget == "imagequality"),
+        "{err:?}"
+    );
+    let err = bounded(handle.capture(0.01)).await.unwrap_err();
+    assert!(
+        err.to_string().contains("capturetarget") || err.to_string().contains("shutterspeed"),
+        "{err}"
+    );
+}

@@ -21,6 +21,8 @@
 
 pub mod bracket;
 mod error;
+#[cfg(feature = "camera-gphoto2")]
+pub mod gphoto;
 mod handle;
 pub mod hdr;
 pub mod raw;
@@ -128,6 +130,9 @@ pub struct CameraConfig {
     pub gain_e_per_dn: f64,
     /// Read noise, DN rms (read-noise propagation).
     pub read_noise_dn: f64,
+    /// libgphoto2 `capturetarget` choice: "Internal RAM" (frames are downloaded and deleted at
+    /// once) or "Memory card".
+    pub capture_target: String,
     /// Exposure bracketing from angle to angle.
     pub bracket: bracket::BracketPolicy,
     /// Deadline for one camera call (configure, identify, health), seconds.
@@ -150,6 +155,7 @@ impl Default for CameraConfig {
             // Nikon D7000 at ISO 100: ~49 ke- full well over 14 bits.
             gain_e_per_dn: 3.0,
             read_noise_dn: 2.5,
+            capture_target: "Internal RAM".into(),
             bracket: bracket::BracketPolicy::default(),
             call_timeout_s: 10.0,
             capture_timeout_s: 20.0,
