@@ -97,19 +97,24 @@ impl InstrumentRunner {
         let steps = plan.expand();
         let stored: HashSet<i64> = self.store.sweep_stored_steps(sweep_id).await?.into_iter().collect();
         let limits = self.limits().map_err(|error| Stop::Failed { error, transient: false })?;
-        let here = self.instruments.stage.status().await?;
         let todo: Vec<_> = steps.iter().filter(|s| !stored.contains(&(s.index as i64))).cloned().collect();
-        let violations = check_limits(&todo, &limits, here.position_deg);
-        if let Some(v) = violations.first() {
-            return Err(Stop::Failed {
-                error: format!("refusing to run: {} ({} violation(s))", v.message, violations.len()),
-                transient: false,
-            });
-        }
+        // Checked from where the stage really is, once homed: an unhomed counter means nothing.
+        let refuse = |start: f64| -> Result<(), Stop> {
+            let violations = check_limits(&todo, &limits, start);
+            match violations.first() {
+                Some(v) => Err(Stop::Failed {
+                    error: format!("refusing to run: {} ({} violation(s))", v.message, violations.len()),
+                    transient: false,
+                }),
+                None => Ok(()),
+            }
+        };
+        let mut here = self.instruments.stage.status().await?;
         if !here.homed {
             tracing::info!(sweep = sweep_id, "stage not homed; homing first");
-            self.instruments.stage.home().await?;
+            here = self.instruments.stage.home().await?;
         }
+        refuse(here.position_deg)?;
         // Same ROI for every angle (thesis §5.2): a resumed sweep keeps the one it found.
         let roi = self.store.sweep_points(sweep_id).await?.first().map(|p| p.roi.clone());
         let mut acq: Box<dyn Acquirer> = self.instruments.detector.start(plan.bracket.as_ref(), roi)?;
