@@ -255,3 +255,165 @@ impl Runner for InstrumentRunner {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::queue::{JobState, Lane};
+    use crate::store::samples::NewSample;
+    use crate::store::testutil::temp_store;
+    use crate::sweep::devices::{Acquisition, BoxFut, Detector, FrameFile, Stage, StageReading};
+    use std::sync::Mutex;
+    use std::time::SystemTime;
+
+    /// Records every command; positions are exact.
+    #[derive(Default)]
+    struct Log {
+        moves: Mutex<Vec<f64>>,
+        stops: Mutex<u32>,
+    }
+    struct FakeStage(Arc<Log>);
+    fn at(p: f64) -> StageReading {
+        StageReading { position_deg: p, homed: true, moving: false, at: SystemTime::now() }
+    }
+    impl Stage for FakeStage {
+        fn move_to(&self, deg: f64) -> BoxFut<'_, Result<StageReading, DeviceError>> {
+            self.0.moves.lock().unwrap().push(deg);
+            Box::pin(async move { Ok(at(deg)) })
+        }
+        fn home(&self) -> BoxFut<'_, Result<StageReading, DeviceError>> {
+            Box::pin(async { Ok(at(0.0)) })
+        }
+        fn stop(&self) -> BoxFut<'_, Result<StageReading, DeviceError>> {
+            *self.0.stops.lock().unwrap() += 1;
+            Box::pin(async { Ok(at(0.0)) })
+        }
+        fn status(&self) -> BoxFut<'_, Result<StageReading, DeviceError>> {
+            let p = self.0.moves.lock().unwrap().last().copied().unwrap_or(0.0);
+            Box::pin(async move { Ok(at(p)) })
+        }
+    }
+    /// Flux = 1000 + position, from the stage log.
+    struct FakeDetector(Arc<Log>);
+    struct FakeAcq(Arc<Log>);
+    impl Acquirer for FakeAcq {
+        fn acquire(&mut self) -> BoxFut<'_, Result<Acquisition, DeviceError>> {
+            let p = self.0.moves.lock().unwrap().last().copied().unwrap_or(0.0);
+            Box::pin(async move {
+                Ok(Acquisition {
+                    exposures_s: vec![0.01],
+                    flux: 1000.0 + p,
+                    sigma: 1.0,
+                    valid_pixels: 4,
+                    roi: serde_json::json!({"x": 1}),
+                    frames: vec![FrameFile { file_name: "f.dng".into(), bytes: vec![1, 2, 3] }],
+                    map: None,
+                    captured_at: SystemTime::now(),
+                })
+            })
+        }
+    }
+    impl Detector for FakeDetector {
+        fn start(&self, _: Option<&serde_json::Value>, _: Option<serde_json::Value>) -> Result<Box<dyn Acquirer>, DeviceError> {
+            Ok(Box::new(FakeAcq(self.0.clone())))
+        }
+        fn capture_time_s(&self, _: Option<&serde_json::Value>) -> Result<f64, String> {
+            Ok(0.0)
+        }
+        fn describe(&self) -> BoxFut<'_, Result<serde_json::Value, DeviceError>> {
+            Box::pin(async { Ok(serde_json::Value::Null) })
+        }
+    }
+
+    async fn setup(angles: &[f64]) -> (InstrumentRunner, Arc<Log>, i64, tempfile::TempDir) {
+        let (store, dir) = temp_store().await;
+        let log = Arc::new(Log::default());
+        let instruments = Instruments::new(Arc::new(FakeStage(log.clone())), Arc::new(FakeDetector(log.clone())), true);
+        let cfg = Config::default();
+        let queue = Queue::new(store.clone(), 1, Duration::ZERO);
+        let s = store.sample_create(NewSample { name: "s".into(), material: "Al".into(), notes: "".into() }).await.unwrap();
+        let mut plan = SweepPlan::from_defaults(&cfg.sweep);
+        plan.theta_l_deg = Some(angles.to_vec());
+        plan.settle_s = 0.0;
+        let sw = store.sweep_create(s.id, &serde_json::to_value(&plan).unwrap(), 24.6, &[0.0], angles.len()).await.unwrap();
+        let runner = InstrumentRunner { store, queue, instruments, config: Arc::new(cfg) };
+        (runner, log, sw.id, dir)
+    }
+
+    #[tokio::test]
+    async fn resumed_sweep_measures_only_the_missing_steps() {
+        let angles = [-30.0, -25.0, -20.0, -15.0, -10.0];
+        let (r, log, sweep, dir) = setup(&angles).await;
+        // Steps 0 and 1 were stored before a crash.
+        for (i, a) in angles.iter().take(2).enumerate() {
+            let p = crate::store::sweeps::SweepPoint {
+                step_index: i as i64,
+                azimuth_deg: 0.0,
+                repeat_index: 0,
+                theta_l_deg: *a,
+                position_deg: *a,
+                exposures_s: vec![],
+                flux: -1.0,
+                sigma: 0.0,
+                valid_pixels: 0,
+                roi: serde_json::json!({"x": 1}),
+                frame_paths: vec![],
+                map_path: None,
+                moved_at: 0,
+                captured_at: 0,
+            };
+            r.store.sweep_point_insert(sweep, &p).await.unwrap();
+        }
+        r.queue.enqueue(JobSpec::Sweep { sweep_id: sweep }, 0).await.unwrap();
+        let (job, ctl) = r.queue.claim(Lane::Instrument).await.unwrap().unwrap();
+        assert_eq!(r.run(job.clone(), ctl).await, JobOutcome::Succeeded);
+        assert_eq!(*log.moves.lock().unwrap(), vec![-20.0, -15.0, -10.0]);
+        let pts = r.store.sweep_points(sweep).await.unwrap();
+        let flux: Vec<f64> = pts.iter().map(|p| p.flux).collect();
+        assert_eq!(flux, vec![-1.0, -1.0, 980.0, 985.0, 990.0], "old points kept, new ones measured");
+        assert!(dir.path().join(&pts[4].frame_paths[0]).is_file());
+        assert_eq!(r.store.sweep_get(sweep).await.unwrap().state, SweepState::Completed);
+        let progress = r.queue.get(job.id).await.unwrap().progress.unwrap();
+        assert_eq!((progress.step, progress.total_steps, progress.fraction), (5, 5, 1.0));
+    }
+
+    #[tokio::test]
+    async fn cancel_stops_the_stage_and_aborts_between_points() {
+        let (r, log, sweep, _dir) = setup(&[-30.0, -25.0, -20.0]).await;
+        r.queue.enqueue(JobSpec::Sweep { sweep_id: sweep }, 0).await.unwrap();
+        let (job, ctl) = r.queue.claim(Lane::Instrument).await.unwrap().unwrap();
+        assert!(r.queue.signal(job.id, Control::Cancel));
+        let outcome = r.run(job.clone(), ctl).await;
+        assert_eq!(outcome, JobOutcome::Cancelled);
+        assert!(log.moves.lock().unwrap().is_empty(), "nothing moves after a cancel");
+        assert_eq!(*log.stops.lock().unwrap(), 1);
+        assert_eq!(r.store.sweep_get(sweep).await.unwrap().state, SweepState::Aborted);
+        let done = r.queue.finish(job.id, outcome).await.unwrap();
+        assert_eq!(done.state, JobState::Cancelled);
+    }
+
+    #[tokio::test]
+    async fn shutdown_leaves_the_sweep_interrupted_and_pause_waits_for_resume() {
+        let (r, log, sweep, _dir) = setup(&[-30.0, -25.0]).await;
+        let r = Arc::new(r);
+        r.queue.enqueue(JobSpec::Sweep { sweep_id: sweep }, 0).await.unwrap();
+        let (job, ctl) = r.queue.claim(Lane::Instrument).await.unwrap().unwrap();
+        r.queue.signal(job.id, Control::Pause);
+        let rr = r.clone();
+        let j = job.clone();
+        let task = tokio::spawn(async move { rr.run(j, ctl).await });
+        tokio::time::timeout(Duration::from_secs(10), async {
+            while r.store.sweep_get(sweep).await.unwrap().state != SweepState::Paused {
+                tokio::time::sleep(Duration::from_millis(10)).await;
+            }
+        })
+        .await
+        .unwrap();
+        assert!(log.moves.lock().unwrap().is_empty(), "paused before the first move");
+        r.queue.signal(job.id, Control::Shutdown);
+        let outcome = tokio::time::timeout(Duration::from_secs(10), task).await.unwrap().unwrap();
+        assert_eq!(outcome, JobOutcome::Interrupted);
+        assert_eq!(r.store.sweep_get(sweep).await.unwrap().state, SweepState::Interrupted);
+        assert_eq!(*log.stops.lock().unwrap(), 1, "the motor is stopped on shutdown");
+    }
+}
