@@ -20,7 +20,8 @@
 //! `status_stale_s` the actor restarts them (HW_START_UPDATEMSGS); if nothing at all arrives
 //! for four times that, the link is declared dead. Every request, move, home and stop has a
 //! deadline; a move or home that times out is followed by a profiled MOVE_STOP so the stage is
-//! left at rest. When the port fails (USB unplug) every waiter gets
+//! left at rest. A motion requested while any stop awaits its MOVE_STOPPED starts only after
+//! it, so a late MOVE_STOPPED is never taken for the interruption of the new motion. When the port fails (USB unplug) every waiter gets
 //! [`MotorError::Disconnected`] and the actor reopens the port with exponential backoff,
 //! repeating the connect sequence (the controller keeps its homed state).
 //!
@@ -168,6 +169,7 @@ impl MotorHandle {
             requests: VecDeque::new(),
             motion: None,
             stops: Vec::new(),
+            deferred: None,
         };
         tokio::spawn(actor.run());
         Ok(MotorHandle {
@@ -259,10 +261,10 @@ async fn exchange<T>(
                     if let Some(v) = pick(&frame.msg) {
                         return Ok(v);
                     }
-                    if let Message::HwRichResponse(r) = &frame.msg {
-                        if r.msg_ident == msg.id() {
-                            return Err(controller_error("connect", r));
-                        }
+                    if let Message::HwRichResponse(r) = &frame.msg
+                        && r.msg_ident == msg.id()
+                    {
+                        return Err(controller_error("connect", r));
                     }
                 }
                 Ok(Err(e)) => return Err(e.into()),
@@ -466,10 +468,12 @@ struct Motion {
     confirm: Option<Confirm>,
 }
 
+/// A MOVE_STOP sent, waiting for MOVE_STOPPED; `reply` is None for the driver's own safety
+/// stops (after a timeout or a motion error).
 struct StopWait {
     deadline: Instant,
     timeout: Duration,
-    reply: Reply<MotorStatus>,
+    reply: Option<Reply<MotorStatus>>,
 }
 
 struct Actor {
@@ -491,6 +495,9 @@ struct Actor {
     requests: VecDeque<Request>,
     motion: Option<Motion>,
     stops: Vec<StopWait>,
+    /// A motion asked for while a stop is outstanding: started once MOVE_STOPPED arrived, so
+    /// that MOVE_STOPPED cannot be taken for the new motion's interruption.
+    deferred: Option<(MotionKind, Reply<MotorStatus>)>,
 }
 
 async fn recv_on(link: &mut Option<Transport>) -> Result<codec::Frame, TransportError> {
@@ -594,7 +601,8 @@ impl Actor {
                 }
             }
             Err(e) => {
-                // link_lost already failed the queue; only a request still queued remains.
+                // A failed write took the link down and link_lost has failed the whole queue
+                // already; this only guards against a request left behind.
                 if let Some(front) = self.requests.pop_front() {
                     front.fail(e);
                 }
@@ -637,12 +645,21 @@ impl Actor {
             drop(reply.send(Err(self.disconnected())));
             return;
         }
-        if let Some(m) = &self.motion {
+        let running = self
+            .motion
+            .as_ref()
+            .map(|m| m.kind)
+            .or(self.deferred.as_ref().map(|d| d.0));
+        if let Some(running) = running {
             let e = MotorError::Busy {
                 command: kind.command(),
-                running: m.kind.command(),
+                running: running.command(),
             };
             drop(reply.send(Err(e)));
+            return;
+        }
+        if !self.stops.is_empty() {
+            self.deferred = Some((kind, reply));
             return;
         }
         let t = &self.cfg.timeouts;
@@ -686,13 +703,25 @@ impl Actor {
             drop(reply.send(Err(self.disconnected())));
             return;
         }
-        match self
-            .send(Message::MotMoveStop {
-                chan: CHAN,
-                mode: StopMode::Profiled,
-            })
-            .await
-        {
+        // A motion not yet started is simply not started.
+        if let Some((kind, r)) = self.deferred.take() {
+            let status = self.status();
+            drop(r.send(Err(MotorError::Interrupted {
+                command: kind.command(),
+                position_deg: status.position_deg,
+                flags: status.flags,
+            })));
+        }
+        self.issue_stop(Some(reply)).await;
+    }
+
+    /// Sends a profiled MOVE_STOP and registers the wait for MOVE_STOPPED.
+    async fn issue_stop(&mut self, reply: Option<Reply<MotorStatus>>) {
+        let msg = Message::MotMoveStop {
+            chan: CHAN,
+            mode: StopMode::Profiled,
+        };
+        match self.send(msg).await {
             Ok(()) => {
                 let decel_s = self.cfg.velocity_deg_s / self.cfg.acceleration_deg_s2;
                 let timeout = secs(self.cfg.timeouts.stop_s + decel_s);
@@ -702,7 +731,20 @@ impl Actor {
                     reply,
                 });
             }
-            Err(e) => drop(reply.send(Err(e))),
+            Err(e) => {
+                if let Some(r) = reply {
+                    drop(r.send(Err(e)));
+                }
+            }
+        }
+    }
+
+    /// Starts the deferred motion once no stop is outstanding.
+    async fn resume_deferred(&mut self) {
+        if self.stops.is_empty()
+            && let Some((kind, reply)) = self.deferred.take()
+        {
+            self.start_motion(kind, reply).await;
         }
     }
 
@@ -734,7 +776,9 @@ impl Actor {
             Message::MotMoveStopped(s) => {
                 let status = self.update_status(s);
                 for stop in self.stops.drain(..) {
-                    drop(stop.reply.send(Ok(status)));
+                    if let Some(r) = stop.reply {
+                        drop(r.send(Ok(status)));
+                    }
                 }
                 if let Some(m) = self.motion.take() {
                     let (command, position_deg, flags) =
@@ -755,6 +799,7 @@ impl Actor {
                     };
                     drop(m.reply.send(Err(e)));
                 }
+                self.resume_deferred().await;
             }
             Message::MotMoveHomed { .. } => {
                 if matches!(&self.motion, Some(m) if m.kind == MotionKind::Home) {
@@ -813,10 +858,9 @@ impl Actor {
             .motion
             .as_ref()
             .is_some_and(|m| m.kind.message_id() == r.msg_ident)
+            && let Some(m) = self.motion.take()
         {
-            if let Some(m) = self.motion.take() {
-                drop(m.reply.send(Err(controller_error(m.kind.command(), r))));
-            }
+            drop(m.reply.send(Err(controller_error(m.kind.command(), r))));
         }
     }
 
@@ -855,10 +899,9 @@ impl Actor {
         if let Err(e) = self
             .send(Message::MotReqDcStatusUpdate { chan: CHAN })
             .await
+            && let Some(m) = self.motion.take()
         {
-            if let Some(m) = self.motion.take() {
-                drop(m.reply.send(Err(e)));
-            }
+            drop(m.reply.send(Err(e)));
         }
     }
 
@@ -894,12 +937,7 @@ impl Actor {
                 };
                 drop(m.reply.send(Err(e)));
             }
-            let _ = self
-                .send(Message::MotMoveStop {
-                    chan: CHAN,
-                    mode: StopMode::Profiled,
-                })
-                .await;
+            self.issue_stop(None).await;
             return;
         }
         if m.confirm.is_none() {
@@ -930,10 +968,10 @@ impl Actor {
                 }
             }
         };
-        if let Some(result) = outcome {
-            if let Some(m) = self.motion.take() {
-                drop(m.reply.send(result));
-            }
+        if let Some(result) = outcome
+            && let Some(m) = self.motion.take()
+        {
+            drop(m.reply.send(result));
         }
     }
 
@@ -974,68 +1012,70 @@ impl Actor {
             }
         }
         // The request in flight.
-        if let Some(deadline) = self.requests.front().and_then(|q| q.deadline) {
-            if now >= deadline {
-                let exhausted = self
-                    .requests
-                    .front()
-                    .is_some_and(|q| q.attempts >= t.attempts);
-                if exhausted {
-                    if let Some(q) = self.requests.pop_front() {
-                        let e = MotorError::NoReply {
-                            port: self.port.clone(),
-                            command: q.command(),
-                            expected: q.expected(),
-                            attempts: q.attempts,
-                        };
-                        q.fail(e);
-                    }
-                } else if let Some(q) = self.requests.front_mut() {
-                    tracing::debug!(
-                        request = q.command(),
-                        attempt = q.attempts,
-                        "no reply, retrying"
-                    );
-                    q.deadline = None;
+        if self
+            .requests
+            .front()
+            .and_then(|q| q.deadline)
+            .is_some_and(|deadline| now >= deadline)
+        {
+            let exhausted = self
+                .requests
+                .front()
+                .is_some_and(|q| q.attempts >= t.attempts);
+            if exhausted {
+                if let Some(q) = self.requests.pop_front() {
+                    let e = MotorError::NoReply {
+                        port: self.port.clone(),
+                        command: q.command(),
+                        expected: q.expected(),
+                        attempts: q.attempts,
+                    };
+                    q.fail(e);
                 }
-                self.pump_requests().await;
+            } else if let Some(q) = self.requests.front_mut() {
+                tracing::debug!(
+                    request = q.command(),
+                    attempt = q.attempts,
+                    "no reply, retrying"
+                );
+                q.deadline = None;
             }
+            self.pump_requests().await;
         }
         // The motion in flight, and its confirmation.
         let mut resend_confirm = false;
-        if let Some(m) = self.motion.as_mut() {
-            if now >= m.deadline {
-                let m = self.motion.take().expect("checked above");
-                let e = MotorError::Timeout {
+        let timed_out = self.motion.as_ref().is_some_and(|m| now >= m.deadline);
+        let confirm_due = self
+            .motion
+            .as_ref()
+            .and_then(|m| m.confirm.as_ref())
+            .is_some_and(|c| now >= c.deadline);
+        if timed_out && let Some(m) = self.motion.take() {
+            let e = MotorError::Timeout {
+                port: self.port.clone(),
+                command: m.kind.command(),
+                after: m.timeout,
+            };
+            tracing::warn!(error = %e, "motion timed out; stopping the stage");
+            drop(m.reply.send(Err(e)));
+            self.issue_stop(None).await;
+        } else if confirm_due && let Some(mut m) = self.motion.take() {
+            let attempts = m.confirm.as_ref().map_or(0, |c| c.attempts);
+            if attempts >= t.attempts {
+                let e = MotorError::NoReply {
                     port: self.port.clone(),
                     command: m.kind.command(),
-                    after: m.timeout,
+                    expected: "MOT_GET_DCSTATUSUPDATE",
+                    attempts,
                 };
-                tracing::warn!(error = %e, "motion timed out; stopping the stage");
                 drop(m.reply.send(Err(e)));
-                let _ = self
-                    .send(Message::MotMoveStop {
-                        chan: CHAN,
-                        mode: StopMode::Profiled,
-                    })
-                    .await;
-            } else if let Some(c) = m.confirm.as_mut() {
-                if now >= c.deadline {
-                    if c.attempts >= t.attempts {
-                        let m = self.motion.take().expect("checked above");
-                        let e = MotorError::NoReply {
-                            port: self.port.clone(),
-                            command: m.kind.command(),
-                            expected: "MOT_GET_DCSTATUSUPDATE",
-                            attempts: t.attempts,
-                        };
-                        drop(m.reply.send(Err(e)));
-                    } else {
-                        c.attempts += 1;
-                        c.deadline = now + secs(t.reply_s);
-                        resend_confirm = true;
-                    }
-                }
+            } else {
+                m.confirm = Some(Confirm {
+                    deadline: now + secs(t.reply_s),
+                    attempts: attempts + 1,
+                });
+                self.motion = Some(m);
+                resend_confirm = true;
             }
         }
         if resend_confirm {
@@ -1055,8 +1095,12 @@ impl Actor {
                 command: "stop",
                 after: s.timeout,
             };
-            drop(s.reply.send(Err(e)));
+            match s.reply {
+                Some(r) => drop(r.send(Err(e))),
+                None => tracing::warn!(error = %e, "safety stop not confirmed"),
+            }
         }
+        self.resume_deferred().await;
     }
 
     /// The port failed: fail every waiter and schedule a reconnect.
@@ -1076,7 +1120,14 @@ impl Actor {
             })));
         }
         for s in self.stops.drain(..) {
-            drop(s.reply.send(Err(MotorError::Disconnected {
+            if let Some(r) = s.reply {
+                drop(r.send(Err(MotorError::Disconnected {
+                    port: self.port.clone(),
+                })));
+            }
+        }
+        if let Some((_, r)) = self.deferred.take() {
+            drop(r.send(Err(MotorError::Disconnected {
                 port: self.port.clone(),
             })));
         }
