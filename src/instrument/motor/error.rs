@@ -125,3 +125,18 @@ pub enum MotorError {
     #[error("the motor task has ended")]
     ActorGone,
 }
+
+impl MotorError {
+    /// Whether the same command may succeed if simply tried again later: lost or late frames,
+    /// a port that is being reopened. Refusals (limits, not homed, busy), controller error
+    /// reports and configuration errors need a change first.
+    pub fn is_transient(&self) -> bool {
+        matches!(
+            self,
+            MotorError::Transport(_)
+                | MotorError::NoReply { .. }
+                | MotorError::Timeout { .. }
+                | MotorError::Disconnected { .. }
+        )
+    }
+}

@@ -47,7 +47,7 @@ impl Transport {
                 source,
             })?;
         tokio::time::sleep(PURGE_DWELL).await;
-        purge(&stream, port)?;
+        purge(&stream, port);
         tokio::time::sleep(PURGE_DWELL).await;
         for level in [false, true] {
             if let Err(e) = stream.write_request_to_send(level) {
@@ -57,7 +57,7 @@ impl Transport {
             }
         }
         // Anything that arrived during the dwell is from before this session.
-        purge(&stream, port)?;
+        purge(&stream, port);
         Ok(Transport {
             port: port.to_string(),
             stream,
@@ -126,12 +126,11 @@ impl Transport {
     }
 }
 
-fn purge(stream: &SerialStream, port: &str) -> Result<(), TransportError> {
-    stream
-        .clear(tokio_serial::ClearBuffer::All)
-        .map_err(|e| TransportError::Io {
-            port: port.to_string(),
-            op: "purge",
-            source: e.into(),
-        })
+/// Discards both directions' buffers. A port that refuses (some pseudo-terminals) is logged
+/// and used anyway: stale bytes are then skipped by the decoder as garbage or ignored as
+/// unsolicited frames.
+fn purge(stream: &SerialStream, port: &str) {
+    if let Err(e) = stream.clear(tokio_serial::ClearBuffer::All) {
+        tracing::debug!(port, error = %e, "cannot purge the port, continuing");
+    }
 }
