@@ -1,6 +1,7 @@
 //! `gonio hdr`: combines raw frames (NEF or DNG) of one angle at several exposures into the flux
 //! Φ over a region of interest, so the HDR pipeline can be checked on real frames.
 
+use crate::instrument::camera::bracket::apex_seconds;
 use crate::instrument::camera::hdr::{self, HdrOptions, NoiseModel, Roi};
 use crate::instrument::camera::{CameraConfig, RawFormat};
 use anyhow::{Context, bail};
@@ -34,6 +35,10 @@ pub struct HdrArgs {
     /// Write the intensity map (`hdr.npy`, float32 DN/s) and a preview (`hdr.preview.png`) here.
     #[arg(long, value_name = "DIR")]
     pub save: Option<PathBuf>,
+    /// Treat the given exposure times as nominal shutter speed names ("1/125") and use the exact
+    /// 1/3-stop powers of two behind them (1/128 s), as a real camera's shutter runs.
+    #[arg(long)]
+    pub apex: bool,
     /// Print one JSON object instead of text.
     #[arg(long)]
     pub json: bool,
@@ -104,9 +109,18 @@ pub fn run(args: HdrArgs) -> anyhow::Result<ExitCode> {
     let mut frames = Vec::with_capacity(args.frames.len());
     for arg in &args.frames {
         let (path, exposure) = parse_frame_arg(arg)?;
+        let exposure = if args.apex {
+            exposure.map(apex_seconds)
+        } else {
+            exposure
+        };
         let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
         let name = path.display().to_string();
-        let g = hdr::decode_green(&bytes, &name, exposure, &opts)?;
+        let mut g = hdr::decode_green(&bytes, &name, exposure, &opts)?;
+        if args.apex && exposure.is_none() {
+            // The EXIF time is the nominal name too.
+            g.exposure_s = apex_seconds(g.exposure_s);
+        }
         frames.push(FrameReport {
             file: name.clone(),
             exposure_s: g.exposure_s,

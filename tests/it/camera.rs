@@ -275,6 +275,52 @@ async fn handle_reports_identity_and_health_of_the_sim() {
     assert!(bounded(cam.health()).await.unwrap().ok);
 }
 
+/// Field failures injected into the simulated camera reach the caller as the right errors, and
+/// the actor recovers: busy is retried, a hang times out, an unplugged camera says so.
+#[tokio::test]
+async fn simulated_faults_are_retried_timed_out_or_reported() {
+    use gonio::instrument::camera::CameraError;
+    use gonio::instrument::camera::sim::SimFault;
+
+    let stage = Stage::default();
+    let camera = sim(&stage, 2);
+    let faults = camera.faults();
+    let cfg = CameraConfig {
+        capture_timeout_s: 0.3,
+        call_timeout_s: 5.0,
+        busy_retries: 3,
+        ..Default::default()
+    };
+    let cam = CameraHandle::spawn_with(Box::new(camera), &cfg);
+
+    faults.inject(SimFault::Busy(2));
+    let frame = bounded(cam.capture(0.001))
+        .await
+        .expect("busy twice is retried");
+    assert_eq!(frame.exposure_s, 0.001);
+
+    // The deadline is 0.3 s + exposure + 0.6 s of busy backoff.
+    faults.inject(SimFault::Hang(Duration::from_millis(2000)));
+    let err = bounded(cam.capture(0.001)).await.unwrap_err();
+    assert!(
+        matches!(err, CameraError::Timeout { ref op, .. } if op == "capture"),
+        "{err:?}"
+    );
+    // Once the hung call returns, captures work again.
+    bounded(async {
+        while cam.capture(0.001).await.is_err() {
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    })
+    .await;
+
+    faults.inject(SimFault::Unplugged);
+    let err = bounded(cam.identify()).await.unwrap_err();
+    assert!(matches!(err, CameraError::Io { .. }), "{err:?}");
+    faults.replug();
+    assert_eq!(bounded(cam.identify()).await.unwrap().port, "sim");
+}
+
 /// `gonio hdr` end to end on simulated DNG files, against the in-process pipeline and the truth.
 #[test]
 fn gonio_hdr_cli_prints_flux_sigma_and_valid_pixels() {

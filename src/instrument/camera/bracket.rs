@@ -294,6 +294,17 @@ impl BracketPolicy {
     }
 }
 
+/// The true duration behind a nominal shutter speed: cameras step the shutter in exact
+/// 1/3-stop powers of two (APEX) and print rounded names, so "1/125" lasts 2⁻⁷ s = 1/128 s and
+/// "1/60" lasts 1/64 s. Using the names as times would mis-weight exposures in the HDR
+/// combination by up to 7 % (1/60 against 1/8); this maps a name's value to the power of two.
+pub fn apex_seconds(nominal_s: f64) -> f64 {
+    if !(nominal_s.is_finite() && nominal_s > 0.0) {
+        return nominal_s;
+    }
+    ((3.0 * nominal_s.log2()).round() / 3.0).exp2()
+}
+
 /// The Nikon shutter speed nearest to `t` on a log scale, within `[min, max]`.
 pub fn snap_nearest(t: f64, min: f64, max: f64) -> f64 {
     NIKON_SHUTTER_SPEEDS
@@ -318,6 +329,19 @@ mod tests {
             peak_rate: peak,
             mean_rate: mean,
             range_dn: 15871.0,
+        }
+    }
+
+    #[test]
+    fn apex_times_are_the_powers_of_two_behind_the_names() {
+        assert!((apex_seconds(1.0 / 125.0) - 1.0 / 128.0).abs() < 1e-15);
+        assert!((apex_seconds(1.0 / 60.0) - 1.0 / 64.0).abs() < 1e-15);
+        assert!((apex_seconds(1.0 / 8000.0) - 1.0 / 8192.0).abs() < 1e-15);
+        assert!((apex_seconds(30.0) - 32.0).abs() < 1e-12);
+        assert!((apex_seconds(1.0 / 50.0) - 2f64.powf(-17.0 / 3.0)).abs() < 1e-15);
+        // Every Nikon name is within 1/6 stop of its true time.
+        for t in NIKON_SHUTTER_SPEEDS {
+            assert!((apex_seconds(t) / t).log2().abs() < 1.0 / 6.0, "{t}");
         }
     }
 

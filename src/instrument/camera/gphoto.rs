@@ -14,7 +14,8 @@
 //!
 //! Nikon widgets used: `imagequality` = "NEF (Raw)", `iso`, `f-number`, `shutterspeed`,
 //! `capturetarget`. The shutter speed is chosen among the camera's own choices (nearest on a log
-//! scale) and the frame records that choice's time.
+//! scale) and the frame records that choice's time, as the exact 1/3-stop power of two behind
+//! the rounded name when `apex_exposure_times` is on.
 
 use super::{
     CameraBackend, CameraConfig, CameraError, CameraHealth, CameraInfo, RawFormat, RawFrame,

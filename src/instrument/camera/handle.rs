@@ -33,6 +33,11 @@ struct Timing {
 }
 
 impl Timing {
+    /// Sum of the sleeps between busy retries: backoff · (2^retries − 1).
+    fn total_backoff(&self) -> Duration {
+        self.busy_backoff * (2u32.saturating_pow(self.busy_retries.min(16)) - 1)
+    }
+
     fn from_config(cfg: &CameraConfig) -> Timing {
         Timing {
             call: cfg.call_timeout(),
@@ -119,6 +124,9 @@ impl CameraHandle {
         deadline: Duration,
         make: impl FnOnce(Reply<T>) -> Command,
     ) -> Result<T, CameraError> {
+        // Busy retries sleep on the actor thread: the caller waits for them on top of the
+        // call's own deadline, so a camera that is only busy is not reported as hung.
+        let deadline = deadline + self.timing.total_backoff();
         let (reply_tx, reply_rx) = oneshot::channel();
         match self.tx.try_send(make(reply_tx)) {
             Ok(()) => {}

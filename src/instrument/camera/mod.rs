@@ -64,7 +64,7 @@ impl RawFormat {
 }
 
 /// One raw capture: the file bytes as written by the camera, and how they were taken.
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct RawFrame {
     pub bytes: Vec<u8>,
     /// Exposure time actually set on the camera, seconds.
@@ -73,6 +73,19 @@ pub struct RawFrame {
     pub captured_at: SystemTime,
     /// Name of the file on the camera (or the simulated name), e.g. `DSC_0042.NEF`.
     pub file_name: String,
+}
+
+impl std::fmt::Debug for RawFrame {
+    /// The bytes are summarised: a frame is megabytes.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RawFrame")
+            .field("file_name", &self.file_name)
+            .field("format", &self.format)
+            .field("exposure_s", &self.exposure_s)
+            .field("bytes", &format_args!("{} bytes", self.bytes.len()))
+            .field("captured_at", &self.captured_at)
+            .finish()
+    }
 }
 
 /// What a camera says about itself.
@@ -133,6 +146,9 @@ pub struct CameraConfig {
     /// libgphoto2 `capturetarget` choice: "Internal RAM" (frames are downloaded and deleted at
     /// once) or "Memory card".
     pub capture_target: String,
+    /// Record a real camera's exposure as the exact 1/3-stop power of two behind the nominal
+    /// shutter speed ([`bracket::apex_seconds`]) rather than the rounded name.
+    pub apex_exposure_times: bool,
     /// Exposure bracketing from angle to angle.
     pub bracket: bracket::BracketPolicy,
     /// Deadline for one camera call (configure, identify, health), seconds.
@@ -156,6 +172,7 @@ impl Default for CameraConfig {
             gain_e_per_dn: 3.0,
             read_noise_dn: 2.5,
             capture_target: "Internal RAM".into(),
+            apex_exposure_times: true,
             bracket: bracket::BracketPolicy::default(),
             call_timeout_s: 10.0,
             capture_timeout_s: 20.0,

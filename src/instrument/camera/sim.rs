@@ -25,8 +25,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Poisson, StandardNormal};
 use serde::{Deserialize, Serialize};
-use std::sync::Arc;
-use std::time::SystemTime;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, SystemTime};
 
 /// Parameters of the simulated camera and scene.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -78,6 +78,69 @@ pub type AngleSource = Arc<dyn Fn() -> f64 + Send + Sync>;
 /// Relative flux Φ(θl_deg) the simulated sample reflects into the camera.
 pub type Reflectance = Arc<dyn Fn(f64) -> f64 + Send + Sync>;
 
+/// A failure the simulated camera can be told to show, so callers' handling of the field
+/// failures of a real camera can be tested.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SimFault {
+    /// The next `n` calls fail with "PTP Device Busy".
+    Busy(u32),
+    /// The next capture blocks this long before answering (a wedged USB link).
+    Hang(Duration),
+    /// Every call fails with an I/O error until [`SimFaults::replug`].
+    Unplugged,
+}
+
+#[derive(Debug, Default)]
+struct FaultState {
+    busy: u32,
+    hang: Option<Duration>,
+    unplugged: bool,
+}
+
+/// Handle to inject [`SimFault`]s into a running [`SimCamera`] (it lives on the actor thread).
+#[derive(Debug, Clone, Default)]
+pub struct SimFaults(Arc<Mutex<FaultState>>);
+
+impl SimFaults {
+    pub fn inject(&self, fault: SimFault) {
+        let mut s = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        match fault {
+            SimFault::Busy(n) => s.busy += n,
+            SimFault::Hang(d) => s.hang = Some(d),
+            SimFault::Unplugged => s.unplugged = true,
+        }
+    }
+
+    pub fn replug(&self) {
+        self.0.lock().unwrap_or_else(|p| p.into_inner()).unplugged = false;
+    }
+
+    /// Applies pending faults to call `op`; `Err` if the call must fail.
+    fn check(&self, op: &str, capturing: bool) -> Result<(), CameraError> {
+        let hang = {
+            let mut s = self.0.lock().unwrap_or_else(|p| p.into_inner());
+            if s.unplugged {
+                return Err(CameraError::Io {
+                    op: op.into(),
+                    detail: "simulated camera unplugged".into(),
+                });
+            }
+            if s.busy > 0 {
+                s.busy -= 1;
+                return Err(CameraError::Busy {
+                    op: op.into(),
+                    attempts: 1,
+                });
+            }
+            if capturing { s.hang.take() } else { None }
+        };
+        if let Some(d) = hang {
+            std::thread::sleep(d);
+        }
+        Ok(())
+    }
+}
+
 /// The simulated camera; implements [`CameraBackend`].
 pub struct SimCamera {
     cfg: SimCameraConfig,
@@ -85,6 +148,7 @@ pub struct SimCamera {
     reflectance: Reflectance,
     iso: u32,
     frames: u64,
+    faults: SimFaults,
 }
 
 impl SimCamera {
@@ -109,7 +173,14 @@ impl SimCamera {
             reflectance,
             iso: 100,
             frames: 0,
+            faults: SimFaults::default(),
         }
+    }
+
+    /// The handle through which tests inject faults; keep it before moving the camera into a
+    /// [`super::CameraHandle`].
+    pub fn faults(&self) -> SimFaults {
+        self.faults.clone()
     }
 
     pub fn config(&self) -> &SimCameraConfig {
@@ -246,6 +317,7 @@ fn box_blur(v: &[f64], w: usize, h: usize, r: usize) -> Vec<f64> {
 
 impl CameraBackend for SimCamera {
     fn identify(&mut self) -> Result<CameraInfo, CameraError> {
+        self.faults.check("identify", false)?;
         let c = &self.cfg;
         Ok(CameraInfo {
             model: "gonio simulated camera".into(),
@@ -258,6 +330,7 @@ impl CameraBackend for SimCamera {
     }
 
     fn configure(&mut self, cfg: &CameraConfig) -> Result<(), CameraError> {
+        self.faults.check("configure", false)?;
         cfg.validate()?;
         self.iso = cfg.iso;
         Ok(())
@@ -270,6 +343,7 @@ impl CameraBackend for SimCamera {
                 reason: "must be a positive time".into(),
             });
         }
+        self.faults.check("capture", true)?;
         let theta = (self.angle)();
         let phi = (self.reflectance)(theta);
         if !(theta.is_finite() && phi.is_finite() && phi >= 0.0) {
@@ -304,6 +378,7 @@ impl CameraBackend for SimCamera {
     }
 
     fn health(&mut self) -> Result<CameraHealth, CameraError> {
+        self.faults.check("health", false)?;
         Ok(CameraHealth {
             ok: true,
             detail: format!("simulated, {} frames taken", self.frames),
