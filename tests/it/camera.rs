@@ -321,6 +321,58 @@ async fn simulated_faults_are_retried_timed_out_or_reported() {
     assert_eq!(bounded(cam.identify()).await.unwrap().port, "sim");
 }
 
+/// The ROI lands on the beam wherever it is, stays inside the frame at the border, and bad sizes
+/// or a dark frame are errors that say so.
+#[test]
+fn roi_is_placed_on_the_highlight_and_kept_inside_the_frame() {
+    let opts = options();
+    let shoot = |center: (f64, f64), reflect: f64| {
+        let cfg = SimCameraConfig {
+            beam_center: Some(center),
+            beam_radius_px: 20.0,
+            seed: 8,
+            ..Default::default()
+        };
+        let mut cam = SimCamera::new(cfg, Arc::new(|| 0.0), Arc::new(move |_| reflect));
+        let frames: Vec<RawFrame> = [1.0 / 4000.0, 1.0 / 500.0]
+            .iter()
+            .map(|&t| cam.capture(t).unwrap())
+            .collect();
+        let greens: Vec<_> = frames
+            .iter()
+            .map(|f| hdr::decode_green(&f.bytes, &f.file_name, Some(f.exposure_s), &opts).unwrap())
+            .collect();
+        hdr::combine(&greens, &opts.noise).unwrap()
+    };
+    let map = shoot((60.0, 150.0), 1.0);
+    let roi = hdr::find_roi(&map, 32).unwrap();
+    let (cx, cy) = (roi.x as f64 + 16.0, roi.y as f64 + 16.0);
+    assert!(
+        (cx - 60.0).abs() <= 3.0 && (cy - 150.0).abs() <= 3.0,
+        "{roi}"
+    );
+    assert_eq!((roi.x % 2, roi.y % 2), (0, 0), "aligned to the CFA period");
+
+    let corner = hdr::find_roi(&shoot((6.0, 186.0), 1.0), 32).unwrap();
+    assert_eq!((corner.x, corner.y + corner.h), (0, 192), "{corner}");
+
+    assert!(matches!(
+        hdr::find_roi(&map, 400),
+        Err(HdrError::RoiTooLarge { .. })
+    ));
+    let err = hdr::flux(
+        &map,
+        &Roi {
+            x: 250,
+            y: 0,
+            w: 32,
+            h: 32,
+        },
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("does not fit"), "{err}");
+}
+
 /// `gonio hdr` end to end on simulated DNG files, against the in-process pipeline and the truth.
 #[test]
 fn gonio_hdr_cli_prints_flux_sigma_and_valid_pixels() {
