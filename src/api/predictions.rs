@@ -302,19 +302,20 @@ pub async fn prediction_plot(State(s): State<AppState>, Path(id): Path<i64>, Que
         None => s.store.calibration_latest(&sample.material, &s.config.optics.setup).await?,
     };
     let sweep = sweep_for(&s, &sample, q.sweep_id).await?;
-    let mut series = Vec::new();
-    let (scale, y_label, note) = match (&cal, sweep) {
-        (Some(c), _) => (c.g, "counts/s".to_string(), format!("G from calibration {}", c.id)),
+    // Measured points are drawn only when the prediction is in counts/s too: with a
+    // calibration, or (uncalibrated) scaled to the sweep by least squares.
+    let (scale, in_counts, note) = match (&cal, sweep) {
+        (Some(c), _) => (c.g, true, format!("G from calibration {}", c.id)),
         (None, Some(sw)) => {
-            // No calibration yet: scale by least squares so the shapes can be compared.
             let pr = paired(&p, &s.store.sweep_points(sw).await?);
             match compare::fit_scale(&pr) {
-                Ok(g) => (g, "counts/s".to_string(), "scaled to fit (uncalibrated)".to_string()),
-                Err(_) => (1.0, "flux Φ (um², G = 1)".to_string(), String::new()),
+                Ok(g) => (g, true, "scaled to fit, uncalibrated".to_string()),
+                Err(_) => (1.0, false, String::new()),
             }
         }
-        (None, None) => (1.0, "flux Φ (um², G = 1)".to_string(), String::new()),
+        (None, None) => (1.0, false, String::new()),
     };
+    let mut series = Vec::new();
     for c in &curves.curves {
         series.push(Series {
             label: format!("predicted, φ = {}°", c.azimuth_deg),
@@ -323,8 +324,7 @@ pub async fn prediction_plot(State(s): State<AppState>, Path(id): Path<i64>, Que
             points: false,
         });
     }
-    let measured = sweep.is_some() && scale != 1.0 || cal.is_some() && sweep.is_some();
-    if let (Some(sw), true) = (sweep, measured) {
+    if let (Some(sw), true) = (sweep, in_counts) {
         let m = compare::measured_curve(&s.store.sweep_points(sw).await?);
         series.push(Series {
             label: format!("measured, sweep {sw}"),
@@ -333,6 +333,7 @@ pub async fn prediction_plot(State(s): State<AppState>, Path(id): Path<i64>, Que
             points: true,
         });
     }
+    let y_label = if in_counts { "counts/s".to_string() } else { "flux Φ (um², G = 1)".to_string() };
     let spec = PlotSpec {
         title: format!("{} — prediction {id}{}", sample.name, if note.is_empty() { String::new() } else { format!(" ({note})") }),
         y_label,

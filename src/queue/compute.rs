@@ -3,7 +3,7 @@
 //! on the async runtime's threads), then stores curves, report and CSV renderings.
 
 use super::worker::Runner;
-use super::{ControlRx, Job, JobOutcome, JobSpec};
+use super::{Control, ControlRx, Job, JobOutcome, JobSpec};
 use crate::physics::{self, Method, PredictRequest, Prediction};
 use crate::store::predictions::{PredictedCurve, PredictedCurves};
 use crate::store::{Store, StoreError};
@@ -94,15 +94,27 @@ impl ComputeRunner {
 }
 
 impl Runner for ComputeRunner {
-    async fn run(&self, job: Job, _control: ControlRx) -> JobOutcome {
-        // A prediction is one uninterruptible computation; a cancel arriving meanwhile is
-        // honoured by discarding nothing: the result is still stored, the job ends succeeded.
-        match job.spec {
-            JobSpec::Predict { prediction_id } => match self.predict(prediction_id).await {
+    async fn run(&self, job: Job, control: ControlRx) -> JobOutcome {
+        let JobSpec::Predict { prediction_id } = job.spec else {
+            return JobOutcome::Failed { error: format!("{} is not a compute job", job.spec.kind()), transient: false };
+        };
+        // A prediction is one uninterruptible computation: a cancel is honoured before it
+        // starts and after it ends (the result is then discarded).
+        let cancelled = |c: &ControlRx| *c.borrow() == Control::Cancel;
+        let outcome = if cancelled(&control) {
+            JobOutcome::Cancelled
+        } else {
+            match self.predict(prediction_id).await {
+                Ok(()) if cancelled(&control) => JobOutcome::Cancelled,
                 Ok(()) => JobOutcome::Succeeded,
                 Err((error, transient)) => JobOutcome::Failed { error, transient },
-            },
-            other => JobOutcome::Failed { error: format!("{} is not a compute job", other.kind()), transient: false },
+            }
+        };
+        if outcome == JobOutcome::Cancelled {
+            if let Err(e) = self.store.prediction_fail(prediction_id, "cancelled by the operator").await {
+                tracing::error!(prediction = prediction_id, error = %e, "could not record the cancel");
+            }
         }
+        outcome
     }
 }

@@ -201,6 +201,13 @@ impl InstrumentRunner {
             Err(stop) => {
                 // Whatever ended the sweep early, the stage must not keep moving.
                 self.instruments.stop_motor().await;
+                // An emergency stop interrupts the move in flight, which the driver reports as
+                // an error; with a cancel or shutdown pending, that is the operator's doing.
+                let stop = match (*control.borrow(), stop) {
+                    (Control::Cancel, Stop::Failed { .. }) => Stop::Cancelled,
+                    (Control::Shutdown, Stop::Failed { .. }) => Stop::Shutdown,
+                    (_, stop) => stop,
+                };
                 match stop {
                     Stop::Cancelled => (SweepState::Aborted, JobOutcome::Cancelled, Some("aborted by the operator".to_string())),
                     Stop::Shutdown => (

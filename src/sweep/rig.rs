@@ -201,6 +201,9 @@ pub async fn open(cfg: &Config) -> Result<Instruments, RigError> {
     motor_cfg.validate().map_err(|e| RigError::MotorConfig(e.to_string()))?;
     let mut camera_table = cfg.camera.driver.clone();
     let sim_table = camera_table.remove("sim");
+    let text = |v: Option<toml::Value>| v.and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default();
+    let gphoto_model = text(camera_table.remove("gphoto2_model"));
+    let gphoto_port = text(camera_table.remove("gphoto2_port"));
     let cam_cfg: CameraConfig = toml::Value::Table(camera_table)
         .try_into()
         .map_err(|e: toml::de::Error| RigError::CameraConfig(e.to_string()))?;
@@ -242,17 +245,30 @@ pub async fn open(cfg: &Config) -> Result<Instruments, RigError> {
             let backend = SimCamera::new(sim_cfg, angle, sim_reflectance(cfg)?);
             CameraHandle::spawn_with(Box::new(backend), &cam_cfg)
         }
-        CameraBackendKind::Gphoto2 => {
-            return Err(RigError::Camera(
-                "camera.backend = \"gphoto2\" is not available in this build; use \"sim\" or rebuild with the \
-                 camera-gphoto2 feature once its backend is present"
-                    .into(),
-            ));
-        }
+        CameraBackendKind::Gphoto2 => open_gphoto(&gphoto_model, &gphoto_port, &cam_cfg)?,
     };
     camera.configure(&cam_cfg).await.map_err(|e| RigError::Camera(e.to_string()))?;
     let simulated = emulator.is_some() || cfg.camera.backend == CameraBackendKind::Sim;
     let stage = MotorStage { motor, _emulator: emulator };
     let detector = CameraDetector { camera, cfg: cam_cfg, overhead_s: cfg.camera.overhead_s };
     Ok(Instruments::new(Arc::new(stage), Arc::new(detector), simulated))
+}
+
+#[cfg(feature = "camera-gphoto2")]
+fn open_gphoto(model: &str, port: &str, cfg: &CameraConfig) -> Result<CameraHandle, RigError> {
+    use crate::instrument::camera::gphoto::{GphotoBackend, GphotoTarget};
+    let target = if model.is_empty() && port.is_empty() {
+        GphotoTarget::Autodetect
+    } else {
+        GphotoTarget::Port { model: model.to_string(), port: port.to_string() }
+    };
+    let backend = GphotoBackend::new(target).map_err(|e| RigError::Camera(e.to_string()))?;
+    Ok(CameraHandle::spawn_with(Box::new(backend), cfg))
+}
+
+#[cfg(not(feature = "camera-gphoto2"))]
+fn open_gphoto(_model: &str, _port: &str, _cfg: &CameraConfig) -> Result<CameraHandle, RigError> {
+    Err(RigError::Camera(
+        "camera.backend = \"gphoto2\" needs a build with `--features camera-gphoto2`; use \"sim\" otherwise".into(),
+    ))
 }

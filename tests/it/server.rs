@@ -145,7 +145,8 @@ async fn sample_upload_sweep_predict_plot_and_calibrate_over_http() {
     let r = upload(&api, other, vec![("di-3.di", afm_data("di-3.di"))]).await;
     assert_eq!(r.status(), StatusCode::CREATED);
     let b: Value = r.json().await.unwrap();
-    assert_eq!(b["files"][0]["channel"], "ZSensor", "{b}");
+    // di-3.di holds ZSensor, AmplitudeError, Height…: the default is the topography by name.
+    assert_eq!(b["files"][0]["channel"], "Height", "{b}");
     assert_eq!(b["files"][0]["lines"].as_i64().unwrap() + b["stats"]["rejected"].as_array().map_or(0, |r| r.iter().map(|x| x["lines"].as_i64().unwrap()).sum()), 256);
 
     let r = upload(&api, sample, vec![("surface-a.gsf", synthetic_gsf(11)), ("surface-b.gsf", synthetic_gsf(12))]).await;
