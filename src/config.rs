@@ -21,11 +21,20 @@ pub const ENV_PREFIX: &str = "GONIO_";
 #[derive(Debug, Error)]
 pub enum ConfigError {
     #[error("cannot read config file {path}: {source}")]
-    Read { path: PathBuf, source: std::io::Error },
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("config file {path} is not valid TOML: {source}")]
-    Parse { path: PathBuf, source: toml::de::Error },
+    Parse {
+        path: PathBuf,
+        source: toml::de::Error,
+    },
     #[error("configuration (after applying {origin}) is invalid: {source}")]
-    Invalid { origin: String, source: toml::de::Error },
+    Invalid {
+        origin: String,
+        source: toml::de::Error,
+    },
     #[error("{key}: {message}")]
     Value { key: String, message: String },
 }
@@ -130,12 +139,15 @@ pub struct SimConfig {
 impl Default for Config {
     fn default() -> Self {
         // The compiled-in file is covered by a unit test, so this cannot fail at run time.
-        Config::from_table(default_table(), "built-in defaults").expect("config/default.toml is valid")
+        Config::from_table(default_table(), "built-in defaults")
+            .expect("config/default.toml is valid")
     }
 }
 
 fn default_table() -> toml::Table {
-    DEFAULT_TOML.parse().expect("config/default.toml is valid TOML")
+    DEFAULT_TOML
+        .parse()
+        .expect("config/default.toml is valid TOML")
 }
 
 impl Config {
@@ -148,10 +160,14 @@ impl Config {
         let mut table = default_table();
         let mut origin = "built-in defaults".to_string();
         if let Some(path) = file {
-            let text = std::fs::read_to_string(path)
-                .map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
-            let overlay: toml::Table =
-                text.parse().map_err(|source| ConfigError::Parse { path: path.to_path_buf(), source })?;
+            let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+                path: path.to_path_buf(),
+                source,
+            })?;
+            let overlay: toml::Table = text.parse().map_err(|source| ConfigError::Parse {
+                path: path.to_path_buf(),
+                source,
+            })?;
             merge_tables(&mut table, overlay);
             origin = format!("config file {}", path.display());
         }
@@ -163,16 +179,25 @@ impl Config {
     }
 
     fn from_table(table: toml::Table, origin: &str) -> Result<Config, ConfigError> {
-        let cfg: Config = toml::Value::Table(table)
-            .try_into()
-            .map_err(|source| ConfigError::Invalid { origin: origin.to_string(), source })?;
+        let cfg: Config =
+            toml::Value::Table(table)
+                .try_into()
+                .map_err(|source| ConfigError::Invalid {
+                    origin: origin.to_string(),
+                    source,
+                })?;
         cfg.validate()?;
         Ok(cfg)
     }
 
     /// Checks that cannot be expressed in types.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        let bad = |key: &str, message: String| Err(ConfigError::Value { key: key.into(), message });
+        let bad = |key: &str, message: String| {
+            Err(ConfigError::Value {
+                key: key.into(),
+                message,
+            })
+        };
         if self.workers.compute == 0 {
             return bad("workers.compute", "must be at least 1".into());
         }
@@ -180,19 +205,32 @@ impl Config {
             return bad("workers.max_attempts", "must be at least 1".into());
         }
         if !(self.workers.retry_backoff_s.is_finite() && self.workers.retry_backoff_s >= 0.0) {
-            return bad("workers.retry_backoff_s", "must be a non-negative number of seconds".into());
+            return bad(
+                "workers.retry_backoff_s",
+                "must be a non-negative number of seconds".into(),
+            );
         }
         if !(self.optics.wavelength_um.is_finite() && self.optics.wavelength_um > 0.0) {
-            return bad("optics.wavelength_um", format!("{} is not a positive wavelength", self.optics.wavelength_um));
+            return bad(
+                "optics.wavelength_um",
+                format!("{} is not a positive wavelength", self.optics.wavelength_um),
+            );
         }
         if self.api.keys.iter().any(|k| k.len() < 8) {
-            return bad("api.keys", "every key must have at least 8 characters".into());
+            return bad(
+                "api.keys",
+                "every key must have at least 8 characters".into(),
+            );
         }
         if self.motor.port.is_empty() {
             return bad("motor.port", "give a serial device path or \"sim\"".into());
         }
-        if !(self.sim.sigma_um > 0.0 && self.sim.correlation_um > 0.0 && self.sim.time_scale > 0.0) {
-            return bad("sim", "sigma_um, correlation_um and time_scale must be positive".into());
+        if !(self.sim.sigma_um > 0.0 && self.sim.correlation_um > 0.0 && self.sim.time_scale > 0.0)
+        {
+            return bad(
+                "sim",
+                "sigma_um, correlation_um and time_scale must be positive".into(),
+            );
         }
         Ok(())
     }
@@ -219,12 +257,16 @@ pub fn apply_env(
 ) -> (Vec<String>, Vec<String>) {
     let mut applied = Vec::new();
     let mut ignored = Vec::new();
-    let mut vars: Vec<(String, String)> =
-        env.into_iter().filter(|(k, _)| k.starts_with(ENV_PREFIX) && k != "GONIO_LOG").collect();
+    let mut vars: Vec<(String, String)> = env
+        .into_iter()
+        .filter(|(k, _)| k.starts_with(ENV_PREFIX) && k != "GONIO_LOG")
+        .collect();
     vars.sort();
     for (name, raw) in vars {
-        let path: Vec<String> =
-            name[ENV_PREFIX.len()..].split("__").map(|s| s.to_ascii_lowercase()).collect();
+        let path: Vec<String> = name[ENV_PREFIX.len()..]
+            .split("__")
+            .map(|s| s.to_ascii_lowercase())
+            .collect();
         let (last, sections) = path.split_last().expect("split yields at least one part");
         let Some(t) = section_mut(table, sections).filter(|t| t.contains_key(last)) else {
             ignored.push(name);
@@ -249,7 +291,9 @@ fn section_mut<'a>(table: &'a mut toml::Table, path: &[String]) -> Option<&'a mu
 fn parse_env_value(raw: &str) -> toml::Value {
     let doc = format!("v = {raw}");
     match doc.parse::<toml::Table>() {
-        Ok(mut t) => t.remove("v").unwrap_or_else(|| toml::Value::String(raw.to_string())),
+        Ok(mut t) => t
+            .remove("v")
+            .unwrap_or_else(|| toml::Value::String(raw.to_string())),
         Err(_) => toml::Value::String(raw.to_string()),
     }
 }
@@ -259,7 +303,10 @@ mod tests {
     use super::*;
 
     fn env(pairs: &[(&str, &str)]) -> Vec<(String, String)> {
-        pairs.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect()
+        pairs
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect()
     }
 
     #[test]
@@ -268,7 +315,13 @@ mod tests {
         assert!(cfg.motor.is_sim());
         assert_eq!(cfg.camera.backend, CameraBackendKind::Sim);
         assert_eq!(cfg.sweep.theta_v_deg, 24.6);
-        assert_eq!(cfg.motor.driver.get("counts_per_degree").and_then(|v| v.as_float()), Some(1638.4));
+        assert_eq!(
+            cfg.motor
+                .driver
+                .get("counts_per_degree")
+                .and_then(|v| v.as_float()),
+            Some(1638.4)
+        );
     }
 
     #[test]
@@ -302,13 +355,20 @@ mod tests {
         std::fs::write(&path, "[sweep]\nsettle_s = 2.0\n").unwrap();
         let (cfg, _) = Config::load(Some(&path), Vec::new()).unwrap();
         assert_eq!(cfg.sweep.settle_s, 2.0);
-        assert_eq!(cfg.sweep.fine_step_deg, 0.5, "untouched keys keep their defaults");
+        assert_eq!(
+            cfg.sweep.fine_step_deg, 0.5,
+            "untouched keys keep their defaults"
+        );
 
         std::fs::write(&path, "[workers]\ncompute = \"many\"\n").unwrap();
-        let err = Config::load(Some(&path), Vec::new()).unwrap_err().to_string();
+        let err = Config::load(Some(&path), Vec::new())
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("lab.toml") && err.contains("compute"), "{err}");
 
-        let err = Config::load(None, env(&[("GONIO_WORKERS__COMPUTE", "0")])).unwrap_err().to_string();
+        let err = Config::load(None, env(&[("GONIO_WORKERS__COMPUTE", "0")]))
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("workers.compute"), "{err}");
     }
 }

@@ -21,7 +21,10 @@ struct Upload {
 
 fn multipart_error(e: MultipartError) -> ApiError {
     if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
-        ApiError::TooLarge(format!("upload too large: {}; the limit is api.max_upload_mib", e.body_text()))
+        ApiError::TooLarge(format!(
+            "upload too large: {}; the limit is api.max_upload_mib",
+            e.body_text()
+        ))
     } else {
         ApiError::bad(format!("malformed multipart body: {}", e.body_text()))
     }
@@ -59,15 +62,25 @@ pub async fn afm_upload(
         match field.file_name().map(str::to_string) {
             Some(name) => {
                 let bytes = field.bytes().await.map_err(multipart_error)?;
-                files.push(Upload { name, bytes: bytes.to_vec() });
+                files.push(Upload {
+                    name,
+                    bytes: bytes.to_vec(),
+                });
             }
             None => {
                 let text = field.text().await.map_err(multipart_error)?;
                 match field_name.as_str() {
                     "azimuth_deg" => {
-                        azimuth_deg = text.trim().parse::<f64>().ok().filter(|a| a.is_finite()).ok_or_else(|| {
-                            ApiError::bad(format!("field azimuth_deg: {text:?} is not an angle in degrees"))
-                        })?;
+                        azimuth_deg = text
+                            .trim()
+                            .parse::<f64>()
+                            .ok()
+                            .filter(|a| a.is_finite())
+                            .ok_or_else(|| {
+                                ApiError::bad(format!(
+                                    "field azimuth_deg: {text:?} is not an angle in degrees"
+                                ))
+                            })?;
                     }
                     "batch" => batch_name = Some(text.trim().to_string()).filter(|t| !t.is_empty()),
                     "channel" => channel = Some(text),
@@ -81,7 +94,9 @@ pub async fn afm_upload(
         }
     }
     if files.is_empty() {
-        return Err(ApiError::bad("no files in the upload: send them as multipart file parts"));
+        return Err(ApiError::bad(
+            "no files in the upload: send them as multipart file parts",
+        ));
     }
     let name = batch_name.unwrap_or_else(|| format!("upload-{}", crate::store::now_ms()));
     let selector = channel.as_deref().and_then(parse_selector);
@@ -91,53 +106,71 @@ pub async fn afm_upload(
     });
     let batch_for_parse = name.clone();
     // Parsing and tilt removal are CPU work on user data: a blocking thread.
-    let parsed = tokio::task::spawn_blocking(move || -> Result<(Vec<NewAfmFile>, serde_json::Value), String> {
-        let mut scans = Vec::with_capacity(files.len());
-        for f in &files {
-            let scan = afm::read_bytes(&f.name, &f.bytes).map_err(|e| e.to_string())?;
-            scans.push(scan);
-        }
-        let mut chosen = Vec::with_capacity(scans.len());
-        for (f, scan) in files.iter().zip(&scans) {
-            let c = scan.choose_height_channel(selector.as_ref()).map_err(|e| format!("{}: {e}", f.name))?;
-            chosen.push(c.channel);
-        }
-        let inputs: Vec<batch::BatchInput<'_>> = files
-            .iter()
-            .zip(&chosen)
-            .map(|(f, ch)| batch::BatchInput { label: f.name.clone(), azimuth_rad: azimuth_deg.to_radians(), channel: ch })
-            .collect();
-        let prepared = batch::prepare(&batch_for_parse, &inputs).map_err(|e| e.to_string())?;
-        let stats = serde_json::to_value(&prepared.stats).map_err(|e| e.to_string())?;
-        let out = files
-            .iter()
-            .zip(&scans)
-            .zip(&chosen)
-            .zip(prepared.sets)
-            .map(|(((f, scan), ch), set)| NewAfmFile {
-                file_name: f.name.clone(),
-                raw: f.bytes.clone(),
-                format: scan.format.to_string(),
-                channel: ch.name.clone(),
-                profiles: set,
-            })
-            .collect();
-        Ok((out, stats))
-    })
+    let parsed = tokio::task::spawn_blocking(
+        move || -> Result<(Vec<NewAfmFile>, serde_json::Value), String> {
+            let mut scans = Vec::with_capacity(files.len());
+            for f in &files {
+                let scan = afm::read_bytes(&f.name, &f.bytes).map_err(|e| e.to_string())?;
+                scans.push(scan);
+            }
+            let mut chosen = Vec::with_capacity(scans.len());
+            for (f, scan) in files.iter().zip(&scans) {
+                let c = scan
+                    .choose_height_channel(selector.as_ref())
+                    .map_err(|e| format!("{}: {e}", f.name))?;
+                chosen.push(c.channel);
+            }
+            let inputs: Vec<batch::BatchInput<'_>> = files
+                .iter()
+                .zip(&chosen)
+                .map(|(f, ch)| batch::BatchInput {
+                    label: f.name.clone(),
+                    azimuth_rad: azimuth_deg.to_radians(),
+                    channel: ch,
+                })
+                .collect();
+            let prepared = batch::prepare(&batch_for_parse, &inputs).map_err(|e| e.to_string())?;
+            let stats = serde_json::to_value(&prepared.stats).map_err(|e| e.to_string())?;
+            let out = files
+                .iter()
+                .zip(&scans)
+                .zip(&chosen)
+                .zip(prepared.sets)
+                .map(|(((f, scan), ch), set)| NewAfmFile {
+                    file_name: f.name.clone(),
+                    raw: f.bytes.clone(),
+                    format: scan.format.to_string(),
+                    channel: ch.name.clone(),
+                    profiles: set,
+                })
+                .collect();
+            Ok((out, stats))
+        },
+    )
     .await
     .map_err(|e| ApiError::Internal(format!("AFM parser panicked: {e}")))?
     .map_err(|e| ApiError::bad(format!("upload rejected, nothing stored: {e}")))?;
     let (files, stats) = parsed;
     let batch = s
         .store
-        .afm_batch_insert(NewAfmBatch { sample_id, name, azimuth_deg, channel: channel_label, stats, files })
+        .afm_batch_insert(NewAfmBatch {
+            sample_id,
+            name,
+            azimuth_deg,
+            channel: channel_label,
+            stats,
+            files,
+        })
         .await?;
     Ok((StatusCode::CREATED, Json(batch)))
 }
 
 #[utoipa::path(get, path = "/api/v1/samples/{id}/afm", tag = "afm", params(("id" = i64, Path)),
     responses((status = 200, description = "the sample's AFM batches")))]
-pub async fn afm_list(State(s): State<AppState>, Path(sample_id): Path<i64>) -> ApiResult<Json<Vec<AfmBatch>>> {
+pub async fn afm_list(
+    State(s): State<AppState>,
+    Path(sample_id): Path<i64>,
+) -> ApiResult<Json<Vec<AfmBatch>>> {
     s.store.sample_get(sample_id).await?;
     Ok(Json(s.store.afm_batch_list(sample_id).await?))
 }

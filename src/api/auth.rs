@@ -22,7 +22,9 @@ fn equal_ct(a: &[u8], b: &[u8]) -> bool {
 
 pub fn key_ok(keys: &[String], headers: &HeaderMap) -> bool {
     match presented_key(headers) {
-        Some(k) => keys.iter().fold(false, |ok, key| ok | equal_ct(key.as_bytes(), k.as_bytes())),
+        Some(k) => keys
+            .iter()
+            .fold(false, |ok, key| ok | equal_ct(key.as_bytes(), k.as_bytes())),
         None => false,
     }
 }

@@ -17,7 +17,10 @@ pub enum ApiError {
     Conflict(String),
     /// The request is well-formed but cannot be carried out; `details` lists why (e.g. limit
     /// violations of a sweep plan).
-    Unprocessable { message: String, details: serde_json::Value },
+    Unprocessable {
+        message: String,
+        details: serde_json::Value,
+    },
     TooLarge(String),
     Unavailable(String),
     /// Logged in full; the client sees only that something failed inside.
@@ -56,19 +59,50 @@ impl IntoResponse for ApiError {
             ),
             ApiError::NotFound(m) => (StatusCode::NOT_FOUND, "not_found", m.as_str(), &null),
             ApiError::Conflict(m) => (StatusCode::CONFLICT, "conflict", m.as_str(), &null),
-            ApiError::Unprocessable { message, details } => {
-                (StatusCode::UNPROCESSABLE_ENTITY, "unprocessable", message.as_str(), details)
-            }
-            ApiError::TooLarge(m) => (StatusCode::PAYLOAD_TOO_LARGE, "too_large", m.as_str(), &null),
-            ApiError::Unavailable(m) => (StatusCode::SERVICE_UNAVAILABLE, "unavailable", m.as_str(), &null),
+            ApiError::Unprocessable { message, details } => (
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "unprocessable",
+                message.as_str(),
+                details,
+            ),
+            ApiError::TooLarge(m) => (
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "too_large",
+                m.as_str(),
+                &null,
+            ),
+            ApiError::Unavailable(m) => (
+                StatusCode::SERVICE_UNAVAILABLE,
+                "unavailable",
+                m.as_str(),
+                &null,
+            ),
             ApiError::Internal(detail) => {
                 tracing::error!(error = %detail, "internal error answering a request");
-                (StatusCode::INTERNAL_SERVER_ERROR, "internal", "internal error; the server log has the details", &null)
+                (
+                    StatusCode::INTERNAL_SERVER_ERROR,
+                    "internal",
+                    "internal error; the server log has the details",
+                    &null,
+                )
             }
         };
-        let mut resp = (status, Json(ErrorBody { error: ErrorDetail { code, message, details } })).into_response();
+        let mut resp = (
+            status,
+            Json(ErrorBody {
+                error: ErrorDetail {
+                    code,
+                    message,
+                    details,
+                },
+            }),
+        )
+            .into_response();
         if status == StatusCode::UNAUTHORIZED {
-            resp.headers_mut().insert("www-authenticate", axum::http::HeaderValue::from_static("Bearer"));
+            resp.headers_mut().insert(
+                "www-authenticate",
+                axum::http::HeaderValue::from_static("Bearer"),
+            );
         }
         resp
     }
@@ -89,7 +123,9 @@ impl From<QueueError> for ApiError {
         match e {
             QueueError::Store(s) => s.into(),
             QueueError::NotFound { .. } => ApiError::NotFound(e.to_string()),
-            QueueError::Transition { .. } | QueueError::Invalid { .. } => ApiError::Conflict(e.to_string()),
+            QueueError::Transition { .. } | QueueError::Invalid { .. } => {
+                ApiError::Conflict(e.to_string())
+            }
         }
     }
 }

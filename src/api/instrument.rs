@@ -22,7 +22,10 @@ pub async fn instrument_status(State(s): State<AppState>) -> Json<InstrumentStat
 #[utoipa::path(post, path = "/api/v1/instrument/home", tag = "instrument",
     responses((status = 202, description = "homing queued on the instrument lane")))]
 pub async fn instrument_home(State(s): State<AppState>) -> ApiResult<(StatusCode, Json<Job>)> {
-    Ok((StatusCode::ACCEPTED, Json(s.queue.enqueue(JobSpec::Home, OPERATOR_PRIORITY).await?)))
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(s.queue.enqueue(JobSpec::Home, OPERATOR_PRIORITY).await?),
+    ))
 }
 
 #[derive(Debug, Deserialize, ToSchema)]
@@ -34,7 +37,10 @@ pub struct MoveRequest {
 
 #[utoipa::path(post, path = "/api/v1/instrument/move", tag = "instrument", request_body = MoveRequest,
     responses((status = 202, description = "move queued"), (status = 400, description = "outside the soft limits")))]
-pub async fn instrument_move(State(s): State<AppState>, Json(b): Json<MoveRequest>) -> ApiResult<(StatusCode, Json<Job>)> {
+pub async fn instrument_move(
+    State(s): State<AppState>,
+    Json(b): Json<MoveRequest>,
+) -> ApiResult<(StatusCode, Json<Job>)> {
     let limits = crate::sweep::plan::Limits::from_motor_table(&s.config.motor.driver)?;
     let p = b.position_deg;
     if !p.is_finite() || p < limits.soft_min_deg || p > limits.soft_max_deg {
@@ -43,10 +49,23 @@ pub async fn instrument_move(State(s): State<AppState>, Json(b): Json<MoveReques
             limits.soft_min_deg, limits.soft_max_deg
         )));
     }
-    if let Some((lo, hi)) = limits.forbidden_deg.iter().find(|(lo, hi)| p >= *lo && p <= *hi) {
-        return Err(ApiError::bad(format!("position_deg {p} is inside the forbidden range [{lo}, {hi}]")));
+    if let Some((lo, hi)) = limits
+        .forbidden_deg
+        .iter()
+        .find(|(lo, hi)| p >= *lo && p <= *hi)
+    {
+        return Err(ApiError::bad(format!(
+            "position_deg {p} is inside the forbidden range [{lo}, {hi}]"
+        )));
     }
-    Ok((StatusCode::ACCEPTED, Json(s.queue.enqueue(JobSpec::Move { position_deg: p }, OPERATOR_PRIORITY).await?)))
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(
+            s.queue
+                .enqueue(JobSpec::Move { position_deg: p }, OPERATOR_PRIORITY)
+                .await?,
+        ),
+    ))
 }
 
 #[derive(Serialize)]
@@ -65,5 +84,8 @@ pub async fn instrument_stop(State(s): State<AppState>) -> ApiResult<Json<Stoppe
         s.queue.cancel(j.id).await?;
     }
     s.instruments.stop_motor().await;
-    Ok(Json(Stopped { status: s.instruments.status().await, cancelled_job: job.map(|j| j.id) }))
+    Ok(Json(Stopped {
+        status: s.instruments.status().await,
+        cancelled_job: job.map(|j| j.id),
+    }))
 }

@@ -31,7 +31,10 @@ pub struct JobReorder {
 
 #[utoipa::path(get, path = "/api/v1/jobs", tag = "jobs", params(JobFilter),
     responses((status = 200, description = "jobs in run order, with progress")))]
-pub async fn jobs_list(State(s): State<AppState>, Query(f): Query<JobFilter>) -> ApiResult<Json<Vec<Job>>> {
+pub async fn jobs_list(
+    State(s): State<AppState>,
+    Query(f): Query<JobFilter>,
+) -> ApiResult<Json<Vec<Job>>> {
     let state = match f.state.as_deref() {
         None => None,
         Some(t) => Some(JobState::parse(t).ok_or_else(|| {
@@ -58,7 +61,11 @@ pub async fn job_cancel(State(s): State<AppState>, Path(id): Path<i64>) -> ApiRe
 
 #[utoipa::path(post, path = "/api/v1/jobs/{id}/reorder", tag = "jobs", params(("id" = i64, Path)), request_body = JobReorder,
     responses((status = 200, description = "reordered"), (status = 409, description = "the job is not queued")))]
-pub async fn job_reorder(State(s): State<AppState>, Path(id): Path<i64>, Json(b): Json<JobReorder>) -> ApiResult<Json<Job>> {
+pub async fn job_reorder(
+    State(s): State<AppState>,
+    Path(id): Path<i64>,
+    Json(b): Json<JobReorder>,
+) -> ApiResult<Json<Job>> {
     if b.priority.is_none() && b.before.is_none() {
         return Err(ApiError::bad("give `priority`, `before` or both"));
     }

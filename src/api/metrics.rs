@@ -33,24 +33,39 @@ pub async fn healthz(State(s): State<AppState>) -> ApiResult<Json<serde_json::Va
         ApiError::Unavailable("database unavailable".into())
     })?;
     let status = s.instruments.status().await;
-    Ok(Json(serde_json::json!({ "status": "ok", "instrument": status })))
+    Ok(Json(
+        serde_json::json!({ "status": "ok", "instrument": status }),
+    ))
 }
 
 #[utoipa::path(get, path = "/metrics", tag = "operations", responses((status = 200, description = "Prometheus text format")))]
 pub async fn metrics(State(s): State<AppState>) -> ApiResult<Response> {
     let mut out = String::new();
     let w = &mut out;
-    let _ = writeln!(w, "# HELP gonio_http_responses_total HTTP responses by status class.");
+    let _ = writeln!(
+        w,
+        "# HELP gonio_http_responses_total HTTP responses by status class."
+    );
     let _ = writeln!(w, "# TYPE gonio_http_responses_total counter");
     for (i, class) in ["2xx", "3xx", "4xx", "5xx"].iter().enumerate() {
-        let _ = writeln!(w, "gonio_http_responses_total{{class=\"{class}\"}} {}", s.metrics.responses[i].load(Ordering::Relaxed));
+        let _ = writeln!(
+            w,
+            "gonio_http_responses_total{{class=\"{class}\"}} {}",
+            s.metrics.responses[i].load(Ordering::Relaxed)
+        );
     }
     let jobs = s.queue.list(None).await?;
-    let _ = writeln!(w, "# HELP gonio_jobs Jobs in the queue table by lane and state.");
+    let _ = writeln!(
+        w,
+        "# HELP gonio_jobs Jobs in the queue table by lane and state."
+    );
     let _ = writeln!(w, "# TYPE gonio_jobs gauge");
     for lane in ["instrument", "compute"] {
         for st in JobState::ALL {
-            let n = jobs.iter().filter(|j| j.lane.as_str() == lane && j.state == st).count();
+            let n = jobs
+                .iter()
+                .filter(|j| j.lane.as_str() == lane && j.state == st)
+                .count();
             let _ = writeln!(w, "gonio_jobs{{lane=\"{lane}\",state=\"{st}\"}} {n}");
         }
     }
@@ -62,7 +77,10 @@ pub async fn metrics(State(s): State<AppState>) -> ApiResult<Response> {
     let _ = writeln!(w, "# TYPE gonio_sweep_points gauge");
     let _ = writeln!(w, "gonio_sweep_points {points}");
     let st = s.instruments.status().await;
-    let _ = writeln!(w, "# HELP gonio_stage_position_degrees Last known stage angle.");
+    let _ = writeln!(
+        w,
+        "# HELP gonio_stage_position_degrees Last known stage angle."
+    );
     let _ = writeln!(w, "# TYPE gonio_stage_position_degrees gauge");
     if let Some(p) = st.position_deg {
         let _ = writeln!(w, "gonio_stage_position_degrees {p}");

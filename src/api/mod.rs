@@ -73,10 +73,18 @@ pub struct ApiDoc;
 struct SecurityAddon;
 impl utoipa::Modify for SecurityAddon {
     fn modify(&self, api: &mut utoipa::openapi::OpenApi) {
-        use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
+        use utoipa::openapi::security::{
+            ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme,
+        };
         let c = api.components.get_or_insert_with(Default::default);
-        c.add_security_scheme("bearer", SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()));
-        c.add_security_scheme("api_key", SecurityScheme::ApiKey(ApiKey::Header(ApiKeyValue::new("X-Api-Key"))));
+        c.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
+        c.add_security_scheme(
+            "api_key",
+            SecurityScheme::ApiKey(ApiKey::Header(ApiKeyValue::new("X-Api-Key"))),
+        );
     }
 }
 
@@ -93,7 +101,11 @@ fn cors(origins: &[String]) -> Option<CorsLayer> {
         CorsLayer::new()
             .allow_origin(allow)
             .allow_methods([Method::GET, Method::POST, Method::PATCH, Method::DELETE])
-            .allow_headers([header::AUTHORIZATION, header::CONTENT_TYPE, header::HeaderName::from_static("x-api-key")]),
+            .allow_headers([
+                header::AUTHORIZATION,
+                header::CONTENT_TYPE,
+                header::HeaderName::from_static("x-api-key"),
+            ]),
     )
 }
 
@@ -101,27 +113,46 @@ fn cors(origins: &[String]) -> Option<CorsLayer> {
 pub fn router(state: AppState) -> Router {
     let upload_limit = (state.config.api.max_upload_mib as usize).saturating_mul(1024 * 1024);
     let v1 = Router::new()
-        .route("/samples", get(samples::samples_list).post(samples::samples_create))
+        .route(
+            "/samples",
+            get(samples::samples_list).post(samples::samples_create),
+        )
         .route(
             "/samples/{id}",
-            get(samples::sample_get).patch(samples::sample_update).delete(samples::sample_delete),
+            get(samples::sample_get)
+                .patch(samples::sample_update)
+                .delete(samples::sample_delete),
         )
         .route(
             "/samples/{id}/afm",
-            get(afm::afm_list).post(afm::afm_upload).layer(DefaultBodyLimit::max(upload_limit)),
+            get(afm::afm_list)
+                .post(afm::afm_upload)
+                .layer(DefaultBodyLimit::max(upload_limit)),
         )
         .route("/afm/{id}", get(afm::afm_get))
-        .route("/sweeps", get(sweeps::sweeps_list).post(sweeps::sweeps_create))
+        .route(
+            "/sweeps",
+            get(sweeps::sweeps_list).post(sweeps::sweeps_create),
+        )
         .route("/sweeps/{id}", get(sweeps::sweep_get))
         .route("/sweeps/{id}/points", get(sweeps::sweep_points))
         .route("/sweeps/{id}/pause", post(sweeps::sweep_pause))
         .route("/sweeps/{id}/resume", post(sweeps::sweep_resume))
         .route("/sweeps/{id}/abort", post(sweeps::sweep_abort))
-        .route("/predictions", get(predictions::predictions_list).post(predictions::predictions_create))
+        .route(
+            "/predictions",
+            get(predictions::predictions_list).post(predictions::predictions_create),
+        )
         .route("/predictions/{id}", get(predictions::prediction_get))
-        .route("/predictions/{id}/compare", get(predictions::prediction_compare))
+        .route(
+            "/predictions/{id}/compare",
+            get(predictions::prediction_compare),
+        )
         .route("/predictions/{id}/plot", get(predictions::prediction_plot))
-        .route("/calibrations", get(predictions::calibrations_list).post(predictions::calibrations_create))
+        .route(
+            "/calibrations",
+            get(predictions::calibrations_list).post(predictions::calibrations_create),
+        )
         .route("/calibrations/{id}", get(predictions::calibration_get))
         .route("/jobs", get(jobs::jobs_list))
         .route("/jobs/{id}", get(jobs::job_get))
@@ -131,15 +162,24 @@ pub fn router(state: AppState) -> Router {
         .route("/instrument/home", post(instrument::instrument_home))
         .route("/instrument/move", post(instrument::instrument_move))
         .route("/instrument/stop", post(instrument::instrument_stop))
-        .layer(axum::middleware::from_fn_with_state(state.clone(), auth::require_key));
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            auth::require_key,
+        ));
     let ops = Router::new()
         .route("/metrics", get(metrics::metrics))
-        .layer(axum::middleware::from_fn_with_state(state.clone(), auth::require_key))
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            auth::require_key,
+        ))
         .route("/healthz", get(metrics::healthz));
     let mut app = Router::new()
         .nest("/api/v1", v1)
         .merge(ops)
-        .layer(axum::middleware::from_fn_with_state(state.clone(), metrics::count_requests))
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            metrics::count_requests,
+        ))
         .with_state(state.clone())
         .merge(SwaggerUi::new("/api/docs").url("/api/openapi.json", ApiDoc::openapi()));
     if let Some(c) = cors(&state.config.api.cors_origins) {

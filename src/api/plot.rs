@@ -55,15 +55,32 @@ where
     DB::ErrorType: 'static,
 {
     root.fill(&WHITE).map_err(err)?;
-    let positive = || spec.series.iter().flat_map(|s| s.values.iter().copied()).filter(|v| *v > 0.0 && v.is_finite());
+    let positive = || {
+        spec.series
+            .iter()
+            .flat_map(|s| s.values.iter().copied())
+            .filter(|v| *v > 0.0 && v.is_finite())
+    };
     let ymax = positive().fold(f64::MIN_POSITIVE, f64::max);
     // Show at most eight decades below the peak: the far wings are noise.
     let ymin = positive().fold(ymax, f64::min).max(ymax * 1e-8);
-    let (ylo, yhi) = if ymin < ymax { (ymin / 1.5, ymax * 1.5) } else { (ymax / 10.0, ymax * 10.0) };
-    let xs = || spec.series.iter().flat_map(|s| s.theta_l_deg.iter().copied());
+    let (ylo, yhi) = if ymin < ymax {
+        (ymin / 1.5, ymax * 1.5)
+    } else {
+        (ymax / 10.0, ymax * 10.0)
+    };
+    let xs = || {
+        spec.series
+            .iter()
+            .flat_map(|s| s.theta_l_deg.iter().copied())
+    };
     let xmin = xs().fold(f64::INFINITY, f64::min);
     let xmax = xs().fold(f64::NEG_INFINITY, f64::max);
-    let (xlo, xhi) = if xmin < xmax { (xmin, xmax) } else { (-90.0, 90.0) };
+    let (xlo, xhi) = if xmin < xmax {
+        (xmin, xmax)
+    } else {
+        (-90.0, 90.0)
+    };
     let mut chart = ChartBuilder::on(&root)
         .caption(&spec.title, (FAMILY, 22))
         .margin(15)
@@ -79,11 +96,21 @@ where
         .y_label_formatter(&|v| format!("{v:.1e}"))
         .draw()
         .map_err(err)?;
-    let colours = [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44), RGBColor(148, 103, 189)];
+    let colours = [
+        RGBColor(31, 119, 180),
+        RGBColor(214, 39, 40),
+        RGBColor(44, 160, 44),
+        RGBColor(148, 103, 189),
+    ];
     for (i, s) in spec.series.iter().enumerate() {
         let colour = colours[i % colours.len()];
-        let data: Vec<(f64, f64)> =
-            s.theta_l_deg.iter().zip(&s.values).filter(|(_, v)| **v > 0.0 && v.is_finite()).map(|(x, y)| (*x, *y)).collect();
+        let data: Vec<(f64, f64)> = s
+            .theta_l_deg
+            .iter()
+            .zip(&s.values)
+            .filter(|(_, v)| **v > 0.0 && v.is_finite())
+            .map(|(x, y)| (*x, *y))
+            .collect();
         if s.points {
             chart
                 .draw_series(data.iter().map(|&p| Circle::new(p, 3, colour.filled())))
@@ -95,7 +122,9 @@ where
                 .draw_series(LineSeries::new(data, colour.stroke_width(2)))
                 .map_err(err)?
                 .label(s.label.as_str())
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+                });
         }
     }
     chart
@@ -115,12 +144,18 @@ pub fn render(spec: &PlotSpec, format: PlotFormat) -> Result<Vec<u8>, PlotError>
     match format {
         PlotFormat::Svg => {
             let mut s = String::new();
-            draw(SVGBackend::with_string(&mut s, SIZE).into_drawing_area(), spec)?;
+            draw(
+                SVGBackend::with_string(&mut s, SIZE).into_drawing_area(),
+                spec,
+            )?;
             Ok(s.into_bytes())
         }
         PlotFormat::Png => {
             let mut rgb = vec![0u8; (SIZE.0 * SIZE.1 * 3) as usize];
-            draw(BitMapBackend::with_buffer(&mut rgb, SIZE).into_drawing_area(), spec)?;
+            draw(
+                BitMapBackend::with_buffer(&mut rgb, SIZE).into_drawing_area(),
+                spec,
+            )?;
             let mut out = Vec::new();
             let mut enc = png::Encoder::new(&mut out, SIZE.0, SIZE.1);
             enc.set_color(png::ColorType::Rgb);
@@ -142,8 +177,18 @@ mod tests {
             title: "Al-1".into(),
             y_label: "flux".into(),
             series: vec![
-                Series { label: "predicted".into(), theta_l_deg: vec![-40.0, -25.0, -10.0], values: vec![1.0, 100.0, 1.0], points: false },
-                Series { label: "measured".into(), theta_l_deg: vec![-40.0, -25.0], values: vec![1.2, 90.0], points: true },
+                Series {
+                    label: "predicted".into(),
+                    theta_l_deg: vec![-40.0, -25.0, -10.0],
+                    values: vec![1.0, 100.0, 1.0],
+                    points: false,
+                },
+                Series {
+                    label: "measured".into(),
+                    theta_l_deg: vec![-40.0, -25.0],
+                    values: vec![1.2, 90.0],
+                    points: true,
+                },
             ],
         }
     }

@@ -63,14 +63,25 @@ pub struct Created {
 }
 
 fn expand_range(r: &AngleRange) -> ApiResult<Vec<f64>> {
-    if !(r.from.is_finite() && r.to.is_finite() && r.step.is_finite() && r.step > 0.0 && r.from <= r.to) {
-        return Err(ApiError::bad("theta_l needs finite from <= to and a positive step"));
+    if !(r.from.is_finite()
+        && r.to.is_finite()
+        && r.step.is_finite()
+        && r.step > 0.0
+        && r.from <= r.to)
+    {
+        return Err(ApiError::bad(
+            "theta_l needs finite from <= to and a positive step",
+        ));
     }
     let n = ((r.to - r.from) / r.step + 1e-9).floor() as usize + 1;
     if n > 10_000 {
-        return Err(ApiError::bad(format!("theta_l gives {n} angles; at most 10000")));
+        return Err(ApiError::bad(format!(
+            "theta_l gives {n} angles; at most 10000"
+        )));
     }
-    Ok((0..n).map(|k| ((r.from + k as f64 * r.step) * 1e9).round() / 1e9).collect())
+    Ok((0..n)
+        .map(|k| ((r.from + k as f64 * r.step) * 1e9).round() / 1e9)
+        .collect())
 }
 
 #[utoipa::path(post, path = "/api/v1/predictions", tag = "predictions", request_body = PredictionCreate,
@@ -82,42 +93,71 @@ pub async fn predictions_create(
     let sample = s.store.sample_get(b.sample_id).await?;
     let theta_v_deg = b.theta_v_deg.unwrap_or(s.config.sweep.theta_v_deg);
     if !(theta_v_deg.is_finite() && theta_v_deg.abs() < 90.0) {
-        return Err(ApiError::bad(format!("theta_v_deg {theta_v_deg} must be in (-90, 90)")));
+        return Err(ApiError::bad(format!(
+            "theta_v_deg {theta_v_deg} must be in (-90, 90)"
+        )));
     }
     let theta_l_deg = match (&b.theta_l_deg, &b.theta_l) {
         (Some(_), Some(_)) => return Err(ApiError::bad("give theta_l_deg or theta_l, not both")),
         (Some(list), None) => list.clone(),
         (None, Some(r)) => expand_range(r)?,
-        (None, None) => expand_range(&AngleRange { from: -89.0, to: 89.0, step: 1.0 })?,
+        (None, None) => expand_range(&AngleRange {
+            from: -89.0,
+            to: 89.0,
+            step: 1.0,
+        })?,
     };
-    if theta_l_deg.is_empty() || theta_l_deg.iter().any(|t| !(t.is_finite() && t.abs() < 90.0)) {
-        return Err(ApiError::bad("theta_l angles must be finite and inside (-90, 90)"));
+    if theta_l_deg.is_empty()
+        || theta_l_deg
+            .iter()
+            .any(|t| !(t.is_finite() && t.abs() < 90.0))
+    {
+        return Err(ApiError::bad(
+            "theta_l angles must be finite and inside (-90, 90)",
+        ));
     }
     let wavelength_um = b.wavelength_um.unwrap_or(s.config.optics.wavelength_um);
     if !(wavelength_um.is_finite() && wavelength_um > 0.0) {
-        return Err(ApiError::bad(format!("wavelength_um {wavelength_um} must be positive")));
+        return Err(ApiError::bad(format!(
+            "wavelength_um {wavelength_um} must be positive"
+        )));
     }
     let (index, material_name) = match (&b.index, &b.material) {
         (Some(_), Some(_)) => return Err(ApiError::bad("give index or material, not both")),
-        (Some(text), None) => (material::parse_index(text).map_err(|e| ApiError::bad(e.to_string()))?, None),
+        (Some(text), None) => (
+            material::parse_index(text).map_err(|e| ApiError::bad(e.to_string()))?,
+            None,
+        ),
         (None, m) => {
             let name = m.clone().unwrap_or_else(|| sample.material.clone());
             let mat = material::lookup(&name).ok_or_else(|| {
                 let known: Vec<&str> = material::all().iter().map(|m| m.name).collect();
-                ApiError::bad(format!("unknown material {name:?}; known: {}; or give `index` as n+κi", known.join(", ")))
+                ApiError::bad(format!(
+                    "unknown material {name:?}; known: {}; or give `index` as n+κi",
+                    known.join(", ")
+                ))
             })?;
-            (mat.index_at(wavelength_um).map_err(|e| ApiError::bad(e.to_string()))?, Some(mat.name.to_string()))
+            (
+                mat.index_at(wavelength_um)
+                    .map_err(|e| ApiError::bad(e.to_string()))?,
+                Some(mat.name.to_string()),
+            )
         }
     };
     let azimuths_deg = b.azimuths_deg.unwrap_or_else(|| vec![0.0]);
     if azimuths_deg.is_empty() || azimuths_deg.iter().any(|a| !a.is_finite()) {
-        return Err(ApiError::bad("azimuths_deg must be a non-empty list of finite angles"));
+        return Err(ApiError::bad(
+            "azimuths_deg must be a non-empty list of finite angles",
+        ));
     }
     let all = s.store.afm_batch_ids(sample.id).await?;
     let batch_ids = match b.batch_ids {
         Some(ids) => {
             if let Some(bad) = ids.iter().find(|id| !all.contains(id)) {
-                return Err(ApiError::bad(format!("AFM batch {bad} does not belong to sample {}", sample.id)));
+                return Err(ApiError::bad(format!(
+                    "AFM batch {bad} does not belong to sample {}",
+                    sample.id
+                )));
             }
             ids
         }
@@ -138,10 +178,25 @@ pub async fn predictions_create(
         material: material_name,
         azimuths_deg,
     };
-    let method = serde_json::to_value(params.method).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default();
-    let params_json = serde_json::to_value(&params).map_err(|e| ApiError::Internal(e.to_string()))?;
-    let prediction = s.store.prediction_create(sample.id, &method, &params_json, &batch_ids).await?;
-    let job = s.queue.enqueue(JobSpec::Predict { prediction_id: prediction.id }, b.priority).await?;
+    let method = serde_json::to_value(params.method)
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_string))
+        .unwrap_or_default();
+    let params_json =
+        serde_json::to_value(&params).map_err(|e| ApiError::Internal(e.to_string()))?;
+    let prediction = s
+        .store
+        .prediction_create(sample.id, &method, &params_json, &batch_ids)
+        .await?;
+    let job = s
+        .queue
+        .enqueue(
+            JobSpec::Predict {
+                prediction_id: prediction.id,
+            },
+            b.priority,
+        )
+        .await?;
     Ok((StatusCode::ACCEPTED, Json(Created { prediction, job })))
 }
 
@@ -152,7 +207,10 @@ pub struct ListFilter {
 
 #[utoipa::path(get, path = "/api/v1/predictions", tag = "predictions", params(ListFilter),
     responses((status = 200, description = "predictions, newest first")))]
-pub async fn predictions_list(State(s): State<AppState>, Query(f): Query<ListFilter>) -> ApiResult<Json<Vec<PredictionRow>>> {
+pub async fn predictions_list(
+    State(s): State<AppState>,
+    Query(f): Query<ListFilter>,
+) -> ApiResult<Json<Vec<PredictionRow>>> {
     Ok(Json(s.store.prediction_list(f.sample_id).await?))
 }
 
@@ -178,17 +236,26 @@ pub async fn prediction_get(
         Some("csv") => true,
         Some("json") | None => {
             f.format.is_none()
-                && headers.get(header::ACCEPT).and_then(|v| v.to_str().ok()).is_some_and(|a| a.contains("text/csv"))
+                && headers
+                    .get(header::ACCEPT)
+                    .and_then(|v| v.to_str().ok())
+                    .is_some_and(|a| a.contains("text/csv"))
         }
         Some(other) => return Err(ApiError::bad(format!("format {other:?}: use json or csv"))),
     };
     if !wants_csv {
         return Ok(Json(s.store.prediction_get(id).await?).into_response());
     }
-    let kind = if f.components { CsvKind::Components } else { CsvKind::Intensity };
+    let kind = if f.components {
+        CsvKind::Components
+    } else {
+        CsvKind::Intensity
+    };
     match s.store.prediction_csv(id, kind).await? {
         Some(csv) => Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], csv).into_response()),
-        None => Err(ApiError::Conflict(format!("prediction {id} is not done yet; poll its job"))),
+        None => Err(ApiError::Conflict(format!(
+            "prediction {id} is not done yet; poll its job"
+        ))),
     }
 }
 
@@ -220,7 +287,9 @@ pub struct Comparison {
 async fn done_prediction(s: &AppState, id: i64) -> ApiResult<(PredictionRow, Sample)> {
     let p = s.store.prediction_get(id).await?;
     if p.state != PredictionState::Done {
-        return Err(ApiError::Conflict(format!("prediction {id} is {:?}, not done", p.state).to_lowercase()));
+        return Err(ApiError::Conflict(
+            format!("prediction {id} is {:?}, not done", p.state).to_lowercase(),
+        ));
     }
     let sample = s.store.sample_get(p.sample_id).await?;
     Ok((p, sample))
@@ -230,16 +299,28 @@ async fn sweep_for(s: &AppState, sample: &Sample, sweep_id: Option<i64>) -> ApiR
     if let Some(id) = sweep_id {
         let sw = s.store.sweep_get(id).await?;
         if sw.sample_id != sample.id {
-            return Err(ApiError::bad(format!("sweep {id} measured sample {}, not sample {}", sw.sample_id, sample.id)));
+            return Err(ApiError::bad(format!(
+                "sweep {id} measured sample {}, not sample {}",
+                sw.sample_id, sample.id
+            )));
         }
         return Ok(Some(id));
     }
-    Ok(s.store.sweep_list(Some(sample.id)).await?.into_iter().find(|sw| sw.points_stored >= 2).map(|sw| sw.id))
+    Ok(s.store
+        .sweep_list(Some(sample.id))
+        .await?
+        .into_iter()
+        .find(|sw| sw.points_stored >= 2)
+        .map(|sw| sw.id))
 }
 
 fn paired(p: &PredictionRow, points: &[crate::store::sweeps::SweepPoint]) -> compare::Paired {
     let curves = p.result.as_ref().expect("done predictions have results");
-    compare::pair(&compare::measured_curve(points), &curves.theta_l_deg, &curves.mean_intensity())
+    compare::pair(
+        &compare::measured_curve(points),
+        &curves.theta_l_deg,
+        &curves.mean_intensity(),
+    )
 }
 
 #[utoipa::path(get, path = "/api/v1/predictions/{id}/compare", tag = "predictions", params(("id" = i64, Path), CompareQuery),
@@ -260,12 +341,16 @@ pub async fn prediction_compare(
             ))
         })?,
     };
-    let sweep_id = sweep_for(&s, &sample, q.sweep_id)
-        .await?
-        .ok_or_else(|| ApiError::Conflict(format!("sample {} has no sweep with points to compare with", sample.id)))?;
+    let sweep_id = sweep_for(&s, &sample, q.sweep_id).await?.ok_or_else(|| {
+        ApiError::Conflict(format!(
+            "sample {} has no sweep with points to compare with",
+            sample.id
+        ))
+    })?;
     let points = s.store.sweep_points(sweep_id).await?;
     let pr = paired(&p, &points);
-    let agreement = compare::agreement(&pr, cal.g).map_err(|e| ApiError::Conflict(e.to_string()))?;
+    let agreement =
+        compare::agreement(&pr, cal.g).map_err(|e| ApiError::Conflict(e.to_string()))?;
     Ok(Json(Comparison {
         prediction_id: id,
         sweep_id,
@@ -289,7 +374,11 @@ pub struct PlotQuery {
 
 #[utoipa::path(get, path = "/api/v1/predictions/{id}/plot", tag = "predictions", params(("id" = i64, Path), PlotQuery),
     responses((status = 200, description = "SVG or PNG: predicted curves, and the measured sweep when one exists")))]
-pub async fn prediction_plot(State(s): State<AppState>, Path(id): Path<i64>, Query(q): Query<PlotQuery>) -> ApiResult<Response> {
+pub async fn prediction_plot(
+    State(s): State<AppState>,
+    Path(id): Path<i64>,
+    Query(q): Query<PlotQuery>,
+) -> ApiResult<Response> {
     let format = match q.format.as_deref() {
         None | Some("svg") => PlotFormat::Svg,
         Some("png") => PlotFormat::Png,
@@ -299,7 +388,11 @@ pub async fn prediction_plot(State(s): State<AppState>, Path(id): Path<i64>, Que
     let curves = p.result.clone().expect("done predictions have results");
     let cal = match q.calibration_id {
         Some(cid) => Some(s.store.calibration_get(cid).await?),
-        None => s.store.calibration_latest(&sample.material, &s.config.optics.setup).await?,
+        None => {
+            s.store
+                .calibration_latest(&sample.material, &s.config.optics.setup)
+                .await?
+        }
     };
     let sweep = sweep_for(&s, &sample, q.sweep_id).await?;
     // Measured points are drawn only when the prediction is in counts/s too: with a
@@ -333,9 +426,21 @@ pub async fn prediction_plot(State(s): State<AppState>, Path(id): Path<i64>, Que
             points: true,
         });
     }
-    let y_label = if in_counts { "counts/s".to_string() } else { "flux Φ (um², G = 1)".to_string() };
+    let y_label = if in_counts {
+        "counts/s".to_string()
+    } else {
+        "flux Φ (um², G = 1)".to_string()
+    };
     let spec = PlotSpec {
-        title: format!("{} — prediction {id}{}", sample.name, if note.is_empty() { String::new() } else { format!(" ({note})") }),
+        title: format!(
+            "{} — prediction {id}{}",
+            sample.name,
+            if note.is_empty() {
+                String::new()
+            } else {
+                format!(" ({note})")
+            }
+        ),
         y_label,
         series,
     };
@@ -402,6 +507,9 @@ pub async fn calibrations_list(State(s): State<AppState>) -> ApiResult<Json<Vec<
 
 #[utoipa::path(get, path = "/api/v1/calibrations/{id}", tag = "calibrations", params(("id" = i64, Path)),
     responses((status = 200, description = "the calibration")))]
-pub async fn calibration_get(State(s): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<Calibration>> {
+pub async fn calibration_get(
+    State(s): State<AppState>,
+    Path(id): Path<i64>,
+) -> ApiResult<Json<Calibration>> {
     Ok(Json(s.store.calibration_get(id).await?))
 }

@@ -36,14 +36,21 @@ fn check_name(name: &str) -> ApiResult<()> {
 
 #[utoipa::path(post, path = "/api/v1/samples", request_body = SampleCreate, tag = "samples",
     responses((status = 201, description = "created"), (status = 409, description = "name taken")))]
-pub async fn samples_create(State(s): State<AppState>, Json(b): Json<SampleCreate>) -> ApiResult<(StatusCode, Json<Sample>)> {
+pub async fn samples_create(
+    State(s): State<AppState>,
+    Json(b): Json<SampleCreate>,
+) -> ApiResult<(StatusCode, Json<Sample>)> {
     check_name(&b.name)?;
     if b.material.trim().is_empty() {
         return Err(ApiError::bad("material must not be empty (e.g. \"Al\")"));
     }
     let sample = s
         .store
-        .sample_create(NewSample { name: b.name.trim().to_string(), material: b.material.trim().to_string(), notes: b.notes })
+        .sample_create(NewSample {
+            name: b.name.trim().to_string(),
+            material: b.material.trim().to_string(),
+            notes: b.notes,
+        })
         .await?;
     Ok((StatusCode::CREATED, Json(sample)))
 }
@@ -61,17 +68,28 @@ pub async fn sample_get(State(s): State<AppState>, Path(id): Path<i64>) -> ApiRe
 
 #[utoipa::path(patch, path = "/api/v1/samples/{id}", tag = "samples", params(("id" = i64, Path)), request_body = SamplePatch,
     responses((status = 200, description = "updated")))]
-pub async fn sample_update(State(s): State<AppState>, Path(id): Path<i64>, Json(b): Json<SamplePatch>) -> ApiResult<Json<Sample>> {
+pub async fn sample_update(
+    State(s): State<AppState>,
+    Path(id): Path<i64>,
+    Json(b): Json<SamplePatch>,
+) -> ApiResult<Json<Sample>> {
     if let Some(n) = &b.name {
         check_name(n)?;
     }
-    let u = SampleUpdate { name: b.name, material: b.material, notes: b.notes };
+    let u = SampleUpdate {
+        name: b.name,
+        material: b.material,
+        notes: b.notes,
+    };
     Ok(Json(s.store.sample_update(id, u).await?))
 }
 
 #[utoipa::path(delete, path = "/api/v1/samples/{id}", tag = "samples", params(("id" = i64, Path)),
     responses((status = 204, description = "deleted"), (status = 409, description = "the sample has sweeps")))]
-pub async fn sample_delete(State(s): State<AppState>, Path(id): Path<i64>) -> ApiResult<StatusCode> {
+pub async fn sample_delete(
+    State(s): State<AppState>,
+    Path(id): Path<i64>,
+) -> ApiResult<StatusCode> {
     s.store.sample_delete(id).await?;
     Ok(StatusCode::NO_CONTENT)
 }

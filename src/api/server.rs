@@ -13,9 +13,9 @@ use crate::queue::worker::run_lane;
 use crate::queue::{Control, JobSpec, Lane, Queue, QueueError};
 use crate::store::sweeps::SweepState;
 use crate::store::{Store, StoreError};
+use crate::sweep::Instruments;
 use crate::sweep::executor::InstrumentRunner;
 use crate::sweep::rig::{self, RigError};
-use crate::sweep::Instruments;
 use rand::RngCore;
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -39,9 +39,15 @@ pub enum ServerError {
     #[error(transparent)]
     Instruments(#[from] RigError),
     #[error("cannot listen on {addr}: {source}")]
-    Bind { addr: SocketAddr, source: std::io::Error },
+    Bind {
+        addr: SocketAddr,
+        source: std::io::Error,
+    },
     #[error("API key file {path}: {source}")]
-    KeyFile { path: String, source: std::io::Error },
+    KeyFile {
+        path: String,
+        source: std::io::Error,
+    },
 }
 
 pub struct RunningServer {
@@ -62,7 +68,10 @@ fn api_keys(cfg: &Config, store: &Store) -> Result<(Vec<String>, bool), ServerEr
         return Ok((cfg.api.keys.clone(), false));
     }
     let path = store.data_dir().path(KEY_FILE);
-    let err = |source| ServerError::KeyFile { path: path.display().to_string(), source };
+    let err = |source| ServerError::KeyFile {
+        path: path.display().to_string(),
+        source,
+    };
     if let Ok(text) = std::fs::read_to_string(&path) {
         let key = text.trim().to_string();
         if key.len() >= 16 {
@@ -72,10 +81,13 @@ fn api_keys(cfg: &Config, store: &Store) -> Result<(Vec<String>, bool), ServerEr
     let mut raw = [0u8; 24];
     rand::rngs::OsRng.fill_bytes(&mut raw);
     let key: String = raw.iter().map(|b| format!("{b:02x}")).collect();
-    store.data_dir().write_atomic(KEY_FILE, format!("{key}\n").as_bytes()).map_err(|e| match e {
-        StoreError::File { source, .. } => err(source),
-        other => err(std::io::Error::other(other.to_string())),
-    })?;
+    store
+        .data_dir()
+        .write_atomic(KEY_FILE, format!("{key}\n").as_bytes())
+        .map_err(|e| match e {
+            StoreError::File { source, .. } => err(source),
+            other => err(std::io::Error::other(other.to_string())),
+        })?;
     #[cfg(unix)]
     {
         use std::os::unix::fs::PermissionsExt;
@@ -87,10 +99,18 @@ fn api_keys(cfg: &Config, store: &Store) -> Result<(Vec<String>, bool), ServerEr
 /// Marks sweeps whose jobs the previous process left running as interrupted.
 async fn recover(queue: &Queue, store: &Store) -> Result<(), ServerError> {
     for job in queue.recover().await? {
-        tracing::warn!(job = job.id, kind = job.spec.kind(), "job was running when the server stopped; now interrupted");
+        tracing::warn!(
+            job = job.id,
+            kind = job.spec.kind(),
+            "job was running when the server stopped; now interrupted"
+        );
         if let JobSpec::Sweep { sweep_id } = job.spec {
             store
-                .sweep_set_state(sweep_id, SweepState::Interrupted, Some("server stopped mid-sweep; resume to continue"))
+                .sweep_set_state(
+                    sweep_id,
+                    SweepState::Interrupted,
+                    Some("server stopped mid-sweep; resume to continue"),
+                )
                 .await?;
         }
     }
@@ -121,30 +141,63 @@ pub async fn start(config: Config) -> Result<RunningServer, ServerError> {
 
     let (shutdown, shutdown_rx) = watch::channel(false);
     let mut workers = Vec::new();
-    let instrument_runner =
-        Arc::new(InstrumentRunner { store: store.clone(), queue: queue.clone(), instruments, config: config.clone() });
-    workers.push(tokio::spawn(run_lane(queue.clone(), Lane::Instrument, instrument_runner, shutdown_rx.clone())));
-    let compute_runner = Arc::new(ComputeRunner { store: store.clone() });
+    let instrument_runner = Arc::new(InstrumentRunner {
+        store: store.clone(),
+        queue: queue.clone(),
+        instruments,
+        config: config.clone(),
+    });
+    workers.push(tokio::spawn(run_lane(
+        queue.clone(),
+        Lane::Instrument,
+        instrument_runner,
+        shutdown_rx.clone(),
+    )));
+    let compute_runner = Arc::new(ComputeRunner {
+        store: store.clone(),
+    });
     for _ in 0..config.workers.compute {
-        workers.push(tokio::spawn(run_lane(queue.clone(), Lane::Compute, compute_runner.clone(), shutdown_rx.clone())));
+        workers.push(tokio::spawn(run_lane(
+            queue.clone(),
+            Lane::Compute,
+            compute_runner.clone(),
+            shutdown_rx.clone(),
+        )));
     }
 
     let listener = tokio::net::TcpListener::bind(config.listen)
         .await
-        .map_err(|source| ServerError::Bind { addr: config.listen, source })?;
-    let addr = listener.local_addr().map_err(|source| ServerError::Bind { addr: config.listen, source })?;
+        .map_err(|source| ServerError::Bind {
+            addr: config.listen,
+            source,
+        })?;
+    let addr = listener.local_addr().map_err(|source| ServerError::Bind {
+        addr: config.listen,
+        source,
+    })?;
     let app = router(state.clone());
     let mut stop_http = shutdown_rx.clone();
     let http = tokio::spawn(async move {
         let graceful = async move {
             let _ = stop_http.wait_for(|s| *s).await;
         };
-        if let Err(e) = axum::serve(listener, app).with_graceful_shutdown(graceful).await {
+        if let Err(e) = axum::serve(listener, app)
+            .with_graceful_shutdown(graceful)
+            .await
+        {
             tracing::error!(error = %e, "HTTP server failed");
         }
     });
     tracing::info!(%addr, data_dir = %config.data_dir.display(), "gonio serving");
-    Ok(RunningServer { addr, api_key: keys[0].clone(), key_generated, state, shutdown, http, workers })
+    Ok(RunningServer {
+        addr,
+        api_key: keys[0].clone(),
+        key_generated,
+        state,
+        shutdown,
+        http,
+        workers,
+    })
 }
 
 impl RunningServer {
@@ -160,7 +213,9 @@ impl RunningServer {
             }
         };
         if tokio::time::timeout(SHUTDOWN_GRACE, wait).await.is_err() {
-            tracing::warn!("some jobs did not reach a safe point in time; they will be marked interrupted at the next start");
+            tracing::warn!(
+                "some jobs did not reach a safe point in time; they will be marked interrupted at the next start"
+            );
         }
         self.state.instruments.stop_motor().await;
         let _ = tokio::time::timeout(Duration::from_secs(10), self.http).await;

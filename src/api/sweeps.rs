@@ -55,15 +55,29 @@ pub struct SweepDetail {
 }
 
 fn prepare(s: &AppState, overrides: &serde_json::Value) -> ApiResult<DryRun> {
-    let overrides = if overrides.is_null() { serde_json::json!({}) } else { overrides.clone() };
+    let overrides = if overrides.is_null() {
+        serde_json::json!({})
+    } else {
+        overrides.clone()
+    };
     let plan = SweepPlan::from_json(&s.config.sweep, &overrides)?;
     let limits = plan::Limits::from_motor_table(&s.config.motor.driver)?;
     let steps = plan.expand();
     // Sweeps start from home (0°) in the worst case; the executor re-checks from the real position.
     let violations = plan::check_limits(&steps, &limits, 0.0);
-    let capture_s = s.instruments.detector.capture_time_s(plan.bracket.as_ref()).map_err(ApiError::bad)?;
-    let estimated_duration_s = plan::estimate_duration(&steps, &limits, 0.0, plan.settle_s, capture_s);
-    Ok(DryRun { plan, steps, violations, estimated_duration_s })
+    let capture_s = s
+        .instruments
+        .detector
+        .capture_time_s(plan.bracket.as_ref())
+        .map_err(ApiError::bad)?;
+    let estimated_duration_s =
+        plan::estimate_duration(&steps, &limits, 0.0, plan.settle_s, capture_s);
+    Ok(DryRun {
+        plan,
+        steps,
+        violations,
+        estimated_duration_s,
+    })
 }
 
 #[utoipa::path(post, path = "/api/v1/sweeps", tag = "sweeps", request_body = SweepCreate, params(CreateQuery),
@@ -82,17 +96,34 @@ pub async fn sweeps_create(
     }
     if !dry.violations.is_empty() {
         return Err(ApiError::Unprocessable {
-            message: format!("the plan has {} limit violation(s); see details, or POST with ?dry_run=true", dry.violations.len()),
+            message: format!(
+                "the plan has {} limit violation(s); see details, or POST with ?dry_run=true",
+                dry.violations.len()
+            ),
             details: serde_json::to_value(&dry.violations).unwrap_or_default(),
         });
     }
-    let plan_json = serde_json::to_value(&dry.plan).map_err(|e| ApiError::Internal(e.to_string()))?;
+    let plan_json =
+        serde_json::to_value(&dry.plan).map_err(|e| ApiError::Internal(e.to_string()))?;
     let sweep = s
         .store
-        .sweep_create(sample.id, &plan_json, dry.plan.theta_v_deg, &dry.plan.azimuths_deg, dry.steps.len())
+        .sweep_create(
+            sample.id,
+            &plan_json,
+            dry.plan.theta_v_deg,
+            &dry.plan.azimuths_deg,
+            dry.steps.len(),
+        )
         .await?;
-    let job = s.queue.enqueue(JobSpec::Sweep { sweep_id: sweep.id }, b.priority).await?;
-    let created = SweepCreated { sweep, job, estimated_duration_s: dry.estimated_duration_s };
+    let job = s
+        .queue
+        .enqueue(JobSpec::Sweep { sweep_id: sweep.id }, b.priority)
+        .await?;
+    let created = SweepCreated {
+        sweep,
+        job,
+        estimated_duration_s: dry.estimated_duration_s,
+    };
     Ok((StatusCode::ACCEPTED, Json(created)).into_response())
 }
 
@@ -102,13 +133,19 @@ pub struct ListFilter {
 }
 
 #[utoipa::path(get, path = "/api/v1/sweeps", tag = "sweeps", params(ListFilter), responses((status = 200, description = "sweeps, newest first")))]
-pub async fn sweeps_list(State(s): State<AppState>, Query(f): Query<ListFilter>) -> ApiResult<Json<Vec<Sweep>>> {
+pub async fn sweeps_list(
+    State(s): State<AppState>,
+    Query(f): Query<ListFilter>,
+) -> ApiResult<Json<Vec<Sweep>>> {
     Ok(Json(s.store.sweep_list(f.sample_id).await?))
 }
 
 #[utoipa::path(get, path = "/api/v1/sweeps/{id}", tag = "sweeps", params(("id" = i64, Path)),
     responses((status = 200, description = "the sweep with its job (progress, ETA)")))]
-pub async fn sweep_get(State(s): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<SweepDetail>> {
+pub async fn sweep_get(
+    State(s): State<AppState>,
+    Path(id): Path<i64>,
+) -> ApiResult<Json<SweepDetail>> {
     let sweep = s.store.sweep_get(id).await?;
     let job = s.queue.job_for_sweep(id).await?;
     Ok(Json(SweepDetail { sweep, job }))
@@ -116,23 +153,36 @@ pub async fn sweep_get(State(s): State<AppState>, Path(id): Path<i64>) -> ApiRes
 
 #[utoipa::path(get, path = "/api/v1/sweeps/{id}/points", tag = "sweeps", params(("id" = i64, Path)),
     responses((status = 200, description = "stored points in step order")))]
-pub async fn sweep_points(State(s): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<Vec<SweepPoint>>> {
+pub async fn sweep_points(
+    State(s): State<AppState>,
+    Path(id): Path<i64>,
+) -> ApiResult<Json<Vec<SweepPoint>>> {
     s.store.sweep_get(id).await?;
     Ok(Json(s.store.sweep_points(id).await?))
 }
 
 async fn sweep_job(s: &AppState, id: i64) -> ApiResult<(Sweep, Job)> {
     let sweep = s.store.sweep_get(id).await?;
-    let job = s.queue.job_for_sweep(id).await?.ok_or_else(|| ApiError::Internal(format!("sweep {id} has no job")))?;
+    let job = s
+        .queue
+        .job_for_sweep(id)
+        .await?
+        .ok_or_else(|| ApiError::Internal(format!("sweep {id} has no job")))?;
     Ok((sweep, job))
 }
 
 #[utoipa::path(post, path = "/api/v1/sweeps/{id}/pause", tag = "sweeps", params(("id" = i64, Path)),
     responses((status = 202, description = "the sweep pauses after the current point"), (status = 409, description = "not running")))]
-pub async fn sweep_pause(State(s): State<AppState>, Path(id): Path<i64>) -> ApiResult<(StatusCode, Json<Sweep>)> {
+pub async fn sweep_pause(
+    State(s): State<AppState>,
+    Path(id): Path<i64>,
+) -> ApiResult<(StatusCode, Json<Sweep>)> {
     let (sweep, job) = sweep_job(&s, id).await?;
     if job.state != JobState::Running || !s.queue.signal(job.id, Control::Pause) {
-        return Err(ApiError::Conflict(format!("sweep {id} is {}, not running", sweep.state.as_str())));
+        return Err(ApiError::Conflict(format!(
+            "sweep {id} is {}, not running",
+            sweep.state.as_str()
+        )));
     }
     Ok((StatusCode::ACCEPTED, Json(s.store.sweep_get(id).await?)))
 }
@@ -140,15 +190,25 @@ pub async fn sweep_pause(State(s): State<AppState>, Path(id): Path<i64>) -> ApiR
 #[utoipa::path(post, path = "/api/v1/sweeps/{id}/resume", tag = "sweeps", params(("id" = i64, Path)),
     responses((status = 202, description = "a paused sweep continues; an interrupted one is queued and resumes after its last stored point"),
               (status = 409, description = "neither paused nor interrupted")))]
-pub async fn sweep_resume(State(s): State<AppState>, Path(id): Path<i64>) -> ApiResult<(StatusCode, Json<Sweep>)> {
+pub async fn sweep_resume(
+    State(s): State<AppState>,
+    Path(id): Path<i64>,
+) -> ApiResult<(StatusCode, Json<Sweep>)> {
     let (sweep, job) = sweep_job(&s, id).await?;
     match job.state {
         JobState::Running if s.queue.signal(job.id, Control::Run) => {}
         JobState::Interrupted => {
             s.queue.resume(job.id).await?;
-            s.store.sweep_set_state(id, SweepState::Queued, None).await?;
+            s.store
+                .sweep_set_state(id, SweepState::Queued, None)
+                .await?;
         }
-        _ => return Err(ApiError::Conflict(format!("sweep {id} is {}; only paused or interrupted sweeps resume", sweep.state.as_str()))),
+        _ => {
+            return Err(ApiError::Conflict(format!(
+                "sweep {id} is {}; only paused or interrupted sweeps resume",
+                sweep.state.as_str()
+            )));
+        }
     }
     Ok((StatusCode::ACCEPTED, Json(s.store.sweep_get(id).await?)))
 }
@@ -156,11 +216,16 @@ pub async fn sweep_resume(State(s): State<AppState>, Path(id): Path<i64>) -> Api
 #[utoipa::path(post, path = "/api/v1/sweeps/{id}/abort", tag = "sweeps", params(("id" = i64, Path)),
     responses((status = 202, description = "aborted (queued) or stopping after the motor is stopped (running)"),
               (status = 409, description = "already finished")))]
-pub async fn sweep_abort(State(s): State<AppState>, Path(id): Path<i64>) -> ApiResult<(StatusCode, Json<Sweep>)> {
+pub async fn sweep_abort(
+    State(s): State<AppState>,
+    Path(id): Path<i64>,
+) -> ApiResult<(StatusCode, Json<Sweep>)> {
     let (_, job) = sweep_job(&s, id).await?;
     let job = s.queue.cancel(job.id).await?;
     if job.state == JobState::Cancelled {
-        s.store.sweep_set_state(id, SweepState::Aborted, Some("aborted before it ran")).await?;
+        s.store
+            .sweep_set_state(id, SweepState::Aborted, Some("aborted before it ran"))
+            .await?;
     } else {
         // Running: stop the stage now rather than at the end of the current move.
         s.instruments.stop_motor().await;

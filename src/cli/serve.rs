@@ -48,11 +48,16 @@ pub fn load_config(args: &ServeArgs) -> anyhow::Result<Config> {
 
 pub fn run(args: ServeArgs) -> anyhow::Result<ExitCode> {
     let cfg = load_config(&args)?;
-    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("cannot start the async runtime")?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
     runtime.block_on(async move {
         let data_dir = cfg.data_dir.clone();
         let simulated = cfg.motor.is_sim();
-        let srv = server::start(cfg).await.context("cannot start the service")?;
+        let srv = server::start(cfg)
+            .await
+            .context("cannot start the service")?;
         // stdout, so scripts (and the crash test) can read where to connect.
         println!("gonio listening on http://{}", srv.addr);
         println!("API docs: http://{}/api/docs", srv.addr);

@@ -63,10 +63,18 @@ pub struct ComputeRunner {
 impl ComputeRunner {
     async fn predict(&self, prediction_id: i64) -> Result<(), (String, bool)> {
         let internal = |e: StoreError| (e.to_string(), matches!(e, StoreError::Db { .. }));
-        let row = self.store.prediction_get(prediction_id).await.map_err(internal)?;
-        let params: PredictionParams =
-            serde_json::from_value(row.params.clone()).map_err(|e| (format!("stored parameters unreadable: {e}"), false))?;
-        let sets = self.store.afm_profile_sets(&row.batch_ids).await.map_err(internal)?;
+        let row = self
+            .store
+            .prediction_get(prediction_id)
+            .await
+            .map_err(internal)?;
+        let params: PredictionParams = serde_json::from_value(row.params.clone())
+            .map_err(|e| (format!("stored parameters unreadable: {e}"), false))?;
+        let sets = self
+            .store
+            .afm_profile_sets(&row.batch_ids)
+            .await
+            .map_err(internal)?;
         let labels: Vec<String> = params.azimuths_deg.iter().map(|a| format!("{a}")).collect();
         let req = params.request();
         // CPU-heavy and synchronous: a blocking thread, so the API keeps answering.
@@ -74,19 +82,31 @@ impl ComputeRunner {
             let p = physics::predict(&sets, &req).map_err(|e| e.to_string())?;
             let mut csv = Vec::new();
             let mut csv_components = Vec::new();
-            p.write_csv(&mut csv, false, &labels).map_err(|e| e.to_string())?;
-            p.write_csv(&mut csv_components, true, &labels).map_err(|e| e.to_string())?;
+            p.write_csv(&mut csv, false, &labels)
+                .map_err(|e| e.to_string())?;
+            p.write_csv(&mut csv_components, true, &labels)
+                .map_err(|e| e.to_string())?;
             let report = serde_json::to_value(&p.report).map_err(|e| e.to_string())?;
-            Ok((curves_of(&p), report, String::from_utf8_lossy(&csv).into_owned(), String::from_utf8_lossy(&csv_components).into_owned()))
+            Ok((
+                curves_of(&p),
+                report,
+                String::from_utf8_lossy(&csv).into_owned(),
+                String::from_utf8_lossy(&csv_components).into_owned(),
+            ))
         })
         .await
         .map_err(|e| (format!("prediction worker panicked: {e}"), false))?;
         match computed {
-            Ok((curves, report, csv, csv_c)) => {
-                self.store.prediction_finish(prediction_id, &curves, &report, &csv, &csv_c).await.map_err(internal)
-            }
+            Ok((curves, report, csv, csv_c)) => self
+                .store
+                .prediction_finish(prediction_id, &curves, &report, &csv, &csv_c)
+                .await
+                .map_err(internal),
             Err(e) => {
-                self.store.prediction_fail(prediction_id, &e).await.map_err(internal)?;
+                self.store
+                    .prediction_fail(prediction_id, &e)
+                    .await
+                    .map_err(internal)?;
                 Err((e, false))
             }
         }
@@ -96,7 +116,10 @@ impl ComputeRunner {
 impl Runner for ComputeRunner {
     async fn run(&self, job: Job, control: ControlRx) -> JobOutcome {
         let JobSpec::Predict { prediction_id } = job.spec else {
-            return JobOutcome::Failed { error: format!("{} is not a compute job", job.spec.kind()), transient: false };
+            return JobOutcome::Failed {
+                error: format!("{} is not a compute job", job.spec.kind()),
+                transient: false,
+            };
         };
         // A prediction is one uninterruptible computation: a cancel is honoured before it
         // starts and after it ends (the result is then discarded).
@@ -110,10 +133,13 @@ impl Runner for ComputeRunner {
                 Err((error, transient)) => JobOutcome::Failed { error, transient },
             }
         };
-        if outcome == JobOutcome::Cancelled {
-            if let Err(e) = self.store.prediction_fail(prediction_id, "cancelled by the operator").await {
-                tracing::error!(prediction = prediction_id, error = %e, "could not record the cancel");
-            }
+        if outcome == JobOutcome::Cancelled
+            && let Err(e) = self
+                .store
+                .prediction_fail(prediction_id, "cancelled by the operator")
+                .await
+        {
+            tracing::error!(prediction = prediction_id, error = %e, "could not record the cancel");
         }
         outcome
     }

@@ -31,7 +31,11 @@ pub enum QueueError {
     #[error(transparent)]
     Store(#[from] StoreError),
     #[error("job {id} is {state}; it cannot go to {to}")]
-    Transition { id: i64, state: JobState, to: JobState },
+    Transition {
+        id: i64,
+        state: JobState,
+        to: JobState,
+    },
     #[error("job {id} does not exist")]
     NotFound { id: i64 },
     #[error("job {id}: {message}")]
@@ -129,7 +133,10 @@ pub struct HistoryEntry {
 pub enum JobOutcome {
     Succeeded,
     /// `transient`: worth retrying (a serial timeout, a busy camera); otherwise final.
-    Failed { error: String, transient: bool },
+    Failed {
+        error: String,
+        transient: bool,
+    },
     /// The job saw [`Control::Cancel`] and stopped at a safe point.
     Cancelled,
     /// The server is shutting down; the job reached a safe point and can be resumed.
@@ -163,7 +170,8 @@ fn row_to_job(r: &sqlx::sqlite::SqliteRow) -> Result<Job, QueueError> {
     let state: String = r.get("state");
     let lane: String = r.get("lane");
     let exit: Option<String> = r.get("exit_status");
-    let bad = |what: &str, v: &str| StoreError::Conflict(format!("job row has unknown {what} {v:?}"));
+    let bad =
+        |what: &str, v: &str| StoreError::Conflict(format!("job row has unknown {what} {v:?}"));
     Ok(Job {
         id: r.get("id"),
         spec: from_json("job payload", r.get::<&str, _>("payload"))?,
@@ -179,7 +187,10 @@ fn row_to_job(r: &sqlx::sqlite::SqliteRow) -> Result<Job, QueueError> {
         max_attempts: r.get("max_attempts"),
         not_before: r.get("not_before"),
         cancel_requested: r.get::<i64, _>("cancel_requested") != 0,
-        progress: r.get::<Option<&str>, _>("progress").map(|t| from_json("job progress", t)).transpose()?,
+        progress: r
+            .get::<Option<&str>, _>("progress")
+            .map(|t| from_json("job progress", t))
+            .transpose()?,
         exit_status: match exit.as_deref() {
             None => None,
             Some("success") => Some(ExitStatus::Success),
@@ -221,7 +232,12 @@ impl Queue {
     /// Adds a job at the back of its priority class.
     pub async fn enqueue(&self, spec: JobSpec, priority: i64) -> Result<Job, QueueError> {
         let now = now_ms();
-        let mut tx = self.store.pool().begin().await.map_err(StoreError::db("enqueue job"))?;
+        let mut tx = self
+            .store
+            .pool()
+            .begin()
+            .await
+            .map_err(StoreError::db("enqueue job"))?;
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO jobs (kind, lane, state, priority, position, payload, max_attempts, created_at)
              VALUES (?, ?, 'queued', ?, (SELECT coalesce(max(position), 0) + 1 FROM jobs), ?, ?, ?) RETURNING id",
@@ -275,7 +291,9 @@ impl Queue {
         Ok(rows
             .iter()
             .map(|r| HistoryEntry {
-                from_state: r.get::<Option<&str>, _>("from_state").and_then(JobState::parse),
+                from_state: r
+                    .get::<Option<&str>, _>("from_state")
+                    .and_then(JobState::parse),
                 to_state: JobState::parse(r.get::<&str, _>("to_state")).unwrap_or(JobState::Failed),
                 at: r.get("at"),
                 message: r.get("message"),
@@ -301,7 +319,12 @@ impl Queue {
     /// Moves the next ready job of `lane` to running and registers its control channel.
     pub async fn claim(&self, lane: Lane) -> Result<Option<(Job, ControlRx)>, QueueError> {
         let now = now_ms();
-        let mut tx = self.store.pool().begin().await.map_err(StoreError::db("claim job"))?;
+        let mut tx = self
+            .store
+            .pool()
+            .begin()
+            .await
+            .map_err(StoreError::db("claim job"))?;
         // One statement picks and marks the job, so two compute workers cannot take the same.
         let row = sqlx::query(
             "UPDATE jobs SET state = 'running', attempts = attempts + 1, started_at = ?1, not_before = NULL,
@@ -320,12 +343,28 @@ impl Queue {
             return Ok(None);
         };
         let job = row_to_job(&row)?;
-        let why = state::check(JobState::Queued, JobState::Running).expect("queued -> running is allowed");
-        history(&mut tx, job.id, Some(JobState::Queued), JobState::Running, why).await?;
+        let why = state::check(JobState::Queued, JobState::Running)
+            .expect("queued -> running is allowed");
+        history(
+            &mut tx,
+            job.id,
+            Some(JobState::Queued),
+            JobState::Running,
+            why,
+        )
+        .await?;
         tx.commit().await.map_err(StoreError::db("claim job"))?;
-        tracing::info!(job = job.id, kind = job.spec.kind(), attempt = job.attempts, "job state changed: queued -> running");
+        tracing::info!(
+            job = job.id,
+            kind = job.spec.kind(),
+            attempt = job.attempts,
+            "job state changed: queued -> running"
+        );
         let (tx, rx) = watch::channel(Control::Run);
-        self.controls.lock().expect("controls lock").insert(job.id, tx);
+        self.controls
+            .lock()
+            .expect("controls lock")
+            .insert(job.id, tx);
         Ok(Some((job, rx)))
     }
 
@@ -335,23 +374,48 @@ impl Queue {
         let job = self.get(id).await?;
         let (to, error, not_before, message) = match outcome {
             JobOutcome::Succeeded => (JobState::Succeeded, None, None, "finished".to_string()),
-            JobOutcome::Cancelled => (JobState::Cancelled, None, None, "cancelled at a safe point".to_string()),
-            JobOutcome::Interrupted => {
-                (JobState::Interrupted, None, None, "server stopped; resumable from the last checkpoint".to_string())
+            JobOutcome::Cancelled => (
+                JobState::Cancelled,
+                None,
+                None,
+                "cancelled at a safe point".to_string(),
+            ),
+            JobOutcome::Interrupted => (
+                JobState::Interrupted,
+                None,
+                None,
+                "server stopped; resumable from the last checkpoint".to_string(),
+            ),
+            JobOutcome::Failed { error, transient }
+                if transient && job.attempts < job.max_attempts =>
+            {
+                let delay = self
+                    .backoff
+                    .mul_f64(2f64.powi(job.attempts.saturating_sub(1) as i32));
+                let msg = format!(
+                    "attempt {} failed ({error}); retry in {:.1} s",
+                    job.attempts,
+                    delay.as_secs_f64()
+                );
+                (
+                    JobState::Queued,
+                    Some(error),
+                    Some(now_ms() + delay.as_millis() as i64),
+                    msg,
+                )
             }
-            JobOutcome::Failed { error, transient } if transient && job.attempts < job.max_attempts => {
-                let delay = self.backoff.mul_f64(2f64.powi(job.attempts.saturating_sub(1) as i32));
-                let msg = format!("attempt {} failed ({error}); retry in {:.1} s", job.attempts, delay.as_secs_f64());
-                (JobState::Queued, Some(error), Some(now_ms() + delay.as_millis() as i64), msg)
+            JobOutcome::Failed { error, .. } => {
+                (JobState::Failed, Some(error.clone()), None, error)
             }
-            JobOutcome::Failed { error, .. } => (JobState::Failed, Some(error.clone()), None, error),
         };
         self.transition(&job, to, &message, |q| {
-            q.bind(error.clone()).bind(not_before).bind(to.exit_status().map(|e| match e {
-                ExitStatus::Success => "success",
-                ExitStatus::Aborted => "aborted",
-                ExitStatus::Failed => "failed",
-            }))
+            q.bind(error.clone())
+                .bind(not_before)
+                .bind(to.exit_status().map(|e| match e {
+                    ExitStatus::Success => "success",
+                    ExitStatus::Aborted => "aborted",
+                    ExitStatus::Failed => "failed",
+                }))
         })
         .await?;
         if to == JobState::Queued {
@@ -368,17 +432,33 @@ impl Queue {
 
     /// The single writer of state changes: checks the table, updates optimistically (the row
     /// must still be in `job.state`), logs and appends history, all in one transaction.
-    async fn transition<F>(&self, job: &Job, to: JobState, message: &str, bind_extra: F) -> Result<(), QueueError>
+    async fn transition<F>(
+        &self,
+        job: &Job,
+        to: JobState,
+        message: &str,
+        bind_extra: F,
+    ) -> Result<(), QueueError>
     where
         F: for<'q> FnOnce(
             sqlx::query::Query<'q, sqlx::Sqlite, sqlx::sqlite::SqliteArguments>,
-        ) -> sqlx::query::Query<'q, sqlx::Sqlite, sqlx::sqlite::SqliteArguments>,
+        )
+            -> sqlx::query::Query<'q, sqlx::Sqlite, sqlx::sqlite::SqliteArguments>,
     {
         if state::check(job.state, to).is_none() {
-            return Err(QueueError::Transition { id: job.id, state: job.state, to });
+            return Err(QueueError::Transition {
+                id: job.id,
+                state: job.state,
+                to,
+            });
         }
         let now = now_ms();
-        let mut tx = self.store.pool().begin().await.map_err(StoreError::db("change job state"))?;
+        let mut tx = self
+            .store
+            .pool()
+            .begin()
+            .await
+            .map_err(StoreError::db("change job state"))?;
         let q = sqlx::query(
             "UPDATE jobs SET state = ?1, error = coalesce(?4, error), not_before = ?5, exit_status = ?6,
                     finished_at = CASE WHEN ?6 IS NULL THEN finished_at ELSE ?7 END
@@ -387,14 +467,24 @@ impl Queue {
         .bind(to.as_str())
         .bind(job.id)
         .bind(job.state.as_str());
-        let done = bind_extra(q).bind(now).execute(&mut *tx).await.map_err(StoreError::db("change job state"))?;
+        let done = bind_extra(q)
+            .bind(now)
+            .execute(&mut *tx)
+            .await
+            .map_err(StoreError::db("change job state"))?;
         if done.rows_affected() == 0 {
             // Someone else changed it first; report the state it is really in.
             let current = self.get(job.id).await?;
-            return Err(QueueError::Transition { id: job.id, state: current.state, to });
+            return Err(QueueError::Transition {
+                id: job.id,
+                state: current.state,
+                to,
+            });
         }
         history(&mut tx, job.id, Some(job.state), to, message).await?;
-        tx.commit().await.map_err(StoreError::db("change job state"))?;
+        tx.commit()
+            .await
+            .map_err(StoreError::db("change job state"))?;
         tracing::info!(job = job.id, kind = job.spec.kind(), from = %job.state, to = %to, message, "job state changed");
         Ok(())
     }
@@ -405,9 +495,12 @@ impl Queue {
         let job = self.get(id).await?;
         match job.state {
             JobState::Queued | JobState::Interrupted => {
-                self.transition(&job, JobState::Cancelled, "cancelled by the operator", |q| {
-                    q.bind(None::<String>).bind(None::<i64>).bind("aborted")
-                })
+                self.transition(
+                    &job,
+                    JobState::Cancelled,
+                    "cancelled by the operator",
+                    |q| q.bind(None::<String>).bind(None::<i64>).bind("aborted"),
+                )
                 .await?;
             }
             JobState::Running => {
@@ -419,7 +512,13 @@ impl Queue {
                 self.signal(id, Control::Cancel);
                 tracing::info!(job = id, "cancel requested for running job");
             }
-            s => return Err(QueueError::Transition { id, state: s, to: JobState::Cancelled }),
+            s => {
+                return Err(QueueError::Transition {
+                    id,
+                    state: s,
+                    to: JobState::Cancelled,
+                });
+            }
         }
         self.get(id).await
     }
@@ -429,10 +528,16 @@ impl Queue {
         let job = self.get(id).await?;
         // Running → queued is in the table for retries only; resuming is for interrupted jobs.
         if job.state != JobState::Interrupted {
-            return Err(QueueError::Transition { id, state: job.state, to: JobState::Queued });
+            return Err(QueueError::Transition {
+                id,
+                state: job.state,
+                to: JobState::Queued,
+            });
         }
         self.transition(&job, JobState::Queued, "resumed by the operator", |q| {
-            q.bind(None::<String>).bind(None::<i64>).bind(None::<String>)
+            q.bind(None::<String>)
+                .bind(None::<i64>)
+                .bind(None::<String>)
         })
         .await?;
         // A resumed job gets a fresh budget of attempts.
@@ -461,12 +566,25 @@ impl Queue {
     }
 
     /// Changes the priority and/or moves a queued job in front of another queued job.
-    pub async fn reorder(&self, id: i64, priority: Option<i64>, before: Option<i64>) -> Result<Job, QueueError> {
+    pub async fn reorder(
+        &self,
+        id: i64,
+        priority: Option<i64>,
+        before: Option<i64>,
+    ) -> Result<Job, QueueError> {
         let job = self.get(id).await?;
         if job.state != JobState::Queued {
-            return Err(QueueError::Invalid { id, message: format!("only queued jobs can be reordered; it is {}", job.state) });
+            return Err(QueueError::Invalid {
+                id,
+                message: format!("only queued jobs can be reordered; it is {}", job.state),
+            });
         }
-        let mut tx = self.store.pool().begin().await.map_err(StoreError::db("reorder job"))?;
+        let mut tx = self
+            .store
+            .pool()
+            .begin()
+            .await
+            .map_err(StoreError::db("reorder job"))?;
         let mut priority = priority.unwrap_or(job.priority);
         let mut position = job.position;
         if let Some(other) = before {
@@ -477,7 +595,10 @@ impl Queue {
                 .map_err(StoreError::db("reorder job"))?
                 .ok_or(QueueError::NotFound { id: other })?;
             if r.get::<&str, _>("state") != "queued" {
-                return Err(QueueError::Invalid { id, message: format!("job {other} is not queued, so nothing can go before it") });
+                return Err(QueueError::Invalid {
+                    id,
+                    message: format!("job {other} is not queued, so nothing can go before it"),
+                });
             }
             priority = r.get("priority");
             position = r.get("position");
@@ -495,7 +616,14 @@ impl Queue {
             .execute(&mut *tx)
             .await
             .map_err(StoreError::db("reorder job"))?;
-        history(&mut tx, id, Some(JobState::Queued), JobState::Queued, &format!("reordered: priority {priority}")).await?;
+        history(
+            &mut tx,
+            id,
+            Some(JobState::Queued),
+            JobState::Queued,
+            &format!("reordered: priority {priority}"),
+        )
+        .await?;
         tx.commit().await.map_err(StoreError::db("reorder job"))?;
         self.get(id).await
     }
@@ -514,9 +642,16 @@ impl Queue {
     pub async fn recover(&self) -> Result<Vec<Job>, QueueError> {
         let mut out = Vec::new();
         for job in self.list(Some(JobState::Running)).await? {
-            self.transition(&job, JobState::Interrupted, "server stopped while it ran", |q| {
-                q.bind(None::<String>).bind(None::<i64>).bind(None::<String>)
-            })
+            self.transition(
+                &job,
+                JobState::Interrupted,
+                "server stopped while it ran",
+                |q| {
+                    q.bind(None::<String>)
+                        .bind(None::<i64>)
+                        .bind(None::<String>)
+                },
+            )
             .await?;
             out.push(self.get(job.id).await?);
         }
@@ -556,9 +691,18 @@ mod tests {
     #[tokio::test]
     async fn claims_by_priority_then_fifo_and_respects_lanes() {
         let (q, _d) = queue().await;
-        let a = q.enqueue(JobSpec::Predict { prediction_id: 1 }, 0).await.unwrap();
-        let b = q.enqueue(JobSpec::Predict { prediction_id: 2 }, 0).await.unwrap();
-        let c = q.enqueue(JobSpec::Predict { prediction_id: 3 }, 5).await.unwrap();
+        let a = q
+            .enqueue(JobSpec::Predict { prediction_id: 1 }, 0)
+            .await
+            .unwrap();
+        let b = q
+            .enqueue(JobSpec::Predict { prediction_id: 2 }, 0)
+            .await
+            .unwrap();
+        let c = q
+            .enqueue(JobSpec::Predict { prediction_id: 3 }, 5)
+            .await
+            .unwrap();
         let h = q.enqueue(JobSpec::Home, 0).await.unwrap();
         let order: Vec<i64> = [
             q.claim(Lane::Compute).await.unwrap().unwrap().0.id,
@@ -574,14 +718,26 @@ mod tests {
     #[tokio::test]
     async fn reorder_moves_a_job_in_front() {
         let (q, _d) = queue().await;
-        let a = q.enqueue(JobSpec::Predict { prediction_id: 1 }, 0).await.unwrap();
-        let b = q.enqueue(JobSpec::Predict { prediction_id: 2 }, 0).await.unwrap();
-        let c = q.enqueue(JobSpec::Predict { prediction_id: 3 }, 0).await.unwrap();
+        let a = q
+            .enqueue(JobSpec::Predict { prediction_id: 1 }, 0)
+            .await
+            .unwrap();
+        let b = q
+            .enqueue(JobSpec::Predict { prediction_id: 2 }, 0)
+            .await
+            .unwrap();
+        let c = q
+            .enqueue(JobSpec::Predict { prediction_id: 3 }, 0)
+            .await
+            .unwrap();
         q.reorder(c.id, None, Some(a.id)).await.unwrap();
         let first = q.claim(Lane::Compute).await.unwrap().unwrap().0;
         assert_eq!(first.id, c.id);
         let err = q.reorder(c.id, Some(1), None).await.unwrap_err();
-        assert!(matches!(err, QueueError::Invalid { .. }), "running jobs are not reordered: {err}");
+        assert!(
+            matches!(err, QueueError::Invalid { .. }),
+            "running jobs are not reordered: {err}"
+        );
         assert_eq!(q.claim(Lane::Compute).await.unwrap().unwrap().0.id, a.id);
         assert_eq!(q.claim(Lane::Compute).await.unwrap().unwrap().0.id, b.id);
     }
@@ -591,13 +747,27 @@ mod tests {
         let (q, _d) = queue().await;
         let j = q.enqueue(JobSpec::Home, 0).await.unwrap();
         for attempt in 1..=3 {
-            let (got, _) = q.claim(Lane::Instrument).await.unwrap().expect("ready (zero backoff)");
+            let (got, _) = q
+                .claim(Lane::Instrument)
+                .await
+                .unwrap()
+                .expect("ready (zero backoff)");
             assert_eq!(got.attempts, attempt);
             let after = q
-                .finish(j.id, JobOutcome::Failed { error: format!("timeout {attempt}"), transient: true })
+                .finish(
+                    j.id,
+                    JobOutcome::Failed {
+                        error: format!("timeout {attempt}"),
+                        transient: true,
+                    },
+                )
                 .await
                 .unwrap();
-            let expect = if attempt < 3 { JobState::Queued } else { JobState::Failed };
+            let expect = if attempt < 3 {
+                JobState::Queued
+            } else {
+                JobState::Failed
+            };
             assert_eq!(after.state, expect, "after attempt {attempt}");
         }
         let job = q.get(j.id).await.unwrap();
@@ -606,7 +776,10 @@ mod tests {
         let h = q.history(j.id).await.unwrap();
         let states: Vec<JobState> = h.iter().map(|e| e.to_state).collect();
         use JobState::*;
-        assert_eq!(states, vec![Queued, Running, Queued, Running, Queued, Running, Failed]);
+        assert_eq!(
+            states,
+            vec![Queued, Running, Queued, Running, Queued, Running, Failed]
+        );
         assert!(h[2].message.as_deref().unwrap().contains("timeout 1"));
     }
 
@@ -616,27 +789,51 @@ mod tests {
         let q = Queue::new(store, 3, Duration::from_secs(3600));
         let j = q.enqueue(JobSpec::Home, 0).await.unwrap();
         q.claim(Lane::Instrument).await.unwrap().unwrap();
-        let after = q.finish(j.id, JobOutcome::Failed { error: "busy".into(), transient: true }).await.unwrap();
+        let after = q
+            .finish(
+                j.id,
+                JobOutcome::Failed {
+                    error: "busy".into(),
+                    transient: true,
+                },
+            )
+            .await
+            .unwrap();
         assert_eq!(after.state, JobState::Queued);
         assert!(after.not_before.unwrap() > now_ms() + 3_000_000);
-        assert!(q.claim(Lane::Instrument).await.unwrap().is_none(), "not before the backoff");
+        assert!(
+            q.claim(Lane::Instrument).await.unwrap().is_none(),
+            "not before the backoff"
+        );
     }
 
     #[tokio::test]
     async fn cancel_queued_at_once_and_running_cooperatively() {
         let (q, _d) = queue().await;
         let a = q.enqueue(JobSpec::Home, 0).await.unwrap();
-        let b = q.enqueue(JobSpec::Move { position_deg: 3.0 }, 0).await.unwrap();
+        let b = q
+            .enqueue(JobSpec::Move { position_deg: 3.0 }, 0)
+            .await
+            .unwrap();
         let (_, mut ctl) = q.claim(Lane::Instrument).await.unwrap().unwrap();
         assert_eq!(q.cancel(b.id).await.unwrap().state, JobState::Cancelled);
         let still = q.cancel(a.id).await.unwrap();
         assert_eq!(still.state, JobState::Running);
         assert!(still.cancel_requested);
-        tokio::time::timeout(Duration::from_secs(5), ctl.changed()).await.unwrap().unwrap();
+        tokio::time::timeout(Duration::from_secs(5), ctl.changed())
+            .await
+            .unwrap()
+            .unwrap();
         assert_eq!(*ctl.borrow(), Control::Cancel);
         let done = q.finish(a.id, JobOutcome::Cancelled).await.unwrap();
-        assert_eq!((done.state, done.exit_status), (JobState::Cancelled, Some(ExitStatus::Aborted)));
-        assert!(matches!(q.cancel(a.id).await, Err(QueueError::Transition { .. })));
+        assert_eq!(
+            (done.state, done.exit_status),
+            (JobState::Cancelled, Some(ExitStatus::Aborted))
+        );
+        assert!(matches!(
+            q.cancel(a.id).await,
+            Err(QueueError::Transition { .. })
+        ));
     }
 
     #[tokio::test]
@@ -654,7 +851,13 @@ mod tests {
         assert_eq!(rec[0].state, JobState::Interrupted);
         assert_eq!(q2.job_for_sweep(7).await.unwrap().unwrap().id, j.id);
         assert_eq!(q2.resume(j.id).await.unwrap().state, JobState::Queued);
-        assert_eq!(q2.claim(Lane::Instrument).await.unwrap().unwrap().0.id, j.id);
-        assert!(matches!(q2.resume(j.id).await, Err(QueueError::Transition { .. })));
+        assert_eq!(
+            q2.claim(Lane::Instrument).await.unwrap().unwrap().0.id,
+            j.id
+        );
+        assert!(matches!(
+            q2.resume(j.id).await,
+            Err(QueueError::Transition { .. })
+        ));
     }
 }

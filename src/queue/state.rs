@@ -28,14 +28,42 @@ pub enum ExitStatus {
 /// The allowed transitions, with why each exists. Nothing leaves Succeeded, Failed or Cancelled.
 pub const TRANSITIONS: &[(JobState, JobState, &str)] = &[
     (JobState::Queued, JobState::Running, "claimed by a worker"),
-    (JobState::Queued, JobState::Cancelled, "cancelled before it started"),
+    (
+        JobState::Queued,
+        JobState::Cancelled,
+        "cancelled before it started",
+    ),
     (JobState::Running, JobState::Succeeded, "finished"),
-    (JobState::Running, JobState::Failed, "failed, or out of attempts"),
-    (JobState::Running, JobState::Cancelled, "cancel honoured at a safe point"),
-    (JobState::Running, JobState::Queued, "transient failure: retry after backoff"),
-    (JobState::Running, JobState::Interrupted, "server stopped while it ran"),
-    (JobState::Interrupted, JobState::Queued, "resumed by the operator"),
-    (JobState::Interrupted, JobState::Cancelled, "abandoned by the operator"),
+    (
+        JobState::Running,
+        JobState::Failed,
+        "failed, or out of attempts",
+    ),
+    (
+        JobState::Running,
+        JobState::Cancelled,
+        "cancel honoured at a safe point",
+    ),
+    (
+        JobState::Running,
+        JobState::Queued,
+        "transient failure: retry after backoff",
+    ),
+    (
+        JobState::Running,
+        JobState::Interrupted,
+        "server stopped while it ran",
+    ),
+    (
+        JobState::Interrupted,
+        JobState::Queued,
+        "resumed by the operator",
+    ),
+    (
+        JobState::Interrupted,
+        JobState::Cancelled,
+        "abandoned by the operator",
+    ),
 ];
 
 impl JobState {
@@ -87,7 +115,10 @@ impl std::fmt::Display for JobState {
 
 /// Why the transition `from → to` is allowed, or `None` if it is not.
 pub fn check(from: JobState, to: JobState) -> Option<&'static str> {
-    TRANSITIONS.iter().find(|(f, t, _)| *f == from && *t == to).map(|(_, _, why)| *why)
+    TRANSITIONS
+        .iter()
+        .find(|(f, t, _)| *f == from && *t == to)
+        .map(|(_, _, why)| *why)
 }
 
 #[cfg(test)]
@@ -101,7 +132,10 @@ mod tests {
             assert_eq!(s.is_final(), s.exit_status().is_some(), "{s}");
         }
         assert!(Succeeded.is_final() && Failed.is_final() && Cancelled.is_final());
-        assert!(!Interrupted.is_final(), "an interrupted sweep must stay resumable");
+        assert!(
+            !Interrupted.is_final(),
+            "an interrupted sweep must stay resumable"
+        );
     }
 
     #[test]
@@ -119,7 +153,11 @@ mod tests {
         ];
         for from in JobState::ALL {
             for to in JobState::ALL {
-                assert_eq!(check(from, to).is_some(), allowed.contains(&(from, to)), "{from} -> {to}");
+                assert_eq!(
+                    check(from, to).is_some(),
+                    allowed.contains(&(from, to)),
+                    "{from} -> {to}"
+                );
             }
         }
         // A queued job cannot skip running, and nothing is resurrected.
@@ -132,7 +170,10 @@ mod tests {
     fn names_round_trip() {
         for s in JobState::ALL {
             assert_eq!(JobState::parse(s.as_str()), Some(s));
-            assert_eq!(serde_json::to_string(&s).unwrap(), format!("\"{}\"", s.as_str()));
+            assert_eq!(
+                serde_json::to_string(&s).unwrap(),
+                format!("\"{}\"", s.as_str())
+            );
         }
     }
 }

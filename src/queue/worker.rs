@@ -18,7 +18,12 @@ pub trait Runner: Send + Sync + 'static {
 }
 
 /// One worker: loops until `shutdown` turns true, finishing the job in hand first.
-pub async fn run_lane<R: Runner>(queue: Queue, lane: Lane, runner: Arc<R>, mut shutdown: watch::Receiver<bool>) {
+pub async fn run_lane<R: Runner>(
+    queue: Queue,
+    lane: Lane,
+    runner: Arc<R>,
+    mut shutdown: watch::Receiver<bool>,
+) {
     loop {
         if *shutdown.borrow() {
             break;
@@ -58,7 +63,10 @@ mod tests {
     impl Runner for Flaky {
         async fn run(&self, job: Job, mut control: ControlRx) -> JobOutcome {
             if job.attempts == 1 {
-                return JobOutcome::Failed { error: "port busy".into(), transient: true };
+                return JobOutcome::Failed {
+                    error: "port busy".into(),
+                    transient: true,
+                };
             }
             if job.spec == (JobSpec::Move { position_deg: 1.0 }) {
                 while *control.borrow() != Control::Cancel {
@@ -87,11 +95,19 @@ mod tests {
         let (store, _d) = temp_store().await;
         let q = Queue::new(store, 3, Duration::from_millis(10));
         let (stop_tx, stop_rx) = watch::channel(false);
-        let worker = tokio::spawn(run_lane(q.clone(), Lane::Instrument, Arc::new(Flaky), stop_rx));
+        let worker = tokio::spawn(run_lane(
+            q.clone(),
+            Lane::Instrument,
+            Arc::new(Flaky),
+            stop_rx,
+        ));
         let home = q.enqueue(JobSpec::Home, 0).await.unwrap();
         wait_for(&q, home.id, JobState::Succeeded).await;
         assert_eq!(q.get(home.id).await.unwrap().attempts, 2);
-        let mv = q.enqueue(JobSpec::Move { position_deg: 1.0 }, 0).await.unwrap();
+        let mv = q
+            .enqueue(JobSpec::Move { position_deg: 1.0 }, 0)
+            .await
+            .unwrap();
         tokio::time::timeout(Duration::from_secs(10), async {
             loop {
                 let j = q.get(mv.id).await.unwrap();
@@ -106,6 +122,9 @@ mod tests {
         q.cancel(mv.id).await.unwrap();
         wait_for(&q, mv.id, JobState::Cancelled).await;
         stop_tx.send(true).unwrap();
-        tokio::time::timeout(Duration::from_secs(10), worker).await.unwrap().unwrap();
+        tokio::time::timeout(Duration::from_secs(10), worker)
+            .await
+            .unwrap()
+            .unwrap();
     }
 }

@@ -127,7 +127,10 @@ impl Store {
             .fetch_optional(self.pool())
             .await
             .map_err(StoreError::db("get AFM batch"))?
-            .ok_or(StoreError::NotFound { what: "AFM batch", id })?;
+            .ok_or(StoreError::NotFound {
+                what: "AFM batch",
+                id,
+            })?;
         let files = sqlx::query(
             "SELECT id, file_name, raw_path, format, channel, azimuth_deg, dx_um, lines, points
              FROM afm_profiles WHERE batch_id = ? ORDER BY id",
@@ -182,12 +185,16 @@ impl Store {
     pub async fn afm_profile_sets(&self, batch_ids: &[i64]) -> Result<Vec<ProfileSet>> {
         let mut sets = Vec::new();
         for &bid in batch_ids {
-            let batch_name: String = sqlx::query_scalar("SELECT name FROM afm_batches WHERE id = ?")
-                .bind(bid)
-                .fetch_optional(self.pool())
-                .await
-                .map_err(StoreError::db("load profiles"))?
-                .ok_or(StoreError::NotFound { what: "AFM batch", id: bid })?;
+            let batch_name: String =
+                sqlx::query_scalar("SELECT name FROM afm_batches WHERE id = ?")
+                    .bind(bid)
+                    .fetch_optional(self.pool())
+                    .await
+                    .map_err(StoreError::db("load profiles"))?
+                    .ok_or(StoreError::NotFound {
+                        what: "AFM batch",
+                        id: bid,
+                    })?;
             let rows = sqlx::query(
                 "SELECT file_name, azimuth_deg, dx_um, points, heights FROM afm_profiles WHERE batch_id = ? ORDER BY id",
             )
@@ -198,13 +205,26 @@ impl Store {
             for r in rows {
                 let points: i64 = r.get("points");
                 let blob: Vec<u8> = r.get("heights");
-                let heights: Vec<f64> =
-                    blob.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8-byte chunk"))).collect();
-                let lines: Vec<Vec<f64>> = heights.chunks(points.max(1) as usize).map(<[f64]>::to_vec).collect();
+                let heights: Vec<f64> = blob
+                    .chunks_exact(8)
+                    .map(|c| f64::from_le_bytes(c.try_into().expect("8-byte chunk")))
+                    .collect();
+                let lines: Vec<Vec<f64>> = heights
+                    .chunks(points.max(1) as usize)
+                    .map(<[f64]>::to_vec)
+                    .collect();
                 let label: String = r.get("file_name");
                 let az: f64 = r.get("azimuth_deg");
-                let set = ProfileSet::new(label.clone(), az.to_radians(), batch_name.clone(), r.get("dx_um"), &lines)
-                    .map_err(|e| StoreError::Conflict(format!("stored profiles of {label} are unusable: {e}")))?;
+                let set = ProfileSet::new(
+                    label.clone(),
+                    az.to_radians(),
+                    batch_name.clone(),
+                    r.get("dx_um"),
+                    &lines,
+                )
+                .map_err(|e| {
+                    StoreError::Conflict(format!("stored profiles of {label} are unusable: {e}"))
+                })?;
                 sets.push(set);
             }
         }
@@ -222,7 +242,11 @@ mod tests {
     async fn batch_round_trips_profiles_and_keeps_raw_bytes() {
         let (store, dir) = temp_store().await;
         let s = store
-            .sample_create(NewSample { name: "s".into(), material: "Al".into(), notes: "".into() })
+            .sample_create(NewSample {
+                name: "s".into(),
+                material: "Al".into(),
+                notes: "".into(),
+            })
             .await
             .unwrap();
         let lines = vec![vec![0.1, -0.2, 0.3, 0.05], vec![1.0, 2.0, 3.0, 4.5]];
@@ -245,7 +269,10 @@ mod tests {
             .await
             .unwrap();
         assert_eq!(b.files.len(), 1);
-        assert_eq!(std::fs::read(dir.path().join(&b.files[0].raw_path)).unwrap(), b"raw bytes");
+        assert_eq!(
+            std::fs::read(dir.path().join(&b.files[0].raw_path)).unwrap(),
+            b"raw bytes"
+        );
         let back = store.afm_profile_sets(&[b.id]).await.unwrap();
         assert_eq!(back.len(), 1);
         assert_eq!(back[0].line(1), p.line(1));

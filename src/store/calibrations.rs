@@ -74,7 +74,10 @@ impl Store {
             .await
             .map_err(StoreError::db("get calibration"))?
             .map(|r| row_to_calibration(&r))
-            .ok_or(StoreError::NotFound { what: "calibration", id })
+            .ok_or(StoreError::NotFound {
+                what: "calibration",
+                id,
+            })
     }
 
     pub async fn calibration_list(&self) -> Result<Vec<Calibration>> {
@@ -86,13 +89,19 @@ impl Store {
     }
 
     /// The newest calibration for a material and setup.
-    pub async fn calibration_latest(&self, material: &str, setup: &str) -> Result<Option<Calibration>> {
-        let r = sqlx::query("SELECT * FROM calibrations WHERE material = ? AND setup = ? ORDER BY id DESC LIMIT 1")
-            .bind(material)
-            .bind(setup)
-            .fetch_optional(self.pool())
-            .await
-            .map_err(StoreError::db("find calibration"))?;
+    pub async fn calibration_latest(
+        &self,
+        material: &str,
+        setup: &str,
+    ) -> Result<Option<Calibration>> {
+        let r = sqlx::query(
+            "SELECT * FROM calibrations WHERE material = ? AND setup = ? ORDER BY id DESC LIMIT 1",
+        )
+        .bind(material)
+        .bind(setup)
+        .fetch_optional(self.pool())
+        .await
+        .map_err(StoreError::db("find calibration"))?;
         Ok(r.map(|r| row_to_calibration(&r)))
     }
 }

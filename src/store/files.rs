@@ -13,8 +13,13 @@ pub struct DataDir {
 
 impl DataDir {
     pub fn create(root: &Path) -> Result<DataDir> {
-        std::fs::create_dir_all(root).map_err(|source| StoreError::File { path: root.to_path_buf(), source })?;
-        Ok(DataDir { root: root.to_path_buf() })
+        std::fs::create_dir_all(root).map_err(|source| StoreError::File {
+            path: root.to_path_buf(),
+            source,
+        })?;
+        Ok(DataDir {
+            root: root.to_path_buf(),
+        })
     }
 
     pub fn root(&self) -> &Path {
@@ -29,10 +34,16 @@ impl DataDir {
     /// Writes `bytes` to `rel` (relative, no `..`) atomically; returns `rel` for the row.
     pub fn write_atomic(&self, rel: &str, bytes: &[u8]) -> Result<String> {
         let rel_path = Path::new(rel);
-        if rel_path.components().any(|c| !matches!(c, Component::Normal(_))) {
+        if rel_path
+            .components()
+            .any(|c| !matches!(c, Component::Normal(_)))
+        {
             return Err(StoreError::File {
                 path: rel_path.to_path_buf(),
-                source: std::io::Error::new(std::io::ErrorKind::InvalidInput, "not a plain relative path"),
+                source: std::io::Error::new(
+                    std::io::ErrorKind::InvalidInput,
+                    "not a plain relative path",
+                ),
             });
         }
         let target = self.root.join(rel_path);
@@ -44,7 +55,10 @@ impl DataDir {
         std::fs::create_dir_all(&dir).map_err(io(&dir))?;
         let tmp = dir.join(format!(
             ".{}.tmp-{}",
-            target.file_name().and_then(|n| n.to_str()).unwrap_or("file"),
+            target
+                .file_name()
+                .and_then(|n| n.to_str())
+                .unwrap_or("file"),
             std::process::id()
         ));
         {
@@ -54,7 +68,9 @@ impl DataDir {
         }
         std::fs::rename(&tmp, &target).map_err(io(&target))?;
         // The rename is durable only once the directory entry is.
-        std::fs::File::open(&dir).and_then(|d| d.sync_all()).map_err(io(&dir))?;
+        std::fs::File::open(&dir)
+            .and_then(|d| d.sync_all())
+            .map_err(io(&dir))?;
         Ok(rel.to_string())
     }
 
@@ -68,10 +84,22 @@ impl DataDir {
 /// with anything but `[A-Za-z0-9._-]` replaced by `_`.
 pub fn safe_file_name(name: &str) -> String {
     let last = name.rsplit(['/', '\\']).next().unwrap_or(name);
-    let cleaned: String =
-        last.chars().map(|c| if c.is_ascii_alphanumeric() || "._-".contains(c) { c } else { '_' }).collect();
+    let cleaned: String = last
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || "._-".contains(c) {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
     let trimmed = cleaned.trim_start_matches('.');
-    if trimmed.is_empty() { "upload".to_string() } else { trimmed.to_string() }
+    if trimmed.is_empty() {
+        "upload".to_string()
+    } else {
+        trimmed.to_string()
+    }
 }
 
 #[cfg(test)]
@@ -84,8 +112,14 @@ mod tests {
         let d = DataDir::create(dir.path()).unwrap();
         d.write_atomic("a/b/frame.dng", b"first").unwrap();
         d.write_atomic("a/b/frame.dng", b"second").unwrap();
-        assert_eq!(std::fs::read(dir.path().join("a/b/frame.dng")).unwrap(), b"second");
-        let names: Vec<_> = std::fs::read_dir(dir.path().join("a/b")).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(
+            std::fs::read(dir.path().join("a/b/frame.dng")).unwrap(),
+            b"second"
+        );
+        let names: Vec<_> = std::fs::read_dir(dir.path().join("a/b"))
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
         assert_eq!(names.len(), 1, "{names:?}");
         assert!(d.write_atomic("../escape", b"x").is_err());
         assert!(d.write_atomic("/abs", b"x").is_err());

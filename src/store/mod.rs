@@ -14,7 +14,9 @@ pub mod predictions;
 pub mod samples;
 pub mod sweeps;
 
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
+};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use thiserror::Error;
@@ -31,7 +33,10 @@ const BUSY_TIMEOUT: Duration = Duration::from_secs(10);
 #[derive(Debug, Error)]
 pub enum StoreError {
     #[error("database error in {op}: {source}")]
-    Db { op: &'static str, source: sqlx::Error },
+    Db {
+        op: &'static str,
+        source: sqlx::Error,
+    },
     #[error("database migration failed: {0}")]
     Migrate(#[from] sqlx::migrate::MigrateError),
     #[error("{what} {id} does not exist")]
@@ -39,9 +44,15 @@ pub enum StoreError {
     #[error("{0}")]
     Conflict(String),
     #[error("file {path}: {source}")]
-    File { path: PathBuf, source: std::io::Error },
+    File {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("stored JSON in {what} is unreadable: {source}")]
-    Json { what: &'static str, source: serde_json::Error },
+    Json {
+        what: &'static str,
+        source: serde_json::Error,
+    },
 }
 
 impl StoreError {
@@ -92,7 +103,11 @@ impl Store {
             .connect_with(base.synchronous(SqliteSynchronous::Full))
             .await
             .map_err(StoreError::db("open measurement connection"))?;
-        Ok(Store { pool, measure, data })
+        Ok(Store {
+            pool,
+            measure,
+            data,
+        })
     }
 
     /// The general pool (the queue keeps its table here).
@@ -111,7 +126,10 @@ impl Store {
 
     /// Checks that the database answers (for `/healthz`).
     pub async fn ping(&self) -> Result<()> {
-        sqlx::query("SELECT 1").execute(&self.pool).await.map_err(StoreError::db("ping"))?;
+        sqlx::query("SELECT 1")
+            .execute(&self.pool)
+            .await
+            .map_err(StoreError::db("ping"))?;
         Ok(())
     }
 
@@ -133,7 +151,10 @@ pub fn to_ms(t: SystemTime) -> i64 {
     }
 }
 
-pub(crate) fn from_json<T: serde::de::DeserializeOwned>(what: &'static str, text: &str) -> Result<T> {
+pub(crate) fn from_json<T: serde::de::DeserializeOwned>(
+    what: &'static str,
+    text: &str,
+) -> Result<T> {
     serde_json::from_str(text).map_err(|source| StoreError::Json { what, source })
 }
 

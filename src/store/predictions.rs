@@ -22,7 +22,13 @@ impl PredictionState {
         }
     }
     fn parse(s: &str) -> Option<Self> {
-        [PredictionState::Pending, PredictionState::Done, PredictionState::Failed].into_iter().find(|v| v.as_str() == s)
+        [
+            PredictionState::Pending,
+            PredictionState::Done,
+            PredictionState::Failed,
+        ]
+        .into_iter()
+        .find(|v| v.as_str() == s)
     }
 }
 
@@ -45,7 +51,9 @@ impl PredictedCurves {
     /// Mean over azimuths (the thesis averages the measured azimuths, §5.2).
     pub fn mean_intensity(&self) -> Vec<f64> {
         let n = self.curves.len().max(1) as f64;
-        (0..self.theta_l_deg.len()).map(|i| self.curves.iter().map(|c| c.intensity[i]).sum::<f64>() / n).collect()
+        (0..self.theta_l_deg.len())
+            .map(|i| self.curves.iter().map(|c| c.intensity[i]).sum::<f64>() / n)
+            .collect()
     }
 }
 
@@ -81,8 +89,14 @@ fn row_to_prediction(r: &sqlx::sqlite::SqliteRow) -> Result<PredictionRow> {
         batch_ids: from_json("prediction batches", r.get::<&str, _>("batch_ids"))?,
         state: PredictionState::parse(&state)
             .ok_or_else(|| StoreError::Conflict(format!("unknown prediction state {state}")))?,
-        result: r.get::<Option<&str>, _>("result").map(|t| from_json("prediction result", t)).transpose()?,
-        report: r.get::<Option<&str>, _>("report").map(|t| from_json("prediction report", t)).transpose()?,
+        result: r
+            .get::<Option<&str>, _>("result")
+            .map(|t| from_json("prediction result", t))
+            .transpose()?,
+        report: r
+            .get::<Option<&str>, _>("report")
+            .map(|t| from_json("prediction report", t))
+            .transpose()?,
         error: r.get("error"),
         created_at: r.get("created_at"),
         finished_at: r.get("finished_at"),
@@ -118,16 +132,21 @@ impl Store {
             .fetch_optional(self.pool())
             .await
             .map_err(StoreError::db("get prediction"))?
-            .ok_or(StoreError::NotFound { what: "prediction", id })?;
+            .ok_or(StoreError::NotFound {
+                what: "prediction",
+                id,
+            })?;
         row_to_prediction(&r)
     }
 
     pub async fn prediction_list(&self, sample_id: Option<i64>) -> Result<Vec<PredictionRow>> {
-        let rows = sqlx::query("SELECT * FROM predictions WHERE (?1 IS NULL OR sample_id = ?1) ORDER BY id DESC")
-            .bind(sample_id)
-            .fetch_all(self.pool())
-            .await
-            .map_err(StoreError::db("list predictions"))?;
+        let rows = sqlx::query(
+            "SELECT * FROM predictions WHERE (?1 IS NULL OR sample_id = ?1) ORDER BY id DESC",
+        )
+        .bind(sample_id)
+        .fetch_all(self.pool())
+        .await
+        .map_err(StoreError::db("list predictions"))?;
         rows.iter().map(row_to_prediction).collect()
     }
 
@@ -156,13 +175,15 @@ impl Store {
     }
 
     pub async fn prediction_fail(&self, id: i64, error: &str) -> Result<()> {
-        sqlx::query("UPDATE predictions SET state = 'failed', error = ?, finished_at = ? WHERE id = ?")
-            .bind(error)
-            .bind(now_ms())
-            .bind(id)
-            .execute(self.pool())
-            .await
-            .map_err(StoreError::db("store prediction failure"))?;
+        sqlx::query(
+            "UPDATE predictions SET state = 'failed', error = ?, finished_at = ? WHERE id = ?",
+        )
+        .bind(error)
+        .bind(now_ms())
+        .bind(id)
+        .execute(self.pool())
+        .await
+        .map_err(StoreError::db("store prediction failure"))?;
         Ok(())
     }
 
@@ -177,6 +198,9 @@ impl Store {
             .fetch_optional(self.pool())
             .await
             .map_err(StoreError::db("get prediction CSV"))?;
-        row.ok_or(StoreError::NotFound { what: "prediction", id })
+        row.ok_or(StoreError::NotFound {
+            what: "prediction",
+            id,
+        })
     }
 }

@@ -93,7 +93,8 @@ impl Store {
         .fetch_optional(self.pool())
         .await
         .map_err(StoreError::db("update sample"))?;
-        row.map(|r| row_to_sample(&r)).ok_or(StoreError::NotFound { what: "sample", id })
+        row.map(|r| row_to_sample(&r))
+            .ok_or(StoreError::NotFound { what: "sample", id })
     }
 
     /// Deletes a sample with its AFM batches and predictions; refused while sweeps refer to it
@@ -130,22 +131,42 @@ mod tests {
     async fn crud_round_trip_and_unique_names() {
         let (store, _dir) = temp_store().await;
         let s = store
-            .sample_create(NewSample { name: "Al-1".into(), material: "Al".into(), notes: "".into() })
+            .sample_create(NewSample {
+                name: "Al-1".into(),
+                material: "Al".into(),
+                notes: "".into(),
+            })
             .await
             .unwrap();
         assert_eq!(store.sample_get(s.id).await.unwrap(), s);
         let dup = store
-            .sample_create(NewSample { name: "Al-1".into(), material: "Al".into(), notes: "".into() })
+            .sample_create(NewSample {
+                name: "Al-1".into(),
+                material: "Al".into(),
+                notes: "".into(),
+            })
             .await
             .unwrap_err();
-        assert!(matches!(dup, StoreError::Conflict(ref m) if m.contains("Al-1")), "{dup}");
+        assert!(
+            matches!(dup, StoreError::Conflict(ref m) if m.contains("Al-1")),
+            "{dup}"
+        );
         let u = store
-            .sample_update(s.id, SampleUpdate { notes: Some("polished".into()), ..Default::default() })
+            .sample_update(
+                s.id,
+                SampleUpdate {
+                    notes: Some("polished".into()),
+                    ..Default::default()
+                },
+            )
             .await
             .unwrap();
         assert_eq!((u.name.as_str(), u.notes.as_str()), ("Al-1", "polished"));
         assert_eq!(store.sample_list().await.unwrap().len(), 1);
         store.sample_delete(s.id).await.unwrap();
-        assert!(matches!(store.sample_get(s.id).await, Err(StoreError::NotFound { .. })));
+        assert!(matches!(
+            store.sample_get(s.id).await,
+            Err(StoreError::NotFound { .. })
+        ));
     }
 }

@@ -47,7 +47,10 @@ impl SweepState {
     }
 
     pub fn is_final(self) -> bool {
-        matches!(self, SweepState::Completed | SweepState::Aborted | SweepState::Failed)
+        matches!(
+            self,
+            SweepState::Completed | SweepState::Aborted | SweepState::Failed
+        )
     }
 }
 
@@ -96,14 +99,14 @@ fn row_to_sweep(r: &sqlx::sqlite::SqliteRow) -> Result<Sweep> {
         azimuths_deg: from_json("sweep azimuths", r.get::<&str, _>("azimuths_deg"))?,
         total_steps: r.get("total_steps"),
         points_stored: r.get("points_stored"),
-        state: SweepState::parse(&state).ok_or_else(|| StoreError::Conflict(format!("unknown sweep state {state}")))?,
+        state: SweepState::parse(&state)
+            .ok_or_else(|| StoreError::Conflict(format!("unknown sweep state {state}")))?,
         last_error: r.get("last_error"),
         created_at: r.get("created_at"),
         started_at: r.get("started_at"),
         finished_at: r.get("finished_at"),
     })
 }
-
 
 impl Store {
     pub async fn sweep_create(
@@ -150,7 +153,12 @@ impl Store {
         rows.iter().map(row_to_sweep).collect()
     }
 
-    pub async fn sweep_set_state(&self, id: i64, state: SweepState, error: Option<&str>) -> Result<()> {
+    pub async fn sweep_set_state(
+        &self,
+        id: i64,
+        state: SweepState,
+        error: Option<&str>,
+    ) -> Result<()> {
         let now = now_ms();
         let done = sqlx::query(
             "UPDATE sweeps SET state = ?, last_error = coalesce(?, last_error),
@@ -233,18 +241,22 @@ impl Store {
 
     /// Step indices already stored, ascending: what a resumed sweep skips.
     pub async fn sweep_stored_steps(&self, sweep_id: i64) -> Result<Vec<i64>> {
-        sqlx::query_scalar("SELECT step_index FROM sweep_points WHERE sweep_id = ? ORDER BY step_index")
-            .bind(sweep_id)
-            .fetch_all(self.measure_pool())
-            .await
-            .map_err(StoreError::db("list stored steps"))
+        sqlx::query_scalar(
+            "SELECT step_index FROM sweep_points WHERE sweep_id = ? ORDER BY step_index",
+        )
+        .bind(sweep_id)
+        .fetch_all(self.measure_pool())
+        .await
+        .map_err(StoreError::db("list stored steps"))
     }
 }
 
-const SWEEP_BY_ID: &str = "SELECT s.*, (SELECT count(*) FROM sweep_points p WHERE p.sweep_id = s.id) AS points_stored
+const SWEEP_BY_ID: &str =
+    "SELECT s.*, (SELECT count(*) FROM sweep_points p WHERE p.sweep_id = s.id) AS points_stored
      FROM sweeps s WHERE s.id = ?";
 
-const SWEEP_LIST: &str = "SELECT s.*, (SELECT count(*) FROM sweep_points p WHERE p.sweep_id = s.id) AS points_stored
+const SWEEP_LIST: &str =
+    "SELECT s.*, (SELECT count(*) FROM sweep_points p WHERE p.sweep_id = s.id) AS points_stored
      FROM sweeps s WHERE (?1 IS NULL OR s.sample_id = ?1) ORDER BY s.id DESC";
 
 #[cfg(test)]
@@ -276,18 +288,31 @@ mod tests {
     async fn a_step_can_be_stored_only_once() {
         let (store, _dir) = temp_store().await;
         let s = store
-            .sample_create(NewSample { name: "s".into(), material: "Al".into(), notes: "".into() })
+            .sample_create(NewSample {
+                name: "s".into(),
+                material: "Al".into(),
+                notes: "".into(),
+            })
             .await
             .unwrap();
-        let sw = store.sweep_create(s.id, &serde_json::json!({}), 24.6, &[0.0], 3).await.unwrap();
+        let sw = store
+            .sweep_create(s.id, &serde_json::json!({}), 24.6, &[0.0], 3)
+            .await
+            .unwrap();
         store.sweep_point_insert(sw.id, &point(0)).await.unwrap();
         store.sweep_point_insert(sw.id, &point(1)).await.unwrap();
-        let dup = store.sweep_point_insert(sw.id, &point(1)).await.unwrap_err();
+        let dup = store
+            .sweep_point_insert(sw.id, &point(1))
+            .await
+            .unwrap_err();
         assert!(matches!(dup, StoreError::Conflict(_)), "{dup}");
         assert_eq!(store.sweep_stored_steps(sw.id).await.unwrap(), vec![0, 1]);
         assert_eq!(store.sweep_points(sw.id).await.unwrap()[1], point(1));
         assert_eq!(store.sweep_get(sw.id).await.unwrap().points_stored, 2);
-        store.sweep_set_state(sw.id, SweepState::Running, None).await.unwrap();
+        store
+            .sweep_set_state(sw.id, SweepState::Running, None)
+            .await
+            .unwrap();
         let got = store.sweep_get(sw.id).await.unwrap();
         assert_eq!(got.state, SweepState::Running);
         assert!(got.started_at.is_some() && got.finished_at.is_none());

@@ -41,14 +41,19 @@ pub fn measured_curve(points: &[SweepPoint]) -> Vec<MeasuredPoint> {
         let mean = group.iter().map(|p| p.flux).sum::<f64>() / n as f64;
         // Independent errors add in quadrature; the mean's sigma is their root-sum over n.
         let sigma = group.iter().map(|p| p.sigma * p.sigma).sum::<f64>().sqrt() / n as f64;
-        out.push(MeasuredPoint { theta_l_deg: group[0].theta_l_deg, flux: mean, sigma, n });
+        out.push(MeasuredPoint {
+            theta_l_deg: group[0].theta_l_deg,
+            flux: mean,
+            sigma,
+            n,
+        });
         group.clear();
     };
     for p in sorted {
-        if let Some(first) = group.first() {
-            if (p.theta_l_deg - first.theta_l_deg).abs() > 1e-6 {
-                flush(&mut group, &mut out);
-            }
+        if let Some(first) = group.first()
+            && (p.theta_l_deg - first.theta_l_deg).abs() > 1e-6
+        {
+            flush(&mut group, &mut out);
         }
         group.push(p);
     }
@@ -86,7 +91,12 @@ pub struct Paired {
 }
 
 pub fn pair(measured: &[MeasuredPoint], pred_theta_deg: &[f64], pred: &[f64]) -> Paired {
-    let mut p = Paired { theta_l_deg: vec![], measured: vec![], sigma: vec![], predicted: vec![] };
+    let mut p = Paired {
+        theta_l_deg: vec![],
+        measured: vec![],
+        sigma: vec![],
+        predicted: vec![],
+    };
     for m in measured {
         if let Some(v) = interpolate(pred_theta_deg, pred, m.theta_l_deg) {
             p.theta_l_deg.push(m.theta_l_deg);
@@ -106,7 +116,11 @@ pub fn fit_scale(p: &Paired) -> Result<f64, CompareError> {
     }
     let (mut num, mut den) = (0.0, 0.0);
     for i in 0..p.measured.len() {
-        let w = if p.sigma[i] > 0.0 { 1.0 / (p.sigma[i] * p.sigma[i]) } else { 1.0 };
+        let w = if p.sigma[i] > 0.0 {
+            1.0 / (p.sigma[i] * p.sigma[i])
+        } else {
+            1.0
+        };
         num += w * p.measured[i] * p.predicted[i];
         den += w * p.predicted[i] * p.predicted[i];
     }
@@ -132,10 +146,24 @@ pub fn agreement(p: &Paired, g: f64) -> Result<Agreement, CompareError> {
         return Err(CompareError::TooFewPoints(n));
     }
     let peak_m = p.measured.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    let peak_p = p.predicted.iter().map(|v| g * v).fold(f64::NEG_INFINITY, f64::max);
-    let mse = p.measured.iter().zip(&p.predicted).map(|(m, v)| (m - g * v).powi(2)).sum::<f64>() / n as f64;
+    let peak_p = p
+        .predicted
+        .iter()
+        .map(|v| g * v)
+        .fold(f64::NEG_INFINITY, f64::max);
+    let mse = p
+        .measured
+        .iter()
+        .zip(&p.predicted)
+        .map(|(m, v)| (m - g * v).powi(2))
+        .sum::<f64>()
+        / n as f64;
     let scale = if peak_m > 0.0 { peak_m } else { 1.0 };
-    Ok(Agreement { nrmse: mse.sqrt() / scale, peak_ratio_error: peak_p / scale - 1.0, points: n })
+    Ok(Agreement {
+        nrmse: mse.sqrt() / scale,
+        peak_ratio_error: peak_p / scale - 1.0,
+        points: n,
+    })
 }
 
 #[cfg(test)]
@@ -163,7 +191,11 @@ mod tests {
 
     #[test]
     fn measured_curve_averages_equal_angles() {
-        let c = measured_curve(&[pt(0, -20.0, 10.0, 3.0), pt(2, -30.0, 1.0, 1.0), pt(1, -20.0, 14.0, 4.0)]);
+        let c = measured_curve(&[
+            pt(0, -20.0, 10.0, 3.0),
+            pt(2, -30.0, 1.0, 1.0),
+            pt(1, -20.0, 14.0, 4.0),
+        ]);
         assert_eq!(c.len(), 2);
         assert_eq!((c[0].theta_l_deg, c[0].flux, c[0].n), (-30.0, 1.0, 1));
         assert_eq!((c[1].flux, c[1].n), (12.0, 2));
@@ -194,24 +226,45 @@ mod tests {
         assert!(a.nrmse.abs() < 1e-12 && a.peak_ratio_error.abs() < 1e-12);
 
         // Unweighted, m = [3, 7, 14, 29]: G = Σmp/Σp² = (3+14+56+232)/85 = 305/85.
-        let noisy = Paired { measured: vec![3.0, 7.0, 14.0, 29.0], ..exact.clone() };
+        let noisy = Paired {
+            measured: vec![3.0, 7.0, 14.0, 29.0],
+            ..exact.clone()
+        };
         let g = fit_scale(&noisy).unwrap();
         assert!((g - 305.0 / 85.0).abs() < 1e-12);
         let a = agreement(&noisy, g).unwrap();
-        let resid: f64 = [3.0, 7.0, 14.0, 29.0].iter().zip(pred).map(|(m, p)| (m - g * p).powi(2)).sum();
+        let resid: f64 = [3.0, 7.0, 14.0, 29.0]
+            .iter()
+            .zip(pred)
+            .map(|(m, p)| (m - g * p).powi(2))
+            .sum();
         assert!((a.nrmse - (resid / 4.0).sqrt() / 29.0).abs() < 1e-12);
         assert!((a.peak_ratio_error - (8.0 * g / 29.0 - 1.0)).abs() < 1e-12);
 
         // Weights: a point with a huge sigma barely counts.
-        let weighted = Paired { measured: vec![3.0, 7.0, 14.0, 1e6], sigma: vec![1.0, 1.0, 1.0, 1e9], ..exact };
+        let weighted = Paired {
+            measured: vec![3.0, 7.0, 14.0, 1e6],
+            sigma: vec![1.0, 1.0, 1.0, 1e9],
+            ..exact
+        };
         assert!((fit_scale(&weighted).unwrap() - (3.0 + 14.0 + 56.0) / 21.0).abs() < 1e-3);
     }
 
     #[test]
     fn degenerate_comparisons_are_errors() {
-        let one = Paired { theta_l_deg: vec![0.0], measured: vec![1.0], sigma: vec![0.0], predicted: vec![1.0] };
+        let one = Paired {
+            theta_l_deg: vec![0.0],
+            measured: vec![1.0],
+            sigma: vec![0.0],
+            predicted: vec![1.0],
+        };
         assert_eq!(fit_scale(&one), Err(CompareError::TooFewPoints(1)));
-        let zero = Paired { theta_l_deg: vec![0.0, 1.0], measured: vec![1.0, 2.0], sigma: vec![0.0; 2], predicted: vec![0.0; 2] };
+        let zero = Paired {
+            theta_l_deg: vec![0.0, 1.0],
+            measured: vec![1.0, 2.0],
+            sigma: vec![0.0; 2],
+            predicted: vec![0.0; 2],
+        };
         assert_eq!(fit_scale(&zero), Err(CompareError::ZeroPrediction));
     }
 }

@@ -69,7 +69,11 @@ pub trait Acquirer: Send {
 pub trait Detector: Send + Sync {
     /// Starts a sweep's acquisition with the plan's bracket policy JSON (`None`: default).
     /// `roi` re-uses a stored ROI when a sweep resumes.
-    fn start(&self, bracket: Option<&serde_json::Value>, roi: Option<serde_json::Value>) -> Result<Box<dyn Acquirer>, DeviceError>;
+    fn start(
+        &self,
+        bracket: Option<&serde_json::Value>,
+        roi: Option<serde_json::Value>,
+    ) -> Result<Box<dyn Acquirer>, DeviceError>;
     /// Seconds one acquisition takes with this policy (exposures plus overhead), for estimates.
     fn capture_time_s(&self, bracket: Option<&serde_json::Value>) -> Result<f64, String>;
     /// Identification and health for the status endpoint.
@@ -99,7 +103,12 @@ pub struct Instruments {
 
 impl Instruments {
     pub fn new(stage: Arc<dyn Stage>, detector: Arc<dyn Detector>, simulated: bool) -> Instruments {
-        Instruments { stage, detector, last_error: Arc::new(Mutex::new(None)), simulated }
+        Instruments {
+            stage,
+            detector,
+            last_error: Arc::new(Mutex::new(None)),
+            simulated,
+        }
     }
 
     pub fn record_error(&self, e: &str) {
@@ -127,7 +136,14 @@ impl Instruments {
                 None
             }
         };
-        InstrumentStatus { position_deg, homed, moving, camera, last_error, simulated: self.simulated }
+        InstrumentStatus {
+            position_deg,
+            homed,
+            moving,
+            camera,
+            last_error,
+            simulated: self.simulated,
+        }
     }
 
     /// Stops the stage now; failures are recorded, not returned (nothing better can be done).

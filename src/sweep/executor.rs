@@ -35,14 +35,20 @@ enum Stop {
 
 impl From<DeviceError> for Stop {
     fn from(e: DeviceError) -> Self {
-        Stop::Failed { error: e.message, transient: e.transient }
+        Stop::Failed {
+            error: e.message,
+            transient: e.transient,
+        }
     }
 }
 
 impl From<StoreError> for Stop {
     fn from(e: StoreError) -> Self {
         // A database that refuses a point is not worth hammering: fail and keep what is stored.
-        Stop::Failed { error: e.to_string(), transient: false }
+        Stop::Failed {
+            error: e.to_string(),
+            transient: false,
+        }
     }
 }
 
@@ -53,8 +59,15 @@ impl InstrumentRunner {
 
     /// Marks the sweep paused and waits for the next control signal other than Pause; returns
     /// it (Run, Cancel or Shutdown).
-    async fn wait_for_resume(&self, sweep_id: i64, control: &mut ControlRx, why: &str) -> Result<Control, Stop> {
-        self.store.sweep_set_state(sweep_id, SweepState::Paused, Some(why)).await?;
+    async fn wait_for_resume(
+        &self,
+        sweep_id: i64,
+        control: &mut ControlRx,
+        why: &str,
+    ) -> Result<Control, Stop> {
+        self.store
+            .sweep_set_state(sweep_id, SweepState::Paused, Some(why))
+            .await?;
         tracing::info!(sweep = sweep_id, why, "sweep paused");
         loop {
             if control.changed().await.is_err() {
@@ -62,7 +75,9 @@ impl InstrumentRunner {
             }
             let c = *control.borrow_and_update();
             if c == Control::Run {
-                self.store.sweep_set_state(sweep_id, SweepState::Running, None).await?;
+                self.store
+                    .sweep_set_state(sweep_id, SweepState::Running, None)
+                    .await?;
                 tracing::info!(sweep = sweep_id, "sweep resumed");
             }
             if c != Control::Pause {
@@ -73,7 +88,12 @@ impl InstrumentRunner {
 
     /// Checks the control channel at a safe point between steps; `pause_reason` asks the
     /// operator for something (e.g. turning the sample) before the next step.
-    async fn checkpoint(&self, sweep_id: i64, control: &mut ControlRx, pause_reason: Option<String>) -> Result<(), Stop> {
+    async fn checkpoint(
+        &self,
+        sweep_id: i64,
+        control: &mut ControlRx,
+        pause_reason: Option<String>,
+    ) -> Result<(), Stop> {
         let c = *control.borrow_and_update();
         let c = match (c, pause_reason) {
             (Control::Run, Some(why)) => self.wait_for_resume(sweep_id, control, &why).await?,
@@ -90,20 +110,44 @@ impl InstrumentRunner {
         }
     }
 
-    async fn run_sweep(&self, job: &Job, sweep_id: i64, control: &mut ControlRx) -> Result<(), Stop> {
+    async fn run_sweep(
+        &self,
+        job: &Job,
+        sweep_id: i64,
+        control: &mut ControlRx,
+    ) -> Result<(), Stop> {
         let sweep = self.store.sweep_get(sweep_id).await?;
-        let plan: SweepPlan = serde_json::from_value(sweep.plan.clone())
-            .map_err(|e| Stop::Failed { error: format!("stored plan unreadable: {e}"), transient: false })?;
+        let plan: SweepPlan =
+            serde_json::from_value(sweep.plan.clone()).map_err(|e| Stop::Failed {
+                error: format!("stored plan unreadable: {e}"),
+                transient: false,
+            })?;
         let steps = plan.expand();
-        let stored: HashSet<i64> = self.store.sweep_stored_steps(sweep_id).await?.into_iter().collect();
-        let limits = self.limits().map_err(|error| Stop::Failed { error, transient: false })?;
-        let todo: Vec<_> = steps.iter().filter(|s| !stored.contains(&(s.index as i64))).cloned().collect();
+        let stored: HashSet<i64> = self
+            .store
+            .sweep_stored_steps(sweep_id)
+            .await?
+            .into_iter()
+            .collect();
+        let limits = self.limits().map_err(|error| Stop::Failed {
+            error,
+            transient: false,
+        })?;
+        let todo: Vec<_> = steps
+            .iter()
+            .filter(|s| !stored.contains(&(s.index as i64)))
+            .cloned()
+            .collect();
         // Checked from where the stage really is, once homed: an unhomed counter means nothing.
         let refuse = |start: f64| -> Result<(), Stop> {
             let violations = check_limits(&todo, &limits, start);
             match violations.first() {
                 Some(v) => Err(Stop::Failed {
-                    error: format!("refusing to run: {} ({} violation(s))", v.message, violations.len()),
+                    error: format!(
+                        "refusing to run: {} ({} violation(s))",
+                        v.message,
+                        violations.len()
+                    ),
                     transient: false,
                 }),
                 None => Ok(()),
@@ -116,22 +160,40 @@ impl InstrumentRunner {
         }
         refuse(here.position_deg)?;
         // Same ROI for every angle (thesis §5.2): a resumed sweep keeps the one it found.
-        let roi = self.store.sweep_points(sweep_id).await?.first().map(|p| p.roi.clone());
-        let mut acq: Box<dyn Acquirer> = self.instruments.detector.start(plan.bracket.as_ref(), roi)?;
-        self.store.sweep_set_state(sweep_id, SweepState::Running, None).await?;
-        tracing::info!(sweep = sweep_id, total = steps.len(), already = stored.len(), "sweep running");
+        let roi = self
+            .store
+            .sweep_points(sweep_id)
+            .await?
+            .first()
+            .map(|p| p.roi.clone());
+        let mut acq: Box<dyn Acquirer> = self
+            .instruments
+            .detector
+            .start(plan.bracket.as_ref(), roi)?;
+        self.store
+            .sweep_set_state(sweep_id, SweepState::Running, None)
+            .await?;
+        tracing::info!(
+            sweep = sweep_id,
+            total = steps.len(),
+            already = stored.len(),
+            "sweep running"
+        );
         let started = Instant::now();
         let mut done_here = 0usize;
         let mut prev_azimuth: Option<f64> = steps
             .iter()
-            .filter(|s| stored.contains(&(s.index as i64)))
-            .next_back()
+            .rfind(|s| stored.contains(&(s.index as i64)))
             .map(|s| s.azimuth_deg);
         let total = steps.len();
         for step in &todo {
             let azimuth_change = prev_azimuth.is_some_and(|a| (a - step.azimuth_deg).abs() > 1e-9);
-            let reason = (azimuth_change && plan.pause_between_azimuths)
-                .then(|| format!("turn the sample to azimuth {}° and resume", step.azimuth_deg));
+            let reason = (azimuth_change && plan.pause_between_azimuths).then(|| {
+                format!(
+                    "turn the sample to azimuth {}° and resume",
+                    step.azimuth_deg
+                )
+            });
             self.checkpoint(sweep_id, control, reason).await?;
             prev_azimuth = Some(step.azimuth_deg);
 
@@ -145,19 +207,35 @@ impl InstrumentRunner {
             let frames = a.frames.clone();
             let map = a.map.clone();
             // File writes fsync: keep them off the async threads.
-            let (frame_paths, map_path) = tokio::task::spawn_blocking(move || -> Result<_, StoreError> {
-                let mut paths = Vec::new();
-                for f in &frames {
-                    paths.push(data.write_atomic(&format!("{dir}/{}", crate::store::files::safe_file_name(&f.file_name)), &f.bytes)?);
-                }
-                let map_path = match &map {
-                    Some(m) => Some(data.write_atomic(&format!("{dir}/{}", crate::store::files::safe_file_name(&m.file_name)), &m.bytes)?),
-                    None => None,
-                };
-                Ok((paths, map_path))
-            })
-            .await
-            .map_err(|e| Stop::Failed { error: format!("frame writer panicked: {e}"), transient: false })??;
+            let (frame_paths, map_path) =
+                tokio::task::spawn_blocking(move || -> Result<_, StoreError> {
+                    let mut paths = Vec::new();
+                    for f in &frames {
+                        paths.push(data.write_atomic(
+                            &format!(
+                                "{dir}/{}",
+                                crate::store::files::safe_file_name(&f.file_name)
+                            ),
+                            &f.bytes,
+                        )?);
+                    }
+                    let map_path = match &map {
+                        Some(m) => Some(data.write_atomic(
+                            &format!(
+                                "{dir}/{}",
+                                crate::store::files::safe_file_name(&m.file_name)
+                            ),
+                            &m.bytes,
+                        )?),
+                        None => None,
+                    };
+                    Ok((paths, map_path))
+                })
+                .await
+                .map_err(|e| Stop::Failed {
+                    error: format!("frame writer panicked: {e}"),
+                    transient: false,
+                })??;
 
             let point = SweepPoint {
                 step_index: step.index as i64,
@@ -185,7 +263,10 @@ impl InstrumentRunner {
                 step: finished as u64,
                 total_steps: total as u64,
                 eta_s: Some(per_step * (total - finished) as f64),
-                message: format!("θl {}° (azimuth {}°, repeat {})", step.theta_l_deg, step.azimuth_deg, step.repeat),
+                message: format!(
+                    "θl {}° (azimuth {}°, repeat {})",
+                    step.theta_l_deg, step.azimuth_deg, step.repeat
+                ),
             };
             if let Err(e) = self.queue.set_progress(job.id, &progress).await {
                 tracing::warn!(job = job.id, error = %e, "could not store progress");
@@ -209,22 +290,44 @@ impl InstrumentRunner {
                     (_, stop) => stop,
                 };
                 match stop {
-                    Stop::Cancelled => (SweepState::Aborted, JobOutcome::Cancelled, Some("aborted by the operator".to_string())),
+                    Stop::Cancelled => (
+                        SweepState::Aborted,
+                        JobOutcome::Cancelled,
+                        Some("aborted by the operator".to_string()),
+                    ),
                     Stop::Shutdown => (
                         SweepState::Interrupted,
                         JobOutcome::Interrupted,
-                        Some("server shut down; resume to continue after the last stored point".to_string()),
+                        Some(
+                            "server shut down; resume to continue after the last stored point"
+                                .to_string(),
+                        ),
                     ),
                     Stop::Failed { error, transient } => {
                         self.instruments.record_error(&error);
                         let retry = transient && job.attempts < job.max_attempts;
-                        let state = if retry { SweepState::Queued } else { SweepState::Failed };
-                        (state, JobOutcome::Failed { error: error.clone(), transient }, Some(error))
+                        let state = if retry {
+                            SweepState::Queued
+                        } else {
+                            SweepState::Failed
+                        };
+                        (
+                            state,
+                            JobOutcome::Failed {
+                                error: error.clone(),
+                                transient,
+                            },
+                            Some(error),
+                        )
                     }
                 }
             }
         };
-        if let Err(e) = self.store.sweep_set_state(sweep_id, state, error.as_deref()).await {
+        if let Err(e) = self
+            .store
+            .sweep_set_state(sweep_id, state, error.as_deref())
+            .await
+        {
             tracing::error!(sweep = sweep_id, error = %e, "could not record sweep state");
         }
         tracing::info!(sweep = sweep_id, state = state.as_str(), "sweep stopped");
@@ -232,11 +335,22 @@ impl InstrumentRunner {
     }
 
     async fn single_move(&self, deg: f64) -> Result<(), DeviceError> {
-        let limits = self.limits().map_err(|message| DeviceError { message, transient: false })?;
+        let limits = self.limits().map_err(|message| DeviceError {
+            message,
+            transient: false,
+        })?;
         let here = self.instruments.stage.status().await?;
-        let step = super::plan::Step { index: 0, azimuth_deg: 0.0, repeat: 0, theta_l_deg: deg };
+        let step = super::plan::Step {
+            index: 0,
+            azimuth_deg: 0.0,
+            repeat: 0,
+            theta_l_deg: deg,
+        };
         if let Some(v) = check_limits(&[step], &limits, here.position_deg).first() {
-            return Err(DeviceError { message: v.message.clone(), transient: false });
+            return Err(DeviceError {
+                message: v.message.clone(),
+                transient: false,
+            });
         }
         self.instruments.stage.move_to(deg).await.map(|_| ())
     }
@@ -247,7 +361,10 @@ fn device_outcome(r: Result<(), DeviceError>, instruments: &Instruments) -> JobO
         Ok(()) => JobOutcome::Succeeded,
         Err(e) => {
             instruments.record_error(&e.message);
-            JobOutcome::Failed { error: e.message, transient: e.transient }
+            JobOutcome::Failed {
+                error: e.message,
+                transient: e.transient,
+            }
         }
     }
 }
@@ -256,9 +373,17 @@ impl Runner for InstrumentRunner {
     async fn run(&self, job: Job, control: ControlRx) -> JobOutcome {
         match job.spec {
             JobSpec::Sweep { sweep_id } => self.sweep(&job, sweep_id, control).await,
-            JobSpec::Home => device_outcome(self.instruments.stage.home().await.map(|_| ()), &self.instruments),
-            JobSpec::Move { position_deg } => device_outcome(self.single_move(position_deg).await, &self.instruments),
-            JobSpec::Predict { .. } => JobOutcome::Failed { error: "predict is a compute job".into(), transient: false },
+            JobSpec::Home => device_outcome(
+                self.instruments.stage.home().await.map(|_| ()),
+                &self.instruments,
+            ),
+            JobSpec::Move { position_deg } => {
+                device_outcome(self.single_move(position_deg).await, &self.instruments)
+            }
+            JobSpec::Predict { .. } => JobOutcome::Failed {
+                error: "predict is a compute job".into(),
+                transient: false,
+            },
         }
     }
 }
@@ -281,7 +406,12 @@ mod tests {
     }
     struct FakeStage(Arc<Log>);
     fn at(p: f64) -> StageReading {
-        StageReading { position_deg: p, homed: true, moving: false, at: SystemTime::now() }
+        StageReading {
+            position_deg: p,
+            homed: true,
+            moving: false,
+            at: SystemTime::now(),
+        }
     }
     impl Stage for FakeStage {
         fn move_to(&self, deg: f64) -> BoxFut<'_, Result<StageReading, DeviceError>> {
@@ -313,7 +443,10 @@ mod tests {
                     sigma: 1.0,
                     valid_pixels: 4,
                     roi: serde_json::json!({"x": 1}),
-                    frames: vec![FrameFile { file_name: "f.dng".into(), bytes: vec![1, 2, 3] }],
+                    frames: vec![FrameFile {
+                        file_name: "f.dng".into(),
+                        bytes: vec![1, 2, 3],
+                    }],
                     map: None,
                     captured_at: SystemTime::now(),
                 })
@@ -321,7 +454,11 @@ mod tests {
         }
     }
     impl Detector for FakeDetector {
-        fn start(&self, _: Option<&serde_json::Value>, _: Option<serde_json::Value>) -> Result<Box<dyn Acquirer>, DeviceError> {
+        fn start(
+            &self,
+            _: Option<&serde_json::Value>,
+            _: Option<serde_json::Value>,
+        ) -> Result<Box<dyn Acquirer>, DeviceError> {
             Ok(Box::new(FakeAcq(self.0.clone())))
         }
         fn capture_time_s(&self, _: Option<&serde_json::Value>) -> Result<f64, String> {
@@ -335,15 +472,40 @@ mod tests {
     async fn setup(angles: &[f64]) -> (InstrumentRunner, Arc<Log>, i64, tempfile::TempDir) {
         let (store, dir) = temp_store().await;
         let log = Arc::new(Log::default());
-        let instruments = Instruments::new(Arc::new(FakeStage(log.clone())), Arc::new(FakeDetector(log.clone())), true);
+        let instruments = Instruments::new(
+            Arc::new(FakeStage(log.clone())),
+            Arc::new(FakeDetector(log.clone())),
+            true,
+        );
         let cfg = Config::default();
         let queue = Queue::new(store.clone(), 1, Duration::ZERO);
-        let s = store.sample_create(NewSample { name: "s".into(), material: "Al".into(), notes: "".into() }).await.unwrap();
+        let s = store
+            .sample_create(NewSample {
+                name: "s".into(),
+                material: "Al".into(),
+                notes: "".into(),
+            })
+            .await
+            .unwrap();
         let mut plan = SweepPlan::from_defaults(&cfg.sweep);
         plan.theta_l_deg = Some(angles.to_vec());
         plan.settle_s = 0.0;
-        let sw = store.sweep_create(s.id, &serde_json::to_value(&plan).unwrap(), 24.6, &[0.0], angles.len()).await.unwrap();
-        let runner = InstrumentRunner { store, queue, instruments, config: Arc::new(cfg) };
+        let sw = store
+            .sweep_create(
+                s.id,
+                &serde_json::to_value(&plan).unwrap(),
+                24.6,
+                &[0.0],
+                angles.len(),
+            )
+            .await
+            .unwrap();
+        let runner = InstrumentRunner {
+            store,
+            queue,
+            instruments,
+            config: Arc::new(cfg),
+        };
         (runner, log, sw.id, dir)
     }
 
@@ -371,30 +533,52 @@ mod tests {
             };
             r.store.sweep_point_insert(sweep, &p).await.unwrap();
         }
-        r.queue.enqueue(JobSpec::Sweep { sweep_id: sweep }, 0).await.unwrap();
+        r.queue
+            .enqueue(JobSpec::Sweep { sweep_id: sweep }, 0)
+            .await
+            .unwrap();
         let (job, ctl) = r.queue.claim(Lane::Instrument).await.unwrap().unwrap();
         assert_eq!(r.run(job.clone(), ctl).await, JobOutcome::Succeeded);
         assert_eq!(*log.moves.lock().unwrap(), vec![-20.0, -15.0, -10.0]);
         let pts = r.store.sweep_points(sweep).await.unwrap();
         let flux: Vec<f64> = pts.iter().map(|p| p.flux).collect();
-        assert_eq!(flux, vec![-1.0, -1.0, 980.0, 985.0, 990.0], "old points kept, new ones measured");
+        assert_eq!(
+            flux,
+            vec![-1.0, -1.0, 980.0, 985.0, 990.0],
+            "old points kept, new ones measured"
+        );
         assert!(dir.path().join(&pts[4].frame_paths[0]).is_file());
-        assert_eq!(r.store.sweep_get(sweep).await.unwrap().state, SweepState::Completed);
+        assert_eq!(
+            r.store.sweep_get(sweep).await.unwrap().state,
+            SweepState::Completed
+        );
         let progress = r.queue.get(job.id).await.unwrap().progress.unwrap();
-        assert_eq!((progress.step, progress.total_steps, progress.fraction), (5, 5, 1.0));
+        assert_eq!(
+            (progress.step, progress.total_steps, progress.fraction),
+            (5, 5, 1.0)
+        );
     }
 
     #[tokio::test]
     async fn cancel_stops_the_stage_and_aborts_between_points() {
         let (r, log, sweep, _dir) = setup(&[-30.0, -25.0, -20.0]).await;
-        r.queue.enqueue(JobSpec::Sweep { sweep_id: sweep }, 0).await.unwrap();
+        r.queue
+            .enqueue(JobSpec::Sweep { sweep_id: sweep }, 0)
+            .await
+            .unwrap();
         let (job, ctl) = r.queue.claim(Lane::Instrument).await.unwrap().unwrap();
         assert!(r.queue.signal(job.id, Control::Cancel));
         let outcome = r.run(job.clone(), ctl).await;
         assert_eq!(outcome, JobOutcome::Cancelled);
-        assert!(log.moves.lock().unwrap().is_empty(), "nothing moves after a cancel");
+        assert!(
+            log.moves.lock().unwrap().is_empty(),
+            "nothing moves after a cancel"
+        );
         assert_eq!(*log.stops.lock().unwrap(), 1);
-        assert_eq!(r.store.sweep_get(sweep).await.unwrap().state, SweepState::Aborted);
+        assert_eq!(
+            r.store.sweep_get(sweep).await.unwrap().state,
+            SweepState::Aborted
+        );
         let done = r.queue.finish(job.id, outcome).await.unwrap();
         assert_eq!(done.state, JobState::Cancelled);
     }
@@ -403,7 +587,10 @@ mod tests {
     async fn shutdown_leaves_the_sweep_interrupted_and_pause_waits_for_resume() {
         let (r, log, sweep, _dir) = setup(&[-30.0, -25.0]).await;
         let r = Arc::new(r);
-        r.queue.enqueue(JobSpec::Sweep { sweep_id: sweep }, 0).await.unwrap();
+        r.queue
+            .enqueue(JobSpec::Sweep { sweep_id: sweep }, 0)
+            .await
+            .unwrap();
         let (job, ctl) = r.queue.claim(Lane::Instrument).await.unwrap().unwrap();
         r.queue.signal(job.id, Control::Pause);
         let rr = r.clone();
@@ -416,11 +603,24 @@ mod tests {
         })
         .await
         .unwrap();
-        assert!(log.moves.lock().unwrap().is_empty(), "paused before the first move");
+        assert!(
+            log.moves.lock().unwrap().is_empty(),
+            "paused before the first move"
+        );
         r.queue.signal(job.id, Control::Shutdown);
-        let outcome = tokio::time::timeout(Duration::from_secs(10), task).await.unwrap().unwrap();
+        let outcome = tokio::time::timeout(Duration::from_secs(10), task)
+            .await
+            .unwrap()
+            .unwrap();
         assert_eq!(outcome, JobOutcome::Interrupted);
-        assert_eq!(r.store.sweep_get(sweep).await.unwrap().state, SweepState::Interrupted);
-        assert_eq!(*log.stops.lock().unwrap(), 1, "the motor is stopped on shutdown");
+        assert_eq!(
+            r.store.sweep_get(sweep).await.unwrap().state,
+            SweepState::Interrupted
+        );
+        assert_eq!(
+            *log.stops.lock().unwrap(),
+            1,
+            "the motor is stopped on shutdown"
+        );
     }
 }

@@ -22,7 +22,10 @@ pub enum PlanError {
     #[error("plan: {0}")]
     Shape(String),
     #[error("plan field {field}: {message}")]
-    Field { field: &'static str, message: String },
+    Field {
+        field: &'static str,
+        message: String,
+    },
 }
 
 /// Everything the executor needs to run a sweep; stored with the sweep as JSON.
@@ -74,10 +77,13 @@ impl Limits {
         let num = |key: &'static str, default: f64| -> Result<f64, PlanError> {
             match t.get(key) {
                 None => Ok(default),
-                Some(v) => v.as_float().or_else(|| v.as_integer().map(|i| i as f64)).ok_or_else(|| PlanError::Field {
-                    field: key,
-                    message: format!("motor.{key} must be a number, got {v}"),
-                }),
+                Some(v) => v
+                    .as_float()
+                    .or_else(|| v.as_integer().map(|i| i as f64))
+                    .ok_or_else(|| PlanError::Field {
+                        field: key,
+                        message: format!("motor.{key} must be a number, got {v}"),
+                    }),
             }
         };
         let pair = |v: &toml::Value| -> Option<(f64, f64)> {
@@ -107,7 +113,10 @@ impl Limits {
                 })
                 .collect::<Result<_, _>>()?,
             Some(_) => {
-                return Err(PlanError::Field { field: "forbidden_deg", message: "must be a list of [from, to]".into() });
+                return Err(PlanError::Field {
+                    field: "forbidden_deg",
+                    message: "must be a list of [from, to]".into(),
+                });
             }
         };
         Ok(Limits {
@@ -121,7 +130,11 @@ impl Limits {
 
     /// Time for a point-to-point move of `d` degrees with a trapezoidal velocity profile.
     pub fn move_time_s(&self, d: f64) -> f64 {
-        let (v, a, d) = (self.velocity_deg_s.max(1e-9), self.acceleration_deg_s2.max(1e-9), d.abs());
+        let (v, a, d) = (
+            self.velocity_deg_s.max(1e-9),
+            self.acceleration_deg_s2.max(1e-9),
+            d.abs(),
+        );
         if d * a < v * v {
             2.0 * (d / a).sqrt() // triangle: never reaches cruise speed
         } else {
@@ -159,15 +172,20 @@ impl SweepPlan {
 
     /// The defaults with the keys of `overrides` (a JSON object) replaced; unknown keys and
     /// wrong types are errors naming the key.
-    pub fn from_json(defaults: &SweepDefaults, overrides: &serde_json::Value) -> Result<SweepPlan, PlanError> {
-        let mut base = serde_json::to_value(SweepPlan::from_defaults(defaults)).expect("plan serialises");
+    pub fn from_json(
+        defaults: &SweepDefaults,
+        overrides: &serde_json::Value,
+    ) -> Result<SweepPlan, PlanError> {
+        let mut base =
+            serde_json::to_value(SweepPlan::from_defaults(defaults)).expect("plan serialises");
         let (Some(b), Some(o)) = (base.as_object_mut(), overrides.as_object()) else {
             return Err(PlanError::Shape("the plan must be a JSON object".into()));
         };
         for (k, v) in o {
             b.insert(k.clone(), v.clone());
         }
-        let plan: SweepPlan = serde_json::from_value(base).map_err(|e| PlanError::Shape(e.to_string()))?;
+        let plan: SweepPlan =
+            serde_json::from_value(base).map_err(|e| PlanError::Shape(e.to_string()))?;
         plan.validate()?;
         Ok(plan)
     }
@@ -188,12 +206,18 @@ impl SweepPlan {
             return field(name, format!("{v} is not a finite number"));
         }
         if !(0.0..90.0).contains(&self.theta_v_deg.abs()) {
-            return field("theta_v_deg", format!("{} is not a view angle in (-90, 90)", self.theta_v_deg));
+            return field(
+                "theta_v_deg",
+                format!("{} is not a view angle in (-90, 90)", self.theta_v_deg),
+            );
         }
         if self.theta_l_from_deg > self.theta_l_to_deg {
             return field(
                 "theta_l_from_deg",
-                format!("from {} is above to {}", self.theta_l_from_deg, self.theta_l_to_deg),
+                format!(
+                    "from {} is above to {}",
+                    self.theta_l_from_deg, self.theta_l_to_deg
+                ),
             );
         }
         if self.theta_l_from_deg < -90.0 || self.theta_l_to_deg > 90.0 {
@@ -206,7 +230,10 @@ impl SweepPlan {
             return field("fine_half_width_deg", "must not be negative".into());
         }
         if self.settle_s < 0.0 || self.settle_s > 600.0 {
-            return field("settle_s", format!("{} s is outside [0, 600]", self.settle_s));
+            return field(
+                "settle_s",
+                format!("{} s is outside [0, 600]", self.settle_s),
+            );
         }
         if self.azimuths_deg.is_empty() {
             return field("azimuths_deg", "give at least one sample azimuth".into());
@@ -217,20 +244,30 @@ impl SweepPlan {
         if self.repeats == 0 {
             return field("repeats", "must be at least 1".into());
         }
-        if let Some((lo, hi)) = self.blocked_deg.iter().find(|(lo, hi)| !(lo.is_finite() && hi.is_finite() && lo <= hi)) {
+        if let Some((lo, hi)) = self
+            .blocked_deg
+            .iter()
+            .find(|(lo, hi)| !(lo.is_finite() && hi.is_finite() && lo <= hi))
+        {
             return field("blocked_deg", format!("[{lo}, {hi}] is not a range"));
         }
-        if let Some(list) = &self.theta_l_deg {
-            if let Some(t) = list.iter().find(|t| !(t.is_finite() && (-90.0..=90.0).contains(*t))) {
-                return field("theta_l_deg", format!("{t} is not an angle in [-90, 90]"));
-            }
+        if let Some(list) = &self.theta_l_deg
+            && let Some(t) = list
+                .iter()
+                .find(|t| !(t.is_finite() && (-90.0..=90.0).contains(*t)))
+        {
+            return field("theta_l_deg", format!("{t} is not an angle in [-90, 90]"));
         }
         let n = self.angles().len() * self.azimuths_deg.len() * self.repeats as usize;
         if n == 0 {
-            return Err(PlanError::Shape("the plan has no steps (everything blocked or an empty range)".into()));
+            return Err(PlanError::Shape(
+                "the plan has no steps (everything blocked or an empty range)".into(),
+            ));
         }
         if n > MAX_STEPS {
-            return Err(PlanError::Shape(format!("the plan has {n} steps, more than the limit of {MAX_STEPS}")));
+            return Err(PlanError::Shape(format!(
+                "the plan has {n} steps, more than the limit of {MAX_STEPS}"
+            )));
         }
         Ok(())
     }
@@ -241,7 +278,9 @@ impl SweepPlan {
     }
 
     fn blocked(&self, t: f64) -> bool {
-        self.blocked_deg.iter().any(|&(lo, hi)| t >= lo - 1e-9 && t <= hi + 1e-9)
+        self.blocked_deg
+            .iter()
+            .any(|&(lo, hi)| t >= lo - 1e-9 && t <= hi + 1e-9)
     }
 
     /// θl values of one pass, ascending, blocked ones left out. Fine points sit on a grid
@@ -283,11 +322,17 @@ impl SweepPlan {
     /// angles from the same side, so stage backlash is the same for every point.
     pub fn expand(&self) -> Vec<Step> {
         let angles = self.angles();
-        let mut steps = Vec::with_capacity(angles.len() * self.azimuths_deg.len() * self.repeats as usize);
+        let mut steps =
+            Vec::with_capacity(angles.len() * self.azimuths_deg.len() * self.repeats as usize);
         for &azimuth_deg in &self.azimuths_deg {
             for repeat in 0..self.repeats {
                 for &theta_l_deg in &angles {
-                    steps.push(Step { index: steps.len(), azimuth_deg, repeat, theta_l_deg });
+                    steps.push(Step {
+                        index: steps.len(),
+                        azimuth_deg,
+                        repeat,
+                        theta_l_deg,
+                    });
                 }
             }
         }
@@ -324,7 +369,9 @@ pub fn check_limits(steps: &[Step], limits: &Limits, start_deg: f64) -> Vec<Viol
                 out.push(Violation {
                     step_index: Some(s.index),
                     theta_l_deg: t,
-                    message: format!("the move {prev}° → {t}° crosses the forbidden stage range [{lo}, {hi}]°"),
+                    message: format!(
+                        "the move {prev}° → {t}° crosses the forbidden stage range [{lo}, {hi}]°"
+                    ),
                 });
             }
         }
@@ -335,7 +382,13 @@ pub fn check_limits(steps: &[Step], limits: &Limits, start_deg: f64) -> Vec<Viol
 
 /// Estimated seconds: moves (trapezoidal profile), settling, and per step the capture time
 /// `capture_s` (exposures plus camera overhead).
-pub fn estimate_duration(steps: &[Step], limits: &Limits, start_deg: f64, settle_s: f64, capture_s: f64) -> f64 {
+pub fn estimate_duration(
+    steps: &[Step],
+    limits: &Limits,
+    start_deg: f64,
+    settle_s: f64,
+    capture_s: f64,
+) -> f64 {
     let mut prev = start_deg;
     let mut total = 0.0;
     for s in steps {
@@ -370,15 +423,26 @@ mod tests {
         let a = p.angles();
         let s = -24.6;
         // Fine grid: s + 0.5 k for |0.5 k| <= 10 → 41 points, all inside [-34.6, -14.6].
-        let fine: Vec<f64> = a.iter().copied().filter(|t| (t - s).abs() <= 10.0 + 1e-9).collect();
+        let fine: Vec<f64> = a
+            .iter()
+            .copied()
+            .filter(|t| (t - s).abs() <= 10.0 + 1e-9)
+            .collect();
         assert_eq!(fine.len(), 41);
-        assert!(fine.iter().any(|t| (t - s).abs() < 1e-9), "specular itself is measured");
+        assert!(
+            fine.iter().any(|t| (t - s).abs() < 1e-9),
+            "specular itself is measured"
+        );
         for w in fine.windows(2) {
             assert!((w[1] - w[0] - 0.5).abs() < 1e-9);
         }
         // Coarse grid from -90 by 2: 91 points, minus those inside the fine zone (-34..-16: 10),
         // minus the blocked [18, 31] (18..30: 7).
-        let coarse: Vec<f64> = a.iter().copied().filter(|t| (t - s).abs() > 10.0 + 1e-9).collect();
+        let coarse: Vec<f64> = a
+            .iter()
+            .copied()
+            .filter(|t| (t - s).abs() > 10.0 + 1e-9)
+            .collect();
         assert_eq!(coarse.len(), 91 - 10 - 7);
         assert!(a.iter().all(|t| !(18.0..=31.0).contains(t)));
         assert_eq!(a.first(), Some(&-90.0));
@@ -395,14 +459,21 @@ mod tests {
         let steps = p.expand();
         assert_eq!(steps.len(), 12);
         assert!(steps.iter().enumerate().all(|(i, s)| s.index == i));
-        assert_eq!((steps[3].azimuth_deg, steps[3].repeat, steps[3].theta_l_deg), (0.0, 1, -30.0));
+        assert_eq!(
+            (steps[3].azimuth_deg, steps[3].repeat, steps[3].theta_l_deg),
+            (0.0, 1, -30.0)
+        );
         assert_eq!((steps[6].azimuth_deg, steps[6].repeat), (90.0, 0));
     }
 
     #[test]
     fn overrides_merge_and_unknown_or_bad_fields_are_named() {
         let d = Config::default().sweep;
-        let p = SweepPlan::from_json(&d, &serde_json::json!({"theta_l_from_deg": -40, "theta_l_to_deg": -10})).unwrap();
+        let p = SweepPlan::from_json(
+            &d,
+            &serde_json::json!({"theta_l_from_deg": -40, "theta_l_to_deg": -10}),
+        )
+        .unwrap();
         assert_eq!(p.theta_l_from_deg, -40.0);
         assert_eq!(p.fine_step_deg, 0.5);
         let e = SweepPlan::from_json(&d, &serde_json::json!({"theta_l_form_deg": 1})).unwrap_err();
@@ -411,7 +482,8 @@ mod tests {
         assert!(e.to_string().contains("fine_step_deg"), "{e}");
         let e = SweepPlan::from_json(&d, &serde_json::json!({"fine_step_deg": 1e-6})).unwrap_err();
         assert!(e.to_string().contains("limit"), "{e}");
-        let e = SweepPlan::from_json(&d, &serde_json::json!({"theta_l_deg": [20, 25]})).unwrap_err();
+        let e =
+            SweepPlan::from_json(&d, &serde_json::json!({"theta_l_deg": [20, 25]})).unwrap_err();
         assert!(e.to_string().contains("no steps"), "blocked list: {e}");
     }
 
@@ -423,11 +495,18 @@ mod tests {
         l.soft_min_deg = -50.0;
         l.forbidden_deg = vec![(0.0, 10.0), (40.0, 45.0)];
         let v = check_limits(&p.expand(), &l, 0.0 - 20.0);
-        let msgs: Vec<(Option<usize>, &str)> = v.iter().map(|v| (v.step_index, v.message.as_str())).collect();
+        let msgs: Vec<(Option<usize>, &str)> = v
+            .iter()
+            .map(|v| (v.step_index, v.message.as_str()))
+            .collect();
         assert_eq!(v.len(), 3, "{msgs:?}");
         assert!(v[0].message.contains("soft limits") && v[0].step_index == Some(0));
         assert!(v[1].message.contains("inside") && v[1].step_index == Some(2));
-        assert!(v[2].message.contains("crosses") && v[2].message.contains("[40, 45]") && v[2].step_index == Some(3));
+        assert!(
+            v[2].message.contains("crosses")
+                && v[2].message.contains("[40, 45]")
+                && v[2].step_index == Some(3)
+        );
         assert!(check_limits(&p.expand(), &limits(), 0.0).is_empty());
     }
 
@@ -437,8 +516,18 @@ mod tests {
         assert!((l.move_time_s(40.0) - (4.0 + 1.0)).abs() < 1e-12);
         assert!((l.move_time_s(2.5) - 2.0 * (0.25f64).sqrt()).abs() < 1e-12);
         let steps = vec![
-            Step { index: 0, azimuth_deg: 0.0, repeat: 0, theta_l_deg: 40.0 },
-            Step { index: 1, azimuth_deg: 0.0, repeat: 0, theta_l_deg: 42.5 },
+            Step {
+                index: 0,
+                azimuth_deg: 0.0,
+                repeat: 0,
+                theta_l_deg: 40.0,
+            },
+            Step {
+                index: 1,
+                azimuth_deg: 0.0,
+                repeat: 0,
+                theta_l_deg: 42.5,
+            },
         ];
         let t = estimate_duration(&steps, &l, 0.0, 0.5, 2.0);
         assert!((t - (5.0 + 1.0 + 2.5 + 2.5)).abs() < 1e-12, "{t}");

@@ -5,7 +5,10 @@
 //! simulated camera sees the emulator's angle and a synthetic Gaussian surface's Φ (Eq. 4.6,
 //! `physics::truth::beckmann_flux`).
 
-use super::devices::{Acquirer, Acquisition, BoxFut, Detector, DeviceError, FrameFile, Instruments, Stage, StageReading};
+use super::devices::{
+    Acquirer, Acquisition, BoxFut, Detector, DeviceError, FrameFile, Instruments, Stage,
+    StageReading,
+};
 use crate::config::{CameraBackendKind, Config};
 use crate::instrument::camera::bracket::BracketPolicy;
 use crate::instrument::camera::hdr::{self, FluxEstimate, HdrOptions, Roi};
@@ -34,17 +37,34 @@ pub enum RigError {
 }
 
 fn motor_err(e: MotorError) -> DeviceError {
-    let transient = matches!(e, MotorError::Transport(_) | MotorError::NoReply { .. } | MotorError::Timeout { .. });
-    DeviceError { message: e.to_string(), transient }
+    let transient = matches!(
+        e,
+        MotorError::Transport(_) | MotorError::NoReply { .. } | MotorError::Timeout { .. }
+    );
+    DeviceError {
+        message: e.to_string(),
+        transient,
+    }
 }
 
 fn camera_err(e: CameraError) -> DeviceError {
-    let transient = matches!(e, CameraError::Timeout { .. } | CameraError::Busy { .. } | CameraError::Io { .. });
-    DeviceError { message: e.to_string(), transient }
+    let transient = matches!(
+        e,
+        CameraError::Timeout { .. } | CameraError::Busy { .. } | CameraError::Io { .. }
+    );
+    DeviceError {
+        message: e.to_string(),
+        transient,
+    }
 }
 
 fn reading(s: MotorStatus) -> StageReading {
-    StageReading { position_deg: s.position_deg, homed: s.homed, moving: s.moving, at: s.at }
+    StageReading {
+        position_deg: s.position_deg,
+        homed: s.homed,
+        moving: s.moving,
+        at: s.at,
+    }
 }
 
 /// The rotation stage through its device actor.
@@ -56,7 +76,13 @@ pub struct MotorStage {
 
 impl Stage for MotorStage {
     fn move_to(&self, deg: f64) -> BoxFut<'_, Result<StageReading, DeviceError>> {
-        Box::pin(async move { self.motor.move_to(deg).await.map(reading).map_err(motor_err) })
+        Box::pin(async move {
+            self.motor
+                .move_to(deg)
+                .await
+                .map(reading)
+                .map_err(motor_err)
+        })
     }
     fn home(&self) -> BoxFut<'_, Result<StageReading, DeviceError>> {
         Box::pin(async move { self.motor.home().await.map(reading).map_err(motor_err) })
@@ -89,8 +115,10 @@ impl CameraDetector {
         for (k, v) in o {
             b.insert(k.clone(), v.clone());
         }
-        let p: BracketPolicy = serde_json::from_value(base).map_err(|e| format!("plan field bracket: {e}"))?;
-        p.validate().map_err(|e| format!("plan field bracket: {e}"))?;
+        let p: BracketPolicy =
+            serde_json::from_value(base).map_err(|e| format!("plan field bracket: {e}"))?;
+        p.validate()
+            .map_err(|e| format!("plan field bracket: {e}"))?;
         Ok(p)
     }
 }
@@ -114,19 +142,32 @@ impl Acquirer for CameraAcquirer {
             for &t in &exposures {
                 frames.push(self.camera.capture(t).await.map_err(camera_err)?);
             }
-            let captured_at = frames.last().map(|f| f.captured_at).unwrap_or_else(std::time::SystemTime::now);
-            let (roi, opts) = (self.roi, self.opts.clone());
+            let captured_at = frames
+                .last()
+                .map(|f| f.captured_at)
+                .unwrap_or_else(std::time::SystemTime::now);
+            let (roi, opts) = (self.roi, self.opts);
             let for_hdr = frames.clone();
             // Raw decoding and HDR are CPU work: a blocking thread.
-            let (est, map, roi) = tokio::task::spawn_blocking(move || hdr::measure_with(&for_hdr, roi, &opts))
-                .await
-                .map_err(|e| DeviceError { message: format!("HDR worker panicked: {e}"), transient: false })?
-                .map_err(|e| DeviceError { message: format!("HDR: {e}"), transient: false })?;
+            let (est, map, roi) =
+                tokio::task::spawn_blocking(move || hdr::measure_with(&for_hdr, roi, &opts))
+                    .await
+                    .map_err(|e| DeviceError {
+                        message: format!("HDR worker panicked: {e}"),
+                        transient: false,
+                    })?
+                    .map_err(|e| DeviceError {
+                        message: format!("HDR: {e}"),
+                        transient: false,
+                    })?;
             self.roi = Some(roi);
             self.prev = Some((est, exposures.clone()));
             let mut npy = Vec::new();
             let map = match map.write_npy(&mut npy) {
-                Ok(()) => Some(FrameFile { file_name: "intensity.npy".into(), bytes: npy }),
+                Ok(()) => Some(FrameFile {
+                    file_name: "intensity.npy".into(),
+                    bytes: npy,
+                }),
                 Err(e) => {
                     tracing::warn!(error = %e, "could not encode the intensity map; the point is kept without it");
                     None
@@ -138,7 +179,13 @@ impl Acquirer for CameraAcquirer {
                 sigma: est.sigma,
                 valid_pixels: est.valid_pixels as i64,
                 roi: serde_json::to_value(roi).unwrap_or_default(),
-                frames: frames.into_iter().map(|f| FrameFile { file_name: f.file_name, bytes: f.bytes }).collect(),
+                frames: frames
+                    .into_iter()
+                    .map(|f| FrameFile {
+                        file_name: f.file_name,
+                        bytes: f.bytes,
+                    })
+                    .collect(),
                 map,
                 captured_at,
             })
@@ -147,14 +194,30 @@ impl Acquirer for CameraAcquirer {
 }
 
 impl Detector for CameraDetector {
-    fn start(&self, bracket: Option<&serde_json::Value>, roi: Option<serde_json::Value>) -> Result<Box<dyn Acquirer>, DeviceError> {
-        let bad = |message: String| DeviceError { message, transient: false };
+    fn start(
+        &self,
+        bracket: Option<&serde_json::Value>,
+        roi: Option<serde_json::Value>,
+    ) -> Result<Box<dyn Acquirer>, DeviceError> {
+        let bad = |message: String| DeviceError {
+            message,
+            transient: false,
+        };
         let policy = self.policy(bracket).map_err(bad)?;
         let roi = match roi {
-            Some(v) => Some(serde_json::from_value::<Roi>(v).map_err(|e| bad(format!("stored ROI unreadable: {e}")))?),
+            Some(v) => Some(
+                serde_json::from_value::<Roi>(v)
+                    .map_err(|e| bad(format!("stored ROI unreadable: {e}")))?,
+            ),
             None => None,
         };
-        Ok(Box::new(CameraAcquirer { camera: self.camera.clone(), policy, opts: self.cfg.hdr_options(), roi, prev: None }))
+        Ok(Box::new(CameraAcquirer {
+            camera: self.camera.clone(),
+            policy,
+            opts: self.cfg.hdr_options(),
+            roi,
+            prev: None,
+        }))
     }
 
     fn capture_time_s(&self, bracket: Option<&serde_json::Value>) -> Result<f64, String> {
@@ -176,20 +239,37 @@ impl Detector for CameraDetector {
 fn sim_reflectance(cfg: &Config) -> Result<Arc<dyn Fn(f64) -> f64 + Send + Sync>, RigError> {
     let sim = cfg.sim.clone();
     let wavelength = cfg.optics.wavelength_um;
-    let mat = material::lookup(&sim.material).ok_or_else(|| RigError::Sim(format!("unknown material {:?}", sim.material)))?;
-    let index = mat.index_at(wavelength).map_err(|e| RigError::Sim(e.to_string()))?;
+    let mat = material::lookup(&sim.material)
+        .ok_or_else(|| RigError::Sim(format!("unknown material {:?}", sim.material)))?;
+    let index = mat
+        .index_at(wavelength)
+        .map_err(|e| RigError::Sim(e.to_string()))?;
     let theta_v = cfg.sweep.theta_v_deg.to_radians();
     // Eq. 4.6 via the Beckmann-Kirchhoff series; the coherent window is left out (window 0).
     let phi = move |theta_l_deg: f64| {
-        truth::beckmann_flux(sim.sigma_um, sim.correlation_um, theta_v, theta_l_deg.to_radians(), wavelength, index, 0.0)
+        truth::beckmann_flux(
+            sim.sigma_um,
+            sim.correlation_um,
+            theta_v,
+            theta_l_deg.to_radians(),
+            wavelength,
+            index,
+            0.0,
+        )
     };
     let peak = phi(-cfg.sweep.theta_v_deg);
     if !(peak.is_finite() && peak > 0.0) {
-        return Err(RigError::Sim(format!("the simulated surface gives Φ = {peak} at specular")));
+        return Err(RigError::Sim(format!(
+            "the simulated surface gives Φ = {peak} at specular"
+        )));
     }
     Ok(Arc::new(move |t: f64| {
         // The light cannot be behind the sample: nothing reaches the camera beyond grazing.
-        if t.abs() >= 89.9 { 0.0 } else { (phi(t) / peak).max(0.0) }
+        if t.abs() >= 89.9 {
+            0.0
+        } else {
+            (phi(t) / peak).max(0.0)
+        }
     }))
 }
 
@@ -198,16 +278,23 @@ pub async fn open(cfg: &Config) -> Result<Instruments, RigError> {
     let motor_cfg: MotorConfig = toml::Value::Table(cfg.motor.driver.clone())
         .try_into()
         .map_err(|e: toml::de::Error| RigError::MotorConfig(e.to_string()))?;
-    motor_cfg.validate().map_err(|e| RigError::MotorConfig(e.to_string()))?;
+    motor_cfg
+        .validate()
+        .map_err(|e| RigError::MotorConfig(e.to_string()))?;
     let mut camera_table = cfg.camera.driver.clone();
     let sim_table = camera_table.remove("sim");
-    let text = |v: Option<toml::Value>| v.and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default();
+    let text = |v: Option<toml::Value>| {
+        v.and_then(|v| v.as_str().map(str::to_string))
+            .unwrap_or_default()
+    };
     let gphoto_model = text(camera_table.remove("gphoto2_model"));
     let gphoto_port = text(camera_table.remove("gphoto2_port"));
     let cam_cfg: CameraConfig = toml::Value::Table(camera_table)
         .try_into()
         .map_err(|e: toml::de::Error| RigError::CameraConfig(e.to_string()))?;
-    cam_cfg.validate().map_err(|e| RigError::CameraConfig(e.to_string()))?;
+    cam_cfg
+        .validate()
+        .map_err(|e| RigError::CameraConfig(e.to_string()))?;
 
     let (port, emulator) = if cfg.motor.is_sim() {
         let emu = Emulator::spawn(EmulatorConfig {
@@ -222,12 +309,19 @@ pub async fn open(cfg: &Config) -> Result<Instruments, RigError> {
     } else {
         (cfg.motor.port.clone(), None)
     };
-    let motor = MotorHandle::connect(&port, motor_cfg).await.map_err(|source| RigError::Motor { port: port.clone(), source })?;
+    let motor = MotorHandle::connect(&port, motor_cfg)
+        .await
+        .map_err(|source| RigError::Motor {
+            port: port.clone(),
+            source,
+        })?;
 
     let camera = match cfg.camera.backend {
         CameraBackendKind::Sim => {
             let sim_cfg: SimCameraConfig = match sim_table {
-                Some(t) => t.try_into().map_err(|e: toml::de::Error| RigError::CameraConfig(format!("camera.sim: {e}")))?,
+                Some(t) => t.try_into().map_err(|e: toml::de::Error| {
+                    RigError::CameraConfig(format!("camera.sim: {e}"))
+                })?,
                 None => SimCameraConfig::default(),
             };
             // The camera sees the stage angle: the emulator's in simulation, else the driver's
@@ -247,11 +341,25 @@ pub async fn open(cfg: &Config) -> Result<Instruments, RigError> {
         }
         CameraBackendKind::Gphoto2 => open_gphoto(&gphoto_model, &gphoto_port, &cam_cfg)?,
     };
-    camera.configure(&cam_cfg).await.map_err(|e| RigError::Camera(e.to_string()))?;
+    camera
+        .configure(&cam_cfg)
+        .await
+        .map_err(|e| RigError::Camera(e.to_string()))?;
     let simulated = emulator.is_some() || cfg.camera.backend == CameraBackendKind::Sim;
-    let stage = MotorStage { motor, _emulator: emulator };
-    let detector = CameraDetector { camera, cfg: cam_cfg, overhead_s: cfg.camera.overhead_s };
-    Ok(Instruments::new(Arc::new(stage), Arc::new(detector), simulated))
+    let stage = MotorStage {
+        motor,
+        _emulator: emulator,
+    };
+    let detector = CameraDetector {
+        camera,
+        cfg: cam_cfg,
+        overhead_s: cfg.camera.overhead_s,
+    };
+    Ok(Instruments::new(
+        Arc::new(stage),
+        Arc::new(detector),
+        simulated,
+    ))
 }
 
 #[cfg(feature = "camera-gphoto2")]
@@ -260,7 +368,10 @@ fn open_gphoto(model: &str, port: &str, cfg: &CameraConfig) -> Result<CameraHand
     let target = if model.is_empty() && port.is_empty() {
         GphotoTarget::Autodetect
     } else {
-        GphotoTarget::Port { model: model.to_string(), port: port.to_string() }
+        GphotoTarget::Port {
+            model: model.to_string(),
+            port: port.to_string(),
+        }
     };
     let backend = GphotoBackend::new(target).map_err(|e| RigError::Camera(e.to_string()))?;
     Ok(CameraHandle::spawn_with(Box::new(backend), cfg))

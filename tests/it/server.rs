@@ -21,9 +21,11 @@ const SIGMA_UM: f64 = 0.1;
 const T_UM: f64 = 2.0;
 
 fn test_config(dir: &Path) -> Config {
-    let mut cfg = Config::default();
-    cfg.listen = "127.0.0.1:0".parse().unwrap();
-    cfg.data_dir = dir.to_path_buf();
+    let mut cfg = Config {
+        listen: "127.0.0.1:0".parse().unwrap(),
+        data_dir: dir.to_path_buf(),
+        ..Default::default()
+    };
     cfg.api.keys = vec![KEY.to_string()];
     cfg.sweep.settle_s = 0.02;
     cfg.sim.time_scale = 50.0;
@@ -40,7 +42,10 @@ impl Api {
     fn new(addr: std::net::SocketAddr) -> Api {
         Api {
             base: format!("http://{addr}"),
-            http: reqwest::Client::builder().timeout(Duration::from_secs(120)).build().unwrap(),
+            http: reqwest::Client::builder()
+                .timeout(Duration::from_secs(120))
+                .build()
+                .unwrap(),
         }
     }
     fn url(&self, path: &str) -> String {
@@ -55,7 +60,13 @@ impl Api {
         r.json().await.unwrap()
     }
     async fn post(&self, path: &str, body: Value) -> reqwest::Response {
-        self.http.post(self.url(path)).bearer_auth(KEY).json(&body).send().await.unwrap()
+        self.http
+            .post(self.url(path))
+            .bearer_auth(KEY)
+            .json(&body)
+            .send()
+            .await
+            .unwrap()
     }
     async fn post_ok(&self, path: &str, body: Value) -> Value {
         let r = self.post(path, body).await;
@@ -81,7 +92,10 @@ impl Api {
 }
 
 async fn start(dir: &Path) -> (RunningServer, Api) {
-    let srv = timeout(Duration::from_secs(60), server::start(test_config(dir))).await.expect("server starts").unwrap();
+    let srv = timeout(Duration::from_secs(60), server::start(test_config(dir)))
+        .await
+        .expect("server starts")
+        .unwrap();
     let api = Api::new(srv.addr);
     (srv, api)
 }
@@ -106,11 +120,18 @@ fn synthetic_gsf(seed: u64) -> Vec<u8> {
 }
 
 fn afm_data(name: &str) -> Vec<u8> {
-    std::fs::read(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/afm").join(name)).unwrap()
+    std::fs::read(
+        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/data/afm")
+            .join(name),
+    )
+    .unwrap()
 }
 
 async fn create_sample(api: &Api, name: &str) -> i64 {
-    let v = api.post_ok("/api/v1/samples", json!({"name": name, "material": "Al"})).await;
+    let v = api
+        .post_ok("/api/v1/samples", json!({"name": name, "material": "Al"}))
+        .await;
     v["id"].as_i64().unwrap()
 }
 
@@ -130,7 +151,10 @@ async fn upload(api: &Api, sample: i64, files: Vec<(&str, Vec<u8>)>) -> reqwest:
 
 /// Angles around specular (θl = −24.6°) where the simulated surface reflects.
 fn sweep_angles() -> Vec<f64> {
-    vec![-44.6, -39.6, -34.6, -31.6, -29.6, -27.6, -26.6, -25.6, -24.6, -23.6, -22.6, -21.6, -19.6, -17.6, -14.6, -9.6, -4.6]
+    vec![
+        -44.6, -39.6, -34.6, -31.6, -29.6, -27.6, -26.6, -25.6, -24.6, -23.6, -22.6, -21.6, -19.6,
+        -17.6, -14.6, -9.6, -4.6,
+    ]
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -147,57 +171,127 @@ async fn sample_upload_sweep_predict_plot_and_calibrate_over_http() {
     let b: Value = r.json().await.unwrap();
     // di-3.di holds ZSensor, AmplitudeError, Height…: the default is the topography by name.
     assert_eq!(b["files"][0]["channel"], "Height", "{b}");
-    assert_eq!(b["files"][0]["lines"].as_i64().unwrap() + b["stats"]["rejected"].as_array().map_or(0, |r| r.iter().map(|x| x["lines"].as_i64().unwrap()).sum()), 256);
+    assert_eq!(
+        b["files"][0]["lines"].as_i64().unwrap()
+            + b["stats"]["rejected"]
+                .as_array()
+                .map_or(0, |r| r.iter().map(|x| x["lines"].as_i64().unwrap()).sum()),
+        256
+    );
 
-    let r = upload(&api, sample, vec![("surface-a.gsf", synthetic_gsf(11)), ("surface-b.gsf", synthetic_gsf(12))]).await;
+    let r = upload(
+        &api,
+        sample,
+        vec![
+            ("surface-a.gsf", synthetic_gsf(11)),
+            ("surface-b.gsf", synthetic_gsf(12)),
+        ],
+    )
+    .await;
     assert_eq!(r.status(), StatusCode::CREATED);
     let batch: Value = r.json().await.unwrap();
     assert_eq!(batch["files"].as_array().unwrap().len(), 2);
     let rms = batch["stats"]["rms_height_um"].as_f64().unwrap();
-    assert!((rms - SIGMA_UM).abs() < 0.2 * SIGMA_UM, "batch rms {rms} vs synthetic σ {SIGMA_UM}");
+    assert!(
+        (rms - SIGMA_UM).abs() < 0.2 * SIGMA_UM,
+        "batch rms {rms} vs synthetic σ {SIGMA_UM}"
+    );
 
     // Sweep on the emulated stage and simulated camera.
     let angles = sweep_angles();
     let created = api
-        .post_ok("/api/v1/sweeps", json!({"sample_id": sample, "plan": {"theta_l_deg": angles, "settle_s": 0.02}}))
+        .post_ok(
+            "/api/v1/sweeps",
+            json!({"sample_id": sample, "plan": {"theta_l_deg": angles, "settle_s": 0.02}}),
+        )
         .await;
     let sweep = created["sweep"]["id"].as_i64().unwrap();
     assert_eq!(created["sweep"]["total_steps"], angles.len());
-    let done = api.wait_for(&format!("/api/v1/sweeps/{sweep}"), 300, |v| v["state"] != "queued" && v["state"] != "running").await;
+    let done = api
+        .wait_for(&format!("/api/v1/sweeps/{sweep}"), 300, |v| {
+            v["state"] != "queued" && v["state"] != "running"
+        })
+        .await;
     assert_eq!(done["state"], "completed", "{done}");
     assert_eq!(done["job"]["state"], "succeeded");
     assert_eq!(done["job"]["progress"]["fraction"], 1.0);
-    let points = api.get_json(&format!("/api/v1/sweeps/{sweep}/points")).await;
+    let points = api
+        .get_json(&format!("/api/v1/sweeps/{sweep}/points"))
+        .await;
     let points = points.as_array().unwrap();
     assert_eq!(points.len(), angles.len());
     for (p, a) in points.iter().zip(&angles) {
-        assert!((p["position_deg"].as_f64().unwrap() - a).abs() < 0.02, "stage reached {a}: {p}");
+        assert!(
+            (p["position_deg"].as_f64().unwrap() - a).abs() < 0.02,
+            "stage reached {a}: {p}"
+        );
         assert!(p["flux"].as_f64().unwrap() > 0.0);
         for f in p["frame_paths"].as_array().unwrap() {
-            assert!(dir.path().join(f.as_str().unwrap()).is_file(), "raw frame kept: {f}");
+            assert!(
+                dir.path().join(f.as_str().unwrap()).is_file(),
+                "raw frame kept: {f}"
+            );
         }
     }
-    let peak = points.iter().max_by(|a, b| a["flux"].as_f64().unwrap().total_cmp(&b["flux"].as_f64().unwrap())).unwrap();
-    assert_eq!(peak["theta_l_deg"], -24.6, "the simulated surface is brightest at specular");
+    let peak = points
+        .iter()
+        .max_by(|a, b| {
+            a["flux"]
+                .as_f64()
+                .unwrap()
+                .total_cmp(&b["flux"].as_f64().unwrap())
+        })
+        .unwrap();
+    assert_eq!(
+        peak["theta_l_deg"], -24.6,
+        "the simulated surface is brightest at specular"
+    );
 
     // Prediction from the uploaded profiles at the same angles.
     let pred = api
-        .post_ok("/api/v1/predictions", json!({"sample_id": sample, "theta_l_deg": angles, "azimuths_deg": [0.0]}))
+        .post_ok(
+            "/api/v1/predictions",
+            json!({"sample_id": sample, "theta_l_deg": angles, "azimuths_deg": [0.0]}),
+        )
         .await;
     let pid = pred["prediction"]["id"].as_i64().unwrap();
-    let p = api.wait_for(&format!("/api/v1/predictions/{pid}"), 300, |v| v["state"] != "pending").await;
+    let p = api
+        .wait_for(&format!("/api/v1/predictions/{pid}"), 300, |v| {
+            v["state"] != "pending"
+        })
+        .await;
     assert_eq!(p["state"], "done", "{p}");
-    assert_eq!(p["result"]["theta_l_deg"].as_array().unwrap().len(), angles.len());
-    let csv = api.get(&format!("/api/v1/predictions/{pid}?format=csv")).await.text().await.unwrap();
+    assert_eq!(
+        p["result"]["theta_l_deg"].as_array().unwrap().len(),
+        angles.len()
+    );
+    let csv = api
+        .get(&format!("/api/v1/predictions/{pid}?format=csv"))
+        .await
+        .text()
+        .await
+        .unwrap();
     let mut lines = csv.lines();
     assert!(lines.next().unwrap().starts_with("theta_l_deg"), "{csv}");
     assert_eq!(lines.count(), angles.len());
-    let csv_c = api.get(&format!("/api/v1/predictions/{pid}?format=csv&components=true")).await.text().await.unwrap();
+    let csv_c = api
+        .get(&format!(
+            "/api/v1/predictions/{pid}?format=csv&components=true"
+        ))
+        .await
+        .text()
+        .await
+        .unwrap();
     assert!(csv_c.lines().next().unwrap().contains("diffuse"), "{csv_c}");
 
     // Calibrate on this sample: G by least squares; the prediction from AFM profiles alone must
     // follow what the simulated camera measured through the HDR pipeline.
-    let cal = api.post_ok("/api/v1/calibrations", json!({"sweep_id": sweep, "prediction_id": pid})).await;
+    let cal = api
+        .post_ok(
+            "/api/v1/calibrations",
+            json!({"sweep_id": sweep, "prediction_id": pid}),
+        )
+        .await;
     let g = cal["g"].as_f64().unwrap();
     let nrmse = cal["nrmse"].as_f64().unwrap();
     let peak_err = cal["peak_ratio_error"].as_f64().unwrap();
@@ -205,34 +299,63 @@ async fn sample_upload_sweep_predict_plot_and_calibrate_over_http() {
     assert!(nrmse < 0.08, "NRMSE {nrmse}");
     assert!(peak_err.abs() < 0.15, "peak ratio error {peak_err}");
     assert_eq!(cal["points"], angles.len());
-    let cmp = api.get_json(&format!("/api/v1/predictions/{pid}/compare")).await;
+    let cmp = api
+        .get_json(&format!("/api/v1/predictions/{pid}/compare"))
+        .await;
     assert_eq!(cmp["calibration_id"], cal["id"]);
     assert!((cmp["nrmse"].as_f64().unwrap() - nrmse).abs() < 1e-12);
-    let pred_peak = cmp["predicted"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).fold(0.0, f64::max);
-    let meas_peak = cmp["measured"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).fold(0.0, f64::max);
-    assert!((pred_peak / meas_peak - 1.0 - peak_err).abs() < 1e-9, "compare reports in measured units");
+    let pred_peak = cmp["predicted"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .fold(0.0, f64::max);
+    let meas_peak = cmp["measured"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .fold(0.0, f64::max);
+    assert!(
+        (pred_peak / meas_peak - 1.0 - peak_err).abs() < 1e-9,
+        "compare reports in measured units"
+    );
 
     // Plots, predicted vs measured.
     let svg = api.get(&format!("/api/v1/predictions/{pid}/plot")).await;
     assert_eq!(svg.headers()["content-type"], "image/svg+xml");
     let svg = svg.text().await.unwrap();
     assert!(svg.contains("measured, sweep") && svg.contains("predicted"));
-    assert_eq!(svg.matches("<circle").count(), angles.len() + 1, "one marker per measured angle and one in the legend");
-    let png = api.get(&format!("/api/v1/predictions/{pid}/plot?format=png")).await;
+    assert_eq!(
+        svg.matches("<circle").count(),
+        angles.len() + 1,
+        "one marker per measured angle and one in the legend"
+    );
+    let png = api
+        .get(&format!("/api/v1/predictions/{pid}/plot?format=png"))
+        .await;
     assert_eq!(png.headers()["content-type"], "image/png");
     assert!(png.bytes().await.unwrap().starts_with(b"\x89PNG"));
 
     // Operations endpoints.
     let metrics = api.get("/metrics").await.text().await.unwrap();
-    assert!(metrics.contains(&format!("gonio_sweep_points {}", angles.len())), "{metrics}");
+    assert!(
+        metrics.contains(&format!("gonio_sweep_points {}", angles.len())),
+        "{metrics}"
+    );
     assert!(metrics.contains("gonio_jobs{lane=\"compute\",state=\"succeeded\"} 1"));
     let docs = api.get_json("/api/openapi.json").await;
     assert!(docs["paths"]["/api/v1/sweeps"].is_object());
     assert_eq!(api.get("/api/docs/").await.status(), StatusCode::OK);
     let st = api.get_json("/api/v1/instrument").await;
     assert_eq!(st["homed"], true);
-    assert!((st["position_deg"].as_f64().unwrap() - -4.6).abs() < 0.02, "{st}");
-    timeout(Duration::from_secs(90), srv.shutdown()).await.unwrap();
+    assert!(
+        (st["position_deg"].as_f64().unwrap() - -4.6).abs() < 0.02,
+        "{st}"
+    );
+    timeout(Duration::from_secs(90), srv.shutdown())
+        .await
+        .unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -245,25 +368,69 @@ async fn mutations_need_a_key_and_reads_are_open_by_default() {
     assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
     let err: Value = r.json().await.unwrap();
     assert_eq!(err["error"]["code"], "unauthorized");
-    let r = api.http.post(&url).bearer_auth("wrong-key-0000000").json(&body).send().await.unwrap();
+    let r = api
+        .http
+        .post(&url)
+        .bearer_auth("wrong-key-0000000")
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
-    for path in ["/api/v1/instrument/home", "/api/v1/instrument/stop", "/api/v1/jobs/1/cancel", "/api/v1/sweeps"] {
-        let r = api.http.post(api.url(path)).json(&json!({})).send().await.unwrap();
+    for path in [
+        "/api/v1/instrument/home",
+        "/api/v1/instrument/stop",
+        "/api/v1/jobs/1/cancel",
+        "/api/v1/sweeps",
+    ] {
+        let r = api
+            .http
+            .post(api.url(path))
+            .json(&json!({}))
+            .send()
+            .await
+            .unwrap();
         assert_eq!(r.status(), StatusCode::UNAUTHORIZED, "{path}");
     }
-    let r = api.http.delete(api.url("/api/v1/samples/1")).send().await.unwrap();
+    let r = api
+        .http
+        .delete(api.url("/api/v1/samples/1"))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
-    assert_eq!(api.get_json("/api/v1/samples").await, json!([]), "nothing was created");
-    let r = api.http.post(&url).header("x-api-key", KEY).json(&body).send().await.unwrap();
+    assert_eq!(
+        api.get_json("/api/v1/samples").await,
+        json!([]),
+        "nothing was created"
+    );
+    let r = api
+        .http
+        .post(&url)
+        .header("x-api-key", KEY)
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::CREATED);
     // A user mistake gets a 4xx that says what to change.
     let r = api.post("/api/v1/samples", json!({"name": "y"})).await;
     assert!(r.status().is_client_error());
-    let r = api.post("/api/v1/samples", json!({"name": "x", "material": "Al"})).await;
+    let r = api
+        .post("/api/v1/samples", json!({"name": "x", "material": "Al"}))
+        .await;
     assert_eq!(r.status(), StatusCode::CONFLICT);
     let e: Value = r.json().await.unwrap();
-    assert!(e["error"]["message"].as_str().unwrap().contains("already exists"), "{e}");
-    timeout(Duration::from_secs(30), srv.shutdown()).await.unwrap();
+    assert!(
+        e["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("already exists"),
+        "{e}"
+    );
+    timeout(Duration::from_secs(30), srv.shutdown())
+        .await
+        .unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -276,26 +443,48 @@ async fn a_bad_file_rejects_the_whole_upload_and_stores_nothing() {
     let r = upload(
         &api,
         sample,
-        vec![("good.gsf", synthetic_gsf(1)), ("notes.txt", b"these are my lab notes, not a scan".to_vec())],
+        vec![
+            ("good.gsf", synthetic_gsf(1)),
+            ("notes.txt", b"these are my lab notes, not a scan".to_vec()),
+        ],
     )
     .await;
     assert_eq!(r.status(), StatusCode::BAD_REQUEST);
     let e: Value = r.json().await.unwrap();
     let msg = e["error"]["message"].as_str().unwrap();
-    assert!(msg.contains("notes.txt") && msg.contains("nothing stored"), "{msg}");
-    let r = upload(&api, sample, vec![("good.gsf", synthetic_gsf(1)), ("cut.x3p", truncated)]).await;
+    assert!(
+        msg.contains("notes.txt") && msg.contains("nothing stored"),
+        "{msg}"
+    );
+    let r = upload(
+        &api,
+        sample,
+        vec![("good.gsf", synthetic_gsf(1)), ("cut.x3p", truncated)],
+    )
+    .await;
     assert_eq!(r.status(), StatusCode::BAD_REQUEST);
     let e: Value = r.json().await.unwrap();
-    assert!(e["error"]["message"].as_str().unwrap().contains("cut.x3p"), "{e}");
+    assert!(
+        e["error"]["message"].as_str().unwrap().contains("cut.x3p"),
+        "{e}"
+    );
     let r = upload(&api, sample, vec![]).await;
     assert_eq!(r.status(), StatusCode::BAD_REQUEST);
-    assert_eq!(api.get_json(&format!("/api/v1/samples/{sample}/afm")).await, json!([]));
-    assert!(!dir.path().join("afm").exists() || walk_files(&dir.path().join("afm")) == 0, "no raw file kept");
+    assert_eq!(
+        api.get_json(&format!("/api/v1/samples/{sample}/afm")).await,
+        json!([])
+    );
+    assert!(
+        !dir.path().join("afm").exists() || walk_files(&dir.path().join("afm")) == 0,
+        "no raw file kept"
+    );
     // Too large: over the configured limit (64 MiB) is refused with 413.
     let big = vec![b'1'; 65 * 1024 * 1024];
     let r = upload(&api, sample, vec![("big.txt", big)]).await;
     assert_eq!(r.status(), StatusCode::PAYLOAD_TOO_LARGE);
-    timeout(Duration::from_secs(30), srv.shutdown()).await.unwrap();
+    timeout(Duration::from_secs(30), srv.shutdown())
+        .await
+        .unwrap();
 }
 
 fn walk_files(dir: &Path) -> usize {
@@ -315,33 +504,73 @@ async fn dry_run_expands_the_plan_and_limit_violations_refuse_the_sweep() {
     let dir = tempfile::tempdir().unwrap();
     let (srv, api) = start(dir.path()).await;
     let sample = create_sample(&api, "s").await;
-    let r = api.post("/api/v1/sweeps?dry_run=true", json!({"sample_id": sample, "plan": {}})).await;
+    let r = api
+        .post(
+            "/api/v1/sweeps?dry_run=true",
+            json!({"sample_id": sample, "plan": {}}),
+        )
+        .await;
     assert_eq!(r.status(), StatusCode::OK);
     let dry: Value = r.json().await.unwrap();
     let steps = dry["steps"].as_array().unwrap();
-    assert_eq!(steps.len(), 41 + 74, "default plan: 41 fine + 74 coarse angles");
+    assert_eq!(
+        steps.len(),
+        41 + 74,
+        "default plan: 41 fine + 74 coarse angles"
+    );
     assert!(dry["violations"].as_array().unwrap().is_empty());
     assert!(dry["estimated_duration_s"].as_f64().unwrap() > steps.len() as f64 * 0.5);
-    assert_eq!(api.get_json("/api/v1/sweeps").await, json!([]), "a dry run stores nothing");
+    assert_eq!(
+        api.get_json("/api/v1/sweeps").await,
+        json!([]),
+        "a dry run stores nothing"
+    );
     // Numbers that cannot describe a sweep are a 400 naming the field.
-    let r = api.post("/api/v1/sweeps", json!({"sample_id": sample, "plan": {"fine_step_deg": -1}})).await;
+    let r = api
+        .post(
+            "/api/v1/sweeps",
+            json!({"sample_id": sample, "plan": {"fine_step_deg": -1}}),
+        )
+        .await;
     assert_eq!(r.status(), StatusCode::BAD_REQUEST);
     let e: Value = r.json().await.unwrap();
-    assert!(e["error"]["message"].as_str().unwrap().contains("fine_step_deg"), "{e}");
-    timeout(Duration::from_secs(30), srv.shutdown()).await.unwrap();
+    assert!(
+        e["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("fine_step_deg"),
+        "{e}"
+    );
+    timeout(Duration::from_secs(30), srv.shutdown())
+        .await
+        .unwrap();
 
     // With a forbidden stage range configured, the dry run lists the violations and a real
     // submission is refused with 422 and the same list.
     let mut cfg = test_config(dir.path());
-    cfg.motor.driver.insert("forbidden_deg".into(), toml::Value::try_from(vec![vec![-30.0, -28.0]]).unwrap());
-    let srv = timeout(Duration::from_secs(60), server::start(cfg)).await.unwrap().unwrap();
+    cfg.motor.driver.insert(
+        "forbidden_deg".into(),
+        toml::Value::try_from(vec![vec![-30.0, -28.0]]).unwrap(),
+    );
+    let srv = timeout(Duration::from_secs(60), server::start(cfg))
+        .await
+        .unwrap()
+        .unwrap();
     let api = Api::new(srv.addr);
     let plan = json!({"sample_id": sample, "plan": {"theta_l_deg": [-40.0, -29.0, -20.0]}});
-    let dry: Value = api.post("/api/v1/sweeps?dry_run=true", plan.clone()).await.json().await.unwrap();
+    let dry: Value = api
+        .post("/api/v1/sweeps?dry_run=true", plan.clone())
+        .await
+        .json()
+        .await
+        .unwrap();
     let v = dry["violations"].as_array().unwrap();
     // From home (0°) to −40° crosses the range; −29° lies in it; leaving it is not counted twice.
     assert_eq!(v.len(), 2, "{dry}");
-    assert_eq!((v[0]["step_index"].as_i64(), v[1]["step_index"].as_i64()), (Some(0), Some(1)));
+    assert_eq!(
+        (v[0]["step_index"].as_i64(), v[1]["step_index"].as_i64()),
+        (Some(0), Some(1))
+    );
     assert!(v[0]["message"].as_str().unwrap().contains("crosses"));
     assert!(v[1]["message"].as_str().unwrap().contains("inside"));
     let r = api.post("/api/v1/sweeps", plan).await;
@@ -349,7 +578,9 @@ async fn dry_run_expands_the_plan_and_limit_violations_refuse_the_sweep() {
     let e: Value = r.json().await.unwrap();
     assert_eq!(e["error"]["details"].as_array().unwrap().len(), 2);
     assert_eq!(api.get_json("/api/v1/sweeps").await, json!([]));
-    timeout(Duration::from_secs(30), srv.shutdown()).await.unwrap();
+    timeout(Duration::from_secs(30), srv.shutdown())
+        .await
+        .unwrap();
 }
 
 /// The real binary as a child process; killed when dropped so no test leaves it running.
@@ -385,7 +616,9 @@ fn spawn_binary(data_dir: &Path) -> ServeProcess {
             }
         }
     });
-    let addr = rx.recv_timeout(Duration::from_secs(60)).expect("the server prints where it listens");
+    let addr = rx
+        .recv_timeout(Duration::from_secs(60))
+        .expect("the server prints where it listens");
     ServeProcess { child, addr }
 }
 
@@ -401,38 +634,89 @@ async fn sigkill_mid_sweep_then_resume_loses_and_duplicates_no_point() {
     let sample = create_sample(&api, "crash").await;
     let angles: Vec<f64> = (0..24).map(|k| -60.0 + 2.0 * k as f64).collect();
     let created = api
-        .post_ok("/api/v1/sweeps", json!({"sample_id": sample, "plan": {"theta_l_deg": angles, "settle_s": 0.15}}))
+        .post_ok(
+            "/api/v1/sweeps",
+            json!({"sample_id": sample, "plan": {"theta_l_deg": angles, "settle_s": 0.15}}),
+        )
         .await;
     let sweep = created["sweep"]["id"].as_i64().unwrap();
-    api.wait_for(&format!("/api/v1/sweeps/{sweep}"), 120, |v| v["points_stored"].as_i64().unwrap() >= 4).await;
+    api.wait_for(&format!("/api/v1/sweeps/{sweep}"), 120, |v| {
+        v["points_stored"].as_i64().unwrap() >= 4
+    })
+    .await;
     // SIGKILL: no chance to checkpoint anything.
-    nix::sys::signal::kill(nix::unistd::Pid::from_raw(first.child.id() as i32), nix::sys::signal::Signal::SIGKILL).unwrap();
+    nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(first.child.id() as i32),
+        nix::sys::signal::Signal::SIGKILL,
+    )
+    .unwrap();
     drop(first);
 
     let second = spawn_binary(dir.path());
     let api = api_for(&second);
-    let before = api.get_json(&format!("/api/v1/sweeps/{sweep}/points")).await;
+    let before = api
+        .get_json(&format!("/api/v1/sweeps/{sweep}/points"))
+        .await;
     let before = before.as_array().unwrap().clone();
     let n0 = before.len();
-    assert!(n0 >= 4 && n0 < angles.len(), "killed mid-sweep with {n0} points");
+    assert!(
+        n0 >= 4 && n0 < angles.len(),
+        "killed mid-sweep with {n0} points"
+    );
     let s = api.get_json(&format!("/api/v1/sweeps/{sweep}")).await;
     assert_eq!(s["state"], "interrupted", "{s}");
     assert_eq!(s["job"]["state"], "interrupted");
-    let r = api.post(&format!("/api/v1/sweeps/{sweep}/resume"), json!({})).await;
+    let r = api
+        .post(&format!("/api/v1/sweeps/{sweep}/resume"), json!({}))
+        .await;
     assert_eq!(r.status(), StatusCode::ACCEPTED);
-    let done = api.wait_for(&format!("/api/v1/sweeps/{sweep}"), 300, |v| v["state"] == "completed" || v["state"] == "failed").await;
+    let done = api
+        .wait_for(&format!("/api/v1/sweeps/{sweep}"), 300, |v| {
+            v["state"] == "completed" || v["state"] == "failed"
+        })
+        .await;
     assert_eq!(done["state"], "completed", "{done}");
-    let after = api.get_json(&format!("/api/v1/sweeps/{sweep}/points")).await;
+    let after = api
+        .get_json(&format!("/api/v1/sweeps/{sweep}/points"))
+        .await;
     let after = after.as_array().unwrap();
-    let steps: Vec<i64> = after.iter().map(|p| p["step_index"].as_i64().unwrap()).collect();
-    assert_eq!(steps, (0..angles.len() as i64).collect::<Vec<_>>(), "every step once, none lost");
-    assert_eq!(&after[..n0], &before[..], "points stored before the kill are untouched");
+    let steps: Vec<i64> = after
+        .iter()
+        .map(|p| p["step_index"].as_i64().unwrap())
+        .collect();
+    assert_eq!(
+        steps,
+        (0..angles.len() as i64).collect::<Vec<_>>(),
+        "every step once, none lost"
+    );
+    assert_eq!(
+        &after[..n0],
+        &before[..],
+        "points stored before the kill are untouched"
+    );
     for (p, a) in after.iter().zip(&angles) {
         assert!((p["theta_l_deg"].as_f64().unwrap() - a).abs() < 1e-9);
     }
-    let hist = api.get_json(&format!("/api/v1/jobs/{}", done["job"]["id"])).await;
-    let states: Vec<&str> = hist["history"].as_array().unwrap().iter().map(|h| h["to_state"].as_str().unwrap()).collect();
-    assert_eq!(states, ["queued", "running", "interrupted", "queued", "running", "succeeded"]);
+    let hist = api
+        .get_json(&format!("/api/v1/jobs/{}", done["job"]["id"]))
+        .await;
+    let states: Vec<&str> = hist["history"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|h| h["to_state"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        states,
+        [
+            "queued",
+            "running",
+            "interrupted",
+            "queued",
+            "running",
+            "succeeded"
+        ]
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -442,11 +726,22 @@ async fn sigterm_checkpoints_the_running_sweep_and_exits() {
     let api = api_for(&first);
     let sample = create_sample(&api, "term").await;
     let angles: Vec<f64> = (0..24).map(|k| -60.0 + 2.0 * k as f64).collect();
-    let created =
-        api.post_ok("/api/v1/sweeps", json!({"sample_id": sample, "plan": {"theta_l_deg": angles, "settle_s": 0.15}})).await;
+    let created = api
+        .post_ok(
+            "/api/v1/sweeps",
+            json!({"sample_id": sample, "plan": {"theta_l_deg": angles, "settle_s": 0.15}}),
+        )
+        .await;
     let sweep = created["sweep"]["id"].as_i64().unwrap();
-    api.wait_for(&format!("/api/v1/sweeps/{sweep}"), 120, |v| v["points_stored"].as_i64().unwrap() >= 2).await;
-    nix::sys::signal::kill(nix::unistd::Pid::from_raw(first.child.id() as i32), nix::sys::signal::Signal::SIGTERM).unwrap();
+    api.wait_for(&format!("/api/v1/sweeps/{sweep}"), 120, |v| {
+        v["points_stored"].as_i64().unwrap() >= 2
+    })
+    .await;
+    nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(first.child.id() as i32),
+        nix::sys::signal::Signal::SIGTERM,
+    )
+    .unwrap();
     let status = timeout(Duration::from_secs(60), async {
         loop {
             if let Some(s) = first.child.try_wait().unwrap() {
@@ -465,8 +760,13 @@ async fn sigterm_checkpoints_the_running_sweep_and_exits() {
     assert_eq!(s["state"], "interrupted", "{s}");
     let n = s["points_stored"].as_i64().unwrap();
     assert!(n >= 2 && n < angles.len() as i64);
-    let hist = api.get_json(&format!("/api/v1/jobs/{}", s["job"]["id"])).await;
+    let hist = api
+        .get_json(&format!("/api/v1/jobs/{}", s["job"]["id"]))
+        .await;
     let last = hist["history"].as_array().unwrap().last().unwrap().clone();
     assert_eq!(last["to_state"], "interrupted");
-    assert!(last["message"].as_str().unwrap().contains("resumable"), "graceful, not recovered at start-up: {last}");
+    assert!(
+        last["message"].as_str().unwrap().contains("resumable"),
+        "graceful, not recovered at start-up: {last}"
+    );
 }
