@@ -466,15 +466,26 @@ impl Sim {
             return;
         }
         let dir = d.signum();
-        let braking = self.vel * self.vel / (2.0 * a);
-        if self.vel * dir < 0.0 || braking < d.abs() {
-            // Accelerate towards the target (or turn round), up to the cruise velocity.
-            self.vel = (self.vel + dir * a * dt).clamp(-v_max, v_max);
+        let toward = self.vel * dir;
+        let v_new = if toward < 0.0 {
+            // Moving away (a new target behind us): brake and turn round.
+            self.vel + dir * a * dt
+        } else if toward * toward / (2.0 * a) >= d.abs() {
+            // In the braking zone: decelerate so as to stop exactly on the target (the
+            // deceleration needed is v²/2d, a hair above `a` when the zone was entered late).
+            let needed = toward * toward / (2.0 * d.abs());
+            let slower = toward - needed * dt;
+            if slower <= 0.0 {
+                self.arrive(target, out);
+                return;
+            }
+            dir * slower
         } else {
-            let slower = self.vel.abs() - a * dt;
-            self.vel = dir * slower.max(a * dt);
-        }
-        let next = self.pos + self.vel * dt;
+            dir * (toward + a * dt).min(v_max)
+        };
+        // Trapezoidal rule: exact for piecewise-constant acceleration.
+        let next = self.pos + 0.5 * (self.vel + v_new) * dt;
+        self.vel = v_new;
         if (target - next) * dir <= 0.0 {
             self.arrive(target, out);
         } else {
@@ -965,6 +976,48 @@ mod tests {
         assert!((t - 3.0).abs() < 0.01, "move took {t} s");
         assert_eq!(s.counts(), 16384);
         assert!(matches!(out.last(), Some(Message::MotMoveCompleted(st)) if st.position == 16384));
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(48))]
+
+        /// Any move lands on its exact count after the analytic trapezoid time of the velocity
+        /// and acceleration the controller actually holds (after rounding to APT units).
+        #[test]
+        fn moves_follow_the_trapezoid_and_land_exactly(
+            start in -200_000i32..200_000,
+            distance in -300_000i32..300_000,
+            v_deg_s in 0.5f64..20.0,
+            a_deg_s2 in 0.5f64..40.0,
+        ) {
+            let mut s = sim();
+            let mut out = Vec::new();
+            s.handle(Message::ModSetChanEnableState { chan: 1, enabled: true }, &mut out);
+            let sc = s.scaling;
+            let vel = VelParams {
+                chan: 1,
+                min_velocity: 0,
+                acceleration: sc.acceleration_to_apt(a_deg_s2),
+                max_velocity: sc.velocity_to_apt(v_deg_s),
+            };
+            s.handle(Message::MotSetVelParams(vel), &mut out);
+            s.handle(Message::MotSetPosCounter { chan: 1, position: start }, &mut out);
+            let target = start.saturating_add(distance);
+            s.handle(Message::MotMoveAbsolute { chan: 1, position: target }, &mut out);
+            let t = run_until_idle(&mut s, &mut out);
+            let v = sc.apt_to_velocity(vel.max_velocity);
+            let a = sc.apt_to_acceleration(vel.acceleration);
+            let expected = super::super::config::trapezoid_time_s(
+                f64::from(distance) / sc.counts_per_degree,
+                v,
+                a,
+            );
+            proptest::prop_assert_eq!(s.counts(), target);
+            proptest::prop_assert!(
+                (t - expected).abs() <= 0.01 + 0.002 * expected,
+                "took {} s, trapezoid says {} s", t, expected
+            );
+        }
     }
 
     #[test]
