@@ -456,6 +456,37 @@ async fn stalled_motion_times_out_and_the_stage_is_stopped() {
 }
 
 #[tokio::test]
+async fn a_lost_move_stopped_is_confirmed_by_status_or_ends_in_a_typed_error() {
+    let emu = Emulator::spawn(fast_emulator()).unwrap();
+    bounded(20, async {
+        let mut m = connected_and_homed(&emu).await;
+        emu.inject(Fault::DropFrames {
+            only: Some(id::MOT_MOVE_STOPPED),
+            count: 1,
+        });
+        // At rest: the status updates after the stop confirm it once MOVE_STOPPED is overdue.
+        let s = m.stop().await.unwrap();
+        assert!(!s.moving);
+        // With the status frames gone as well nothing confirms the stop, and the silence makes
+        // the driver declare the link dead (4 × status_stale_s is shorter than the stop timeout).
+        emu.inject(Fault::DropFrames {
+            only: Some(id::MOT_MOVE_STOPPED),
+            count: 1,
+        });
+        emu.inject(Fault::DropFrames {
+            only: Some(id::MOT_GET_DCSTATUSUPDATE),
+            count: 100_000,
+        });
+        let e = m.stop().await.unwrap_err();
+        assert!(matches!(e, MotorError::Disconnected { .. }), "{e}");
+        emu.inject(Fault::Clear);
+        m.wait_for_link(LinkState::Connected).await.unwrap();
+        assert!(!m.status().await.unwrap().moving);
+    })
+    .await;
+}
+
+#[tokio::test]
 async fn limit_switch_ends_a_move_with_a_typed_error() {
     // Physical 37° at power-up; the forward switch at 60° physical = 23° after homing.
     let emu = Emulator::spawn(EmulatorConfig {

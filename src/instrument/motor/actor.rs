@@ -20,7 +20,8 @@
 //! `status_stale_s` the actor restarts them (HW_START_UPDATEMSGS); if nothing at all arrives
 //! for four times that, the link is declared dead. Every request, move, home and stop has a
 //! deadline; a move or home that times out is followed by a profiled MOVE_STOP so the stage is
-//! left at rest. A motion requested while any stop awaits its MOVE_STOPPED starts only after
+//! left at rest. A stop whose MOVE_STOPPED is lost still succeeds at its deadline if a status
+//! received after the stop shows the stage at rest. A motion requested while any stop awaits its MOVE_STOPPED starts only after
 //! it, so a late MOVE_STOPPED is never taken for the interruption of the new motion. When the port fails (USB unplug) every waiter gets
 //! [`MotorError::Disconnected`] and the actor reopens the port with exponential backoff,
 //! repeating the connect sequence (the controller keeps its homed state).
@@ -471,6 +472,7 @@ struct Motion {
 /// A MOVE_STOP sent, waiting for MOVE_STOPPED; `reply` is None for the driver's own safety
 /// stops (after a timeout or a motion error).
 struct StopWait {
+    sent_at: Instant,
     deadline: Instant,
     timeout: Duration,
     reply: Option<Reply<MotorStatus>>,
@@ -725,8 +727,10 @@ impl Actor {
             Ok(()) => {
                 let decel_s = self.cfg.velocity_deg_s / self.cfg.acceleration_deg_s2;
                 let timeout = secs(self.cfg.timeouts.stop_s + decel_s);
+                let now = Instant::now();
                 self.stops.push(StopWait {
-                    deadline: Instant::now() + timeout,
+                    sent_at: now,
+                    deadline: now + timeout,
                     timeout,
                     reply,
                 });
@@ -1090,14 +1094,24 @@ impl Actor {
             .partition(|s| now >= s.deadline);
         self.stops = pending;
         for s in expired {
-            let e = MotorError::Timeout {
-                port: port.clone(),
-                command: "stop",
-                after: s.timeout,
+            // MOVE_STOPPED lost: a status received after the stop that shows the stage at rest
+            // is the controller's confirmation too.
+            let status = self.status();
+            let at_rest = self.last_status_at > s.sent_at && !status.moving;
+            let result = if at_rest {
+                tracing::debug!("no MOVE_STOPPED, but the status shows the stage at rest");
+                Ok(status)
+            } else {
+                Err(MotorError::Timeout {
+                    port: port.clone(),
+                    command: "stop",
+                    after: s.timeout,
+                })
             };
-            match s.reply {
-                Some(r) => drop(r.send(Err(e))),
-                None => tracing::warn!(error = %e, "safety stop not confirmed"),
+            match (s.reply, result) {
+                (Some(r), result) => drop(r.send(result)),
+                (None, Err(e)) => tracing::warn!(error = %e, "safety stop not confirmed"),
+                (None, Ok(_)) => {}
             }
         }
         self.resume_deferred().await;
