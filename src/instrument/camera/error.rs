@@ -109,9 +109,11 @@ pub fn classify_gphoto_error(op: &str, code: i32, message: &str) -> CameraError 
         };
     }
     match code {
-        GpErrorCode::TIMEOUT => CameraError::Timeout {
+        // A USB read/write timeout inside libgphoto2: the link or a sleeping camera, not our
+        // deadline (that is `Timeout`); reported as I/O so the backend reconnects.
+        GpErrorCode::TIMEOUT => CameraError::Io {
             op: op_s,
-            after_s: f64::NAN,
+            detail: format!("libgphoto2 timed out: {message}"),
         },
         GpErrorCode::MODEL_NOT_FOUND | GpErrorCode::IO_USB_FIND | GpErrorCode::UNKNOWN_PORT => {
             CameraError::NotFound {
@@ -196,7 +198,10 @@ mod tests {
             GpErrorCode::TIMEOUT,
             "Timeout reading from or writing to the port",
         );
-        assert!(matches!(to, CameraError::Timeout { .. }));
+        assert!(
+            matches!(to, CameraError::Io { ref detail, .. } if detail.contains("timed out")),
+            "{to:?}"
+        );
         let ns = classify_gphoto_error(
             "trigger",
             GpErrorCode::NOT_SUPPORTED,

@@ -133,7 +133,7 @@ impl CameraHandle {
             Err(TrySendError::Full(_)) => {
                 // The actor is stuck in an earlier call that outlived its deadline.
                 return Err(CameraError::Timeout {
-                    op: op.into(),
+                    op: format!("{op} (queued behind earlier calls that have not returned)"),
                     after_s: 0.0,
                 });
             }
