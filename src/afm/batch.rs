@@ -250,13 +250,20 @@ pub struct BatchStats {
 
 /// Mean over lines of the biased autocovariance `C(d) = (1/N) Σ_n z_n z_{n+d}` of each
 /// mean-removed line, from a zero-padded FFT (padding to ≥ 2N gives the linear, not the
-/// circular, correlation). Lines of different length are truncated to the shortest.
+/// circular, correlation). Lags are only comparable at one spacing, so only the sets sampled
+/// like the first one enter; lines of different length are truncated to the shortest.
 fn mean_autocovariance(sets: &[ProfileSet]) -> (Vec<f64>, f64) {
     use rustfft::{FftPlanner, num_complex::Complex64};
-    let Some(n) = sets.iter().map(ProfileSet::points).min() else {
+    let Some(dx) = sets.first().map(ProfileSet::dx) else {
         return (Vec::new(), 1.0);
     };
-    let dx = sets[0].dx();
+    let sets: Vec<&ProfileSet> = sets
+        .iter()
+        .filter(|s| (s.dx() - dx).abs() <= 1e-9 * dx)
+        .collect();
+    let Some(n) = sets.iter().map(|s| s.points()).min() else {
+        return (Vec::new(), 1.0);
+    };
     let m = (2 * n).next_power_of_two();
     let mut planner = FftPlanner::<f64>::new();
     let fwd = planner.plan_fft_forward(m);
@@ -264,7 +271,7 @@ fn mean_autocovariance(sets: &[ProfileSet]) -> (Vec<f64>, f64) {
     let mut acc = vec![0.0; n];
     let mut buf = vec![Complex64::new(0.0, 0.0); m];
     let mut count = 0usize;
-    for set in sets {
+    for set in &sets {
         for line in set.lines() {
             let line = &line[..n];
             let mean = line.iter().sum::<f64>() / n as f64;
@@ -587,6 +594,16 @@ mod tests {
         let want = -dx / a.ln();
         let got = st.autocorrelation_length_um.unwrap();
         assert!((got - want).abs() < 0.05 * want, "{got} vs {want}");
+        // A set at another spacing cannot be averaged lag by lag: it is left out.
+        let coarse: Vec<Vec<f64>> = (0..8)
+            .map(|_| (0..64).map(|_| rng.gen_range(-1.0..1.0)).collect())
+            .collect();
+        let mixed = [
+            sets[0].clone(),
+            ProfileSet::new("coarse", 0.0, "b", 0.5, &coarse).unwrap(),
+        ];
+        let st2 = BatchStats::new("b", &mixed, st.tilt.clone(), &[]);
+        assert_eq!(st2.autocorrelation_length_um, Some(got));
         // Reference: the mean of direct sums over all lines against the FFT route.
         let (c, _) = mean_autocovariance(&sets);
         for d in [0, 1, 7, 30] {

@@ -28,7 +28,9 @@ pub mod x3p;
 pub mod xyz;
 
 pub use error::{AfmError, Location, Malformed};
-pub use scan::{Channel, ChannelChoice, ChannelSelector, ChoiceReason, Format, Scan, Stats};
+pub use scan::{
+    Channel, ChannelChoice, ChannelSelector, ChoiceReason, ChoiceSummary, Format, Scan, Stats,
+};
 
 use std::path::Path;
 

@@ -192,6 +192,30 @@ pub struct ChannelChoice<'a> {
     pub reason: ChoiceReason,
 }
 
+/// What an upload result or report records about the chosen channel.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ChoiceSummary {
+    pub index: usize,
+    pub name: String,
+    pub unit: String,
+    pub reason: ChoiceReason,
+    /// The same in words, e.g. "channel 3 `Height` (default: topography channel)".
+    pub text: String,
+}
+
+impl ChannelChoice<'_> {
+    /// An owned, serialisable record of the choice.
+    pub fn summary(&self) -> ChoiceSummary {
+        ChoiceSummary {
+            index: self.index,
+            name: self.channel.name.clone(),
+            unit: self.channel.unit.clone(),
+            reason: self.reason.clone(),
+            text: self.to_string(),
+        }
+    }
+}
+
 impl fmt::Display for ChannelChoice<'_> {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let why = match self.reason {

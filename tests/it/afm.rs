@@ -367,6 +367,12 @@ fn default_height_channel_is_stated() {
         choice.to_string(),
         "channel 1 `Scan forward (Z-Axis)` (default: topography channel)"
     );
+    let summary = serde_json::to_value(choice.summary()).unwrap();
+    assert_eq!(summary["reason"], "topography_name");
+    assert_eq!(
+        (summary["index"].as_u64(), summary["unit"].as_str()),
+        (Some(1), Some("m"))
+    );
     let by_name = afm::ChannelSelector::Name("scan backward (z-axissensor)".into());
     assert_eq!(
         scan.height_channel(Some(&by_name)).unwrap().name,
