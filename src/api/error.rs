@@ -137,3 +137,51 @@ impl From<PlanError> for ApiError {
 }
 
 pub type ApiResult<T> = Result<T, ApiError>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    async fn body(e: ApiError) -> (StatusCode, serde_json::Value) {
+        let r = e.into_response();
+        let status = r.status();
+        let bytes = axum::body::to_bytes(r.into_body(), 1 << 20).await.unwrap();
+        (status, serde_json::from_slice(&bytes).unwrap())
+    }
+
+    #[tokio::test]
+    async fn internal_errors_do_not_leak_and_user_errors_say_what_to_change() {
+        let (s, b) = body(ApiError::Internal("disk /secret/path full".into())).await;
+        assert_eq!(s, StatusCode::INTERNAL_SERVER_ERROR);
+        assert!(!b.to_string().contains("secret"), "{b}");
+        assert_eq!(b["error"]["code"], "internal");
+        let (s, b) = body(
+            StoreError::NotFound {
+                what: "sample",
+                id: 7,
+            }
+            .into(),
+        )
+        .await;
+        assert_eq!(
+            (s, b["error"]["message"].as_str()),
+            (StatusCode::NOT_FOUND, Some("sample 7 does not exist"))
+        );
+        let (s, b) = body(ApiError::Unprocessable {
+            message: "m".into(),
+            details: serde_json::json!([1]),
+        })
+        .await;
+        assert_eq!(
+            (s, &b["error"]["details"]),
+            (StatusCode::UNPROCESSABLE_ENTITY, &serde_json::json!([1]))
+        );
+        let db = StoreError::Db {
+            op: "get sample",
+            source: sqlx::Error::PoolTimedOut,
+        };
+        let (s, b) = body(db.into()).await;
+        assert_eq!(s, StatusCode::INTERNAL_SERVER_ERROR);
+        assert!(!b.to_string().contains("get sample"), "{b}");
+    }
+}
