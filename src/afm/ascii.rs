@@ -183,4 +183,11 @@ mod tests {
         let e = parse(b"# Channel: a\n1 2\n3 4\n").unwrap_err();
         assert!(e.what.contains("physical size"));
     }
+
+    #[test]
+    fn fuzzed_files_never_panic() {
+        let f =
+            "# Channel: Z\n# Width: 2 um\n# Height: 1 um\n# Value units: nm\n1 2 3\n4 5 6\n7 8 9\n";
+        crate::afm::bin::fuzz(f.as_bytes(), parse, false);
+    }
 }

@@ -157,3 +157,48 @@ mod tests {
         );
     }
 }
+
+/// Test helper: feeds random truncations and byte flips of `bytes` to `parse` (fixed seed,
+/// bounded cases). Nothing may panic; with `cut_is_error` every truncation must be an error,
+/// and any `Ok` must hold grids that match their data.
+#[cfg(test)]
+pub(crate) fn fuzz(
+    bytes: &[u8],
+    parse: fn(&[u8]) -> Result<Vec<super::Channel>, Malformed>,
+    cut_is_error: bool,
+) {
+    use proptest::prelude::*;
+    use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
+    let config = Config {
+        cases: 64,
+        failure_persistence: None,
+        ..Config::default()
+    };
+    let mut runner =
+        TestRunner::new_with_rng(config, TestRng::deterministic_rng(RngAlgorithm::ChaCha));
+    let sane = |r: Result<Vec<super::Channel>, Malformed>| match r {
+        Ok(chs) => chs.iter().all(|c| c.data.len() == c.nx * c.ny),
+        Err(_) => true,
+    };
+    runner
+        .run(&(0..bytes.len()), |cut| {
+            let r = parse(&bytes[..cut]);
+            prop_assert!(!cut_is_error || r.is_err(), "cut at {cut} was accepted");
+            prop_assert!(sane(r));
+            Ok(())
+        })
+        .unwrap();
+    runner
+        .run(
+            &proptest::collection::vec((0..bytes.len(), 1u8..=255), 1..6),
+            |flips| {
+                let mut b = bytes.to_vec();
+                for (at, x) in flips {
+                    b[at] ^= x;
+                }
+                prop_assert!(sane(parse(&b)));
+                Ok(())
+            },
+        )
+        .unwrap();
+}

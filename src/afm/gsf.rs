@@ -2,6 +2,9 @@
 //! `Key = Value` (`XRes`, `YRes`, `XReal`, `YReal`, `XYUnits`, `ZUnits`, optional `Title`,
 //! `XOffset`, `YOffset`), 1 to 4 NUL bytes padding the header to a multiple of 4, then
 //! `XRes × YRes` little-endian `f32` values, x fastest. `XReal`/`YReal` are the full widths.
+//! Gwyddion lets `XReal`/`YReal` default to 1 (m) when absent; here they are required, since a
+//! defaulted size would turn into a plausible but wrong sample spacing. A missing `ZUnits`
+//! leaves the unit empty, so the channel cannot be taken as heights.
 
 use super::error::{AfmError, Malformed};
 use super::scan::Channel;
@@ -248,5 +251,12 @@ mod tests {
         f.extend_from_slice(&[0; 4]);
         let e = parse(&f).unwrap_err();
         assert_eq!(e.at, super::super::error::Location::Field("YReal".into()));
+    }
+
+    #[test]
+    fn fuzzed_files_never_panic() {
+        let mut buf = Vec::new();
+        write(&mut buf, &channel(5, 4)).unwrap();
+        crate::afm::bin::fuzz(&buf, parse, true);
     }
 }

@@ -347,4 +347,9 @@ mod tests {
         f[at..at + 4].copy_from_slice(&u32::MAX.to_le_bytes());
         assert!(parse(&f).unwrap_err().what.contains("do not fit"));
     }
+
+    #[test]
+    fn fuzzed_files_never_panic() {
+        crate::afm::bin::fuzz(&file(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], 3), parse, true);
+    }
 }

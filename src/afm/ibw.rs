@@ -298,4 +298,9 @@ mod tests {
         let e = parse(&b).unwrap_err();
         assert!(e.what.contains("do not match dimensions"), "{}", e.what);
     }
+
+    #[test]
+    fn fuzzed_files_never_panic() {
+        crate::afm::bin::fuzz(&wave(false), parse, true);
+    }
 }

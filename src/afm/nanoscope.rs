@@ -238,6 +238,7 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<Channel>, Malformed> {
         let z = s
             .get("@2:Z scale")
             .or_else(|| s.get("@Z scale"))
+            .or_else(|| s.get("Z scale"))
             .ok_or_else(|| Malformed::field("@2:Z scale", format!("missing for image `{name}`")))?;
         let (sens_name, hard, hard_unit) = parse_z_scale(&z.value).ok_or_else(|| {
             Malformed::at_line(z.line, format!("cannot read the Z scale `{}`", z.value))
@@ -409,5 +410,10 @@ mod tests {
         assert_eq!(combine_units("V", "nm/V"), (1.0, "nm".to_string()));
         assert_eq!(combine_units("mV", "nm/V"), (1e-3, "nm".to_string()));
         assert_eq!(combine_units("mV", ""), (1.0, "mV".to_string()));
+    }
+
+    #[test]
+    fn fuzzed_files_never_panic() {
+        crate::afm::bin::fuzz(&file(), parse, true);
     }
 }

@@ -223,4 +223,9 @@ mod tests {
         let e = parse(&f).unwrap_err();
         assert!(e.what.contains("image DataSet-0:1"), "{}", e.what);
     }
+
+    #[test]
+    fn fuzzed_files_never_panic() {
+        crate::afm::bin::fuzz(&file(0), parse, true);
+    }
 }

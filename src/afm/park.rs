@@ -221,4 +221,9 @@ mod tests {
         f[8 + 2 + 12 + 4..8 + 2 + 12 + 8].copy_from_slice(&6u32.to_le_bytes());
         assert!(parse(&f).unwrap_err().what.contains("need 8"));
     }
+
+    #[test]
+    fn fuzzed_files_never_panic() {
+        crate::afm::bin::fuzz(&file(), parse, true);
+    }
 }

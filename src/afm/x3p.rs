@@ -280,4 +280,12 @@ mod tests {
         let e = parse(&f).unwrap_err();
         assert!(e.what.contains("need 48"), "{}", e.what);
     }
+
+    #[test]
+    fn fuzzed_files_never_panic() {
+        let bin: Vec<u8> = (0..6i32).flat_map(|v| v.to_le_bytes()).collect();
+        let link = "<DataLink><PointDataLink>bindata/data.bin</PointDataLink></DataLink>";
+        let f = x3p(&xml("<DataType>L</DataType>", link), Some(&bin));
+        crate::afm::bin::fuzz(&f, parse, true);
+    }
 }

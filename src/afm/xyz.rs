@@ -161,4 +161,13 @@ mod tests {
         assert_eq!(e.at, super::super::error::Location::Line(3));
         assert!(e.what.contains("off the grid"));
     }
+
+    #[test]
+    fn fuzzed_files_never_panic() {
+        let f: String = (0..12)
+            .map(|k| format!("{} {} {}\n", k % 4, k / 4, k))
+            .collect();
+        // A cut at a line end is a smaller grid, so cuts may be accepted.
+        crate::afm::bin::fuzz(f.as_bytes(), parse, false);
+    }
 }
