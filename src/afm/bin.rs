@@ -131,33 +131,6 @@ impl Num {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn reads_both_orders_and_refuses_past_the_end() {
-        let d = [1u8, 0, 0, 2];
-        assert_eq!(Bytes::le(&d).u16(0).unwrap(), 1);
-        assert_eq!(
-            Bytes {
-                data: &d,
-                big_endian: true
-            }
-            .u16(2)
-            .unwrap(),
-            2
-        );
-        let e = Bytes::le(&d).u32(1).unwrap_err();
-        assert!(e.what.contains("4 bytes needed, the file ends at 4"));
-        assert!(
-            Num::F64
-                .read_all(Bytes::le(&d), 0, usize::MAX, "x")
-                .is_err()
-        );
-    }
-}
-
 /// Test helper: feeds random truncations and byte flips of `bytes` to `parse` (fixed seed,
 /// bounded cases). Nothing may panic; with `cut_is_error` every truncation must be an error,
 /// and any `Ok` must hold grids that match their data.
@@ -201,4 +174,31 @@ pub(crate) fn fuzz(
             },
         )
         .unwrap();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reads_both_orders_and_refuses_past_the_end() {
+        let d = [1u8, 0, 0, 2];
+        assert_eq!(Bytes::le(&d).u16(0).unwrap(), 1);
+        assert_eq!(
+            Bytes {
+                data: &d,
+                big_endian: true
+            }
+            .u16(2)
+            .unwrap(),
+            2
+        );
+        let e = Bytes::le(&d).u32(1).unwrap_err();
+        assert!(e.what.contains("4 bytes needed, the file ends at 4"));
+        assert!(
+            Num::F64
+                .read_all(Bytes::le(&d), 0, usize::MAX, "x")
+                .is_err()
+        );
+    }
 }
