@@ -6,7 +6,9 @@
 //! returns [`Channel`]s or a [`Malformed`] (where and what). The result is a [`Scan`]; its
 //! [`Scan::height_channel`] picks the topography, [`Channel::profile_set`] turns rows into a
 //! [`ProfileSet`](crate::physics::ProfileSet) in um, and [`batch::remove_tilt`] removes the one
-//! head tilt of a batch (thesis §5.3.3).
+//! head tilt of a batch (thesis §5.3.3). [`batch::prepare`] does the whole batch step for
+//! uploads: screen lines (rejecting non-finite, constant and clipped ones), build the sets,
+//! remove the tilt and compute [`batch::BatchStats`].
 //!
 //! Parsers check every declared size against the bytes present before allocating, and never
 //! index past the end: bad files give an [`AfmError`] naming the file, the format tried and the
