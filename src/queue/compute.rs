@@ -3,7 +3,7 @@
 //! on the async runtime's threads), then stores curves, report and CSV renderings.
 
 use super::worker::Runner;
-use super::{ControlRx, Job, JobOutcome, JobSpec};
+use super::{Control, ControlRx, Job, JobOutcome, JobSpec};
 use crate::physics::{self, Method, PredictRequest, Prediction};
 use crate::store::predictions::{PredictedCurve, PredictedCurves};
 use crate::store::{Store, StoreError};
@@ -63,10 +63,18 @@ pub struct ComputeRunner {
 impl ComputeRunner {
     async fn predict(&self, prediction_id: i64) -> Result<(), (String, bool)> {
         let internal = |e: StoreError| (e.to_string(), matches!(e, StoreError::Db { .. }));
-        let row = self.store.prediction_get(prediction_id).await.map_err(internal)?;
-        let params: PredictionParams =
-            serde_json::from_value(row.params.clone()).map_err(|e| (format!("stored parameters unreadable: {e}"), false))?;
-        let sets = self.store.afm_profile_sets(&row.batch_ids).await.map_err(internal)?;
+        let row = self
+            .store
+            .prediction_get(prediction_id)
+            .await
+            .map_err(internal)?;
+        let params: PredictionParams = serde_json::from_value(row.params.clone())
+            .map_err(|e| (format!("stored parameters unreadable: {e}"), false))?;
+        let sets = self
+            .store
+            .afm_profile_sets(&row.batch_ids)
+            .await
+            .map_err(internal)?;
         let labels: Vec<String> = params.azimuths_deg.iter().map(|a| format!("{a}")).collect();
         let req = params.request();
         // CPU-heavy and synchronous: a blocking thread, so the API keeps answering.
@@ -74,19 +82,31 @@ impl ComputeRunner {
             let p = physics::predict(&sets, &req).map_err(|e| e.to_string())?;
             let mut csv = Vec::new();
             let mut csv_components = Vec::new();
-            p.write_csv(&mut csv, false, &labels).map_err(|e| e.to_string())?;
-            p.write_csv(&mut csv_components, true, &labels).map_err(|e| e.to_string())?;
+            p.write_csv(&mut csv, false, &labels)
+                .map_err(|e| e.to_string())?;
+            p.write_csv(&mut csv_components, true, &labels)
+                .map_err(|e| e.to_string())?;
             let report = serde_json::to_value(&p.report).map_err(|e| e.to_string())?;
-            Ok((curves_of(&p), report, String::from_utf8_lossy(&csv).into_owned(), String::from_utf8_lossy(&csv_components).into_owned()))
+            Ok((
+                curves_of(&p),
+                report,
+                String::from_utf8_lossy(&csv).into_owned(),
+                String::from_utf8_lossy(&csv_components).into_owned(),
+            ))
         })
         .await
         .map_err(|e| (format!("prediction worker panicked: {e}"), false))?;
         match computed {
-            Ok((curves, report, csv, csv_c)) => {
-                self.store.prediction_finish(prediction_id, &curves, &report, &csv, &csv_c).await.map_err(internal)
-            }
+            Ok((curves, report, csv, csv_c)) => self
+                .store
+                .prediction_finish(prediction_id, &curves, &report, &csv, &csv_c)
+                .await
+                .map_err(internal),
             Err(e) => {
-                self.store.prediction_fail(prediction_id, &e).await.map_err(internal)?;
+                self.store
+                    .prediction_fail(prediction_id, &e)
+                    .await
+                    .map_err(internal)?;
                 Err((e, false))
             }
         }
@@ -94,15 +114,33 @@ impl ComputeRunner {
 }
 
 impl Runner for ComputeRunner {
-    async fn run(&self, job: Job, _control: ControlRx) -> JobOutcome {
-        // A prediction is one uninterruptible computation; a cancel arriving meanwhile is
-        // honoured by discarding nothing: the result is still stored, the job ends succeeded.
-        match job.spec {
-            JobSpec::Predict { prediction_id } => match self.predict(prediction_id).await {
+    async fn run(&self, job: Job, control: ControlRx) -> JobOutcome {
+        let JobSpec::Predict { prediction_id } = job.spec else {
+            return JobOutcome::Failed {
+                error: format!("{} is not a compute job", job.spec.kind()),
+                transient: false,
+            };
+        };
+        // A prediction is one uninterruptible computation: a cancel is honoured before it
+        // starts and after it ends (the result is then discarded).
+        let cancelled = |c: &ControlRx| *c.borrow() == Control::Cancel;
+        let outcome = if cancelled(&control) {
+            JobOutcome::Cancelled
+        } else {
+            match self.predict(prediction_id).await {
+                Ok(()) if cancelled(&control) => JobOutcome::Cancelled,
                 Ok(()) => JobOutcome::Succeeded,
                 Err((error, transient)) => JobOutcome::Failed { error, transient },
-            },
-            other => JobOutcome::Failed { error: format!("{} is not a compute job", other.kind()), transient: false },
+            }
+        };
+        if outcome == JobOutcome::Cancelled
+            && let Err(e) = self
+                .store
+                .prediction_fail(prediction_id, "cancelled by the operator")
+                .await
+        {
+            tracing::error!(prediction = prediction_id, error = %e, "could not record the cancel");
         }
+        outcome
     }
 }
