@@ -37,13 +37,11 @@ pub enum RigError {
 }
 
 fn motor_err(e: MotorError) -> DeviceError {
-    let transient = matches!(
-        e,
-        MotorError::Transport(_) | MotorError::NoReply { .. } | MotorError::Timeout { .. }
-    );
+    // A dropped link is transient too: the motor actor reconnects by itself, so a retried job
+    // finds the stage again (the driver's own classification, not a copy of it).
     DeviceError {
+        transient: e.is_transient(),
         message: e.to_string(),
-        transient,
     }
 }
 
