@@ -192,6 +192,30 @@ pub struct ChannelChoice<'a> {
     pub reason: ChoiceReason,
 }
 
+/// What an upload result or report records about the chosen channel.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ChoiceSummary {
+    pub index: usize,
+    pub name: String,
+    pub unit: String,
+    pub reason: ChoiceReason,
+    /// The same in words, e.g. "channel 3 `Height` (default: topography channel)".
+    pub text: String,
+}
+
+impl ChannelChoice<'_> {
+    /// An owned, serialisable record of the choice.
+    pub fn summary(&self) -> ChoiceSummary {
+        ChoiceSummary {
+            index: self.index,
+            name: self.channel.name.clone(),
+            unit: self.channel.unit.clone(),
+            reason: self.reason.clone(),
+            text: self.to_string(),
+        }
+    }
+}
+
 impl fmt::Display for ChannelChoice<'_> {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let why = match self.reason {
@@ -214,7 +238,8 @@ pub struct Scan {
 }
 
 /// Channel names that mean topography, compared lower-case without spaces, `-`, `_`, `()`.
-/// Order is preference: a closed-loop sensor height before the piezo command.
+/// Order is preference: the channel instruments label as height (the feedback signal, what
+/// users mean by topography) before the Z sensor reading, trace before retrace.
 const TOPOGRAPHY_NAMES: [&str; 10] = [
     "height",
     "heighttrace",

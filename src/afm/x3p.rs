@@ -44,9 +44,16 @@ fn read_member(
             ),
         ));
     }
-    let mut out = Vec::with_capacity(f.size() as usize);
+    // Deflate expands at most ~1032-fold: a larger declared size is a corrupt header, and must
+    // not decide how much memory is reserved up front.
+    let plausible = f
+        .compressed_size()
+        .saturating_mul(1032)
+        .saturating_add(1024);
+    let mut out = Vec::with_capacity(f.size().min(plausible) as usize);
+    let limit = f.size().min(MAX_MEMBER);
     f.by_ref()
-        .take(MAX_MEMBER)
+        .take(limit)
         .read_to_end(&mut out)
         .map_err(|e| member(name, format!("cannot inflate: {e}")))?;
     Ok(out)
@@ -272,5 +279,13 @@ mod tests {
         );
         let e = parse(&f).unwrap_err();
         assert!(e.what.contains("need 48"), "{}", e.what);
+    }
+
+    #[test]
+    fn fuzzed_files_never_panic() {
+        let bin: Vec<u8> = (0..6i32).flat_map(|v| v.to_le_bytes()).collect();
+        let link = "<DataLink><PointDataLink>bindata/data.bin</PointDataLink></DataLink>";
+        let f = x3p(&xml("<DataType>L</DataType>", link), Some(&bin));
+        crate::afm::bin::fuzz(&f, parse, true);
     }
 }
