@@ -489,3 +489,26 @@ fn cli_errors_name_what_is_wrong() {
     let (status, _, stderr) = gonio(&["predict", "--index", "0.8-6i", f]);
     assert!(!status.success() && stderr.contains("κ"), "{stderr}");
 }
+
+#[test]
+fn two_measured_azimuths_of_an_isotropic_surface_interpolate_to_the_series() {
+    // Circumferential interpolation (Eq. 8.18–8.19) between slices at 0° and 90° (and their
+    // conjugates at 180°, 270°) must reproduce an isotropic surface at any sample azimuth.
+    let (sigma, t, points, length) = (0.25, 1.5, 2048, 40.0);
+    let dx = length / points as f64;
+    let a = synth::gaussian_profiles(sigma, t, 256, points, length, 101);
+    let b = synth::gaussian_profiles(sigma, t, 256, points, length, 102);
+    let sets = [
+        ProfileSet::new("a", 0.0, "b", dx, &a).unwrap(),
+        ProfileSet::new("b", std::f64::consts::FRAC_PI_2, "b", dx, &b).unwrap(),
+    ];
+    let mut req = request(sweep().into_iter().step_by(2).collect(), AL);
+    req.azimuths = vec![0.0, 30_f64.to_radians(), 45_f64.to_radians()];
+    let p = predict(&sets, &req).unwrap();
+    assert!(!p.report.isotropic);
+    let want = gaussian_truth(&p, sigma, t, length);
+    for c in &p.curves {
+        let e = nrmse(&c.intensity, &want);
+        assert!(e <= 0.03, "azimuth {}°: NRMSE {e}", c.azimuth.to_degrees());
+    }
+}
