@@ -16,8 +16,8 @@ use std::time::Duration;
 use tokio::time::timeout;
 
 const KEY: &str = "it-key-0123456789";
-/// The simulated surface of `[sim]` in config/default.toml: σ = 0.1 um, T = 2 um.
-const SIGMA_UM: f64 = 0.1;
+/// The simulated surface of `[sim]` in config/default.toml: σ = 0.2 um, T = 2 um.
+const SIGMA_UM: f64 = 0.2;
 const T_UM: f64 = 2.0;
 
 fn test_config(dir: &Path) -> Config {
@@ -102,7 +102,7 @@ async fn start(dir: &Path) -> (RunningServer, Api) {
 
 /// A GSF file of synthetic Gaussian profiles of the simulated surface (heights in metres).
 fn synthetic_gsf(seed: u64) -> Vec<u8> {
-    let (lines, points, length) = (48, 1024, 64.0);
+    let (lines, points, length) = (256, 2048, 64.0);
     let rows = synth::gaussian_profiles(SIGMA_UM, T_UM, lines, points, length, seed);
     let ch = Channel {
         name: "Height".into(),
@@ -320,11 +320,12 @@ async fn sample_upload_sweep_predict_plot_and_calibrate_over_http() {
     let nrmse = cal["nrmse"].as_f64().unwrap();
     let peak_err = cal["peak_ratio_error"].as_f64().unwrap();
     assert!(g > 0.0);
-    // Bounds of the whole chain (AFM file → MACF prediction vs. camera → HDR), looser than the
-    // 5 % of the sweep against the analytic truth above. Observed with these 96 lines of
-    // 64 um: NRMSE 0.10, peak +21 %; the prediction's own accuracy is the physics tests' job.
-    assert!(nrmse < 0.15, "NRMSE {nrmse} ({cal})");
-    assert!(peak_err.abs() < 0.3, "peak ratio error {peak_err} ({cal})");
+    eprintln!("whole chain: NRMSE {nrmse}, peak ratio error {peak_err}");
+    // The whole chain (AFM file → MACF prediction vs. camera → HDR → G) must hold the same 5 %
+    // as the sweep against the analytic truth above: 512 lines of 64 um of a rough surface
+    // (g ≈ 21, no coherent part) predict Φ to ~2 % NRMSE and ~1 % at the peak.
+    assert!(nrmse < 0.05, "NRMSE {nrmse} ({cal})");
+    assert!(peak_err.abs() < 0.05, "peak ratio error {peak_err} ({cal})");
     assert_eq!(cal["points"], angles.len());
     let cmp = api
         .get_json(&format!("/api/v1/predictions/{pid}/compare"))
