@@ -6,6 +6,7 @@
 //! from. The motor and camera sections keep their driver settings as raw tables: the instrument
 //! modules own those types and parse them themselves.
 
+use crate::sweep::plan::SweepPlan;
 use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -50,7 +51,8 @@ pub struct Config {
     pub motor: MotorSection,
     pub camera: CameraSection,
     pub optics: OpticsConfig,
-    pub sweep: SweepDefaults,
+    /// `[sweep]`: the default plan (degrees and seconds); a request overrides any key of it.
+    pub sweep: SweepPlan,
     pub sim: SimConfig,
 }
 
@@ -107,23 +109,6 @@ pub enum CameraBackendKind {
 pub struct OpticsConfig {
     pub wavelength_um: f64,
     pub setup: String,
-}
-
-/// `[sweep]`: default plan values, in degrees and seconds.
-#[derive(Clone, Debug, Deserialize, Serialize)]
-#[serde(deny_unknown_fields)]
-pub struct SweepDefaults {
-    pub theta_v_deg: f64,
-    pub theta_l_from_deg: f64,
-    pub theta_l_to_deg: f64,
-    pub fine_step_deg: f64,
-    pub coarse_step_deg: f64,
-    pub fine_half_width_deg: f64,
-    pub blocked_deg: Vec<(f64, f64)>,
-    pub azimuths_deg: Vec<f64>,
-    pub repeats: u32,
-    pub settle_s: f64,
-    pub pause_between_azimuths: bool,
 }
 
 /// `[sim]`: the synthetic surface seen by the simulated camera.

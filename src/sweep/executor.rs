@@ -487,7 +487,7 @@ mod tests {
             })
             .await
             .unwrap();
-        let mut plan = SweepPlan::from_defaults(&cfg.sweep);
+        let mut plan = cfg.sweep.clone();
         plan.theta_l_deg = Some(angles.to_vec());
         plan.settle_s = 0.0;
         let sw = store

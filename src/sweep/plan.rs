@@ -10,7 +10,6 @@
 //!
 //! The stage angle equals θl: stage zero puts the source on the sample normal.
 
-use crate::config::SweepDefaults;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -152,32 +151,13 @@ pub struct Violation {
 }
 
 impl SweepPlan {
-    pub fn from_defaults(d: &SweepDefaults) -> SweepPlan {
-        SweepPlan {
-            theta_v_deg: d.theta_v_deg,
-            theta_l_from_deg: d.theta_l_from_deg,
-            theta_l_to_deg: d.theta_l_to_deg,
-            fine_step_deg: d.fine_step_deg,
-            coarse_step_deg: d.coarse_step_deg,
-            fine_half_width_deg: d.fine_half_width_deg,
-            blocked_deg: d.blocked_deg.clone(),
-            azimuths_deg: d.azimuths_deg.clone(),
-            repeats: d.repeats,
-            settle_s: d.settle_s,
-            pause_between_azimuths: d.pause_between_azimuths,
-            theta_l_deg: None,
-            bracket: None,
-        }
-    }
-
     /// The defaults with the keys of `overrides` (a JSON object) replaced; unknown keys and
     /// wrong types are errors naming the key.
     pub fn from_json(
-        defaults: &SweepDefaults,
+        defaults: &SweepPlan,
         overrides: &serde_json::Value,
     ) -> Result<SweepPlan, PlanError> {
-        let mut base =
-            serde_json::to_value(SweepPlan::from_defaults(defaults)).expect("plan serialises");
+        let mut base = serde_json::to_value(defaults).expect("plan serialises");
         let (Some(b), Some(o)) = (base.as_object_mut(), overrides.as_object()) else {
             return Err(PlanError::Shape("the plan must be a JSON object".into()));
         };
@@ -404,7 +384,7 @@ mod tests {
     use crate::config::Config;
 
     fn plan() -> SweepPlan {
-        SweepPlan::from_defaults(&Config::default().sweep)
+        Config::default().sweep
     }
 
     fn limits() -> Limits {
