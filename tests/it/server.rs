@@ -410,6 +410,53 @@ async fn sample_upload_sweep_predict_plot_and_calibrate_over_http() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cors_answers_only_the_configured_origins() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = test_config(dir.path());
+    cfg.api.cors_origins = vec!["http://lab-pc:3000".into()];
+    let srv = timeout(Duration::from_secs(60), server::start(cfg))
+        .await
+        .expect("server starts")
+        .unwrap();
+    let http = reqwest::Client::new();
+    let preflight = |origin: &'static str| {
+        http.request(
+            reqwest::Method::OPTIONS,
+            format!("http://{}/api/v1/samples", srv.addr),
+        )
+        .header("Origin", origin)
+        .header("Access-Control-Request-Method", "POST")
+        .header(
+            "Access-Control-Request-Headers",
+            "authorization,content-type",
+        )
+        .send()
+    };
+    let allowed = timeout(Duration::from_secs(10), preflight("http://lab-pc:3000"))
+        .await
+        .unwrap()
+        .unwrap();
+    let h = allowed.headers();
+    assert_eq!(h["access-control-allow-origin"], "http://lab-pc:3000");
+    let methods = h["access-control-allow-methods"]
+        .to_str()
+        .unwrap()
+        .to_string();
+    assert!(methods.contains("POST"), "{methods}");
+    let other = timeout(Duration::from_secs(10), preflight("http://elsewhere"))
+        .await
+        .unwrap()
+        .unwrap();
+    assert!(
+        other.headers().get("access-control-allow-origin").is_none(),
+        "an origin not in the list gets no CORS grant"
+    );
+    timeout(Duration::from_secs(30), srv.shutdown())
+        .await
+        .expect("server stops");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn mutations_need_a_key_and_reads_are_open_by_default() {
     let dir = tempfile::tempdir().unwrap();
     let (srv, api) = start(dir.path()).await;
