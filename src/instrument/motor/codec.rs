@@ -974,7 +974,15 @@ mod tests {
     }
 
     proptest! {
-        #![proptest_config(ProptestConfig::with_cases(512))]
+        // Shrunk failures are kept under tests/data (the crate's top level is fixed).
+        #![proptest_config(ProptestConfig {
+            failure_persistence: Some(Box::new(
+                proptest::test_runner::FileFailurePersistence::Direct(
+                    "tests/data/proptest/motor-codec.txt",
+                ),
+            )),
+            ..ProptestConfig::with_cases(512)
+        })]
 
         #[test]
         fn encode_then_decode_round_trips((frame, side) in arb_frame()) {

@@ -979,7 +979,15 @@ mod tests {
     }
 
     proptest::proptest! {
-        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(48))]
+        // Shrunk failures are kept under tests/data (the crate's top level is fixed).
+        #![proptest_config(proptest::prelude::ProptestConfig {
+            failure_persistence: Some(Box::new(
+                proptest::test_runner::FileFailurePersistence::Direct(
+                    "tests/data/proptest/motor-emulator.txt",
+                ),
+            )),
+            ..proptest::prelude::ProptestConfig::with_cases(48)
+        })]
 
         /// Any move lands on its exact count after the analytic trapezoid time of the velocity
         /// and acceleration the controller actually holds (after rounding to APT units).
