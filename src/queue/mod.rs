@@ -688,21 +688,19 @@ mod tests {
         (Queue::new(store, 3, Duration::from_millis(0)), dir)
     }
 
+    /// A queued compute job for prediction `id` at `priority`.
+    async fn predict_job(q: &Queue, id: i64, priority: i64) -> Job {
+        q.enqueue(JobSpec::Predict { prediction_id: id }, priority)
+            .await
+            .unwrap()
+    }
+
     #[tokio::test]
     async fn claims_by_priority_then_fifo_and_respects_lanes() {
         let (q, _d) = queue().await;
-        let a = q
-            .enqueue(JobSpec::Predict { prediction_id: 1 }, 0)
-            .await
-            .unwrap();
-        let b = q
-            .enqueue(JobSpec::Predict { prediction_id: 2 }, 0)
-            .await
-            .unwrap();
-        let c = q
-            .enqueue(JobSpec::Predict { prediction_id: 3 }, 5)
-            .await
-            .unwrap();
+        let a = predict_job(&q, 1, 0).await;
+        let b = predict_job(&q, 2, 0).await;
+        let c = predict_job(&q, 3, 5).await;
         let h = q.enqueue(JobSpec::Home, 0).await.unwrap();
         let order: Vec<i64> = [
             q.claim(Lane::Compute).await.unwrap().unwrap().0.id,
@@ -718,18 +716,9 @@ mod tests {
     #[tokio::test]
     async fn reorder_moves_a_job_in_front() {
         let (q, _d) = queue().await;
-        let a = q
-            .enqueue(JobSpec::Predict { prediction_id: 1 }, 0)
-            .await
-            .unwrap();
-        let b = q
-            .enqueue(JobSpec::Predict { prediction_id: 2 }, 0)
-            .await
-            .unwrap();
-        let c = q
-            .enqueue(JobSpec::Predict { prediction_id: 3 }, 0)
-            .await
-            .unwrap();
+        let a = predict_job(&q, 1, 0).await;
+        let b = predict_job(&q, 2, 0).await;
+        let c = predict_job(&q, 3, 0).await;
         q.reorder(c.id, None, Some(a.id)).await.unwrap();
         let first = q.claim(Lane::Compute).await.unwrap().unwrap().0;
         assert_eq!(first.id, c.id);

@@ -33,7 +33,7 @@ fn request(theta_l: Vec<f64>, index: Complex64) -> PredictRequest {
 
 /// One best-fitting slope for the whole batch with a free offset per line (thesis §5.3.3),
 /// solved directly: an obviously-correct reference for the tilt step of the pipeline.
-fn remove_batch_tilt(lines: &mut [Vec<f64>], dx: f64) {
+fn remove_batch_tilt(lines: &mut [Vec<f64>]) {
     let n = lines[0].len();
     let xm = (n - 1) as f64 / 2.0;
     let sxx: f64 = (0..n).map(|i| (i as f64 - xm).powi(2)).sum();
@@ -52,7 +52,6 @@ fn remove_batch_tilt(lines: &mut [Vec<f64>], dx: f64) {
             .enumerate()
             .for_each(|(i, z)| *z -= slope_per_sample * i as f64);
     }
-    let _ = dx;
 }
 
 /// Synthetic lines of `acf`, with per-line drift and a batch tilt added and the tilt removed
@@ -70,7 +69,7 @@ fn surface(
     let mut z = synth::profiles(acf, sigma, t, lines, points, length, seed);
     synth::add_drift(&mut z, 0.5, seed + 1);
     synth::add_tilt(&mut z, 0.003, dx);
-    remove_batch_tilt(&mut z, dx);
+    remove_batch_tilt(&mut z);
     ProfileSet::new(format!("synthetic σ={sigma} T={t}"), 0.0, "batch", dx, &z).unwrap()
 }
 
