@@ -131,50 +131,123 @@ impl Num {
     }
 }
 
-/// Test helper: feeds random truncations and byte flips of `bytes` to `parse` (fixed seed,
-/// bounded cases). Nothing may panic; with `cut_is_error` every truncation must be an error,
-/// and any `Ok` must hold grids that match their data.
+/// Test helper: feeds `cases` mutations of `bytes` to `parse` (fixed seed): a quarter random
+/// truncations, half byte flips (1–8 flips, half of them in the first 4 KiB where headers
+/// live), a quarter "huge declared sizes" (a 2-, 4- or 8-byte field overwritten with an extreme
+/// integer or float in either byte order, or a run of ASCII digits replaced by a huge or
+/// negative number). Nothing may panic; with `cut_is_error` every truncation must be an
+/// error; any `Ok` must hold grids that match their data (sizes are checked by `parse_as`).
 #[cfg(test)]
-pub(crate) fn fuzz(
+pub(crate) fn fuzz_cases(
     bytes: &[u8],
     parse: fn(&[u8]) -> Result<Vec<super::Channel>, Malformed>,
     cut_is_error: bool,
+    cases: u32,
 ) {
     use proptest::prelude::*;
     use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
-    let config = Config {
-        cases: 64,
+    let config = |n: u32| Config {
+        cases: n.max(1),
         failure_persistence: None,
         ..Config::default()
     };
-    let mut runner =
-        TestRunner::new_with_rng(config, TestRng::deterministic_rng(RngAlgorithm::ChaCha));
+    let runner =
+        |n| TestRunner::new_with_rng(config(n), TestRng::deterministic_rng(RngAlgorithm::ChaCha));
     let sane = |r: Result<Vec<super::Channel>, Malformed>| match r {
         Ok(chs) => chs.iter().all(|c| c.data.len() == c.nx * c.ny),
         Err(_) => true,
     };
-    runner
-        .run(&(0..bytes.len()), |cut| {
+    let len = bytes.len();
+    runner(cases / 4)
+        .run(&(0..len), |cut| {
             let r = parse(&bytes[..cut]);
             prop_assert!(!cut_is_error || r.is_err(), "cut at {cut} was accepted");
             prop_assert!(sane(r));
             Ok(())
         })
         .unwrap();
-    runner
-        .run(
-            &proptest::collection::vec((0..bytes.len(), 1u8..=255), 1..6),
-            |flips| {
-                let mut b = bytes.to_vec();
-                for (at, x) in flips {
-                    b[at] ^= x;
+    let header = len.min(4096);
+    let flips = prop_oneof![(0..header, 1u8..=255), (0..len, 1u8..=255)];
+    runner(cases / 2)
+        .run(&proptest::collection::vec(flips, 1..8), |flips| {
+            let mut b = bytes.to_vec();
+            for (at, x) in flips {
+                b[at] ^= x;
+            }
+            prop_assert!(sane(parse(&b)));
+            Ok(())
+        })
+        .unwrap();
+    const HUGE: [u64; 8] = [
+        u64::MAX,
+        0x7fff_ffff_ffff_ffff,
+        0xffff_ffff,
+        0x7fff_ffff,
+        0x8000_0000,
+        0xffff,
+        0x8000,
+        0,
+    ];
+    const HUGE_TEXT: [&[u8]; 7] = [
+        b"99999999999999999999",
+        b"4294967296",
+        b"2147483647",
+        b"-1",
+        b"0",
+        b"1e308",
+        b"nan",
+    ];
+    let huge = (0..header, 0..HUGE.len() + 3, 0usize..4, any::<bool>());
+    runner(cases / 4)
+        .run(&huge, |(at, k, width, big_endian)| {
+            let mut b = bytes.to_vec();
+            if width == 3 {
+                // Text headers: replace the digit run at or after `at` by a huge number.
+                if let Some(start) = b[at..].iter().position(u8::is_ascii_digit).map(|p| p + at) {
+                    let end = b[start..]
+                        .iter()
+                        .position(|c| !c.is_ascii_digit())
+                        .map_or(b.len(), |p| p + start);
+                    let text = HUGE_TEXT[k % HUGE_TEXT.len()];
+                    b.splice(start..end, text.iter().copied());
                 }
-                prop_assert!(sane(parse(&b)));
-                Ok(())
-            },
-        )
+            } else {
+                let n = [2usize, 4, 8][width];
+                let raw: [u8; 8] = match k {
+                    k if k < HUGE.len() => HUGE[k].to_le_bytes(),
+                    k if k == HUGE.len() => f64::NAN.to_le_bytes(),
+                    k if k == HUGE.len() + 1 => f64::INFINITY.to_le_bytes(),
+                    _ => (-1e300f64).to_le_bytes(),
+                };
+                let mut v = raw[..n].to_vec();
+                if n == 4 && k >= HUGE.len() {
+                    v = (f64::from_le_bytes(raw) as f32).to_le_bytes().to_vec();
+                }
+                if big_endian {
+                    v.reverse();
+                }
+                let end = (at + n).min(b.len());
+                b[at..end].copy_from_slice(&v[..end - at]);
+            }
+            prop_assert!(sane(parse(&b)));
+            Ok(())
+        })
         .unwrap();
 }
+
+/// [`fuzz_cases`] with the default budget of 4000 cases per format.
+#[cfg(test)]
+pub(crate) fn fuzz(
+    bytes: &[u8],
+    parse: fn(&[u8]) -> Result<Vec<super::Channel>, Malformed>,
+    cut_is_error: bool,
+) {
+    fuzz_cases(bytes, parse, cut_is_error, FUZZ_CASES);
+}
+
+/// Mutated files tried per format by the unit-level fuzz.
+#[cfg(test)]
+pub(crate) const FUZZ_CASES: u32 = 4000;
 
 #[cfg(test)]
 mod tests {

@@ -10,28 +10,45 @@
 //! uploads: screen lines (rejecting non-finite, constant and clipped ones), build the sets,
 //! remove the tilt and compute [`batch::BatchStats`].
 //!
+//! WSxM forward/backward pairs (`NAME.f.top` + `NAME.b.top`) are the one case where [`open`]
+//! reads two files: either name gives both scans, forward first.
+//!
+//! Missing points are NaN in every reader (see [`Scan`]'s module for the grid conventions and
+//! how NaN is kept away from the physics); `gonio formats` lists every format with its reference.
+//!
 //! Parsers check every declared size against the bytes present before allocating, and never
 //! index past the end: bad files give an [`AfmError`] naming the file, the format tried and the
 //! offset, line or field.
 
 pub mod ascii;
 pub mod batch;
+pub mod bcr;
 mod bin;
 mod error;
 pub mod gsf;
 pub mod gwy;
 pub mod ibw;
+pub mod jpk;
+pub mod mi;
 pub mod nanoscope;
 pub mod nid;
+pub mod npy;
+pub mod opdx;
 pub mod park;
+pub mod plu;
 mod scan;
+pub mod sdf;
+pub mod sur;
+mod tiff;
 pub mod units;
+pub mod wsxm;
 pub mod x3p;
 pub mod xyz;
 
 pub use error::{AfmError, Location, Malformed};
 pub use scan::{
-    Channel, ChannelChoice, ChannelSelector, ChoiceReason, ChoiceSummary, Format, Scan, Stats,
+    Channel, ChannelChoice, ChannelSelector, ChoiceReason, ChoiceSummary, Format, FormatInfo, Scan,
+    Stats,
 };
 
 use std::path::Path;
@@ -42,6 +59,35 @@ pub const MAX_FILE_BYTES: u64 = 2 << 30;
 /// Reads and parses the AFM file at `path`.
 pub fn open(path: impl AsRef<Path>) -> Result<Scan, AfmError> {
     let path = path.as_ref();
+    let mut scan = open_one(path)?;
+    if scan.format == Format::Wsxm
+        && let Some(partner) = wsxm_partner(path).filter(|p| p.is_file())
+    {
+        // WSxM saves the forward and backward scans of one image as `NAME.f.top` and
+        // `NAME.b.top`: opening either reads both, forward first, as one scan.
+        let other = open_one(&partner)?;
+        if other.format != Format::Wsxm {
+            return Err(AfmError::malformed(
+                &other.file,
+                other.format,
+                Malformed::at_offset(0, format!("partner of `{}` is not a WSxM file", scan.file)),
+            ));
+        }
+        let forward_first = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .is_some_and(|n| n.to_ascii_lowercase().contains(".f."));
+        scan.channels = if forward_first {
+            [scan.channels, other.channels].concat()
+        } else {
+            [other.channels, scan.channels].concat()
+        };
+    }
+    Ok(scan)
+}
+
+/// Reads and parses one file, without looking for a WSxM partner.
+fn open_one(path: &Path) -> Result<Scan, AfmError> {
     let file = path.display().to_string();
     let io = |source| AfmError::Io {
         file: file.clone(),
@@ -59,6 +105,22 @@ pub fn open(path: impl AsRef<Path>) -> Result<Scan, AfmError> {
     }
     let bytes = std::fs::read(path).map_err(io)?;
     read_bytes(&file, &bytes)
+}
+
+/// `NAME.b.EXT` for `NAME.f.EXT` and the reverse (any case), the WSxM forward/backward pair.
+fn wsxm_partner(path: &Path) -> Option<std::path::PathBuf> {
+    let name = path.file_name()?.to_str()?;
+    let ext = Path::new(name).extension()?.to_str()?;
+    let stem = &name[..name.len() - ext.len() - 1];
+    let (base, dir) = stem.rsplit_once('.')?;
+    let other = match dir {
+        "f" => "b",
+        "F" => "B",
+        "b" => "f",
+        "B" => "F",
+        _ => return None,
+    };
+    Some(path.with_file_name(format!("{base}.{other}.{ext}")))
 }
 
 /// Detects the format of `bytes` from their content (`file_name` only for messages and to break
@@ -103,6 +165,15 @@ pub fn parse_as(format: Format, bytes: &[u8]) -> Result<Vec<Channel>, Malformed>
         Format::ParkTiff => park::parse(bytes)?,
         Format::GwyddionNative => gwy::parse(bytes)?,
         Format::X3p => x3p::parse(bytes)?,
+        Format::Wsxm => wsxm::parse(bytes)?,
+        Format::NumPy => npy::parse(bytes)?,
+        Format::Sdf => sdf::parse(bytes)?,
+        Format::Jpk => jpk::parse(bytes)?,
+        Format::SensofarPlu => plu::parse(bytes)?,
+        Format::DektakOpdx => opdx::parse(bytes)?,
+        Format::Bcr => bcr::parse(bytes)?,
+        Format::DigitalSurf => sur::parse(bytes)?,
+        Format::MolecularImaging => mi::parse(bytes)?,
     };
     for c in &channels {
         check_channel(c)?;
@@ -148,6 +219,16 @@ pub fn detect(file_name: &str, bytes: &[u8]) -> Option<Format> {
         (Format::ParkTiff, park::detect),
         (Format::NanoScope, nanoscope::detect),
         (Format::NanosurfNid, nid::detect),
+        (Format::Wsxm, wsxm::detect),
+        (Format::NumPy, npy::detect),
+        (Format::Sdf, sdf::detect),
+        (Format::MolecularImaging, mi::detect),
+        (Format::DigitalSurf, sur::detect),
+        (Format::Bcr, bcr::detect),
+        (Format::DektakOpdx, opdx::detect),
+        (Format::Jpk, jpk::detect),
+        // A header without a magic number: tried after every format that has one.
+        (Format::SensofarPlu, plu::detect),
     ];
     if let Some((f, _)) = by_magic.iter().find(|(_, d)| d(bytes)) {
         return Some(*f);
@@ -162,4 +243,36 @@ pub fn detect(file_name: &str, bytes: &[u8]) -> Option<Format> {
         return Some(Format::GwyddionXyz);
     }
     None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Each new format is recognised from its content under a misleading name, and no other
+    /// detector claims it.
+    #[test]
+    fn content_decides_the_format_not_the_name() {
+        let data: Vec<u8> = (0..12).flat_map(|v| (v as f64).to_le_bytes()).collect();
+        let cases: Vec<(Vec<u8>, Format)> = vec![
+            (wsxm::tests::file(), Format::Wsxm),
+            (
+                npy::tests::file("<f8", "(4, 3)", false, &data),
+                Format::NumPy,
+            ),
+            (sdf::tests::TEXT.as_bytes().to_vec(), Format::Sdf),
+            (sdf::tests::binary(), Format::Sdf),
+            (mi::tests::file(), Format::MolecularImaging),
+            (sur::tests::file(), Format::DigitalSurf),
+            (bcr::tests::bcrf_unicode(), Format::Bcr),
+            (opdx::tests::profile(), Format::DektakOpdx),
+            (plu::tests::file(), Format::SensofarPlu),
+            (jpk::tests::file(), Format::Jpk),
+        ];
+        for (bytes, format) in cases {
+            assert_eq!(detect("scan.txt", &bytes), Some(format), "{format}");
+            let scan = read_bytes("scan.dat", &bytes).unwrap_or_else(|e| panic!("{e}"));
+            assert_eq!(scan.format, format);
+        }
+    }
 }

@@ -8,6 +8,19 @@
 //! times the sensitivity `@Sens. NAME: V VALUE NUM/DEN` (e.g. nm/V), so a height in nm is
 //! `count · HARD / 2^(8·bytes) · VALUE`. The `Z offset` is not added (it is a display offset).
 //! Lines are stored bottom first: row 0 of the file is the last line (largest y).
+//!
+//! Variants (versions 4.x to 9.x): keys are matched case-insensitively (`Scan size` in 5.x,
+//! `Scan Size` later); an image inherits any key it lacks (`Scan Size`, `Samps/line`,
+//! `Aspect Ratio`, `Bytes/pixel`, `Z scale`) from the scan list, then the scanner and file
+//! lists, as NanoScope itself does. Sensitivities `@Sens. NAME` are looked up in any list.
+//! Image lists are `Ciao image list` (and `AFM image list`/`NCAFM image list` of NanoScope E),
+//! scan lists `Ciao scan list` (`Afm list`, `NC Afm list`). A one-number `Scan Size` is the
+//! fast-axis length; the slow axis follows from `Aspect Ratio` (`fast:slow`) or, without one,
+//! from square pixels. The old-style `\Z scale: VALUE UNIT (HARD)` without the `@2:` form is
+//! scaled as Gwyddion does (`VALUE · 65536 / HARD` per full range). `Z magnify` is a display
+//! factor and is deliberately not applied (neither Gwyddion nor SurfaceTopography apply it).
+//! When `Data length` disagrees with the image's own grid but fits the scan list's
+//! `Samps/line` × `Lines` (seen in version 5.30 files), the scan list's grid is used.
 
 use super::error::Malformed;
 use super::scan::Channel;
@@ -37,12 +50,47 @@ struct Section {
 }
 
 impl Section {
+    /// The entry named `key`, compared case-insensitively (5.x writes `Scan size`, later
+    /// versions `Scan Size`).
     fn get(&self, key: &str) -> Option<&Entry> {
-        self.entries.iter().find(|e| e.key == key)
+        self.entries
+            .iter()
+            .find(|e| e.key.eq_ignore_ascii_case(key))
     }
-    fn req(&self, key: &str) -> Result<&Entry, Malformed> {
-        self.get(key)
-            .ok_or_else(|| Malformed::field(key, format!("missing in section `{}`", self.name)))
+    fn is(&self, names: &[&str]) -> bool {
+        names.iter().any(|n| self.name.eq_ignore_ascii_case(n))
+    }
+}
+
+const IMAGE_LISTS: [&str; 3] = ["Ciao image list", "AFM image list", "NCAFM image list"];
+const SCAN_LISTS: [&str; 3] = ["Ciao scan list", "Afm list", "NC Afm list"];
+const SCANNER_LISTS: [&str; 2] = ["Scanner list", "Microscope list"];
+
+/// One image list with the lists it inherits from, nearest first.
+struct Image<'a> {
+    own: &'a Section,
+    parents: Vec<&'a Section>,
+}
+
+impl<'a> Image<'a> {
+    fn get(&self, key: &str) -> Option<&'a Entry> {
+        self.own
+            .get(key)
+            .or_else(|| self.parents.iter().find_map(|p| p.get(key)))
+    }
+    fn get_any(&self, keys: &[&str]) -> Option<&'a Entry> {
+        keys.iter().find_map(|k| self.get(k))
+    }
+    fn req(&self, key: &str) -> Result<&'a Entry, Malformed> {
+        self.get(key).ok_or_else(|| {
+            Malformed::field(
+                key,
+                format!(
+                    "missing in section `{}` and in the lists it inherits from",
+                    self.own.name
+                ),
+            )
+        })
     }
     fn number(&self, key: &str) -> Result<f64, Malformed> {
         let e = self.req(key)?;
@@ -52,8 +100,8 @@ impl Section {
     }
     fn count(&self, key: &str) -> Result<usize, Malformed> {
         let e = self.req(key)?;
-        match e.value.trim().parse::<usize>() {
-            Ok(n) if n > 0 => Ok(n),
+        match first_number(&e.value) {
+            Some(n) if n >= 1.0 && n.fract() == 0.0 && n < 1e15 => Ok(n as usize),
             _ => Err(Malformed::at_line(
                 e.line,
                 format!("`{key}`: `{}` is not a positive integer", e.value),
@@ -180,28 +228,182 @@ fn combine_units(hard_unit: &str, sens_unit: &str) -> (f64, String) {
     (1.0, format!("{num}\u{b7}{hard_unit}/{den}"))
 }
 
+/// The `@Sens. NAME` value and unit for a Z scale's soft scale, from any list.
+fn sensitivity(
+    sections: &[Section],
+    name: &str,
+    z_line: usize,
+) -> Result<(f64, String), Malformed> {
+    let key = format!("@Sens. {name}");
+    let e = sections.iter().find_map(|s| s.get(&key)).ok_or_else(|| {
+        Malformed::at_line(
+            z_line,
+            format!("Z scale refers to `Sens. {name}`, which the header lacks"),
+        )
+    })?;
+    let mut parts = e.value.split_whitespace();
+    // Drop the type letter if present.
+    let first = parts.next().unwrap_or("");
+    let number = if first.parse::<f64>().is_ok() {
+        first
+    } else {
+        parts.next().unwrap_or("")
+    };
+    let v: f64 = number
+        .parse()
+        .ok()
+        .filter(|v: &f64| v.is_finite())
+        .ok_or_else(|| {
+            Malformed::at_line(e.line, format!("sensitivity `{}` is not a number", e.value))
+        })?;
+    Ok((v, parts.collect::<Vec<_>>().join(" ")))
+}
+
+/// Counts to physical values for one image: the factor per count and the unit.
+fn z_scaling(
+    img: &Image<'_>,
+    sections: &[Section],
+    bpp: usize,
+    name: &str,
+) -> Result<(f64, String), Malformed> {
+    let full_range = 2f64.powi(8 * bpp as i32);
+    if let Some(z) = img.get_any(&["@2:Z scale", "@Z scale"]) {
+        let (sens_name, hard, hard_unit) = parse_z_scale(&z.value).ok_or_else(|| {
+            Malformed::at_line(z.line, format!("cannot read the Z scale `{}`", z.value))
+        })?;
+        let (sens, sens_unit) = match &sens_name {
+            None => (1.0, String::new()),
+            Some(n) => sensitivity(sections, n, z.line)?,
+        };
+        let (prefix, unit) = combine_units(&hard_unit, &sens_unit);
+        return Ok((hard / full_range * sens * prefix, unit));
+    }
+    // Old style (4.x): `\Z scale: VALUE UNIT (HARD)`, VALUE per HARD counts of 65536.
+    let z = img
+        .get("Z scale")
+        .ok_or_else(|| Malformed::field("@2:Z scale", format!("missing for image `{name}`")))?;
+    let bad = || Malformed::at_line(z.line, format!("cannot read the Z scale `{}`", z.value));
+    let (head, hard) = match z.value.split_once('(') {
+        Some((h, r)) => {
+            let hard: f64 = r
+                .split(|c: char| c == ')' || c.is_whitespace())
+                .next()
+                .and_then(|w| w.parse().ok())
+                .filter(|v: &f64| v.is_finite() && *v != 0.0)
+                .ok_or_else(bad)?;
+            (h, Some(hard))
+        }
+        None => (z.value.as_str(), None),
+    };
+    let mut words = head.split_whitespace();
+    let value: f64 = words
+        .next()
+        .and_then(|w| w.parse().ok())
+        .filter(|v: &f64| v.is_finite())
+        .ok_or_else(bad)?;
+    let unit = words.collect::<Vec<_>>().join(" ");
+    let per_range = value * hard.map_or(1.0, |h| 65536.0 / h);
+    Ok((per_range / full_range, unit))
+}
+
+/// Physical size `(x, y, unit)` from `Scan Size` and, for a one-number size, `Aspect Ratio`.
+fn scan_size(img: &Image<'_>, nx: usize, ny: usize) -> Result<(f64, f64, String), Malformed> {
+    let size = img.req("Scan Size")?;
+    let words: Vec<&str> = size.value.split_whitespace().collect();
+    let nums: Vec<f64> = words.iter().map_while(|w| w.parse::<f64>().ok()).collect();
+    let xy_unit = units::canonical(words.get(nums.len()).copied().unwrap_or(""));
+    let aspect = img.get("Aspect Ratio").and_then(|e| {
+        let (a, b) = e.value.split_once(':')?;
+        let (a, b): (f64, f64) = (a.trim().parse().ok()?, b.trim().parse().ok()?);
+        (a > 0.0 && b > 0.0 && a.is_finite() && b.is_finite()).then_some(b / a)
+    });
+    match nums[..] {
+        [x, y, ..] => Ok((x, y, xy_unit)),
+        // One number: the fast axis. Aspect 1:1 with a non-square grid means square pixels.
+        [x] => {
+            let y = match aspect {
+                Some(r) if (r - 1.0).abs() > 1e-12 => x * r,
+                _ => x * ny as f64 / nx as f64,
+            };
+            Ok((x, y, xy_unit))
+        }
+        _ => Err(Malformed::at_line(
+            size.line,
+            format!("`Scan Size: {}` is not `X Y unit`", size.value),
+        )),
+    }
+}
+
 /// Parses every image of a NanoScope file.
 pub fn parse(bytes: &[u8]) -> Result<Vec<Channel>, Malformed> {
     let (sections, header_end) = parse_header(bytes)?;
-    let find_sens = |name: &str| {
-        let key = format!("@Sens. {name}");
-        sections.iter().find_map(|s| s.get(&key))
-    };
     let mut channels = Vec::new();
-    for s in sections.iter().filter(|s| s.name == "Ciao image list") {
-        let offset = s
-            .count("Data offset")
-            .or_else(|_| s.number("Data offset").map(|v| v as usize))?;
-        let bpp = s.count("Bytes/pixel")?;
+    // An image inherits from the scan list before it, then the scanner and file lists.
+    let mut scan_list: Option<&Section> = None;
+    for s in &sections {
+        if s.is(&SCAN_LISTS) {
+            scan_list = Some(s);
+        }
+        if !s.is(&IMAGE_LISTS) {
+            continue;
+        }
+        let mut parents: Vec<&Section> = scan_list.into_iter().collect();
+        parents.extend(sections.iter().filter(|p| p.is(&SCANNER_LISTS)));
+        parents.extend(
+            sections
+                .iter()
+                .filter(|p| p.is(&["File list", "Equipment list"])),
+        );
+        let img = Image { own: s, parents };
+        let offset = img.count("Data offset").or_else(|e| {
+            // An offset of 0 is not a positive count but is a valid number.
+            img.number("Data offset")
+                .ok()
+                .filter(|v| *v >= 0.0 && v.fract() == 0.0)
+                .map(|v| v as usize)
+                .ok_or(e)
+        })?;
+        let bpp = if img.get("Bytes/pixel").is_some() {
+            img.count("Bytes/pixel")?
+        } else {
+            2
+        };
         if bpp != 2 && bpp != 4 {
-            let e = s.req("Bytes/pixel")?;
+            let e = img.req("Bytes/pixel")?;
             return Err(Malformed::at_line(
                 e.line,
                 format!("{bpp} bytes per pixel; only 2 and 4 are defined"),
             ));
         }
-        let nx = s.count("Samps/line")?;
-        let ny = s.count("Number of lines")?;
+        let (mut nx, mut ny) = (img.count("Samps/line")?, img.count("Number of lines")?);
+        let (size_x, size_y, xy_unit) = scan_size(&img, nx, ny)?;
+        let (mut size_x, mut size_y) = (size_x, size_y);
+        // Version 5.30 files can carry a bogus grid in the image list; the scan list's grid
+        // is right when it, and not the image's, fits `Data length` (as Gwyddion does).
+        if let (Some(len), Some(scan)) = (
+            s.get("Data length").and_then(|e| first_number(&e.value)),
+            scan_list,
+        ) {
+            let global = |k: &str| {
+                scan.get(k)
+                    .and_then(|e| first_number(&e.value))
+                    .filter(|v| *v >= 1.0 && v.fract() == 0.0 && *v < 1e9)
+                    .map(|v| v as usize)
+            };
+            let fits = |a: usize, b: usize| {
+                a.checked_mul(b)
+                    .and_then(|n| n.checked_mul(bpp))
+                    .is_some_and(|n| n as f64 == len)
+            };
+            if !fits(nx, ny)
+                && let (Some(gx), Some(gy)) = (global("Samps/line"), global("Lines"))
+                && fits(gx, gy)
+            {
+                size_x *= gx as f64 / nx as f64;
+                size_y *= gy as f64 / ny as f64;
+                (nx, ny) = (gx, gy);
+            }
+        }
         let need = nx.checked_mul(ny).and_then(|n| n.checked_mul(bpp));
         let Some(need) =
             need.filter(|&n| offset.checked_add(n).is_some_and(|end| end <= bytes.len()))
@@ -234,61 +436,9 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<Channel>, Malformed> {
             .or_else(|| {
                 name_entry.map(|e| e.value.trim_matches(|c| c == '"' || c == ' ').to_string())
             })
+            .filter(|n| !n.is_empty())
             .unwrap_or_else(|| format!("Image {}", channels.len()));
-        let z = s
-            .get("@2:Z scale")
-            .or_else(|| s.get("@Z scale"))
-            .or_else(|| s.get("Z scale"))
-            .ok_or_else(|| Malformed::field("@2:Z scale", format!("missing for image `{name}`")))?;
-        let (sens_name, hard, hard_unit) = parse_z_scale(&z.value).ok_or_else(|| {
-            Malformed::at_line(z.line, format!("cannot read the Z scale `{}`", z.value))
-        })?;
-        let (sens, sens_unit) = match &sens_name {
-            None => (1.0, String::new()),
-            Some(n) => {
-                let e = find_sens(n).ok_or_else(|| {
-                    Malformed::at_line(
-                        z.line,
-                        format!("Z scale refers to `Sens. {n}`, which the header lacks"),
-                    )
-                })?;
-                let mut parts = e.value.split_whitespace();
-                // Drop the type letter if present.
-                let first = parts.next().unwrap_or("");
-                let number = if first.parse::<f64>().is_ok() {
-                    first
-                } else {
-                    parts.next().unwrap_or("")
-                };
-                let v: f64 = number
-                    .parse()
-                    .ok()
-                    .filter(|v: &f64| v.is_finite())
-                    .ok_or_else(|| {
-                        Malformed::at_line(
-                            e.line,
-                            format!("sensitivity `{}` is not a number", e.value),
-                        )
-                    })?;
-                (v, parts.collect::<Vec<_>>().join(" "))
-            }
-        };
-        let (prefix, unit) = combine_units(&hard_unit, &sens_unit);
-        let per_count = hard / 2f64.powi(8 * bpp as i32) * sens * prefix;
-        let size = s.req("Scan Size")?;
-        let words: Vec<&str> = size.value.split_whitespace().collect();
-        let nums: Vec<f64> = words.iter().map_while(|w| w.parse::<f64>().ok()).collect();
-        let xy_unit = units::canonical(words.get(nums.len()).copied().unwrap_or(""));
-        let (size_x, size_y) = match nums[..] {
-            [x, y] => (x, y),
-            [x] => (x, x * ny as f64 / nx as f64),
-            _ => {
-                return Err(Malformed::at_line(
-                    size.line,
-                    format!("`Scan Size: {}` is not `X Y unit`", size.value),
-                ));
-            }
-        };
+        let (per_count, unit) = z_scaling(&img, &sections, bpp, &name)?;
         let raw = &bytes[offset..offset + need];
         let mut data = vec![0.0; nx * ny];
         for (row, line) in raw.chunks_exact(nx * bpp).enumerate() {
@@ -386,6 +536,106 @@ mod tests {
         // Stored rows (7, 8, 9), (10, 11, 12): y = 0 is the second.
         assert!((ch[1].at(0, 0) - 10.0 * 0.01).abs() < 1e-12);
         assert_eq!(ch[0].xy_unit, "\u{b5}m");
+    }
+
+    /// A header of `lines` (`\r\n` added), padded to 2048 bytes, then `data`.
+    fn build(lines: &[&str], data: &[u8]) -> Vec<u8> {
+        let mut h: String = lines.iter().map(|l| format!("{l}\r\n")).collect();
+        h += "\\*File list end\r\n";
+        let mut b = h.into_bytes();
+        assert!(b.len() <= 2048);
+        b.resize(2048, 0);
+        b.extend_from_slice(data);
+        b
+    }
+
+    #[test]
+    fn an_image_inherits_scan_size_and_grid_from_the_scan_list() {
+        // 4.x style: lower-case keys, `Scan size` with one number only in the scan list,
+        // aspect 2:1 (slow axis half the fast one), 32-bit counts.
+        let data: Vec<u8> = (0..8i32).flat_map(|v| (v - 3).to_le_bytes()).collect();
+        let b = build(
+            &[
+                "\\*File list",
+                "\\Version: 0x04300000",
+                "\\*Scanner list",
+                "\\@Sens. Zscan: V 20.0 nm/V",
+                "\\*Ciao scan list",
+                "\\Scan size: 4 ~m",
+                "\\Aspect ratio: 2:1",
+                "\\Samps/line: 4",
+                "\\*Ciao image list",
+                "\\Data offset: 2048",
+                "\\Data length: 32",
+                "\\Bytes/pixel: 4",
+                "\\Number of lines: 2",
+                "\\@2:Image Data: S [Height] \"Height\"",
+                "\\@Z magnify: C [2:Z scale] 7.5",
+                "\\@2:Z scale: V [Sens. Zscan] (0.006713867 V/LSB) 429.4967296 V",
+            ],
+            &data,
+        );
+        let ch = parse(&b).unwrap();
+        let h = &ch[0];
+        assert_eq!((h.nx, h.ny, h.size_x, h.size_y), (4, 2, 4.0, 2.0));
+        assert_eq!((h.unit.as_str(), h.xy_unit.as_str()), ("nm", "\u{b5}m"));
+        // 429.4967296 V / 2^32 = 1e-7 V per count, × 20 nm/V; Z magnify is not applied.
+        // Stored counts −3..4, bottom line first: the top line holds the second stored row.
+        let want = [1, 2, 3, 4, -3, -2, -1, 0].map(|c| c as f64 * 2e-6);
+        for (a, b) in h.data.iter().zip(want) {
+            assert!((a - b).abs() < 1e-18, "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn one_number_scan_size_without_aspect_keeps_pixels_square() {
+        let data: Vec<u8> = (0..6i16).flat_map(|v| v.to_le_bytes()).collect();
+        let b = build(
+            &[
+                "\\*File list",
+                "\\*Ciao image list",
+                "\\Data offset: 2048",
+                "\\Samps/line: 3",
+                "\\Number of lines: 2",
+                "\\Scan Size: 600 nm",
+                "\\Image Data: Height",
+                "\\Z scale: 2.5 nm (32768)",
+            ],
+            &data,
+        );
+        let h = &parse(&b).unwrap()[0];
+        assert_eq!(
+            (h.name.as_str(), h.size_x, h.size_y),
+            ("Height", 600.0, 400.0)
+        );
+        // Old style: 2.5 nm per 32768 counts of the 65536 range, i.e. 2.5/32768 nm per count.
+        assert!((h.at(1, 1) - 2.5 / 32768.0).abs() < 1e-15);
+        assert_eq!(h.unit, "nm");
+    }
+
+    #[test]
+    fn a_grid_that_only_the_scan_list_fits_is_taken_from_it() {
+        let data: Vec<u8> = (0..8i16).flat_map(|v| v.to_le_bytes()).collect();
+        let b = build(
+            &[
+                "\\*File list",
+                "\\Version: 0x05300001",
+                "\\*Ciao scan list",
+                "\\Samps/line: 4",
+                "\\Lines: 2",
+                "\\*Ciao image list",
+                "\\Data offset: 2048",
+                "\\Data length: 16",
+                "\\Samps/line: 2",
+                "\\Number of lines: 2",
+                "\\Scan Size: 1 1 ~m",
+                "\\@2:Image Data: S [Height] \"Height\"",
+                "\\@2:Z scale: V (0.1 V/LSB) 65.536 nm",
+            ],
+            &data,
+        );
+        let h = &parse(&b).unwrap()[0];
+        assert_eq!((h.nx, h.ny, h.size_x, h.size_y), (4, 2, 2.0, 1.0));
     }
 
     #[test]

@@ -1,5 +1,17 @@
 //! The reader-independent result of opening an AFM file: a [`Scan`] of [`Channel`]s, each one
 //! regular grid of values with its units and physical size.
+//!
+//! Grid convention (for 1D profile sets and 2D heightfields alike): `data[j * nx + i]`, `i` along
+//! x (fast scan, one line), `j` along y, row `j = 0` the top line as Gwyddion shows it. The
+//! spacings are `dx = size_x / nx` and `dy = size_y / ny` in `xy_unit` ([`Channel::dx_um`],
+//! [`Channel::dy_um`] in micrometres); values are in `unit` ([`Channel::heights_um`]).
+//!
+//! Missing points: profilometers mark points they could not measure (no fringe contrast,
+//! masked by the instrument, "no data" codes such as a format's invalid sentinel). Every
+//! reader stores such a point as NaN and nothing else; [`Stats::non_finite`] counts them and
+//! the other statistics leave them out. No conversion passes NaN on to the physics:
+//! [`Channel::profile_set`] refuses a line holding one with an error naming the line and
+//! point, and the batch step rejects such lines by name.
 
 use super::error::AfmError;
 use super::units;
@@ -19,15 +31,33 @@ pub enum Format {
     ParkTiff,
     GwyddionNative,
     X3p,
+    Wsxm,
+    NumPy,
+    Sdf,
+    MolecularImaging,
+    DigitalSurf,
+    Bcr,
+    DektakOpdx,
+    SensofarPlu,
+    Jpk,
 }
 
 impl Format {
     /// Every format, in the order detection tries them.
-    pub const ALL: [Format; 9] = [
+    pub const ALL: [Format; 18] = [
         Format::GwyddionSimpleField,
         Format::GwyddionNative,
         Format::X3p,
+        Format::Wsxm,
+        Format::NumPy,
+        Format::Sdf,
         Format::ParkTiff,
+        Format::MolecularImaging,
+        Format::DigitalSurf,
+        Format::Bcr,
+        Format::DektakOpdx,
+        Format::SensofarPlu,
+        Format::Jpk,
         Format::IgorBinaryWave,
         Format::NanoScope,
         Format::NanosurfNid,
@@ -36,19 +66,147 @@ impl Format {
     ];
 }
 
+/// What `gonio formats` and the README say about one format: the file names it comes as,
+/// how the content is recognised, and what its reader was checked against.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct FormatInfo {
+    pub format: Format,
+    pub name: &'static str,
+    /// Extensions, lower case without the dot (`000` stands for NanoScope's numbered files).
+    pub extensions: &'static [&'static str],
+    /// What in the content identifies the format (the extension only breaks ties).
+    pub detection: &'static str,
+    /// The independent reader and the real files whose values the tests compare with.
+    pub checked_against: &'static str,
+}
+
+impl Format {
+    /// The description of this format.
+    pub fn info(self) -> FormatInfo {
+        let (name, extensions, detection, checked_against): (_, &'static [&'static str], _, _) =
+            match self {
+                Format::GwyddionSimpleField => (
+                    "Gwyddion Simple Field",
+                    &["gsf"],
+                    "first line `Gwyddion Simple Field 1.0`",
+                    "round trip through gonio's own writer",
+                ),
+                Format::AsciiMatrix => (
+                    "ASCII matrix",
+                    &["txt", "asc", "dat"],
+                    "rows of equally many numbers, optional `#` header with sizes",
+                    "SurfaceTopography 1.27.1 on matrix-3.txt, gwyddion-export-english.txt",
+                ),
+                Format::GwyddionXyz => (
+                    "Gwyddion XYZ text",
+                    &["xyz", "txt"],
+                    "lines of three numbers on a regular grid",
+                    "unit tests against hand-computed grids",
+                ),
+                Format::NanoScope => (
+                    "Bruker/DI NanoScope",
+                    &["spm", "000", "di", "001"],
+                    "first line `\\*File list` (or `\\*EC File list`, `?*File list`)",
+                    "SurfaceTopography 1.27.1 on di-1.di (7.2), di-2.di (5.31), di-3.di (9.1), di-4.di (5.12), di-5.di (10.0); 4.x by unit test",
+                ),
+                Format::IgorBinaryWave => (
+                    "Igor binary wave (Asylum Research)",
+                    &["ibw"],
+                    "version 5 in the first two bytes and a consistent wave header",
+                    "SurfaceTopography 1.27.1 on spot_1-1000nm.ibw",
+                ),
+                Format::NanosurfNid => (
+                    "Nanosurf NID",
+                    &["nid"],
+                    "INI header with `[DataSet]` and the `#!` data marker",
+                    "SurfaceTopography 1.27.1 on nid-1.nid",
+                ),
+                Format::ParkTiff => (
+                    "Park Systems TIFF",
+                    &["tiff", "tif"],
+                    "TIFF with the PSIA magic tag 50432",
+                    "SurfaceTopography 1.27.1 on example_ps.tiff",
+                ),
+                Format::GwyddionNative => (
+                    "Gwyddion native",
+                    &["gwy"],
+                    "magic `GWYP`",
+                    "unit tests on files built to the format description",
+                ),
+                Format::X3p => (
+                    "ISO 25178-72 X3P",
+                    &["x3p"],
+                    "zip holding `main.xml`",
+                    "SurfaceTopography 1.27.1 on x3p-2.x3p",
+                ),
+                Format::Wsxm => (
+                    "WSxM",
+                    &["top", "stp", "f.top", "b.top", "ch1", "cur"],
+                    "first lines `WSxM file copyright …` and `SxM Image file`",
+                    "SurfaceTopography 1.27.1 on top-1.top, stp-1.stp and AFMReader's sample_0.top",
+                ),
+                Format::NumPy => (
+                    "NumPy array",
+                    &["npy"],
+                    "magic `\\x93NUMPY`",
+                    "NumPy 2.4.6 (np.load) on example-2d.npy",
+                ),
+                Format::Sdf => (
+                    "ISO 25178-71 SDF",
+                    &["sdf"],
+                    "magic `aISO-1.0` (text) or `bISO-1.0` (binary)",
+                    "SurfaceTopography 1.27.1 on sdf-1.sdf (text); binary by unit test only",
+                ),
+                Format::MolecularImaging => (
+                    "Molecular Imaging / Keysight PicoView",
+                    &["mi"],
+                    "first line `fileType      Image`",
+                    "SurfaceTopography 1.27.1 on mi-1.mi",
+                ),
+                Format::DigitalSurf => (
+                    "Digital Surf SUR",
+                    &["sur"],
+                    "magic `DIGITAL SURF`",
+                    "SurfaceTopography 1.27.1 on sur-2.sur (117 missing points)",
+                ),
+                Format::Bcr => (
+                    "BCR-STM / BCRF (SPIP)",
+                    &["bcr", "bcrf"],
+                    "first line `fileformat = bcrstm` or `bcrf` (Latin-1 or UTF-16)",
+                    "SurfaceTopography 1.27.1 on bcrf-1.bcrf",
+                ),
+                Format::DektakOpdx => (
+                    "Bruker Dektak OPDx",
+                    &["opdx"],
+                    "magic `VCA DATA\\x01\\x00\\x00\\x55`",
+                    "SurfaceTopography 1.27.1 on opdx-3.opdx (a line scan)",
+                ),
+                Format::SensofarPlu => (
+                    "Sensofar PLu",
+                    &["plu", "apx"],
+                    "PLu header: printable date, measurement type 1 or 3, first layer's grid equal to the calibration's",
+                    "SurfaceTopography 1.27.1 on plu-1.plu",
+                ),
+                Format::Jpk => (
+                    "JPK image scan (TIFF)",
+                    &["jpk"],
+                    "TIFF whose first directory has JPK tags 0x8000 and 0x8042",
+                    "SurfaceTopography 1.27.1 on AFMReader's sample_0.jpk",
+                ),
+            };
+        FormatInfo {
+            format: self,
+            name,
+            extensions,
+            detection,
+            checked_against,
+        }
+    }
+}
+
 impl fmt::Display for Format {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            Format::GwyddionSimpleField => "Gwyddion Simple Field",
-            Format::AsciiMatrix => "ASCII matrix",
-            Format::GwyddionXyz => "Gwyddion XYZ text",
-            Format::NanoScope => "Bruker/DI NanoScope",
-            Format::IgorBinaryWave => "Igor binary wave (Asylum Research)",
-            Format::NanosurfNid => "Nanosurf NID",
-            Format::ParkTiff => "Park Systems TIFF",
-            Format::GwyddionNative => "Gwyddion native",
-            Format::X3p => "ISO 25178-72 X3P",
-        })
+        f.write_str(self.info().name)
     }
 }
 
@@ -120,6 +278,15 @@ impl Channel {
         Ok(self.size_x * f / self.nx as f64)
     }
 
+    /// Sample spacing along y in micrometres; an error if the lateral unit is not a length.
+    pub fn dy_um(&self) -> Result<f64, AfmError> {
+        let f = units::um_per(&self.xy_unit).ok_or_else(|| AfmError::LateralNotALength {
+            channel: self.name.clone(),
+            unit: self.xy_unit.clone(),
+        })?;
+        Ok(self.size_y * f / self.ny as f64)
+    }
+
     /// Mean, rms about the mean, min and max over the finite values.
     pub fn stats(&self) -> Stats {
         let finite = || self.data.iter().copied().filter(|v| v.is_finite());
@@ -136,6 +303,7 @@ impl Channel {
     }
 
     /// The scan lines (rows, one per y) as profiles in micrometres, spacing `size_x / nx`.
+    /// A line with a missing (NaN) point is refused with its line and point number.
     pub fn profile_set(
         &self,
         label: impl Into<String>,
@@ -419,6 +587,17 @@ mod tests {
                 .height_channel(None)
                 .is_err()
         );
+    }
+
+    #[test]
+    fn a_missing_point_stops_the_profile_set_with_its_place() {
+        let mut c = chan("Height", "nm");
+        c.data[6] = f64::NAN;
+        let s = c.stats();
+        assert_eq!((s.non_finite, s.max), (1, 7.0));
+        let e = c.profile_set("t", 0.0, "b").unwrap_err().to_string();
+        assert!(e.contains("line 1, point 2 is NaN"), "{e}");
+        assert!((c.dy_um().unwrap() - 0.5).abs() < 1e-15);
     }
 
     #[test]

@@ -1,6 +1,7 @@
-//! `gonio inspect FILE [--json]`: the detected format of an AFM file and, per channel, its
-//! name, unit, grid, physical size and statistics, plus which channel `predict` and uploads
-//! take as heights by default.
+//! `gonio inspect FILE... [--json]`: for each file, the detected format and, per channel, its
+//! name, unit, grid, physical size, statistics and count of missing (NaN) points, plus which
+//! channel `predict` and uploads take as heights by default and why. `gonio formats` lists
+//! the formats this reads.
 //!
 //! Figures are in the channel's own unit: for a height channel the physical size is given in
 //! the height unit too (as SurfaceTopography reports it); for other channels (phase, volts)
@@ -16,9 +17,10 @@ use std::process::ExitCode;
 
 #[derive(Debug, Args)]
 pub struct InspectArgs {
-    /// AFM file (.gsf, .txt matrix, .xyz, NanoScope .spm/.000/.di, .ibw, .nid, Park .tiff, .gwy, .x3p).
-    pub file: PathBuf,
-    /// Print one JSON object instead of a table.
+    /// AFM or profilometer files (any format `gonio formats` lists).
+    #[arg(required = true)]
+    pub files: Vec<PathBuf>,
+    /// Print one JSON object per file (an array for several files) instead of a table.
     #[arg(long)]
     pub json: bool,
     /// Say which channel would be used as heights when selected by this name or index.
@@ -41,7 +43,7 @@ fn sizes(c: &Channel) -> (Value, f64, f64) {
     }
 }
 
-/// The `--json` document: exactly `format` and `channels`.
+/// The `--json` document: exactly `format` and `channels`; `missing` counts NaN points.
 pub fn to_json(scan: &afm::Scan) -> Value {
     let channels: Vec<Value> = scan
         .channels
@@ -51,7 +53,7 @@ pub fn to_json(scan: &afm::Scan) -> Value {
             let (unit, x, y) = sizes(c);
             json!({
                 "name": c.name, "unit": unit, "nb_grid_pts": [c.nx, c.ny], "physical_sizes": [x, y],
-                "mean": s.mean, "rms": s.rms, "min": s.min, "max": s.max,
+                "mean": s.mean, "rms": s.rms, "min": s.min, "max": s.max, "missing": s.non_finite,
             })
         })
         .collect();
@@ -81,17 +83,53 @@ fn sig(v: f64) -> String {
 }
 
 pub fn run(args: InspectArgs) -> anyhow::Result<ExitCode> {
-    let scan = afm::open(&args.file)?;
     let selector = args.channel.as_deref().map(parse_selector);
     let mut out = std::io::stdout().lock();
-    match write_report(&scan, args.json, selector.as_ref(), &mut out).and_then(|()| out.flush()) {
-        // A closed pipe (`gonio inspect f | head`) is the reader's choice, not an error.
-        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(ExitCode::SUCCESS),
-        other => {
-            other.context("writing to stdout")?;
-            Ok(ExitCode::SUCCESS)
+    let mut failed = false;
+    let mut docs = Vec::new();
+    let mut result = Ok(());
+    for (k, path) in args.files.iter().enumerate() {
+        // One unreadable file does not hide what the others hold.
+        let scan = match afm::open(path) {
+            Ok(scan) => scan,
+            Err(e) => {
+                eprintln!("error: {e}");
+                failed = true;
+                continue;
+            }
+        };
+        if args.json {
+            docs.push(to_json(&scan));
+            continue;
+        }
+        if k > 0 {
+            result = writeln!(out);
+        }
+        result = result.and_then(|()| write_report(&scan, false, selector.as_ref(), &mut out));
+        if result.is_err() {
+            break;
         }
     }
+    if args.json && result.is_ok() && !(docs.is_empty() && failed) {
+        let doc = match <[Value; 1]>::try_from(docs) {
+            Ok([one]) if args.files.len() == 1 => one,
+            Ok([one]) => Value::Array(vec![one]),
+            Err(all) => Value::Array(all),
+        };
+        result = serde_json::to_string_pretty(&doc)
+            .map_err(std::io::Error::other)
+            .and_then(|d| writeln!(out, "{d}"));
+    }
+    match result.and_then(|()| out.flush()) {
+        // A closed pipe (`gonio inspect f | head`) is the reader's choice, not an error.
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => {}
+        other => other.context("writing to stdout")?,
+    }
+    Ok(if failed {
+        ExitCode::from(2)
+    } else {
+        ExitCode::SUCCESS
+    })
 }
 
 /// The table (or with `json` the JSON document) for `scan`.
@@ -119,7 +157,7 @@ pub fn write_report(
             c.unit.as_str()
         };
         let non_finite = if s.non_finite > 0 {
-            format!("  ({} non-finite values)", s.non_finite)
+            format!("  ({} missing points)", s.non_finite)
         } else {
             String::new()
         };

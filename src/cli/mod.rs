@@ -3,6 +3,7 @@
 //! library module that uses `anyhow`: it is the binary's edge.
 
 pub mod bench;
+pub mod formats;
 pub mod hdr;
 pub mod inspect;
 pub mod motor;
@@ -32,6 +33,8 @@ pub enum Command {
     Predict(predict::PredictArgs),
     /// Show the detected format and the channels of an AFM file.
     Inspect(inspect::InspectArgs),
+    /// List the AFM and profilometer file formats gonio reads.
+    Formats(formats::FormatsArgs),
     /// Bench commands for the TDC001 rotation stage: identify, home, move, status, stop.
     Motor(motor::MotorArgs),
     /// Run the TDC001 emulator on a pseudo-terminal and print its path.
@@ -49,6 +52,7 @@ pub fn run(cli: Cli) -> ExitCode {
     let result = match cli.command {
         Command::Predict(a) => predict::run(a),
         Command::Inspect(a) => inspect::run(a),
+        Command::Formats(a) => formats::run(a),
         Command::Motor(a) => motor::run(a),
         Command::EmulateMotor(a) => motor::run_emulator(a),
         Command::Hdr(a) => hdr::run(a),

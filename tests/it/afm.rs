@@ -1,5 +1,11 @@
-//! Integration tests: afm. Every shared sample file and every channel in it is compared with
-//! `tests/data/afm/EXPECTED.json`, written by an independent reader (SurfaceTopography).
+//! Integration tests: afm. Every sample file and every channel in it is compared with
+//! `tests/data/afm/EXPECTED.json`, written by an independent reader (named per file under
+//! `reader`; SurfaceTopography for most).
+//!
+//! Files marked `external` in EXPECTED are real instrument files from public repositories that
+//! this repository may not carry (see `tests/data/afm/README.md`): their tests run when the
+//! directory `$GONIO_AFM_EXTERNAL` holds them (checked by size before use) and are skipped,
+//! saying so, otherwise.
 
 use gonio::afm::{self, Channel, units};
 use serde_json::Value;
@@ -7,6 +13,43 @@ use std::path::PathBuf;
 
 fn data_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/afm")
+}
+
+/// The sample file of an EXPECTED entry: committed here, or found in `$GONIO_AFM_EXTERNAL`.
+/// `None` (with a message) when an external file is not available.
+fn sample(e: &Value) -> Option<PathBuf> {
+    let file = e["file"].as_str().unwrap();
+    let Some(ext) = e.get("external") else {
+        return Some(data_dir().join(file));
+    };
+    let from = format!(
+        "{} {} at {}",
+        ext["repository"].as_str().unwrap(),
+        ext["path"].as_str().unwrap(),
+        ext["commit"].as_str().unwrap()
+    );
+    let Some(dir) = std::env::var_os("GONIO_AFM_EXTERNAL") else {
+        eprintln!("skipped {file}: set GONIO_AFM_EXTERNAL to a folder holding it ({from})");
+        return None;
+    };
+    let path = PathBuf::from(dir).join(file);
+    let len = std::fs::metadata(&path).map(|m| m.len()).ok();
+    if len != ext["bytes"].as_u64() {
+        eprintln!(
+            "skipped {file}: not in GONIO_AFM_EXTERNAL with {} bytes ({from})",
+            ext["bytes"]
+        );
+        return None;
+    }
+    Some(path)
+}
+
+/// Every EXPECTED entry whose file is available, with its path.
+fn available() -> Vec<(Value, PathBuf)> {
+    expected()
+        .into_iter()
+        .filter_map(|e| sample(&e).map(|p| (e, p)))
+        .collect()
 }
 
 fn expected() -> Vec<Value> {
@@ -26,6 +69,15 @@ fn close(got: f64, want: f64, what: &str) {
     );
 }
 
+/// The name this reader gives a channel: the independent reader's, except where EXPECTED
+/// records `gonio_name` because that reader uses a generic one (`Default`, `layer0`) and the
+/// file names the channel (`Acquisition channel`, the data name).
+fn our_name(e: &Value) -> &str {
+    e["gonio_name"]
+        .as_str()
+        .unwrap_or_else(|| e["name"].as_str().unwrap())
+}
+
 /// Compares one channel with its EXPECTED entry.
 ///
 /// EXPECTED gives heights and sizes in one unit `U` when the channel is a height; then ours
@@ -36,20 +88,17 @@ fn close(got: f64, want: f64, what: &str) {
 /// have to agree.
 fn check_channel(file: &str, c: &Channel, e: &Value) {
     let what = |s: &str| format!("{file} `{}`: {s}", c.name);
-    assert_eq!(
-        c.name,
-        e["name"].as_str().unwrap(),
-        "{file}: channel {} name",
-        e["index"]
-    );
+    assert_eq!(c.name, our_name(e), "{file}: channel {} name", e["index"]);
+    // A line scan has one grid size and one physical size: ours is one row.
+    let line_scan = e["nb_grid_pts"].as_array().unwrap().len() == 1;
     let grid = [
         e["nb_grid_pts"][0].as_u64().unwrap() as usize,
-        e["nb_grid_pts"][1].as_u64().unwrap() as usize,
+        e["nb_grid_pts"][1].as_u64().unwrap_or(1) as usize,
     ];
     assert_eq!([c.nx, c.ny], grid, "{}", what("grid"));
     let sizes = [
         e["physical_sizes"][0].as_f64().unwrap(),
-        e["physical_sizes"][1].as_f64().unwrap(),
+        e["physical_sizes"][1].as_f64().unwrap_or(f64::NAN),
     ];
     let (size_unit, k) = match &e["unit"] {
         Value::String(u) if c.is_height() => (
@@ -80,12 +129,23 @@ fn check_channel(file: &str, c: &Channel, e: &Value) {
         other => panic!("{}: unexpected unit {other}", what("unit")),
     };
     assert!(k > 0.0 && k.is_finite(), "{}: scale {k}", what("values"));
-    let f = units::length_factor(&c.xy_unit, &size_unit)
-        .unwrap_or_else(|| panic!("{}", what("lateral unit")));
+    // NumPy arrays carry no unit at all: both readers count in pixels.
+    let f = if size_unit.is_empty() && c.xy_unit.is_empty() {
+        1.0
+    } else {
+        units::length_factor(&c.xy_unit, &size_unit)
+            .unwrap_or_else(|| panic!("{}", what("lateral unit")))
+    };
     close(c.size_x * f, sizes[0], &what("physical size x"));
-    close(c.size_y * f, sizes[1], &what("physical size y"));
+    if line_scan {
+        // One row: its height is one sample spacing.
+        close(c.size_y, c.size_x / c.nx as f64, &what("line height"));
+    } else {
+        close(c.size_y * f, sizes[1], &what("physical size y"));
+    }
     let s = c.stats();
-    assert_eq!(s.non_finite, 0, "{}", what("non-finite values"));
+    let masked = e["masked"].as_u64().unwrap_or(0) as usize;
+    assert_eq!(s.non_finite, masked, "{}", what("missing (NaN) points"));
     close(s.max * k, e["max"].as_f64().unwrap(), &what("max"));
     close(s.min * k, e["min"].as_f64().unwrap(), &what("min"));
     close(s.rms * k, e["rms"].as_f64().unwrap(), &what("rms"));
@@ -98,7 +158,14 @@ fn check_channel(file: &str, c: &Channel, e: &Value) {
         s.mean * k
     );
     for (key, i, j) in [("h[0,0]", 0, 0), ("h[1,0]", 1, 0), ("h[0,1]", 0, 1)] {
-        close(c.at(i, j) * k, e[key].as_f64().unwrap(), &what(key));
+        if e.get(key).is_none() {
+            continue; // a line scan has no h[0,1]
+        }
+        match e[key].as_f64() {
+            Some(want) => close(c.at(i, j) * k, want, &what(key)),
+            // The independent reader masks this point: ours must be missing too.
+            None => assert!(c.at(i, j).is_nan(), "{}", what(key)),
+        }
     }
 }
 
@@ -111,15 +178,17 @@ fn check_file(file: &str) {
         .iter()
         .find(|e| e["file"] == file)
         .unwrap_or_else(|| panic!("{file} not in EXPECTED.json"));
-    let scan = afm::open(data_dir().join(file)).unwrap_or_else(|e| panic!("{e}"));
+    let Some(path) = sample(entry) else {
+        return;
+    };
+    let scan = afm::open(path).unwrap_or_else(|e| panic!("{e}"));
     let chans = entry["channels"].as_array().unwrap();
     let mut matched = vec![false; scan.channels.len()];
     for e in chans {
-        let name = e["name"].as_str().unwrap();
-        let k = scan
-            .channels
-            .iter()
-            .position(|c| c.name == name)
+        let name = our_name(e);
+        // Files may hold one name twice (trace and retrace both `Height`): take them in order.
+        let k = (0..scan.channels.len())
+            .find(|&k| !matched[k] && scan.channels[k].name == name)
             .unwrap_or_else(|| panic!("{file}: no channel `{name}`"));
         check_channel(file, &scan.channels[k], e);
         matched[k] = true;
@@ -142,6 +211,21 @@ fn expected_matrix_3() {
 #[test]
 fn expected_gwyddion_export_english() {
     check_file("gwyddion-export-english.txt");
+}
+
+#[test]
+fn expected_nanoscope_di_1_version_7_two_heights_mv_units() {
+    check_file("di-1.di");
+}
+
+#[test]
+fn expected_nanoscope_di_2_version_5_31_lower_case_scan_size() {
+    check_file("di-2.di");
+}
+
+#[test]
+fn expected_nanoscope_di_4_version_5_12_zsensor() {
+    check_file("di-4.di");
 }
 
 #[test]
@@ -175,8 +259,66 @@ fn expected_x3p() {
 }
 
 #[test]
+fn expected_wsxm_top_short_data() {
+    check_file("top-1.top");
+}
+
+#[test]
+fn expected_wsxm_stp_double_data() {
+    check_file("stp-1.stp");
+}
+
+#[test]
+fn expected_wsxm_top_from_afmreader() {
+    check_file("sample_0.top");
+}
+
+#[test]
+fn expected_iso_25178_71_sdf_text() {
+    check_file("sdf-1.sdf");
+}
+
+#[test]
+fn expected_numpy_npy() {
+    check_file("example-2d.npy");
+}
+
+#[test]
+fn expected_molecular_imaging_mi_four_channels() {
+    check_file("mi-1.mi");
+}
+
+#[test]
+fn expected_digital_surf_sur_with_missing_points() {
+    check_file("sur-2.sur");
+}
+
+#[test]
+fn expected_bcrf_unicode_float() {
+    check_file("bcrf-1.bcrf");
+}
+
+#[test]
+fn expected_dektak_opdx_line_scan() {
+    check_file("opdx-3.opdx");
+}
+
+#[test]
+fn expected_sensofar_plu() {
+    check_file("plu-1.plu");
+}
+
+#[test]
+fn expected_jpk_image_scan() {
+    check_file("sample_0.jpk");
+}
+
+#[test]
 fn every_shared_file_is_checked() {
     let tested = [
+        "di-1.di",
+        "di-2.di",
+        "di-4.di",
         "di-3.di",
         "di-5.di",
         "example_ps.tiff",
@@ -185,6 +327,17 @@ fn every_shared_file_is_checked() {
         "nid-1.nid",
         "spot_1-1000nm.ibw",
         "x3p-2.x3p",
+        "top-1.top",
+        "stp-1.stp",
+        "sample_0.top",
+        "sdf-1.sdf",
+        "example-2d.npy",
+        "mi-1.mi",
+        "sur-2.sur",
+        "bcrf-1.bcrf",
+        "opdx-3.opdx",
+        "plu-1.plu",
+        "sample_0.jpk",
     ];
     for e in expected() {
         assert!(
@@ -249,7 +402,8 @@ fn inspect_json_reports_heights_in_their_own_unit() {
     let all = expected();
     let want = &all.iter().find(|e| e["file"] == "di-3.di").unwrap()["channels"][0];
     let got = &v["channels"][0];
-    assert_eq!(got.as_object().unwrap().len(), 8);
+    assert_eq!(got.as_object().unwrap().len(), 9);
+    assert_eq!(got["missing"], 0);
     for key in ["name", "unit", "nb_grid_pts"] {
         assert_eq!(got[key], want[key], "{key}");
     }
@@ -282,37 +436,50 @@ fn inspect_of_a_bad_file_fails_with_the_reason() {
     );
 }
 
-/// Random truncations and byte flips of every shared file through `read_bytes`: the result
-/// is `Ok` or `Err`, never a panic (proptest turns a panic into a failure). A truncated
-/// binary file must be an error: its declared sizes no longer fit the bytes. Fixed seed,
-/// bounded cases, so CI time stays small.
+/// Mutated copies of every shared file through `read_bytes`, `FUZZ_PER_FILE` per file: random
+/// truncations, byte flips (half in the first 4 KiB, where headers live) and huge declared
+/// sizes (a 2/4/8-byte field or a run of header digits overwritten with an extreme number).
+/// The result is `Ok` or `Err`, never a panic (proptest turns a panic into a failure). A
+/// truncated binary file must be an error (its declared sizes no longer fit the bytes) or,
+/// when the cut only removes bytes the reader does not use (a trailing preview image), read
+/// exactly as the whole file: nothing may be invented from a cut file. Fixed
+/// seed, bounded cases, so CI time stays small. (Each reader's unit tests add 4000 cases on a
+/// small file built to its format.)
+const FUZZ_PER_FILE: u32 = 600;
+
 #[test]
-fn truncations_and_byte_flips_never_panic() {
+fn truncations_byte_flips_and_huge_sizes_never_panic() {
     use proptest::prelude::*;
     use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
-    let text_formats = ["matrix-3.txt", "gwyddion-export-english.txt"];
-    for e in expected() {
-        let name = e["file"].as_str().unwrap().to_string();
-        let bytes = std::fs::read(data_dir().join(&name)).unwrap();
-        let original = afm::read_bytes(&name, &bytes).unwrap();
-        let len = bytes.len();
+    let text_formats = ["matrix-3.txt", "gwyddion-export-english.txt", "sdf-1.sdf"];
+    let runner = |cases: u32| {
         let config = Config {
-            cases: 24,
+            cases,
             failure_persistence: None,
             ..Config::default()
         };
-        let mut runner =
-            TestRunner::new_with_rng(config, TestRng::deterministic_rng(RngAlgorithm::ChaCha));
+        TestRunner::new_with_rng(config, TestRng::deterministic_rng(RngAlgorithm::ChaCha))
+    };
+    let sane = |r: Result<afm::Scan, afm::AfmError>| match r {
+        Ok(s) => s.channels.iter().all(|c| c.data.len() == c.nx * c.ny),
+        Err(_) => true,
+    };
+    for (e, path) in available() {
+        let name = e["file"].as_str().unwrap().to_string();
+        let bytes = std::fs::read(path).unwrap();
+        let original = afm::read_bytes(&name, &bytes).unwrap();
+        let len = bytes.len();
         let is_text = text_formats.contains(&name.as_str());
-        runner
+        runner(FUZZ_PER_FILE / 4)
             .run(&(0..len), |cut| {
                 let r = afm::read_bytes(&name, &bytes[..cut]);
                 if !is_text {
-                    prop_assert!(
-                        r.is_err(),
-                        "{name} cut to {cut} bytes was read as {:?}",
-                        r.map(|s| s.channels.len())
-                    );
+                    if let Ok(s) = r {
+                        prop_assert!(
+                            s.channels == original.channels,
+                            "{name} cut to {cut} bytes was read, differently from the whole file"
+                        );
+                    }
                 } else if let Ok(s) = r {
                     // Text cut at a row boundary is a smaller matrix; never a different width.
                     prop_assert_eq!(s.channels[0].nx, original.channels[0].nx);
@@ -320,20 +487,52 @@ fn truncations_and_byte_flips_never_panic() {
                 Ok(())
             })
             .unwrap_or_else(|f| panic!("{name}: {f}"));
-        // Flips land in the header half of the time: that is where parsers make decisions.
         let header = len.min(4096);
         let flips = prop_oneof![(0..header, 1u8..=255), (0..len, 1u8..=255)];
-        runner
+        runner(FUZZ_PER_FILE / 2)
             .run(&proptest::collection::vec(flips, 1..8), |flips| {
                 let mut b = bytes.clone();
                 for (at, x) in flips {
                     b[at] ^= x;
                 }
-                if let Ok(s) = afm::read_bytes(&name, &b) {
-                    for c in &s.channels {
-                        prop_assert_eq!(c.data.len(), c.nx * c.ny);
+                prop_assert!(sane(afm::read_bytes(&name, &b)));
+                Ok(())
+            })
+            .unwrap_or_else(|f| panic!("{name}: {f}"));
+        let huge = [
+            u64::MAX,
+            0x7fff_ffff_ffff_ffff,
+            0xffff_ffff,
+            0x7fff_ffff,
+            0x8000_0000,
+            0xffff,
+            0,
+        ];
+        let texts: [&[u8]; 5] = [
+            b"99999999999999999999",
+            b"4294967296",
+            b"-1",
+            b"0",
+            b"1e308",
+        ];
+        runner(FUZZ_PER_FILE / 4)
+            .run(&(0..header, 0..huge.len(), 0usize..4), |(at, k, width)| {
+                let mut b = bytes.clone();
+                if width == 3 {
+                    if let Some(p) = b[at..].iter().position(u8::is_ascii_digit) {
+                        let start = at + p;
+                        let end = b[start..]
+                            .iter()
+                            .position(|c| !c.is_ascii_digit())
+                            .map_or(b.len(), |q| start + q);
+                        b.splice(start..end, texts[k % texts.len()].iter().copied());
                     }
+                } else {
+                    let n = [2usize, 4, 8][width];
+                    let end = (at + n).min(len);
+                    b[at..end].copy_from_slice(&huge[k].to_le_bytes()[..end - at]);
                 }
+                prop_assert!(sane(afm::read_bytes(&name, &b)));
                 Ok(())
             })
             .unwrap_or_else(|f| panic!("{name}: {f}"));
@@ -350,9 +549,23 @@ fn format_comes_from_content_not_the_extension() {
         ("spot_1-1000nm.ibw", "scan.dat", IgorBinaryWave),
         ("nid-1.nid", "scan.spm", NanosurfNid),
         ("example_ps.tiff", "scan", ParkTiff),
+        ("top-1.top", "scan.spm", Wsxm),
+        ("sdf-1.sdf", "scan.txt", Sdf),
+        ("example-2d.npy", "scan.dat", NumPy),
+        ("mi-1.mi", "scan.txt", MolecularImaging),
+        ("sur-2.sur", "scan.dat", DigitalSurf),
+        ("bcrf-1.bcrf", "scan.dat", Bcr),
+        ("opdx-3.opdx", "scan.dat", DektakOpdx),
+        ("plu-1.plu", "scan.dat", SensofarPlu),
+        ("sample_0.jpk", "scan.tiff", Jpk),
     ];
+    let all = expected();
     for (file, disguise, format) in cases {
-        let bytes = std::fs::read(data_dir().join(file)).unwrap();
+        let entry = all.iter().find(|e| e["file"] == file).unwrap();
+        let Some(path) = sample(entry) else {
+            continue;
+        };
+        let bytes = std::fs::read(path).unwrap();
         let scan = afm::read_bytes(disguise, &bytes).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(scan.format, format, "{file} as {disguise}");
     }
@@ -429,4 +642,194 @@ fn a_shared_scan_becomes_one_tilt_corrected_batch() {
         (sq / h.len() as f64).sqrt(),
         "rms height",
     );
+}
+
+/// A small WSxM file as WSxM writes it: the three fixed lines, the header, `short` data.
+fn wsxm_file(direction: &str, data: &[i16]) -> Vec<u8> {
+    let body = format!(
+        "\r\n[Control]\r\n\r\n    X Amplitude: 2 nm\r\n    Y Amplitude: 1 nm\r\n\r\n\
+         [General Info]\r\n\r\n    Acquisition channel: Topography\r\n    Image Data Type: short\r\n\
+         \x20   Number of columns: 2\r\n    Number of rows: 2\r\n    X scanning direction: {direction}\r\n\
+         \x20   Z Amplitude: 3 nm\r\n\r\n[Header end]\r\n"
+    );
+    let first = "WSxM file copyright UAM\r\nSxM Image file\r\nImage header size: ";
+    let len = first.len() + 4 + 2 + body.len();
+    let mut b = format!("{first}{len:04}\r\n{body}").into_bytes();
+    for v in data {
+        b.extend_from_slice(&v.to_le_bytes());
+    }
+    b
+}
+
+#[test]
+fn a_wsxm_forward_backward_pair_opens_as_one_scan() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("img.f.top"),
+        wsxm_file("Forward", &[0, 1, 2, 3]),
+    )
+    .unwrap();
+    std::fs::write(
+        dir.path().join("img.b.top"),
+        wsxm_file("Backward", &[3, 0, 0, 0]),
+    )
+    .unwrap();
+    for name in ["img.f.top", "img.b.top"] {
+        let scan = afm::open(dir.path().join(name)).unwrap();
+        let names: Vec<&str> = scan.channels.iter().map(|c| c.name.as_str()).collect();
+        assert_eq!(
+            names,
+            ["Topography (Forward)", "Topography (Backward)"],
+            "{name}"
+        );
+        // 3 nm over the 3-count range: 1 nm per count, stored rotated by 180°.
+        assert_eq!(scan.channels[0].data, [3.0, 2.0, 1.0, 0.0]);
+        assert_eq!(scan.channels[1].data, [0.0, 0.0, 0.0, 3.0]);
+    }
+    // Alone, a file is one channel; a partner that is not WSxM is an error naming it.
+    std::fs::write(
+        dir.path().join("one.top"),
+        wsxm_file("Forward", &[0, 1, 2, 3]),
+    )
+    .unwrap();
+    assert_eq!(
+        afm::open(dir.path().join("one.top"))
+            .unwrap()
+            .channels
+            .len(),
+        1
+    );
+    std::fs::write(
+        dir.path().join("bad.f.top"),
+        wsxm_file("Forward", &[0, 1, 2, 3]),
+    )
+    .unwrap();
+    std::fs::write(dir.path().join("bad.b.top"), b"not a scan").unwrap();
+    let e = afm::open(dir.path().join("bad.f.top"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("bad.b.top"), "{e}");
+}
+
+#[test]
+fn formats_lists_every_reader_with_its_reference() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_gonio"))
+        .args(["formats", "--json"])
+        .output()
+        .expect("run gonio");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let list = v.as_array().unwrap();
+    assert_eq!(list.len(), afm::Format::ALL.len());
+    for f in list {
+        for key in ["name", "extensions", "detection", "checked_against"] {
+            assert!(!f[key].is_null(), "{key} missing in {f}");
+        }
+    }
+    // Every sample file's format is listed, and its reference names that file.
+    for (e, path) in available() {
+        let file = e["file"].as_str().unwrap();
+        let scan = afm::open(path).unwrap();
+        let info = scan.format.info();
+        assert!(
+            info.checked_against.contains(file) || file.starts_with("gwyddion-export"),
+            "{file}: `{}` does not name it",
+            info.checked_against
+        );
+    }
+}
+
+#[test]
+fn inspect_lists_several_files_and_counts_missing_points() {
+    let dir = tempfile::tempdir().unwrap();
+    // A copy of a committed map with two points the instrument "could not measure".
+    let scan = afm::open(data_dir().join("matrix-3.txt")).unwrap();
+    let mut c = scan.channels[0].clone();
+    c.data[5] = f64::NAN;
+    c.data[c.nx * 7 + 1] = f64::NAN;
+    let holed = dir.path().join("holed.gsf");
+    afm::gsf::save(&holed, &c).unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_gonio"))
+        .args(["inspect", "--json"])
+        .arg(&holed)
+        .arg(data_dir().join("nid-1.nid"))
+        .output()
+        .expect("run gonio");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let docs = v.as_array().unwrap();
+    assert_eq!(docs.len(), 2);
+    assert_eq!(docs[0]["channels"][0]["missing"], 2);
+    assert_eq!(docs[1]["format"], "Nanosurf NID");
+    // Ours holds all eight images, SurfaceTopography keeps four.
+    assert_eq!(docs[1]["channels"].as_array().unwrap().len(), 8);
+    // One unreadable file among several: the others are still listed, the exit code says so.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_gonio"))
+        .arg("inspect")
+        .arg(dir.path().join("missing.spm"))
+        .arg(&holed)
+        .output()
+        .expect("run gonio");
+    assert_eq!(out.status.code(), Some(2));
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(table.contains("(2 missing points)"), "{table}");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("missing.spm"));
+}
+
+/// NaN from a file never reaches the physics: a profile set refuses the line, the batch step
+/// drops exactly the lines holding one. On the instrument's own missing points (sur-2.sur,
+/// when available) and on a committed scan with points removed.
+#[test]
+fn a_map_with_missing_points_never_reaches_the_physics() {
+    let mut maps = Vec::new();
+    let mut di = afm::open(data_dir().join("di-3.di")).unwrap();
+    let h = di.height_channel(None).unwrap().clone();
+    let mut holed = h;
+    for k in [3, 700, 40_000] {
+        holed.data[k] = f64::NAN;
+    }
+    di.channels = vec![holed];
+    maps.push(di);
+    let all = expected();
+    if let Some(path) = sample(all.iter().find(|e| e["file"] == "sur-2.sur").unwrap()) {
+        maps.push(afm::open(path).unwrap());
+    }
+    for scan in &maps {
+        let ch = scan.height_channel(None).unwrap();
+        let e = ch.profile_set("m", 0.0, "b").unwrap_err().to_string();
+        assert!(
+            e.contains("is NaN (NaN/Inf heights are not allowed)"),
+            "{e}"
+        );
+        let with_nan = ch
+            .data
+            .chunks_exact(ch.nx)
+            .filter(|r| r.iter().any(|v| v.is_nan()))
+            .count();
+        assert!(with_nan > 0);
+        let input = afm::batch::BatchInput {
+            label: "m".into(),
+            azimuth_rad: 0.0,
+            channel: ch,
+        };
+        let b = afm::batch::prepare("b", &[input]).unwrap_or_else(|e| panic!("{e}"));
+        let non_finite = b
+            .stats
+            .rejected
+            .iter()
+            .find(|r| r.reason == afm::batch::RejectReason::NonFinite)
+            .map_or(0, |r| r.lines);
+        assert_eq!(non_finite, with_nan, "{:?}", b.stats.rejected);
+        for set in &b.sets {
+            assert!(set.lines().flatten().all(|v| v.is_finite()));
+        }
+    }
 }
