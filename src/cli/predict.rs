@@ -38,7 +38,8 @@ pub struct PredictArgs {
     /// Complex refractive index n+κi (default: aluminium at the wavelength).
     #[arg(long, conflicts_with = "material", allow_hyphen_values = true)]
     pub index: Option<String>,
-    /// Material by name (al, ag, au) instead of --index.
+    /// Material by name (al, ag, au, cu, cr, ni, ti; Rakić 1998 models, 0.35–1.0 um) instead of
+    /// --index.
     #[arg(long)]
     pub material: Option<String>,
     /// Sample azimuth of the plane of incidence, degrees; repeat for several curves.

@@ -374,7 +374,11 @@ fn cli_predicts_from_gsf_files_exactly_as_the_library_does() {
             .unwrap(),
     ];
     gonio::afm::batch::remove_tilt(&mut sets);
-    let p = predict(&sets, &request(sweep(), AL)).unwrap();
+    let al = gonio::physics::material::lookup("al")
+        .unwrap()
+        .index_at(0.5)
+        .unwrap();
+    let p = predict(&sets, &request(sweep(), al)).unwrap();
     for (row, want) in rows.iter().zip(&p.curves[0].intensity) {
         assert!(
             (row[1] - want).abs() <= 1e-7 * want.abs() + 1e-300,
@@ -483,8 +487,8 @@ fn cli_errors_name_what_is_wrong() {
         !status.success() && stderr.contains("FROM:TO:STEP"),
         "{stderr}"
     );
-    let (status, _, stderr) = gonio(&["predict", "--material", "au", "--wavelength", "0.6", f]);
-    assert!(!status.success() && stderr.contains("Johnson"), "{stderr}");
+    let (status, _, stderr) = gonio(&["predict", "--material", "au", "--wavelength", "1.2", f]);
+    assert!(!status.success() && stderr.contains("Rakić"), "{stderr}");
     let (status, _, stderr) = gonio(&["predict", "--index", "0.8-6i", f]);
     assert!(!status.success() && stderr.contains("κ"), "{stderr}");
 }
