@@ -20,6 +20,7 @@ pub mod synth;
 pub mod truth;
 
 pub use predict::{
-    AzimuthCurve, Method, PhysicsError, PredictRequest, Prediction, PredictionReport, predict,
+    AzimuthCurve, HZ_MIN, Method, PhysicsError, PredictRequest, Prediction, PredictionReport,
+    predict,
 };
 pub use profile::{ProfileError, ProfileSet};

@@ -1,0 +1,251 @@
+//! Stage 3 of the MACF route: per azimuth group ([`group_by_azimuth`]: sets whose azimuths
+//! agree modulo π) and hz, the pooled unbiased MACF, its coherent plateau c and default
+//! bandlimit, giving one diffuse slice; the slices of all groups form the 2D diffuse MACF
+//! ([`macf_slices`], thesis Eq. 8.18–8.19).
+
+use super::angles::Geometry;
+use super::report::{HzReport, SliceReport, format_number};
+use super::request::PhysicsError;
+use super::sampling::Spectra;
+use crate::physics::ProfileSet;
+use crate::physics::macf::{DiffuseSlice, Macf2d, Plateau, bandlimit, pooled_macf};
+use crate::physics::mpsd::PhaseSampling;
+use num_complex::Complex64;
+use std::f64::consts::{PI, TAU};
+
+/// Azimuths closer than this (rad, modulo π) are one group: the same profile direction.
+const AZIMUTH_TOLERANCE: f64 = 1e-6;
+
+/// One azimuth group: sets whose profile direction agrees modulo π.
+pub(crate) struct Group {
+    /// Direction in [0, π).
+    pub beta: f64,
+    /// (set index, reversed: its azimuth is beta + π).
+    pub members: Vec<(usize, bool)>,
+    pub dx: f64,
+    pub lines: usize,
+}
+
+pub(crate) fn group_by_azimuth(sets: &[ProfileSet]) -> Result<Vec<Group>, PhysicsError> {
+    let mut groups: Vec<Group> = Vec::new();
+    for (i, s) in sets.iter().enumerate() {
+        let a = s.azimuth.rem_euclid(TAU);
+        let (beta, reversed) = if a >= PI - AZIMUTH_TOLERANCE {
+            (a - PI, true)
+        } else {
+            (a, false)
+        };
+        let beta = if beta.abs() < AZIMUTH_TOLERANCE {
+            0.0
+        } else {
+            beta.max(0.0)
+        };
+        match groups
+            .iter_mut()
+            .find(|g| (g.beta - beta).abs() < AZIMUTH_TOLERANCE)
+        {
+            Some(g) => {
+                if ((s.dx() - g.dx) / g.dx).abs() > 1e-9 {
+                    let first = &sets[g.members[0].0];
+                    return Err(PhysicsError::MixedSpacing {
+                        azimuth_deg: beta.to_degrees(),
+                        first: first.label.clone(),
+                        first_dx: first.dx(),
+                        other: s.label.clone(),
+                        other_dx: s.dx(),
+                    });
+                }
+                g.members.push((i, reversed));
+                g.lines += s.len();
+            }
+            None => groups.push(Group {
+                beta,
+                members: vec![(i, reversed)],
+                dx: s.dx(),
+                lines: s.len(),
+            }),
+        }
+    }
+    Ok(groups)
+}
+
+/// One warning per set with too few lines for a trustworthy MACF.
+pub(super) fn few_lines_warnings(sets: &[ProfileSet], warnings: &mut Vec<String>) {
+    for s in sets {
+        if s.len() < 8 {
+            warnings.push(format!(
+                "{}: only {} line(s); the MACF estimate will be noisy",
+                s.label,
+                s.len()
+            ));
+        }
+    }
+}
+
+/// The result of stage 3, one entry per distinct hz (in [`Geometry::hz_values`] order).
+pub(crate) struct MacfSlices {
+    /// The 2D diffuse MACF (plateau removed), unitless (r(0) = 1 − c).
+    pub macfs: Vec<Macf2d>,
+    /// Coherent fraction c, line-weighted over the groups.
+    pub coherent: Vec<f64>,
+    pub hz_reports: Vec<HzReport>,
+}
+
+/// Stage 3: the diffuse MACF and coherent fraction per hz from the stage-2 spectra. Fails
+/// with [`PhysicsError::WindowTooShort`] when a slice still decays at half the scan length.
+pub(crate) fn macf_slices(
+    sets: &[ProfileSet],
+    groups: &[Group],
+    geometry: &Geometry,
+    spectra: &Spectra,
+) -> Result<MacfSlices, PhysicsError> {
+    let mut macfs = Vec::with_capacity(geometry.hz_values.len());
+    let mut hz_reports = Vec::with_capacity(geometry.hz_values.len());
+    let mut coherent = Vec::with_capacity(geometry.hz_values.len());
+    for (hi, &hz) in geometry.hz_values.iter().enumerate() {
+        let mut slices = Vec::with_capacity(groups.len());
+        let mut slice_reports = Vec::with_capacity(groups.len());
+        let mut c_weighted = 0.0;
+        for g in groups {
+            let parts: Vec<(&[Complex64], usize, usize, bool)> = g
+                .members
+                .iter()
+                .map(|&(si, rev)| {
+                    (
+                        spectra.get(si, hi).sums.as_slice(),
+                        sets[si].len(),
+                        sets[si].points(),
+                        rev,
+                    )
+                })
+                .collect();
+            // The pooled sums cover lags up to half the shortest line (+1): extend r to the
+            // full lag range it stands for so Plateau/bandlimit see L/2 as the limit.
+            let points = g
+                .members
+                .iter()
+                .map(|&(si, _)| sets[si].points())
+                .min()
+                .unwrap_or(0);
+            let mut r = pooled_macf(&parts);
+            r.truncate(points / 2 + 1);
+            let full = pad_to(&r, points);
+            let plateau = Plateau::estimate(&full);
+            let Some(cut) = bandlimit(&full, plateau.c) else {
+                return Err(PhysicsError::WindowTooShort {
+                    azimuth_deg: g.beta.to_degrees(),
+                    theta_l_deg: geometry
+                        .theta_l_deg(hz)
+                        .first()
+                        .copied()
+                        .unwrap_or(f64::NAN),
+                    hz,
+                    half_window_um: points as f64 * g.dx / 2.0,
+                });
+            };
+            let slice = DiffuseSlice::new(g.beta, g.dx, &r, plateau.c, cut.min(r.len()));
+            let phase = g
+                .members
+                .iter()
+                .map(|&(si, _)| spectra.get(si, hi).phase)
+                .fold(PhaseSampling::default(), |a, b| PhaseSampling {
+                    max_step: a.max_step.max(b.max_step),
+                    fraction_above_half_pi: a.fraction_above_half_pi.max(b.fraction_above_half_pi),
+                });
+            c_weighted += plateau.c * g.lines as f64;
+            slice_reports.push(SliceReport {
+                azimuth_deg: g.beta.to_degrees(),
+                lines: g.lines,
+                bandlimit_um: slice.radius(),
+                plateau: plateau.c,
+                tail_mean: plateau.tail_mean,
+                tail_std: plateau.tail_std,
+                tail_drift: plateau.tail_drift,
+                phase,
+            });
+            slices.push(slice);
+        }
+        let total_lines: usize = groups.iter().map(|g| g.lines).sum();
+        let c = c_weighted / total_lines as f64;
+        coherent.push(c);
+        macfs.push(Macf2d::new(slices));
+        hz_reports.push(HzReport {
+            hz,
+            theta_l_deg: geometry.theta_l_deg(hz),
+            coherent_fraction: c,
+            slices: slice_reports,
+        });
+    }
+    Ok(MacfSlices {
+        macfs,
+        coherent,
+        hz_reports,
+    })
+}
+
+/// `r` extended with zeros to `len` lags, so lag-range rules (L/2, L/4, …) apply to the full
+/// line length while only the first half was computed.
+fn pad_to(r: &[Complex64], len: usize) -> Vec<Complex64> {
+    let mut v = r.to_vec();
+    v.resize(len.max(r.len()), Complex64::new(0.0, 0.0));
+    v
+}
+
+/// One summary warning for undersampled phases (PHYSICS.md §3: meaningless as |2k hz Δz| → π).
+pub(super) fn phase_warnings(hz: &[HzReport], warnings: &mut Vec<String>) {
+    let bad: Vec<(&HzReport, &SliceReport)> = hz
+        .iter()
+        .flat_map(|h| h.slices.iter().map(move |s| (h, s)))
+        .filter(|(_, s)| s.phase.fraction_above_half_pi > 0.01)
+        .collect();
+    if let Some((h, s)) = bad.iter().max_by(|a, b| {
+        a.1.phase
+            .fraction_above_half_pi
+            .total_cmp(&b.1.phase.fraction_above_half_pi)
+    }) {
+        warnings.push(format!(
+            "phase undersampled at {} of {} hz value(s): worst at hz = {:.4} (azimuth {}°), {:.1} % of sample steps change the phase by more than π/2 (largest {:.2} rad); the surface is too steep for this sampling",
+            bad.len(),
+            hz.len(),
+            h.hz,
+            format_number(s.azimuth_deg),
+            100.0 * s.phase.fraction_above_half_pi,
+            s.phase.max_step
+        ));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::physics::ProfileSet;
+    use crate::physics::predict::tests::request;
+    use crate::physics::predict::{PhysicsError, predict};
+
+    #[test]
+    fn a_window_shorter_than_the_correlation_is_an_error() {
+        // Lines that are ramps with Gaussian-quantile slopes: r(d) ≈ exp(−(a σ_s d)²/2) still
+        // decays smoothly at half the 5 um window, with no plateau to explain it away.
+        let (points, dx) = (256, 5.0 / 256.0);
+        let lines: Vec<Vec<f64>> = (0..256)
+            .map(|j| {
+                let q = (j as f64 + 0.5) / 256.0;
+                // Quantile of N(0, 1) by bisection on erf (slow, obviously correct).
+                let (mut lo, mut hi) = (-6.0, 6.0);
+                for _ in 0..60 {
+                    let mid = 0.5 * (lo + hi);
+                    if 0.5 * (1.0 + libm::erf(mid / 2.0_f64.sqrt())) < q {
+                        lo = mid
+                    } else {
+                        hi = mid
+                    }
+                }
+                let slope = 0.017 * lo;
+                (0..points).map(|i| slope * i as f64 * dx).collect()
+            })
+            .collect();
+        let set = ProfileSet::new("ramps", 0.0, "b", dx, &lines).unwrap();
+        let err = predict(&[set], &request(&[-20.0])).unwrap_err();
+        assert!(matches!(err, PhysicsError::WindowTooShort { .. }), "{err}");
+        assert!(err.to_string().contains("longer scans"));
+    }
+}
