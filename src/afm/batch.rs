@@ -410,7 +410,7 @@ pub fn prepare(batch: &str, inputs: &[BatchInput<'_>]) -> Result<Batch, super::A
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rand::{Rng, SeedableRng};
+    use rand::{RngExt, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
     /// Lines `z = offset_j + slope·x + noise`, x = n·dx.
@@ -418,9 +418,9 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         (0..lines)
             .map(|_| {
-                let d: f64 = rng.gen_range(-5.0..5.0);
+                let d: f64 = rng.random_range(-5.0..5.0);
                 (0..points)
-                    .map(|n| d + slope * n as f64 * dx + rng.gen_range(-0.01..0.01))
+                    .map(|n| d + slope * n as f64 * dx + rng.random_range(-0.01..0.01))
                     .collect()
             })
             .collect()
@@ -575,7 +575,7 @@ mod tests {
                 let mut z = 0.0;
                 (0..n)
                     .map(|_| {
-                        z = a * z + rng.gen_range(-1.0..1.0);
+                        z = a * z + rng.random_range(-1.0..1.0);
                         z
                     })
                     .collect()
@@ -596,7 +596,7 @@ mod tests {
         assert!((got - want).abs() < 0.05 * want, "{got} vs {want}");
         // A set at another spacing cannot be averaged lag by lag: it is left out.
         let coarse: Vec<Vec<f64>> = (0..8)
-            .map(|_| (0..64).map(|_| rng.gen_range(-1.0..1.0)).collect())
+            .map(|_| (0..64).map(|_| rng.random_range(-1.0..1.0)).collect())
             .collect();
         let mixed = [
             sets[0].clone(),

@@ -16,7 +16,7 @@ use crate::store::{Store, StoreError};
 use crate::sweep::Instruments;
 use crate::sweep::executor::InstrumentRunner;
 use crate::sweep::rig::{self, RigError};
-use rand::RngCore;
+use rand::TryRng;
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
@@ -79,7 +79,11 @@ fn api_keys(cfg: &Config, store: &Store) -> Result<(Vec<String>, bool), ServerEr
         }
     }
     let mut raw = [0u8; 24];
-    rand::rngs::OsRng.fill_bytes(&mut raw);
+    rand::rngs::SysRng.try_fill_bytes(&mut raw).map_err(|e| {
+        err(std::io::Error::other(format!(
+            "the system random source failed: {e}"
+        )))
+    })?;
     let key: String = raw.iter().map(|b| format!("{b:02x}")).collect();
     store
         .data_dir()

@@ -21,7 +21,7 @@ use super::raw::{DngSpec, write_dng};
 use super::{
     CameraBackend, CameraConfig, CameraError, CameraHealth, CameraInfo, RawFormat, RawFrame,
 };
-use rand::{Rng, SeedableRng};
+use rand::{Rng, RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Poisson, StandardNormal};
 use serde::{Deserialize, Serialize};
