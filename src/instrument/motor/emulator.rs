@@ -28,7 +28,7 @@ use super::codec::{
 use super::config::Scaling;
 use std::fs::File;
 use std::io::{self, Read, Write};
-use std::os::fd::{AsRawFd, OwnedFd};
+use std::os::fd::OwnedFd;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -654,14 +654,11 @@ fn open_pty(link: &Path) -> io::Result<RawPty> {
     termios::cfmakeraw(&mut t);
     termios::tcsetattr(&pair.slave, termios::SetArg::TCSANOW, &t).map_err(io::Error::from)?;
     let name = nix::unistd::ttyname(&pair.slave).map_err(io::Error::from)?;
-    let flags = nix::fcntl::fcntl(pair.master.as_raw_fd(), nix::fcntl::FcntlArg::F_GETFL)
-        .map_err(io::Error::from)?;
+    let flags =
+        nix::fcntl::fcntl(&pair.master, nix::fcntl::FcntlArg::F_GETFL).map_err(io::Error::from)?;
     let flags = nix::fcntl::OFlag::from_bits_truncate(flags) | nix::fcntl::OFlag::O_NONBLOCK;
-    nix::fcntl::fcntl(
-        pair.master.as_raw_fd(),
-        nix::fcntl::FcntlArg::F_SETFL(flags),
-    )
-    .map_err(io::Error::from)?;
+    nix::fcntl::fcntl(&pair.master, nix::fcntl::FcntlArg::F_SETFL(flags))
+        .map_err(io::Error::from)?;
     // Publish atomically: a host retrying the path sees either nothing or the new PTY.
     let tmp = link.with_extension("new");
     let _ = std::fs::remove_file(&tmp);
