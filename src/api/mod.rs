@@ -62,6 +62,7 @@ pub struct AppState {
         predictions::calibrations_create, predictions::calibrations_list, predictions::calibration_get,
         jobs::jobs_list, jobs::job_get, jobs::job_cancel, jobs::job_reorder,
         instrument::instrument_status, instrument::instrument_home, instrument::instrument_move, instrument::instrument_stop,
+        instrument::instrument_ports,
         metrics::healthz, metrics::metrics,
     ),
     modifiers(&SecurityAddon),
@@ -162,6 +163,7 @@ pub fn router(state: AppState) -> Router {
         .route("/instrument/home", post(instrument::instrument_home))
         .route("/instrument/move", post(instrument::instrument_move))
         .route("/instrument/stop", post(instrument::instrument_stop))
+        .route("/instrument/ports", get(instrument::instrument_ports))
         .layer(axum::middleware::from_fn_with_state(
             state.clone(),
             auth::require_key,

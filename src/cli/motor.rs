@@ -3,9 +3,11 @@
 //! `gonio motor` exits 0 only when the controller confirmed the action (HW_GET_INFO for
 //! identify, MOVE_HOMED for home, MOVE_COMPLETED at the target for move, MOVE_STOPPED for stop,
 //! a status frame for status); any failure is printed and gives a non-zero exit code.
+//! `gonio motor list` needs no port: it lists the machine's serial ports with their USB ids and
+//! marks the TDC001s ([`crate::instrument::motor::ports`]).
 
 use crate::instrument::motor::emulator::{Emulator, EmulatorConfig};
-use crate::instrument::motor::{MotorConfig, MotorHandle, MotorStatus};
+use crate::instrument::motor::{MotorConfig, MotorHandle, MotorStatus, ports};
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use std::io::Write;
@@ -15,9 +17,10 @@ use std::time::Duration;
 
 #[derive(Debug, Args)]
 pub struct MotorArgs {
-    /// Serial port of the TDC001 (e.g. /dev/ttyUSB0, or the path `gonio emulate-motor` printed).
+    /// Serial port of the TDC001 (e.g. /dev/ttyUSB0, or the path `gonio emulate-motor` printed;
+    /// `gonio motor list` shows the candidates). Needed by every action but `list`.
     #[arg(long, env = "GONIO_MOTOR_PORT")]
-    pub port: String,
+    pub port: Option<String>,
     /// Encoder counts per degree of the stage (CR1-Z7: 1638.4; see the bench check in the docs).
     #[arg(long)]
     pub counts_per_degree: Option<f64>,
@@ -45,6 +48,9 @@ pub struct MotorArgs {
 
 #[derive(Debug, Subcommand)]
 pub enum MotorAction {
+    /// Serial ports of this machine with USB vendor/product ids and serial numbers; the
+    /// TDC001 (0403:faf0) is marked and listed first.
+    List,
     /// Serial number, model and firmware of the controller.
     Identify,
     /// Home the stage (returns when the controller reports MOVE_HOMED).
@@ -100,7 +106,35 @@ fn describe(s: &MotorStatus) -> String {
     )
 }
 
+/// `gonio motor list`: one line per port, or a JSON array with `--json`.
+fn list(json: bool) -> anyhow::Result<ExitCode> {
+    let found = ports::list()?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&found)?);
+    } else if found.is_empty() {
+        println!("no serial ports found (is the TDC001 plugged in and powered?)");
+    } else {
+        for p in &found {
+            println!("{}", p.describe());
+        }
+        if !found.iter().any(|p| p.tdc001) {
+            println!(
+                "no TDC001 among them (looking for USB id {:04x}:{:04x})",
+                ports::TDC001_VID,
+                ports::TDC001_PID
+            );
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
 pub fn run(args: MotorArgs) -> anyhow::Result<ExitCode> {
+    if let MotorAction::List = args.action {
+        return list(args.json);
+    }
+    let port = args.port.clone().context(
+        "--port (or GONIO_MOTOR_PORT) is required; `gonio motor list` shows the serial ports",
+    )?;
     let mut cfg = MotorConfig::default();
     if let Some(c) = args.counts_per_degree {
         cfg.counts_per_degree = c;
@@ -120,9 +154,9 @@ pub fn run(args: MotorArgs) -> anyhow::Result<ExitCode> {
     cfg.require_homed = !args.allow_unhomed;
     let json = args.json;
     runtime()?.block_on(async move {
-        let motor = MotorHandle::connect(&args.port, cfg)
+        let motor = MotorHandle::connect(&port, cfg)
             .await
-            .with_context(|| format!("connecting to the controller on {}", args.port))?;
+            .with_context(|| format!("connecting to the controller on {port}"))?;
         let show = |what: &str, r: Result<MotorStatus, _>| -> anyhow::Result<String> {
             let status = r.with_context(|| what.to_string())?;
             Ok(if json {
@@ -132,6 +166,7 @@ pub fn run(args: MotorArgs) -> anyhow::Result<ExitCode> {
             })
         };
         let out = match args.action {
+            MotorAction::List => unreachable!("handled before connecting"),
             MotorAction::Identify => {
                 let info = motor.identify().await.context("identify")?;
                 if json {

@@ -800,3 +800,35 @@ fn cli_emulate_motor_prints_a_port_the_driver_can_use_and_stops_on_ctrl_c() {
         "the PTY link outlived the emulator"
     );
 }
+
+#[test]
+fn cli_motor_list_needs_no_port_and_the_others_say_where_to_find_one() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_gonio"))
+        .args(["motor", "--json", "list"])
+        .env_remove("GONIO_MOTOR_PORT")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // Whatever this machine has: a JSON array of ports whose device nodes exist.
+    let ports: Vec<serde_json::Value> = serde_json::from_slice(&out.stdout).unwrap();
+    for p in &ports {
+        let path = p["port"].as_str().unwrap();
+        assert!(std::path::Path::new(path).exists(), "{p}");
+        assert_eq!(p["tdc001"], p["vid"] == "0403" && p["pid"] == "faf0", "{p}");
+    }
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_gonio"))
+        .args(["motor", "status"])
+        .env_remove("GONIO_MOTOR_PORT")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--port") && err.contains("gonio motor list"),
+        "{err}"
+    );
+}

@@ -868,3 +868,45 @@ async fn sigterm_checkpoints_the_running_sweep_and_exits() {
         "graceful, not recovered at start-up: {last}"
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn instrument_ports_lists_this_machine_and_is_documented() {
+    let dir = tempfile::tempdir().unwrap();
+    let (srv, api) = start(dir.path()).await;
+    let r = api.get("/api/v1/instrument/ports").await;
+    assert_eq!(r.status(), StatusCode::OK);
+    // The test machine may have no serial port: whatever is listed exists and is marked
+    // as a TDC001 exactly when its USB id is 0403:faf0.
+    let ports: Vec<Value> = r.json().await.unwrap();
+    for p in &ports {
+        assert!(Path::new(p["port"].as_str().unwrap()).exists(), "{p}");
+        assert_eq!(p["tdc001"], p["vid"] == "0403" && p["pid"] == "faf0", "{p}");
+    }
+    let docs = api.get_json("/api/openapi.json").await;
+    let ok = &docs["paths"]["/api/v1/instrument/ports"]["get"]["responses"]["200"];
+    let schema = &ok["content"]["application/json"]["schema"];
+    assert_eq!(schema["type"], "array", "{ok}");
+    assert_eq!(
+        schema["items"]["$ref"], "#/components/schemas/SerialPort",
+        "{ok}"
+    );
+    let props = &docs["components"]["schemas"]["SerialPort"]["properties"];
+    for field in [
+        "port",
+        "kind",
+        "vid",
+        "pid",
+        "serial_number",
+        "manufacturer",
+        "product",
+        "tdc001",
+    ] {
+        assert!(
+            props[field].is_object(),
+            "SerialPort.{field} missing: {props}"
+        );
+    }
+    timeout(Duration::from_secs(90), srv.shutdown())
+        .await
+        .unwrap();
+}

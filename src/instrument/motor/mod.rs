@@ -9,6 +9,8 @@
 //!   controller's status messages alive, enforces soft limits and forbidden ranges, and
 //!   reconnects after a USB unplug.
 //! - [`emulator`]: the same protocol on a pseudo-terminal, for tests and `--sim` mode.
+//! - [`ports`]: the machine's serial ports with their USB ids, the TDC001s marked
+//!   (`gonio motor list`, `GET /api/v1/instrument/ports`).
 //!
 //! Angles are degrees at this interface ([`MotorConfig`], [`MotorStatus`]) and encoder counts on
 //! the wire, counts = counts_per_degree × deg.
@@ -26,6 +28,7 @@ pub mod codec;
 pub mod config;
 pub mod emulator;
 pub mod error;
+pub mod ports;
 pub mod transport;
 
 pub use actor::{HwInfo, LinkState, MotorHandle, MotorStatus};
