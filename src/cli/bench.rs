@@ -2,9 +2,15 @@
 //!
 //! `gonio bench predict` writes synthetic rough-surface scans as .gsf files (afm's writer),
 //! times the `gonio predict` pipeline in-process per stage (read + tilt, MPSD, MACF,
-//! evaluation), runs the NumPy peer (`--python`, `--peer`) on the same files and compares the
-//! curves, and times the raw FFTs alone (same count and size, same two-core pattern) to show
-//! how close the pipeline comes to raw FFT throughput. Build with `--release`.
+//! evaluation), runs a NumPy peer on the same files and compares the curves, and times the raw
+//! FFTs alone (same count and size, same two-core pattern) to show how close the pipeline comes
+//! to raw FFT throughput. Build with `--release`.
+//!
+//! The peer is the repo's own reference, `tests/peer/numpy_macf.py` (found through the crate's
+//! directory at build time), unless `--peer` names another script speaking the same contract:
+//! `PEER --theta-v DEG --theta-l=FROM:TO:STEP --wavelength UM --index N+Kj --out CSV FILE.gsf…`,
+//! writing `theta_l_deg,intensity` rows. The interpreter is `--python`, else `GONIO_PYTHON`,
+//! else `python3`; it needs numpy and scipy.
 
 use super::predict::{InputSpec, load, parse_sweep};
 use crate::afm::{self, Channel};
@@ -47,12 +53,15 @@ pub struct PredictBench {
     /// Light angles FROM:TO:STEP, degrees.
     #[arg(long, default_value = "-60:10:0.5", allow_hyphen_values = true)]
     pub theta_l: String,
-    /// Python interpreter with numpy and scipy for the peer; the peer is skipped without it.
+    /// Python interpreter with numpy and scipy for the peer.
+    #[arg(long, env = "GONIO_PYTHON", default_value = "python3")]
+    pub python: PathBuf,
+    /// The peer script; by default the repo's reference implementation.
+    #[arg(long, default_value = REFERENCE_PEER)]
+    pub peer: PathBuf,
+    /// Run gonio only, without a peer.
     #[arg(long)]
-    pub python: Option<PathBuf>,
-    /// The peer script (numpy_macf.py).
-    #[arg(long)]
-    pub peer: Option<PathBuf>,
+    pub no_peer: bool,
     /// Directory for the generated files (default: a fresh temporary directory).
     #[arg(long)]
     pub dir: Option<PathBuf>,
@@ -66,6 +75,9 @@ pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
         BenchWhat::Predict(b) => bench_predict(b),
     }
 }
+
+/// The repo's NumPy reference implementation of the MACF route, located at build time.
+pub const REFERENCE_PEER: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/peer/numpy_macf.py");
 
 const THETA_V_DEG: f64 = 24.6;
 const WAVELENGTH: f64 = 0.5;
@@ -170,24 +182,23 @@ fn raw_fft_seconds(count: usize, len: usize) -> f64 {
 /// The peer's wall time, s, and its (θl degrees, intensity) rows.
 type PeerRun = (f64, Vec<(f64, f64)>);
 
-/// Runs the peer; `None` (with a message) when no interpreter or script was given or found.
+/// Runs the peer; `None` with `--no-peer`. A missing script or interpreter, or a failing peer,
+/// is an error: a benchmark that silently drops its comparison would mislead.
 fn run_peer(b: &PredictBench, paths: &[PathBuf], dir: &Path) -> anyhow::Result<Option<PeerRun>> {
-    let (Some(python), Some(peer)) = (&b.python, &b.peer) else {
-        eprintln!("peer skipped: give --python PATH and --peer numpy_macf.py to compare");
-        return Ok(None);
-    };
-    if !python.exists() || !peer.exists() {
-        eprintln!(
-            "peer skipped: {} or {} does not exist",
-            python.display(),
-            peer.display()
-        );
+    if b.no_peer {
         return Ok(None);
     }
+    if !b.peer.is_file() {
+        bail!(
+            "peer script {} not found (give --peer, or --no-peer)",
+            b.peer.display()
+        );
+    }
+    eprintln!("peer: {} {}", b.python.display(), b.peer.display());
     let out = dir.join("peer.csv");
     let t0 = Instant::now();
-    let status = Command::new(python)
-        .arg(peer)
+    let status = Command::new(&b.python)
+        .arg(&b.peer)
         .args([
             "--theta-v",
             &THETA_V_DEG.to_string(),
@@ -203,10 +214,15 @@ fn run_peer(b: &PredictBench, paths: &[PathBuf], dir: &Path) -> anyhow::Result<O
         .arg(&out)
         .args(paths)
         .status()
-        .with_context(|| format!("running {}", python.display()))?;
+        .with_context(|| {
+            format!(
+                "running {} (set --python or GONIO_PYTHON to an interpreter with numpy and scipy, or give --no-peer)",
+                b.python.display()
+            )
+        })?;
     let seconds = t0.elapsed().as_secs_f64();
     if !status.success() {
-        bail!("the peer failed ({status})");
+        bail!("the peer {} failed ({status})", b.peer.display());
     }
     let text =
         std::fs::read_to_string(&out).with_context(|| format!("reading {}", out.display()))?;
@@ -297,6 +313,13 @@ fn bench_predict(b: PredictBench) -> anyhow::Result<ExitCode> {
         b.lines * n_hz
     );
     if let Some((peer_s, rows)) = peer {
+        if rows.len() != g.prediction.theta_l.len() {
+            bail!(
+                "the peer wrote {} rows, gonio predicted {} angles",
+                rows.len(),
+                g.prediction.theta_l.len()
+            );
+        }
         let ours = &g.prediction.curves[0].intensity;
         let peak = ours.iter().cloned().fold(0.0, f64::max);
         let (mut max_rel, mut max_peak) = (0.0_f64, 0.0_f64);
@@ -311,7 +334,11 @@ fn bench_predict(b: PredictBench) -> anyhow::Result<ExitCode> {
                 max_rel = max_rel.max((o - v).abs() / v.abs());
             }
         }
-        println!("| numpy peer | {peer_s:.3} s |");
+        let name = b.peer.file_name().map_or_else(
+            || b.peer.display().to_string(),
+            |n| n.to_string_lossy().into(),
+        );
+        println!("| numpy peer ({name}) | {peer_s:.3} s |");
         println!("| speed-up over the peer | {:.1}× |", peer_s / g.total_s);
         println!(
             "| max relative difference (points above 1e-3 of peak, {compared} angles) | {:.2} % |",

@@ -4,5 +4,6 @@
 mod afm;
 mod camera;
 mod motor;
+mod peer;
 mod physics;
 mod server;
