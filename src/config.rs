@@ -3,11 +3,17 @@
 //!
 //! Flow: [`Config::load`] merges the layers as TOML tables ([`merge_tables`], [`apply_env`]) and
 //! deserialises the result once, so a bad value anywhere is reported with the layer it came
-//! from. The motor and camera sections keep their driver settings as raw tables: the instrument
-//! modules own those types and parse them themselves.
+//! from. `[motor]` is parsed here, once, into the driver's own [`MotorConfig`] (so a typo in it
+//! fails at start-up and every user of the limits sees the same value); `[camera]` keeps its
+//! driver table, which the camera module parses when the rig opens. [`Config::rig_settings`]
+//! hands the instrument settings to `sweep::rig`, which knows nothing of this file.
 
+use crate::instrument::motor::MotorConfig;
 use crate::sweep::plan::SweepPlan;
-use serde::{Deserialize, Serialize};
+use crate::sweep::rig::RigSettings;
+pub use crate::sweep::rig::{CameraBackendKind, SimSurface as SimConfig};
+use serde::de::Error as _;
+use serde::{Deserialize, Deserializer, Serialize};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use thiserror::Error;
@@ -73,13 +79,32 @@ pub struct WorkersConfig {
     pub retry_backoff_s: f64,
 }
 
-/// `[motor]`: the port, and the driver's own settings passed through untouched.
-#[derive(Clone, Debug, Deserialize, Serialize)]
+/// `[motor]`: the port, and the driver's own settings ([`MotorConfig`], unknown keys refused).
+#[derive(Clone, Debug, Serialize)]
 pub struct MotorSection {
     /// A serial device path, or `sim` for the PTY emulator.
     pub port: String,
     #[serde(flatten)]
-    pub driver: toml::Table,
+    pub driver: MotorConfig,
+}
+
+impl<'de> Deserialize<'de> for MotorSection {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let mut t = toml::Table::deserialize(d)?;
+        let port = match t.remove("port") {
+            Some(toml::Value::String(p)) => p,
+            Some(other) => {
+                return Err(D::Error::custom(format!(
+                    "motor.port must be a string, got {other}"
+                )));
+            }
+            None => return Err(D::Error::missing_field("port")),
+        };
+        let driver = toml::Value::Table(t)
+            .try_into()
+            .map_err(|e: toml::de::Error| D::Error::custom(format!("[motor] {}", e.message())))?;
+        Ok(MotorSection { port, driver })
+    }
 }
 
 impl MotorSection {
@@ -97,28 +122,11 @@ pub struct CameraSection {
     pub driver: toml::Table,
 }
 
-#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
-#[serde(rename_all = "lowercase")]
-pub enum CameraBackendKind {
-    Sim,
-    Gphoto2,
-}
-
 #[derive(Clone, Debug, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct OpticsConfig {
     pub wavelength_um: f64,
     pub setup: String,
-}
-
-/// `[sim]`: the synthetic surface seen by the simulated camera.
-#[derive(Clone, Debug, Deserialize, Serialize)]
-#[serde(deny_unknown_fields)]
-pub struct SimConfig {
-    pub sigma_um: f64,
-    pub correlation_um: f64,
-    pub material: String,
-    pub time_scale: f64,
 }
 
 impl Default for Config {
@@ -210,6 +218,9 @@ impl Config {
         if self.motor.port.is_empty() {
             return bad("motor.port", "give a serial device path or \"sim\"".into());
         }
+        if let Err(e) = self.motor.driver.validate() {
+            return bad("motor", e.to_string());
+        }
         if !(self.sim.sigma_um > 0.0 && self.sim.correlation_um > 0.0 && self.sim.time_scale > 0.0)
         {
             return bad(
@@ -218,6 +229,22 @@ impl Config {
             );
         }
         Ok(())
+    }
+}
+
+impl Config {
+    /// The instrument settings `sweep::rig::open` needs.
+    pub fn rig_settings(&self) -> RigSettings {
+        RigSettings {
+            motor_port: self.motor.port.clone(),
+            motor: self.motor.driver.clone(),
+            camera_backend: self.camera.backend,
+            camera: self.camera.driver.clone(),
+            camera_overhead_s: self.camera.overhead_s,
+            sim: self.sim.clone(),
+            theta_v_deg: self.sweep.theta_v_deg,
+            wavelength_um: self.optics.wavelength_um,
+        }
     }
 }
 
@@ -300,13 +327,36 @@ mod tests {
         assert!(cfg.motor.is_sim());
         assert_eq!(cfg.camera.backend, CameraBackendKind::Sim);
         assert_eq!(cfg.sweep.theta_v_deg, 24.6);
+        assert_eq!(cfg.motor.driver.counts_per_degree, 1638.4);
+        assert!(cfg.sweep.validate().is_ok());
+    }
+
+    /// The driver's defaults are the documented ones, except the lab's narrower travel
+    /// (±95° against the driver's generic ±180°): speeds, homing and timeouts agree, so no user
+    /// of the limits sees another default.
+    #[test]
+    fn motor_defaults_are_the_documented_ones() {
         assert_eq!(
-            cfg.motor
-                .driver
-                .get("counts_per_degree")
-                .and_then(|v| v.as_float()),
-            Some(1638.4)
+            Config::default().motor.driver,
+            MotorConfig {
+                soft_limits_deg: (-95.0, 95.0),
+                ..MotorConfig::default()
+            }
         );
+        let (cfg, _) = Config::load(None, env(&[("GONIO_MOTOR__VELOCITY_DEG_S", "4")])).unwrap();
+        assert_eq!(cfg.motor.driver.limits().velocity_deg_s, 4.0);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("lab.toml");
+        std::fs::write(&path, "[motor]\nsoft_limit_deg = [-10, 10]\n").unwrap();
+        let err = Config::load(Some(&path), Vec::new())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("soft_limit_deg"), "a typo is refused: {err}");
+        std::fs::write(&path, "[motor]\nsoft_limits_deg = [10, -10]\n").unwrap();
+        let err = Config::load(Some(&path), Vec::new())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("soft_limits_deg"), "{err}");
     }
 
     #[test]

@@ -3,9 +3,12 @@
 //! that measures it (TDC001 rotation stage, Nikon DSLR), behind a durable job queue and an
 //! HTTP API.
 //!
-//! Layers, from the bottom: [`physics`] (pure numerics, no I/O), [`afm`] (profile files),
-//! [`instrument`] (motor and camera: codec, transport, device actor, emulators), [`sweep`]
-//! (plans as data, the executor), [`store`] (SQLite), [`queue`] (jobs), [`api`] (HTTP).
+//! Layers, from the bottom; each uses only the ones before it: [`physics`] (pure numerics, no
+//! I/O), [`afm`] (profile files), [`instrument`] (motor and camera: codec, transport, device
+//! actor, emulators), [`store`] (SQLite: samples, AFM, sweeps and their state table,
+//! predictions, calibrations), [`queue`] (the job table and its state table), [`sweep`] (plans
+//! as data, the executor, the rig), [`config`] (the service configuration), [`service`] (every
+//! workflow; the one place job, sweep and prediction states change), [`api`] (HTTP).
 //! [`cli`] holds the command-line front end used by `src/main.rs`. See ARCHITECTURE.md.
 
 pub mod afm;
@@ -15,5 +18,6 @@ pub mod config;
 pub mod instrument;
 pub mod physics;
 pub mod queue;
+pub mod service;
 pub mod store;
 pub mod sweep;

@@ -31,7 +31,9 @@ pub fn key_ok(keys: &[String], headers: &HeaderMap) -> bool {
 
 pub async fn require_key(State(state): State<AppState>, req: Request, next: Next) -> Response {
     let read_only = matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS);
-    if (read_only && state.config.api.read_only_open) || key_ok(&state.keys, req.headers()) {
+    if (read_only && state.service.config().api.read_only_open)
+        || key_ok(&state.keys, req.headers())
+    {
         return next.run(req).await;
     }
     ApiError::Unauthorized.into_response()

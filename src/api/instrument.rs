@@ -1,91 +1,107 @@
 //! `/api/v1/instrument`: status, and home / move (queued on the instrument lane, so they never
 //! interleave with a sweep) / stop (immediate).
 
-use super::{ApiError, ApiResult, AppState};
-use crate::queue::{Job, JobSpec, JobState, Lane};
+use super::extract::Json;
+use super::jobs::JobBody;
+use super::{ApiResult, AppState, ErrorBody};
 use crate::sweep::InstrumentStatus;
-use axum::Json;
 use axum::extract::State;
-use axum::http::StatusCode;
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-/// Home and move jump the queue: an operator at the bench should not wait behind sweeps.
-const OPERATOR_PRIORITY: i64 = 100;
-
-#[utoipa::path(get, path = "/api/v1/instrument", tag = "instrument",
-    responses((status = 200, description = "stage position, homed, camera, last error")))]
-pub async fn instrument_status(State(s): State<AppState>) -> Json<InstrumentStatus> {
-    Json(s.instruments.status().await)
+/// Stage and camera as last seen.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct InstrumentStatusBody {
+    /// Stage angle (= θl), degrees; null when the stage does not answer.
+    pub position_deg: Option<f64>,
+    pub homed: bool,
+    pub moving: bool,
+    /// Camera identification and health, as the camera reports them.
+    #[schema(value_type = Option<Object>)]
+    pub camera: Option<serde_json::Value>,
+    pub last_error: Option<String>,
+    /// Emulated motor and/or simulated camera.
+    pub simulated: bool,
 }
 
-#[utoipa::path(post, path = "/api/v1/instrument/home", tag = "instrument",
-    responses((status = 202, description = "homing queued on the instrument lane")))]
-pub async fn instrument_home(State(s): State<AppState>) -> ApiResult<(StatusCode, Json<Job>)> {
-    Ok((
+impl From<InstrumentStatus> for InstrumentStatusBody {
+    fn from(s: InstrumentStatus) -> Self {
+        InstrumentStatusBody {
+            position_deg: s.position_deg.filter(|p| p.is_finite()),
+            homed: s.homed,
+            moving: s.moving,
+            camera: s.camera,
+            last_error: s.last_error,
+            simulated: s.simulated,
+        }
+    }
+}
+
+#[utoipa::path(get, path = "/api/v1/instrument", operation_id = "instrument_status", tag = "instrument",
+    responses((status = 200, description = "stage position, homed, camera, last error", body = InstrumentStatusBody),
+              (status = 401, description = "no or wrong API key", body = ErrorBody)))]
+pub async fn instrument_status(State(s): State<AppState>) -> Json<InstrumentStatusBody> {
+    Json(s.service.instrument_status().await.into())
+}
+
+fn queued(job: crate::queue::Job) -> Response {
+    let location = format!("/api/v1/jobs/{}", job.id);
+    (
         StatusCode::ACCEPTED,
-        Json(s.queue.enqueue(JobSpec::Home, OPERATOR_PRIORITY).await?),
-    ))
+        [(header::LOCATION, location)],
+        Json(JobBody::from(job)),
+    )
+        .into_response()
+}
+
+#[utoipa::path(post, path = "/api/v1/instrument/home", operation_id = "instrument_home", tag = "instrument",
+    responses((status = 202, description = "homing queued on the instrument lane", body = JobBody,
+                  headers(("Location" = String, description = "URL of the job")),
+                  links(("GetHomeJob" = (operation_id = "job_get", parameters(("id" = "$response.body#/id")))))),
+              (status = 401, description = "no or wrong API key", body = ErrorBody)))]
+pub async fn instrument_home(State(s): State<AppState>) -> ApiResult<Response> {
+    Ok(queued(s.service.instrument_home().await?))
 }
 
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct MoveRequest {
-    /// Stage angle (= θl), degrees.
+    /// Stage angle (= θl), degrees, inside the configured soft limits and outside the
+    /// forbidden ranges.
     pub position_deg: f64,
 }
 
-#[utoipa::path(post, path = "/api/v1/instrument/move", tag = "instrument", request_body = MoveRequest,
-    responses((status = 202, description = "move queued"), (status = 400, description = "outside the soft limits")))]
+#[utoipa::path(post, path = "/api/v1/instrument/move", operation_id = "instrument_move", tag = "instrument", request_body = MoveRequest,
+    responses((status = 202, description = "move queued", body = JobBody,
+                  headers(("Location" = String, description = "URL of the job")),
+                  links(("GetMoveJob" = (operation_id = "job_get", parameters(("id" = "$response.body#/id")))))),
+              (status = 400, description = "unreadable body", body = ErrorBody),
+              (status = 401, description = "no or wrong API key", body = ErrorBody),
+              (status = 413, description = "body too large", body = ErrorBody),
+              (status = 422, description = "outside the soft limits or inside a forbidden range", body = ErrorBody)))]
 pub async fn instrument_move(
     State(s): State<AppState>,
     Json(b): Json<MoveRequest>,
-) -> ApiResult<(StatusCode, Json<Job>)> {
-    let limits = crate::sweep::plan::Limits::from_motor_table(&s.config.motor.driver)?;
-    let p = b.position_deg;
-    if !p.is_finite() || p < limits.soft_min_deg || p > limits.soft_max_deg {
-        return Err(ApiError::bad(format!(
-            "position_deg {p} is outside the soft limits [{}, {}]",
-            limits.soft_min_deg, limits.soft_max_deg
-        )));
-    }
-    if let Some((lo, hi)) = limits
-        .forbidden_deg
-        .iter()
-        .find(|(lo, hi)| p >= *lo && p <= *hi)
-    {
-        return Err(ApiError::bad(format!(
-            "position_deg {p} is inside the forbidden range [{lo}, {hi}]"
-        )));
-    }
-    Ok((
-        StatusCode::ACCEPTED,
-        Json(
-            s.queue
-                .enqueue(JobSpec::Move { position_deg: p }, OPERATOR_PRIORITY)
-                .await?,
-        ),
-    ))
+) -> ApiResult<Response> {
+    Ok(queued(s.service.instrument_move(b.position_deg).await?))
 }
 
-#[derive(Serialize)]
+#[derive(Debug, Serialize, ToSchema)]
 pub struct Stopped {
-    pub status: InstrumentStatus,
+    pub status: InstrumentStatusBody,
     /// The instrument job that was running and is now being cancelled, if any.
     pub cancelled_job: Option<i64>,
 }
 
-#[utoipa::path(post, path = "/api/v1/instrument/stop", tag = "instrument",
-    responses((status = 200, description = "stage stopped; a running sweep or move is cancelled")))]
+#[utoipa::path(post, path = "/api/v1/instrument/stop", operation_id = "instrument_stop", tag = "instrument",
+    responses((status = 200, description = "stage stopped; a running sweep or move is cancelled", body = Stopped),
+              (status = 401, description = "no or wrong API key", body = ErrorBody)))]
 pub async fn instrument_stop(State(s): State<AppState>) -> ApiResult<Json<Stopped>> {
-    let running = s.queue.list(Some(JobState::Running)).await?;
-    let job = running.into_iter().find(|j| j.lane == Lane::Instrument);
-    if let Some(j) = &job {
-        s.queue.cancel(j.id).await?;
-    }
-    s.instruments.stop_motor().await;
+    let (status, cancelled_job) = s.service.instrument_stop().await?;
     Ok(Json(Stopped {
-        status: s.instruments.status().await,
-        cancelled_job: job.map(|j| j.id),
+        status: status.into(),
+        cancelled_job,
     }))
 }

@@ -1,14 +1,17 @@
 //! `/healthz` and `/metrics` (Prometheus text exposition format, version 0.0.4).
 
-use super::{ApiError, ApiResult, AppState};
-use crate::queue::JobState;
-use axum::Json;
+use super::extract::Json;
+use super::instrument::InstrumentStatusBody;
+use super::{ApiError, ApiResult, AppState, ErrorBody};
+use crate::queue::{JobState, Lane};
 use axum::extract::{Request, State};
 use axum::http::header;
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
+use serde::Serialize;
 use std::fmt::Write;
 use std::sync::atomic::{AtomicU64, Ordering};
+use utoipa::ToSchema;
 
 /// Counters kept in memory (they restart at zero with the process, as Prometheus expects).
 #[derive(Default)]
@@ -25,20 +28,32 @@ pub async fn count_requests(State(s): State<AppState>, req: Request, next: Next)
     resp
 }
 
-#[utoipa::path(get, path = "/healthz", tag = "operations",
-    responses((status = 200, description = "database answers"), (status = 503, description = "database unavailable")))]
-pub async fn healthz(State(s): State<AppState>) -> ApiResult<Json<serde_json::Value>> {
-    s.store.ping().await.map_err(|e| {
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Health {
+    /// Always "ok" (an unhealthy service answers 503 instead).
+    #[schema(example = "ok")]
+    pub status: String,
+    pub instrument: InstrumentStatusBody,
+}
+
+#[utoipa::path(get, path = "/healthz", operation_id = "healthz", tag = "operations",
+    responses((status = 200, description = "database answers", body = Health),
+              (status = 503, description = "database unavailable", body = ErrorBody)))]
+pub async fn healthz(State(s): State<AppState>) -> ApiResult<Json<Health>> {
+    s.service.store().ping().await.map_err(|e| {
         tracing::error!(error = %e, "health check failed");
         ApiError::Unavailable("database unavailable".into())
     })?;
-    let status = s.instruments.status().await;
-    Ok(Json(
-        serde_json::json!({ "status": "ok", "instrument": status }),
-    ))
+    let status = s.service.instrument_status().await;
+    Ok(Json(Health {
+        status: "ok".into(),
+        instrument: status.into(),
+    }))
 }
 
-#[utoipa::path(get, path = "/metrics", tag = "operations", responses((status = 200, description = "Prometheus text format")))]
+#[utoipa::path(get, path = "/metrics", operation_id = "metrics", tag = "operations",
+    responses((status = 200, description = "Prometheus text format", content_type = "text/plain; version=0.0.4", body = String),
+              (status = 401, description = "no or wrong API key", body = ErrorBody)))]
 pub async fn metrics(State(s): State<AppState>) -> ApiResult<Response> {
     let mut out = String::new();
     let w = &mut out;
@@ -54,29 +69,38 @@ pub async fn metrics(State(s): State<AppState>) -> ApiResult<Response> {
             s.metrics.responses[i].load(Ordering::Relaxed)
         );
     }
-    let jobs = s.queue.list(None).await?;
+    let counts = s
+        .service
+        .queue()
+        .counts()
+        .await
+        .map_err(crate::service::ServiceError::from)?;
     let _ = writeln!(
         w,
         "# HELP gonio_jobs Jobs in the queue table by lane and state."
     );
     let _ = writeln!(w, "# TYPE gonio_jobs gauge");
-    for lane in ["instrument", "compute"] {
+    for lane in [Lane::Instrument, Lane::Compute] {
         for st in JobState::ALL {
-            let n = jobs
+            let n: i64 = counts
                 .iter()
-                .filter(|j| j.lane.as_str() == lane && j.state == st)
-                .count();
+                .filter(|(l, s, _)| *l == lane && *s == st)
+                .map(|(_, _, n)| n)
+                .sum();
+            let lane = lane.as_str();
             let _ = writeln!(w, "gonio_jobs{{lane=\"{lane}\",state=\"{st}\"}} {n}");
         }
     }
-    let points: i64 = sqlx::query_scalar("SELECT count(*) FROM sweep_points")
-        .fetch_one(s.store.pool())
+    let points = s
+        .service
+        .store()
+        .sweep_point_count()
         .await
-        .map_err(|e| ApiError::Internal(e.to_string()))?;
+        .map_err(crate::service::ServiceError::from)?;
     let _ = writeln!(w, "# HELP gonio_sweep_points Measured points stored.");
     let _ = writeln!(w, "# TYPE gonio_sweep_points gauge");
     let _ = writeln!(w, "gonio_sweep_points {points}");
-    let st = s.instruments.status().await;
+    let st = s.service.instrument_status().await;
     let _ = writeln!(
         w,
         "# HELP gonio_stage_position_degrees Last known stage angle."

@@ -1,62 +1,77 @@
-//! HTTP API (axum): the only module that knows HTTP and JSON request shapes.
+//! HTTP API (axum): the only module that knows HTTP and JSON request and response shapes. A
+//! handler extracts a request, calls one `service` method and maps the result; workflows live
+//! in [`crate::service`].
 //!
-//! Core types: [`AppState`] (config, store, queue, instruments), [`ApiError`] (one error type,
-//! structured JSON), [`router`] (every route, separate from binding a socket so tests call it
-//! directly) and [`ApiDoc`] (OpenAPI, served with Swagger UI at `/api/docs`). Handlers are
-//! `<resource>_<verb>` in one file per resource; request types live beside them, domain types
-//! in their own modules. [`server`] wires store, queue, workers and instruments into a
-//! running service.
+//! Core types: [`AppState`] (the service, API keys, metrics), [`ApiError`] (one error type, one
+//! JSON shape [`ErrorBody`] for every rejection, including malformed JSON, paths, queries,
+//! unknown routes and methods), the extractors of [`extract`], [`router`] (every route,
+//! separate from binding a socket so tests call it directly) and [`openapi`] (the OpenAPI
+//! document: every operation with every status it can return, its response schema and its
+//! security requirement, served at `/api/openapi.json` with Swagger UI at `/api/docs`).
+//! Handlers are `<resource>_<verb>` in one file per resource; request and response types live
+//! beside them and convert from the domain types. [`server`] serves the running service.
 //!
 //! Routes under `/api/v1`: samples, AFM uploads, sweeps, predictions, calibrations, jobs,
-//! instrument. Outside it: `/healthz`, `/metrics` (Prometheus text), `/api/docs`.
+//! instrument. Outside it: `/healthz`, `/metrics` (Prometheus text), `/api/docs`. Lists are
+//! paginated (`limit`, `before`; the response carries `next_before`); creations answer 201
+//! (202 when queued) with a `Location` header.
 
 pub mod afm;
 pub mod auth;
 pub mod error;
+pub mod extract;
 pub mod instrument;
 pub mod jobs;
 pub mod metrics;
-pub mod plot;
 pub mod predictions;
 pub mod samples;
 pub mod server;
 pub mod sweeps;
 
-pub use error::{ApiError, ApiResult};
+pub use error::{ApiError, ApiResult, ErrorBody};
 
-use crate::config::Config;
-use crate::queue::Queue;
-use crate::store::Store;
-use crate::sweep::Instruments;
+use crate::service::Service;
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
-use axum::http::{HeaderValue, Method, header};
+use axum::http::{HeaderValue, Method, StatusCode, header};
+use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
+use serde::Serialize;
 use std::sync::Arc;
 use tower_http::cors::{AllowOrigin, CorsLayer};
 use utoipa::OpenApi;
 use utoipa_swagger_ui::SwaggerUi;
 
+/// Largest JSON request body, bytes (the upload route has its own limit).
+pub const MAX_JSON_BODY: usize = 1024 * 1024;
+
 /// What every handler can reach.
 #[derive(Clone)]
 pub struct AppState {
-    pub config: Arc<Config>,
-    pub store: Store,
-    pub queue: Queue,
-    pub instruments: Instruments,
+    pub service: Service,
     /// Accepted API keys (configured, or the generated one).
     pub keys: Arc<Vec<String>>,
     pub metrics: Arc<metrics::Metrics>,
 }
 
+/// 201 Created with a `Location` header and a JSON body.
+pub(crate) fn created<T: Serialize>(location: String, body: T) -> Response {
+    (
+        StatusCode::CREATED,
+        [(header::LOCATION, location)],
+        extract::Json(body),
+    )
+        .into_response()
+}
+
 #[derive(OpenApi)]
 #[openapi(
-    info(title = "gonio", description = "Reflectance lab service: AFM uploads, goniometric sweeps, predictions, calibration."),
+    info(title = "gonio", description = "Reflectance lab service: AFM uploads, goniometric sweeps, predictions, calibration. Every error is `{\"error\": {\"code\", \"message\", \"details\"?}}`; lists are paginated newest first with `limit` and `before`."),
     paths(
         samples::samples_create, samples::samples_list, samples::sample_get, samples::sample_update, samples::sample_delete,
         afm::afm_upload, afm::afm_list, afm::afm_get,
         sweeps::sweeps_create, sweeps::sweeps_list, sweeps::sweep_get, sweeps::sweep_points,
-        sweeps::sweep_pause, sweeps::sweep_resume, sweeps::sweep_abort,
+        sweeps::sweep_pause, sweeps::sweep_resume, sweeps::sweep_cancel, sweeps::sweep_abort,
         predictions::predictions_create, predictions::predictions_list, predictions::prediction_get,
         predictions::prediction_compare, predictions::prediction_plot,
         predictions::calibrations_create, predictions::calibrations_list, predictions::calibration_get,
@@ -88,6 +103,35 @@ impl utoipa::Modify for SecurityAddon {
     }
 }
 
+/// The OpenAPI document for this configuration: every operation that needs a key (all
+/// mutating ones; reads too unless `api.read_only_open`) says so; open ones document no 401.
+pub fn openapi(read_only_open: bool) -> utoipa::openapi::OpenApi {
+    use utoipa::openapi::security::SecurityRequirement;
+    let mut doc = ApiDoc::openapi();
+    for (path, item) in doc.paths.paths.iter_mut() {
+        let open_path = path == "/healthz";
+        for (method, op) in [
+            ("get", item.get.as_mut()),
+            ("post", item.post.as_mut()),
+            ("patch", item.patch.as_mut()),
+            ("delete", item.delete.as_mut()),
+        ] {
+            let Some(op) = op else { continue };
+            let needs_key = !open_path && (method != "get" || !read_only_open);
+            if needs_key {
+                op.security = Some(vec![
+                    SecurityRequirement::new("bearer", Vec::<String>::new()),
+                    SecurityRequirement::new("api_key", Vec::<String>::new()),
+                ]);
+            } else {
+                op.security = None;
+                op.responses.responses.remove("401");
+            }
+        }
+    }
+    doc
+}
+
 fn cors(origins: &[String]) -> Option<CorsLayer> {
     if origins.is_empty() {
         return None;
@@ -109,9 +153,20 @@ fn cors(origins: &[String]) -> Option<CorsLayer> {
     )
 }
 
+async fn not_found() -> ApiError {
+    ApiError::NotFound("no such route; the API is described at /api/openapi.json".into())
+}
+
+async fn method_not_allowed() -> ApiError {
+    ApiError::MethodNotAllowed
+}
+
 /// Every route with its middleware; binding a socket is the caller's business.
+#[allow(deprecated)] // the deprecated `abort` route is still served
 pub fn router(state: AppState) -> Router {
-    let upload_limit = (state.config.api.max_upload_mib as usize).saturating_mul(1024 * 1024);
+    let cfg = state.service.config();
+    let upload_limit = (cfg.api.max_upload_mib as usize).saturating_mul(1024 * 1024);
+    let read_only_open = cfg.api.read_only_open;
     let v1 = Router::new()
         .route(
             "/samples",
@@ -138,6 +193,7 @@ pub fn router(state: AppState) -> Router {
         .route("/sweeps/{id}/points", get(sweeps::sweep_points))
         .route("/sweeps/{id}/pause", post(sweeps::sweep_pause))
         .route("/sweeps/{id}/resume", post(sweeps::sweep_resume))
+        .route("/sweeps/{id}/cancel", post(sweeps::sweep_cancel))
         .route("/sweeps/{id}/abort", post(sweeps::sweep_abort))
         .route(
             "/predictions",
@@ -162,27 +218,33 @@ pub fn router(state: AppState) -> Router {
         .route("/instrument/home", post(instrument::instrument_home))
         .route("/instrument/move", post(instrument::instrument_move))
         .route("/instrument/stop", post(instrument::instrument_stop))
-        .layer(axum::middleware::from_fn_with_state(
+        .method_not_allowed_fallback(method_not_allowed)
+        // route_layer: an unknown method is a 405 (with Allow), not a 401.
+        .route_layer(axum::middleware::from_fn_with_state(
             state.clone(),
             auth::require_key,
         ));
     let ops = Router::new()
         .route("/metrics", get(metrics::metrics))
-        .layer(axum::middleware::from_fn_with_state(
+        .method_not_allowed_fallback(method_not_allowed)
+        .route_layer(axum::middleware::from_fn_with_state(
             state.clone(),
             auth::require_key,
         ))
-        .route("/healthz", get(metrics::healthz));
+        .route("/healthz", get(metrics::healthz))
+        .method_not_allowed_fallback(method_not_allowed);
     let mut app = Router::new()
         .nest("/api/v1", v1)
         .merge(ops)
+        .fallback(not_found)
+        .layer(DefaultBodyLimit::max(MAX_JSON_BODY))
         .layer(axum::middleware::from_fn_with_state(
             state.clone(),
             metrics::count_requests,
         ))
         .with_state(state.clone())
-        .merge(SwaggerUi::new("/api/docs").url("/api/openapi.json", ApiDoc::openapi()));
-    if let Some(c) = cors(&state.config.api.cors_origins) {
+        .merge(SwaggerUi::new("/api/docs").url("/api/openapi.json", openapi(read_only_open)));
+    if let Some(c) = cors(&state.service.config().api.cors_origins) {
         app = app.layer(c);
     }
     app.layer(tower_http::trace::TraceLayer::new_for_http())

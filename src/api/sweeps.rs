@@ -1,234 +1,573 @@
-//! `/api/v1/sweeps`: create (or dry-run), list, get, points, pause, resume, abort.
+//! `/api/v1/sweeps`: create (or dry-run), list, get, points, pause, resume, cancel (and the
+//! deprecated `abort`, the same as cancel).
 
-use super::{ApiError, ApiResult, AppState};
-use crate::queue::{Control, Job, JobSpec, JobState};
-use crate::store::sweeps::{Sweep, SweepPoint, SweepState};
-use crate::sweep::plan::{self, Step, SweepPlan, Violation};
-use axum::Json;
-use axum::extract::{Path, Query, State};
-use axum::http::StatusCode;
+use super::extract::{Json, PageQuery, Path, Query};
+use super::jobs::JobBody;
+use super::{ApiResult, AppState, ErrorBody};
+use crate::instrument::camera::hdr::Roi;
+use crate::service::sweeps::{DryRun, SweepCreated};
+use crate::store::SweepState;
+use crate::store::sweeps::{Sweep, SweepPoint};
+use crate::sweep::plan::{BracketOverrides, PlanOverrides, Step, SweepPlan, Violation};
+use axum::extract::State;
+use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
+
+/// Changes to the camera's exposure bracket policy for one sweep.
+#[derive(Debug, Default, Deserialize, Serialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct BracketBody {
+    /// Exposures of the first angle, s.
+    #[schema(min_items = 1, max_items = 20, inline)]
+    pub initial: Option<Vec<f64>>,
+    pub shutter_min_s: Option<f64>,
+    pub shutter_max_s: Option<f64>,
+    pub target_peak_fraction: Option<f64>,
+    pub headroom: Option<f64>,
+    pub noise_floor_dn: Option<f64>,
+    pub step_ratio: Option<f64>,
+    pub max_frames: Option<usize>,
+    pub snap_to_nikon: Option<bool>,
+}
+
+impl From<BracketBody> for BracketOverrides {
+    fn from(b: BracketBody) -> Self {
+        BracketOverrides {
+            initial: b.initial,
+            shutter_min_s: b.shutter_min_s,
+            shutter_max_s: b.shutter_max_s,
+            target_peak_fraction: b.target_peak_fraction,
+            headroom: b.headroom,
+            noise_floor_dn: b.noise_floor_dn,
+            step_ratio: b.step_ratio,
+            max_frames: b.max_frames,
+            snap_to_nikon: b.snap_to_nikon,
+        }
+    }
+}
+
+impl From<BracketOverrides> for BracketBody {
+    fn from(b: BracketOverrides) -> Self {
+        BracketBody {
+            initial: b.initial,
+            shutter_min_s: b.shutter_min_s,
+            shutter_max_s: b.shutter_max_s,
+            target_peak_fraction: b.target_peak_fraction,
+            headroom: b.headroom,
+            noise_floor_dn: b.noise_floor_dn,
+            step_ratio: b.step_ratio,
+            max_frames: b.max_frames,
+            snap_to_nikon: b.snap_to_nikon,
+        }
+    }
+}
+
+/// Plan fields overriding the `[sweep]` defaults; angles in degrees, times in seconds.
+#[derive(Debug, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PlanBody {
+    /// Camera angle θv.
+    #[schema(exclusive_minimum = -90.0, exclusive_maximum = 90.0)]
+    pub theta_v_deg: Option<f64>,
+    /// One end of the θl range (either way round).
+    #[schema(minimum = -90.0, maximum = 90.0)]
+    pub theta_l_from_deg: Option<f64>,
+    #[schema(minimum = -90.0, maximum = 90.0)]
+    pub theta_l_to_deg: Option<f64>,
+    /// Step near specular.
+    pub fine_step_deg: Option<f64>,
+    /// Step elsewhere.
+    pub coarse_step_deg: Option<f64>,
+    /// Half width of the fine zone around specular (θl = −θv).
+    pub fine_half_width_deg: Option<f64>,
+    /// θl ranges `[a, b]` left out (the source arm shadowing the camera).
+    pub blocked_deg: Option<Vec<[f64; 2]>>,
+    /// Sample azimuths, one pass each.
+    pub azimuths_deg: Option<Vec<f64>>,
+    /// Passes per azimuth.
+    pub repeats: Option<u32>,
+    /// Wait after each move, s.
+    pub settle_s: Option<f64>,
+    /// Pause for the operator to turn the sample between azimuths.
+    pub pause_between_azimuths: Option<bool>,
+    /// Explicit θl list instead of the fine/coarse grid (blocked ranges still apply).
+    pub theta_l_deg: Option<Vec<f64>>,
+    pub bracket: Option<BracketBody>,
+}
+
+impl From<PlanBody> for PlanOverrides {
+    fn from(p: PlanBody) -> Self {
+        PlanOverrides {
+            theta_v_deg: p.theta_v_deg,
+            theta_l_from_deg: p.theta_l_from_deg,
+            theta_l_to_deg: p.theta_l_to_deg,
+            fine_step_deg: p.fine_step_deg,
+            coarse_step_deg: p.coarse_step_deg,
+            fine_half_width_deg: p.fine_half_width_deg,
+            blocked_deg: p
+                .blocked_deg
+                .map(|v| v.into_iter().map(|[a, b]| (a, b)).collect()),
+            azimuths_deg: p.azimuths_deg,
+            repeats: p.repeats,
+            settle_s: p.settle_s,
+            pause_between_azimuths: p.pause_between_azimuths,
+            theta_l_deg: p.theta_l_deg,
+            bracket: p.bracket.map(Into::into),
+        }
+    }
+}
 
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SweepCreate {
     pub sample_id: i64,
-    /// Plan fields overriding `[sweep]` defaults: theta_v_deg, theta_l_from_deg, theta_l_to_deg,
-    /// fine_step_deg, coarse_step_deg, fine_half_width_deg, blocked_deg, azimuths_deg, repeats,
-    /// settle_s, pause_between_azimuths, theta_l_deg (explicit list), bracket.
     #[serde(default)]
-    #[schema(value_type = Object)]
-    pub plan: serde_json::Value,
+    pub plan: PlanBody,
+    /// Higher runs first.
     #[serde(default)]
     pub priority: i64,
 }
 
 #[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 pub struct CreateQuery {
     /// Only expand and check the plan; store nothing.
     #[serde(default)]
     pub dry_run: bool,
 }
 
-#[derive(Serialize)]
-pub struct DryRun {
-    pub plan: SweepPlan,
-    pub steps: Vec<Step>,
-    pub violations: Vec<Violation>,
+/// The full plan of a sweep (defaults merged with the request).
+#[derive(Debug, Serialize, ToSchema)]
+pub struct PlanView {
+    pub theta_v_deg: f64,
+    pub theta_l_from_deg: f64,
+    pub theta_l_to_deg: f64,
+    pub fine_step_deg: f64,
+    pub coarse_step_deg: f64,
+    pub fine_half_width_deg: f64,
+    pub blocked_deg: Vec<[f64; 2]>,
+    pub azimuths_deg: Vec<f64>,
+    pub repeats: u32,
+    pub settle_s: f64,
+    pub pause_between_azimuths: bool,
+    pub theta_l_deg: Option<Vec<f64>>,
+    pub bracket: Option<BracketBody>,
+}
+
+impl From<SweepPlan> for PlanView {
+    fn from(p: SweepPlan) -> Self {
+        PlanView {
+            theta_v_deg: p.theta_v_deg,
+            theta_l_from_deg: p.theta_l_from_deg,
+            theta_l_to_deg: p.theta_l_to_deg,
+            fine_step_deg: p.fine_step_deg,
+            coarse_step_deg: p.coarse_step_deg,
+            fine_half_width_deg: p.fine_half_width_deg,
+            blocked_deg: p.blocked_deg.into_iter().map(|(a, b)| [a, b]).collect(),
+            azimuths_deg: p.azimuths_deg,
+            repeats: p.repeats,
+            settle_s: p.settle_s,
+            pause_between_azimuths: p.pause_between_azimuths,
+            theta_l_deg: p.theta_l_deg,
+            bracket: p.bracket.map(Into::into),
+        }
+    }
+}
+
+/// One measurement of a plan.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct StepBody {
+    pub index: usize,
+    pub azimuth_deg: f64,
+    pub repeat: u32,
+    pub theta_l_deg: f64,
+}
+
+impl From<Step> for StepBody {
+    fn from(s: Step) -> Self {
+        StepBody {
+            index: s.index,
+            azimuth_deg: s.azimuth_deg,
+            repeat: s.repeat,
+            theta_l_deg: s.theta_l_deg,
+        }
+    }
+}
+
+/// Something the plan asks for that the stage must not do.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ViolationBody {
+    pub step_index: Option<usize>,
+    pub theta_l_deg: f64,
+    pub message: String,
+}
+
+impl From<Violation> for ViolationBody {
+    fn from(v: Violation) -> Self {
+        ViolationBody {
+            step_index: v.step_index,
+            theta_l_deg: v.theta_l_deg,
+            message: v.message,
+        }
+    }
+}
+
+/// A dry run: the expanded steps, limit violations and the estimated duration.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct DryRunBody {
+    pub plan: PlanView,
+    pub steps: Vec<StepBody>,
+    pub violations: Vec<ViolationBody>,
     pub estimated_duration_s: f64,
 }
 
-#[derive(Serialize)]
-pub struct SweepCreated {
-    pub sweep: Sweep,
-    pub job: Job,
-    pub estimated_duration_s: f64,
+impl From<DryRun> for DryRunBody {
+    fn from(d: DryRun) -> Self {
+        DryRunBody {
+            plan: d.plan.into(),
+            steps: d.steps.into_iter().map(Into::into).collect(),
+            violations: d.violations.into_iter().map(Into::into).collect(),
+            estimated_duration_s: d.estimated_duration_s,
+        }
+    }
 }
 
-#[derive(Serialize)]
+/// State of a sweep as the operator sees it.
+#[derive(Debug, Serialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum SweepStateBody {
+    Queued,
+    Running,
+    Paused,
+    Completed,
+    Aborted,
+    Failed,
+    Interrupted,
+}
+
+impl From<SweepState> for SweepStateBody {
+    fn from(s: SweepState) -> Self {
+        match s {
+            SweepState::Queued => SweepStateBody::Queued,
+            SweepState::Running => SweepStateBody::Running,
+            SweepState::Paused => SweepStateBody::Paused,
+            SweepState::Completed => SweepStateBody::Completed,
+            SweepState::Aborted => SweepStateBody::Aborted,
+            SweepState::Failed => SweepStateBody::Failed,
+            SweepState::Interrupted => SweepStateBody::Interrupted,
+        }
+    }
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct SweepBody {
+    pub id: i64,
+    pub sample_id: i64,
+    /// The full plan as stored.
+    #[schema(value_type = Object)]
+    pub plan: serde_json::Value,
+    pub theta_v_deg: f64,
+    pub azimuths_deg: Vec<f64>,
+    pub total_steps: i64,
+    pub points_stored: i64,
+    pub state: SweepStateBody,
+    pub last_error: Option<String>,
+    pub created_at: i64,
+    pub started_at: Option<i64>,
+    pub finished_at: Option<i64>,
+}
+
+impl From<Sweep> for SweepBody {
+    fn from(s: Sweep) -> Self {
+        SweepBody {
+            id: s.id,
+            sample_id: s.sample_id,
+            plan: s.plan,
+            theta_v_deg: s.theta_v_deg,
+            azimuths_deg: s.azimuths_deg,
+            total_steps: s.total_steps,
+            points_stored: s.points_stored,
+            state: s.state.into(),
+            last_error: s.last_error,
+            created_at: s.created_at,
+            started_at: s.started_at,
+            finished_at: s.finished_at,
+        }
+    }
+}
+
+/// A sweep with the job that runs it (progress, ETA).
+#[derive(Debug, Serialize, ToSchema)]
 pub struct SweepDetail {
     #[serde(flatten)]
-    pub sweep: Sweep,
-    pub job: Option<Job>,
+    pub sweep: SweepBody,
+    pub job: Option<JobBody>,
 }
 
-fn prepare(s: &AppState, overrides: &serde_json::Value) -> ApiResult<DryRun> {
-    let overrides = if overrides.is_null() {
-        serde_json::json!({})
-    } else {
-        overrides.clone()
-    };
-    let plan = SweepPlan::from_json(&s.config.sweep, &overrides)?;
-    let limits = plan::Limits::from_motor_table(&s.config.motor.driver)?;
-    let steps = plan.expand();
-    // Sweeps start from home (0°) in the worst case; the executor re-checks from the real position.
-    let violations = plan::check_limits(&steps, &limits, 0.0);
-    let capture_s = s
-        .instruments
-        .detector
-        .capture_time_s(plan.bracket.as_ref())
-        .map_err(ApiError::bad)?;
-    let estimated_duration_s =
-        plan::estimate_duration(&steps, &limits, 0.0, plan.settle_s, capture_s);
-    Ok(DryRun {
-        plan,
-        steps,
-        violations,
-        estimated_duration_s,
-    })
+#[derive(Debug, Serialize, ToSchema)]
+pub struct SweepCreatedBody {
+    pub sweep: SweepBody,
+    pub job: JobBody,
+    pub estimated_duration_s: f64,
 }
 
-#[utoipa::path(post, path = "/api/v1/sweeps", tag = "sweeps", request_body = SweepCreate, params(CreateQuery),
-    responses((status = 200, description = "dry run: expanded steps, limit violations, estimated duration"),
-              (status = 202, description = "queued"),
-              (status = 422, description = "the plan violates stage limits (details list them)")))]
+impl From<SweepCreated> for SweepCreatedBody {
+    fn from(c: SweepCreated) -> Self {
+        SweepCreatedBody {
+            sweep: c.sweep.into(),
+            job: c.job.into(),
+            estimated_duration_s: c.estimated_duration_s,
+        }
+    }
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct SweepPage {
+    pub items: Vec<SweepBody>,
+    pub next_before: Option<i64>,
+}
+
+/// The fixed ROI of a sweep, pixels of the green mosaic.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct RoiBody {
+    pub x: usize,
+    pub y: usize,
+    pub w: usize,
+    pub h: usize,
+}
+
+impl From<Roi> for RoiBody {
+    fn from(r: Roi) -> Self {
+        RoiBody {
+            x: r.x,
+            y: r.y,
+            w: r.w,
+            h: r.h,
+        }
+    }
+}
+
+/// One measured angle.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct PointBody {
+    pub step_index: i64,
+    pub azimuth_deg: f64,
+    pub repeat_index: i64,
+    /// Commanded.
+    pub theta_l_deg: f64,
+    /// Reported by the stage after the move.
+    pub position_deg: f64,
+    pub exposures_s: Vec<f64>,
+    /// Counts per second summed over the ROI.
+    pub flux: f64,
+    pub sigma: f64,
+    pub valid_pixels: i64,
+    pub roi: RoiBody,
+    /// Raw frames, relative to the data directory.
+    pub frame_paths: Vec<String>,
+    pub map_path: Option<String>,
+    pub moved_at: i64,
+    pub captured_at: i64,
+}
+
+impl From<SweepPoint> for PointBody {
+    fn from(p: SweepPoint) -> Self {
+        PointBody {
+            step_index: p.step_index,
+            azimuth_deg: p.azimuth_deg,
+            repeat_index: p.repeat_index,
+            theta_l_deg: p.theta_l_deg,
+            position_deg: p.position_deg,
+            exposures_s: p.exposures_s,
+            flux: p.flux,
+            sigma: p.sigma,
+            valid_pixels: p.valid_pixels,
+            roi: p.roi.into(),
+            frame_paths: p.frame_paths,
+            map_path: p.map_path,
+            moved_at: p.moved_at,
+            captured_at: p.captured_at,
+        }
+    }
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct PointPage {
+    /// Points in step order.
+    pub items: Vec<PointBody>,
+    /// Cursor of the next page (`after`), null on the last.
+    pub next_after: Option<i64>,
+}
+
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct PointQuery {
+    /// Points per page (default 1000).
+    #[param(minimum = 1, maximum = 5000)]
+    pub limit: Option<u32>,
+    /// Only points with a step index above this (the `next_after` of the previous page).
+    pub after: Option<i64>,
+}
+
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct ListFilter {
+    /// Only sweeps of this sample.
+    pub sample_id: Option<i64>,
+}
+
+#[utoipa::path(post, path = "/api/v1/sweeps", operation_id = "sweeps_create", tag = "sweeps", request_body = SweepCreate, params(CreateQuery),
+    responses((status = 200, description = "dry run: expanded steps, limit violations, estimated duration", body = DryRunBody),
+              (status = 202, description = "queued", body = SweepCreatedBody,
+                  headers(("Location" = String, description = "URL of the new sweep")),
+                  links(("GetSweep" = (operation_id = "sweep_get", parameters(("id" = "$response.body#/sweep/id")))),
+                        ("GetSweepJob" = (operation_id = "job_get", parameters(("id" = "$response.body#/job/id")))))),
+              (status = 400, description = "unreadable body or query", body = ErrorBody),
+              (status = 401, description = "no or wrong API key", body = ErrorBody),
+              (status = 404, description = "no such sample", body = ErrorBody),
+              (status = 413, description = "body too large", body = ErrorBody),
+              (status = 422, description = "the plan is unusable or violates the stage limits (details list them)", body = ErrorBody)))]
 pub async fn sweeps_create(
     State(s): State<AppState>,
     Query(q): Query<CreateQuery>,
     Json(b): Json<SweepCreate>,
 ) -> ApiResult<Response> {
-    let sample = s.store.sample_get(b.sample_id).await?;
-    let dry = prepare(&s, &b.plan)?;
+    let overrides: PlanOverrides = b.plan.into();
     if q.dry_run {
-        return Ok(Json(dry).into_response());
+        let dry = s.service.sweep_dry_run(b.sample_id, &overrides).await?;
+        return Ok(Json(DryRunBody::from(dry)).into_response());
     }
-    if !dry.violations.is_empty() {
-        return Err(ApiError::Unprocessable {
-            message: format!(
-                "the plan has {} limit violation(s); see details, or POST with ?dry_run=true",
-                dry.violations.len()
-            ),
-            details: serde_json::to_value(&dry.violations).unwrap_or_default(),
-        });
-    }
-    let plan_json =
-        serde_json::to_value(&dry.plan).map_err(|e| ApiError::Internal(e.to_string()))?;
-    let sweep = s
-        .store
-        .sweep_create(
-            sample.id,
-            &plan_json,
-            dry.plan.theta_v_deg,
-            &dry.plan.azimuths_deg,
-            dry.steps.len(),
-        )
+    let created = s
+        .service
+        .sweep_create(b.sample_id, &overrides, b.priority)
         .await?;
-    let job = s
-        .queue
-        .enqueue(JobSpec::Sweep { sweep_id: sweep.id }, b.priority)
-        .await?;
-    let created = SweepCreated {
-        sweep,
-        job,
-        estimated_duration_s: dry.estimated_duration_s,
-    };
-    Ok((StatusCode::ACCEPTED, Json(created)).into_response())
+    let location = format!("/api/v1/sweeps/{}", created.sweep.id);
+    Ok((
+        StatusCode::ACCEPTED,
+        [(header::LOCATION, location)],
+        Json(SweepCreatedBody::from(created)),
+    )
+        .into_response())
 }
 
-#[derive(Debug, Deserialize, IntoParams)]
-pub struct ListFilter {
-    pub sample_id: Option<i64>,
-}
-
-#[utoipa::path(get, path = "/api/v1/sweeps", tag = "sweeps", params(ListFilter), responses((status = 200, description = "sweeps, newest first")))]
+#[utoipa::path(get, path = "/api/v1/sweeps", operation_id = "sweeps_list", tag = "sweeps", params(ListFilter, PageQuery),
+    responses((status = 200, description = "sweeps, newest first", body = SweepPage),
+              (status = 400, description = "unreadable query", body = ErrorBody),
+              (status = 401, description = "no or wrong API key", body = ErrorBody),
+              (status = 422, description = "limit out of range", body = ErrorBody)))]
 pub async fn sweeps_list(
     State(s): State<AppState>,
     Query(f): Query<ListFilter>,
-) -> ApiResult<Json<Vec<Sweep>>> {
-    Ok(Json(s.store.sweep_list(f.sample_id).await?))
+    Query(q): Query<PageQuery>,
+) -> ApiResult<Json<SweepPage>> {
+    let p = s.service.sweep_list(f.sample_id, q.page()?).await?;
+    Ok(Json(SweepPage {
+        items: p.items.into_iter().map(Into::into).collect(),
+        next_before: p.next_before,
+    }))
 }
 
-#[utoipa::path(get, path = "/api/v1/sweeps/{id}", tag = "sweeps", params(("id" = i64, Path)),
-    responses((status = 200, description = "the sweep with its job (progress, ETA)")))]
+#[utoipa::path(get, path = "/api/v1/sweeps/{id}", operation_id = "sweep_get", tag = "sweeps", params(("id" = i64, Path)),
+    responses((status = 200, description = "the sweep with its job (progress, ETA)", body = SweepDetail),
+              (status = 400, description = "id is not an integer", body = ErrorBody),
+              (status = 401, description = "no or wrong API key", body = ErrorBody),
+              (status = 404, description = "no such sweep", body = ErrorBody)))]
 pub async fn sweep_get(
     State(s): State<AppState>,
     Path(id): Path<i64>,
 ) -> ApiResult<Json<SweepDetail>> {
-    let sweep = s.store.sweep_get(id).await?;
-    let job = s.queue.job_for_sweep(id).await?;
-    Ok(Json(SweepDetail { sweep, job }))
+    let (sweep, job) = s.service.sweep_get(id).await?;
+    Ok(Json(SweepDetail {
+        sweep: sweep.into(),
+        job: job.map(Into::into),
+    }))
 }
 
-#[utoipa::path(get, path = "/api/v1/sweeps/{id}/points", tag = "sweeps", params(("id" = i64, Path)),
-    responses((status = 200, description = "stored points in step order")))]
+#[utoipa::path(get, path = "/api/v1/sweeps/{id}/points", operation_id = "sweep_points", tag = "sweeps", params(("id" = i64, Path), PointQuery),
+    responses((status = 200, description = "stored points in step order", body = PointPage),
+              (status = 400, description = "unreadable id or query", body = ErrorBody),
+              (status = 401, description = "no or wrong API key", body = ErrorBody),
+              (status = 404, description = "no such sweep", body = ErrorBody),
+              (status = 422, description = "limit out of range", body = ErrorBody)))]
 pub async fn sweep_points(
     State(s): State<AppState>,
     Path(id): Path<i64>,
-) -> ApiResult<Json<Vec<SweepPoint>>> {
-    s.store.sweep_get(id).await?;
-    Ok(Json(s.store.sweep_points(id).await?))
+    Query(q): Query<PointQuery>,
+) -> ApiResult<Json<PointPage>> {
+    let limit = q.limit.unwrap_or(1000);
+    if !(1..=5000).contains(&limit) {
+        return Err(super::ApiError::invalid(format!(
+            "limit {limit}: give 1 to 5000"
+        )));
+    }
+    let (points, next_after) = s.service.sweep_points(id, q.after, limit).await?;
+    Ok(Json(PointPage {
+        items: points.into_iter().map(Into::into).collect(),
+        next_after,
+    }))
 }
 
-async fn sweep_job(s: &AppState, id: i64) -> ApiResult<(Sweep, Job)> {
-    let sweep = s.store.sweep_get(id).await?;
-    let job = s
-        .queue
-        .job_for_sweep(id)
-        .await?
-        .ok_or_else(|| ApiError::Internal(format!("sweep {id} has no job")))?;
-    Ok((sweep, job))
-}
-
-#[utoipa::path(post, path = "/api/v1/sweeps/{id}/pause", tag = "sweeps", params(("id" = i64, Path)),
-    responses((status = 202, description = "the sweep pauses after the current point"), (status = 409, description = "not running")))]
+#[utoipa::path(post, path = "/api/v1/sweeps/{id}/pause", operation_id = "sweep_pause", tag = "sweeps", params(("id" = i64, Path)),
+    responses((status = 202, description = "the sweep pauses after the current point", body = SweepBody),
+              (status = 400, description = "id is not an integer", body = ErrorBody),
+              (status = 401, description = "no or wrong API key", body = ErrorBody),
+              (status = 404, description = "no such sweep", body = ErrorBody),
+              (status = 409, description = "not running", body = ErrorBody)))]
 pub async fn sweep_pause(
     State(s): State<AppState>,
     Path(id): Path<i64>,
-) -> ApiResult<(StatusCode, Json<Sweep>)> {
-    let (sweep, job) = sweep_job(&s, id).await?;
-    if job.state != JobState::Running || !s.queue.signal(job.id, Control::Pause) {
-        return Err(ApiError::Conflict(format!(
-            "sweep {id} is {}, not running",
-            sweep.state.as_str()
-        )));
-    }
-    Ok((StatusCode::ACCEPTED, Json(s.store.sweep_get(id).await?)))
+) -> ApiResult<(StatusCode, Json<SweepBody>)> {
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(s.service.sweep_pause(id).await?.into()),
+    ))
 }
 
-#[utoipa::path(post, path = "/api/v1/sweeps/{id}/resume", tag = "sweeps", params(("id" = i64, Path)),
-    responses((status = 202, description = "a paused sweep continues; an interrupted one is queued and resumes after its last stored point"),
-              (status = 409, description = "neither paused nor interrupted")))]
+#[utoipa::path(post, path = "/api/v1/sweeps/{id}/resume", operation_id = "sweep_resume", tag = "sweeps", params(("id" = i64, Path)),
+    responses((status = 202, description = "a paused sweep continues; an interrupted one is queued and resumes after its last stored point", body = SweepBody),
+              (status = 400, description = "id is not an integer", body = ErrorBody),
+              (status = 401, description = "no or wrong API key", body = ErrorBody),
+              (status = 404, description = "no such sweep", body = ErrorBody),
+              (status = 409, description = "neither paused nor interrupted", body = ErrorBody)))]
 pub async fn sweep_resume(
     State(s): State<AppState>,
     Path(id): Path<i64>,
-) -> ApiResult<(StatusCode, Json<Sweep>)> {
-    let (sweep, job) = sweep_job(&s, id).await?;
-    match job.state {
-        JobState::Running if s.queue.signal(job.id, Control::Run) => {}
-        JobState::Interrupted => {
-            s.queue.resume(job.id).await?;
-            s.store
-                .sweep_set_state(id, SweepState::Queued, None)
-                .await?;
-        }
-        _ => {
-            return Err(ApiError::Conflict(format!(
-                "sweep {id} is {}; only paused or interrupted sweeps resume",
-                sweep.state.as_str()
-            )));
-        }
-    }
-    Ok((StatusCode::ACCEPTED, Json(s.store.sweep_get(id).await?)))
+) -> ApiResult<(StatusCode, Json<SweepBody>)> {
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(s.service.sweep_resume(id).await?.into()),
+    ))
 }
 
-#[utoipa::path(post, path = "/api/v1/sweeps/{id}/abort", tag = "sweeps", params(("id" = i64, Path)),
-    responses((status = 202, description = "aborted (queued) or stopping after the motor is stopped (running)"),
-              (status = 409, description = "already finished")))]
-pub async fn sweep_abort(
+#[utoipa::path(post, path = "/api/v1/sweeps/{id}/cancel", operation_id = "sweep_cancel", tag = "sweeps", params(("id" = i64, Path)),
+    responses((status = 202, description = "aborted (queued or interrupted) or stopping after the motor is stopped (running)", body = SweepBody),
+              (status = 400, description = "id is not an integer", body = ErrorBody),
+              (status = 401, description = "no or wrong API key", body = ErrorBody),
+              (status = 404, description = "no such sweep", body = ErrorBody),
+              (status = 409, description = "already finished", body = ErrorBody)))]
+pub async fn sweep_cancel(
     State(s): State<AppState>,
     Path(id): Path<i64>,
-) -> ApiResult<(StatusCode, Json<Sweep>)> {
-    let (_, job) = sweep_job(&s, id).await?;
-    let job = s.queue.cancel(job.id).await?;
-    if job.state == JobState::Cancelled {
-        s.store
-            .sweep_set_state(id, SweepState::Aborted, Some("aborted before it ran"))
-            .await?;
-    } else {
-        // Running: stop the stage now rather than at the end of the current move.
-        s.instruments.stop_motor().await;
-    }
-    Ok((StatusCode::ACCEPTED, Json(s.store.sweep_get(id).await?)))
+) -> ApiResult<(StatusCode, Json<SweepBody>)> {
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(s.service.sweep_cancel(id).await?.into()),
+    ))
+}
+
+/// Deprecated: the old name of [`sweep_cancel`], kept for existing lab scripts.
+#[utoipa::path(post, path = "/api/v1/sweeps/{id}/abort", operation_id = "sweep_abort", tag = "sweeps", params(("id" = i64, Path)),
+    responses((status = 202, description = "as POST /api/v1/sweeps/{id}/cancel", body = SweepBody),
+              (status = 400, description = "id is not an integer", body = ErrorBody),
+              (status = 401, description = "no or wrong API key", body = ErrorBody),
+              (status = 404, description = "no such sweep", body = ErrorBody),
+              (status = 409, description = "already finished", body = ErrorBody)))]
+#[deprecated = "use POST /api/v1/sweeps/{id}/cancel"]
+pub async fn sweep_abort(
+    state: State<AppState>,
+    id: Path<i64>,
+) -> ApiResult<(StatusCode, Json<SweepBody>)> {
+    sweep_cancel(state, id).await
 }

@@ -1,31 +1,34 @@
 //! Durable job queue on a hand-written SQLite table (`jobs`, `job_history`).
 //!
-//! Core types: [`JobSpec`] (what to do, stored as JSON), [`Job`] (a row), [`JobState`] with its
-//! transition table in [`state`], [`Queue`] (enqueue, claim, finish, cancel, reorder, recover)
-//! and [`Control`], the cooperative signal a running job polls between safe points. Workers in
-//! [`worker`] claim jobs per [`Lane`]: instrument jobs one at a time, compute jobs on N blocking
-//! threads.
+//! Core types: [`JobSpec`] (what to do, stored as JSON, with the sweep or prediction it runs in
+//! the indexed `sweep_id` / `prediction_id` columns), [`Job`] (a row), [`JobState`] with its
+//! transition table in [`state`], [`Queue`] (enqueue, claim, finish, cancel, resume, reorder,
+//! recover) and [`Control`], the cooperative signal a running job polls between safe points.
+//! Jobs run per [`Lane`]: instrument jobs one at a time, compute jobs on N blocking threads (the
+//! worker loops are the service layer's).
 //!
-//! Flow: `enqueue` (queued) → `claim` (running; a control channel is registered) → the runner
+//! Flow: `enqueue` (queued) → `claim` (running; a control channel is opened) → the runner
 //! reports a [`JobOutcome`] → `finish` (succeeded | failed | cancelled | interrupted, or back to
 //! queued with backoff for a transient failure). On start-up [`Queue::recover`] marks jobs left
-//! running as interrupted; [`Queue::resume`] puts them back in the queue.
+//! running as interrupted; [`Queue::resume`] puts them back in the queue. State-changing
+//! operations run inside the caller's [`crate::store::Tx`], so the service commits a job's
+//! change together with its sweep's or prediction's, and publishes it as one event.
 //!
 //! Files: `job.rs` (the job types and their row mapping), `control.rs` (control channels),
 //! `ops.rs` (the [`Queue`] operations), `transition.rs` (the one state-change writer, taking a
-//! typed `Change`, and the history rows).
+//! typed [`Change`], and the history rows).
 
-pub mod compute;
 mod control;
 mod job;
 mod ops;
 pub mod state;
 mod transition;
-pub mod worker;
 
 pub use control::{Control, ControlRx};
 pub use job::{HistoryEntry, Job, JobOutcome, JobSpec, Lane, Progress};
+pub use ops::{Cancelled, Finished, JobFilter};
 pub use state::{ExitStatus, JobState};
+pub use transition::Change;
 
 use crate::store::{Store, StoreError};
 use control::Controls;
@@ -76,11 +79,12 @@ impl Queue {
     }
 
     /// Resolves when a job may have become ready (enqueue, resume, retry).
-    pub(crate) async fn woken(&self) {
+    pub async fn woken(&self) {
         self.wake.notified().await
     }
 
-    fn wake_workers(&self) {
+    /// Tells idle workers to look for a ready job (after committing an enqueue or resume).
+    pub fn wake_workers(&self) {
         self.wake.notify_waiters();
     }
 }

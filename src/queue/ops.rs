@@ -1,5 +1,11 @@
 //! The [`Queue`] operations: enqueue, look up, claim, finish, cancel, resume, reorder, report
 //! progress, recover at start-up. Every state change goes through [`Queue::transition`].
+//!
+//! Operations that change a job's state take the caller's [`Tx`] and return what they did; the
+//! caller commits and then calls the matching after-commit step (open or forget the control
+//! channel, wake workers, signal a running job). The service layer is that caller, so it can
+//! change a sweep's or prediction's state in the same transaction and publish one event. The
+//! `*_now` wrappers do both steps for jobs that have nothing to change alongside.
 
 use super::control::{Control, ControlRx};
 use super::job::{
@@ -8,35 +14,80 @@ use super::job::{
 use super::state::{self, JobState};
 use super::transition::{Change, history};
 use super::{Queue, QueueError};
-use crate::store::{StoreError, now_ms, to_json};
+use crate::store::{StoreError, Tx, now_ms, to_json};
 use sqlx::Row;
 use std::time::Duration;
 
+/// What [`Queue::finish`] decided.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Finished {
+    pub from: JobState,
+    pub to: JobState,
+    /// The history message (the error for a failure).
+    pub message: String,
+    /// When a retried job becomes claimable again, ms since the epoch.
+    pub not_before: Option<i64>,
+}
+
+/// What [`Queue::cancel`] did.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Cancelled {
+    /// The job was queued or interrupted and is now cancelled.
+    Now { from: JobState },
+    /// The job is running: `cancel_requested` is set; signal it after commit.
+    Requested,
+}
+
+/// A page of jobs, newest first by id.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct JobFilter {
+    pub state: Option<JobState>,
+    /// Only jobs with an id below this (the cursor of the previous page).
+    pub before: Option<i64>,
+    /// At most this many (0: no limit).
+    pub limit: u32,
+}
+
 impl Queue {
-    /// Adds a job at the back of its priority class.
-    pub async fn enqueue(&self, spec: JobSpec, priority: i64) -> Result<Job, QueueError> {
-        let now = now_ms();
-        let mut tx = self
-            .store
-            .pool()
-            .begin()
-            .await
-            .map_err(StoreError::db("enqueue job"))?;
+    /// Adds a job at the back of its priority class, inside `tx`; returns its id. Call
+    /// [`Queue::wake_workers`] after commit.
+    pub async fn enqueue(
+        &self,
+        tx: &mut Tx,
+        spec: &JobSpec,
+        priority: i64,
+    ) -> Result<i64, QueueError> {
+        let (sweep_id, prediction_id) = match *spec {
+            JobSpec::Sweep { sweep_id } => (Some(sweep_id), None),
+            JobSpec::Predict { prediction_id } => (None, Some(prediction_id)),
+            JobSpec::Home | JobSpec::Move { .. } => (None, None),
+        };
         let id: i64 = sqlx::query_scalar(
-            "INSERT INTO jobs (kind, lane, state, priority, position, payload, max_attempts, created_at)
-             VALUES (?, ?, 'queued', ?, (SELECT coalesce(max(position), 0) + 1 FROM jobs), ?, ?, ?) RETURNING id",
+            "INSERT INTO jobs (kind, lane, state, priority, position, payload, max_attempts, created_at,
+                               sweep_id, prediction_id)
+             VALUES (?, ?, 'queued', ?, (SELECT coalesce(max(position), 0) + 1 FROM jobs), ?, ?, ?, ?, ?)
+             RETURNING id",
         )
         .bind(spec.kind())
         .bind(spec.lane().as_str())
         .bind(priority)
-        .bind(to_json("job payload", &spec)?)
+        .bind(to_json("job payload", spec)?)
         .bind(self.max_attempts as i64)
-        .bind(now)
-        .fetch_one(&mut *tx)
+        .bind(now_ms())
+        .bind(sweep_id)
+        .bind(prediction_id)
+        .fetch_one(tx.conn())
         .await
         .map_err(StoreError::db("enqueue job"))?;
-        history(&mut tx, id, None, JobState::Queued, "enqueued").await?;
-        tx.commit().await.map_err(StoreError::db("enqueue job"))?;
+        history(tx.conn(), id, None, JobState::Queued, "enqueued").await?;
+        Ok(id)
+    }
+
+    /// [`Queue::enqueue`] in a transaction of its own, waking the workers.
+    pub async fn enqueue_now(&self, spec: JobSpec, priority: i64) -> Result<Job, QueueError> {
+        let mut tx = self.store.begin().await?;
+        let id = self.enqueue(&mut tx, &spec, priority).await?;
+        tx.commit().await?;
         tracing::info!(job = id, kind = spec.kind(), priority, "job queued");
         self.wake_workers();
         self.get(id).await
@@ -52,7 +103,19 @@ impl Queue {
         row_to_job(&r)
     }
 
-    /// Jobs in run order (ready ones first by priority and position), optionally of one state.
+    /// The job as `tx` sees it.
+    pub async fn get_in(&self, tx: &mut Tx, id: i64) -> Result<Job, QueueError> {
+        let r = sqlx::query("SELECT * FROM jobs WHERE id = ?")
+            .bind(id)
+            .fetch_optional(tx.conn())
+            .await
+            .map_err(StoreError::db("get job"))?
+            .ok_or(QueueError::NotFound { id })?;
+        row_to_job(&r)
+    }
+
+    /// Jobs in run order (running, then queued by priority and position, then the rest newest
+    /// first), optionally of one state.
     pub async fn list(&self, state: Option<JobState>) -> Result<Vec<Job>, QueueError> {
         let rows = sqlx::query(
             "SELECT * FROM jobs WHERE (?1 IS NULL OR state = ?1)
@@ -66,6 +129,40 @@ impl Queue {
         rows.iter().map(row_to_job).collect()
     }
 
+    /// One page of jobs, newest first (`before` is the id cursor).
+    pub async fn page(&self, f: JobFilter) -> Result<Vec<Job>, QueueError> {
+        let rows = sqlx::query(
+            "SELECT * FROM jobs WHERE (?1 IS NULL OR state = ?1) AND (?2 IS NULL OR id < ?2)
+             ORDER BY id DESC LIMIT ?3",
+        )
+        .bind(f.state.map(JobState::as_str))
+        .bind(f.before)
+        .bind(if f.limit == 0 { -1 } else { i64::from(f.limit) })
+        .fetch_all(self.store.pool())
+        .await
+        .map_err(StoreError::db("list jobs"))?;
+        rows.iter().map(row_to_job).collect()
+    }
+
+    /// Jobs per (lane, state), for metrics.
+    pub async fn counts(&self) -> Result<Vec<(Lane, JobState, i64)>, QueueError> {
+        let rows = sqlx::query("SELECT lane, state, count(*) AS n FROM jobs GROUP BY lane, state")
+            .fetch_all(self.store.pool())
+            .await
+            .map_err(StoreError::db("count jobs"))?;
+        let mut out = Vec::new();
+        for r in rows {
+            let lane = match r.get::<&str, _>("lane") {
+                "instrument" => Lane::Instrument,
+                _ => Lane::Compute,
+            };
+            if let Some(st) = JobState::parse(r.get::<&str, _>("state")) {
+                out.push((lane, st, r.get("n")));
+            }
+        }
+        Ok(out)
+    }
+
     pub async fn history(&self, id: i64) -> Result<Vec<HistoryEntry>, QueueError> {
         let rows = sqlx::query("SELECT * FROM job_history WHERE job_id = ? ORDER BY id")
             .bind(id)
@@ -75,30 +172,44 @@ impl Queue {
         Ok(rows.iter().map(row_to_history).collect())
     }
 
-    /// The latest job running or queued for a sweep.
+    /// The latest job of a sweep (an index lookup on `jobs.sweep_id`).
     pub async fn job_for_sweep(&self, sweep_id: i64) -> Result<Option<Job>, QueueError> {
-        let rows = sqlx::query("SELECT * FROM jobs WHERE kind = 'sweep' ORDER BY id DESC")
-            .fetch_all(self.store.pool())
+        let r = sqlx::query("SELECT * FROM jobs WHERE sweep_id = ? ORDER BY id DESC LIMIT 1")
+            .bind(sweep_id)
+            .fetch_optional(self.store.pool())
             .await
             .map_err(StoreError::db("find sweep job"))?;
-        for r in rows {
-            let job = row_to_job(&r)?;
-            if job.spec == (JobSpec::Sweep { sweep_id }) {
-                return Ok(Some(job));
-            }
-        }
-        Ok(None)
+        r.map(|r| row_to_job(&r)).transpose()
     }
 
-    /// Moves the next ready job of `lane` to running and registers its control channel.
-    pub async fn claim(&self, lane: Lane) -> Result<Option<(Job, ControlRx)>, QueueError> {
-        let now = now_ms();
-        let mut tx = self
-            .store
-            .pool()
-            .begin()
+    /// The latest job of a sweep as `tx` sees it.
+    pub async fn job_for_sweep_in(
+        &self,
+        tx: &mut Tx,
+        sweep_id: i64,
+    ) -> Result<Option<Job>, QueueError> {
+        let r = sqlx::query("SELECT * FROM jobs WHERE sweep_id = ? ORDER BY id DESC LIMIT 1")
+            .bind(sweep_id)
+            .fetch_optional(tx.conn())
             .await
-            .map_err(StoreError::db("claim job"))?;
+            .map_err(StoreError::db("find sweep job"))?;
+        r.map(|r| row_to_job(&r)).transpose()
+    }
+
+    /// The latest job of a prediction (an index lookup on `jobs.prediction_id`).
+    pub async fn job_for_prediction(&self, prediction_id: i64) -> Result<Option<Job>, QueueError> {
+        let r = sqlx::query("SELECT * FROM jobs WHERE prediction_id = ? ORDER BY id DESC LIMIT 1")
+            .bind(prediction_id)
+            .fetch_optional(self.store.pool())
+            .await
+            .map_err(StoreError::db("find prediction job"))?;
+        r.map(|r| row_to_job(&r)).transpose()
+    }
+
+    /// Moves the next ready job of `lane` to running inside `tx`. After commit, open its
+    /// control channel with [`Queue::open_control`].
+    pub async fn claim(&self, tx: &mut Tx, lane: Lane) -> Result<Option<Job>, QueueError> {
+        let now = now_ms();
         // One statement picks and marks the job, so two compute workers cannot take the same.
         let row = sqlx::query(
             "UPDATE jobs SET state = 'running', attempts = attempts + 1, started_at = ?1, not_before = NULL,
@@ -110,7 +221,7 @@ impl Queue {
         )
         .bind(now)
         .bind(lane.as_str())
-        .fetch_optional(&mut *tx)
+        .fetch_optional(tx.conn())
         .await
         .map_err(StoreError::db("claim job"))?;
         let Some(row) = row else {
@@ -120,28 +231,29 @@ impl Queue {
         let why = state::check(JobState::Queued, JobState::Running)
             .expect("queued -> running is allowed");
         history(
-            &mut tx,
+            tx.conn(),
             job.id,
             Some(JobState::Queued),
             JobState::Running,
             why,
         )
         .await?;
-        tx.commit().await.map_err(StoreError::db("claim job"))?;
-        tracing::info!(
-            job = job.id,
-            kind = job.spec.kind(),
-            attempt = job.attempts,
-            "job state changed: queued -> running"
-        );
-        let rx = self.controls.register(job.id);
-        Ok(Some((job, rx)))
+        Ok(Some(job))
     }
 
-    /// Records how a running job ended.
-    pub async fn finish(&self, id: i64, outcome: JobOutcome) -> Result<Job, QueueError> {
-        self.controls.remove(id);
-        let job = self.get(id).await?;
+    /// Opens the control channel of a job whose claim was committed.
+    pub fn open_control(&self, id: i64) -> ControlRx {
+        self.controls.register(id)
+    }
+
+    /// Records how a running job ended, inside `tx`; a transient failure with attempts left
+    /// goes back to queued with exponential backoff. After commit call [`Queue::finished`].
+    pub async fn finish(
+        &self,
+        tx: &mut Tx,
+        job: &Job,
+        outcome: JobOutcome,
+    ) -> Result<Finished, QueueError> {
         let (to, error, not_before, message) = match outcome {
             JobOutcome::Succeeded => (JobState::Succeeded, None, None, "finished".to_string()),
             JobOutcome::Cancelled => (
@@ -179,7 +291,8 @@ impl Queue {
             }
         };
         self.transition(
-            &job,
+            tx,
+            job,
             Change {
                 error: error.as_deref(),
                 not_before,
@@ -187,74 +300,77 @@ impl Queue {
             },
         )
         .await?;
-        if to == JobState::Queued {
-            // Wake a worker once the backoff has passed.
+        Ok(Finished {
+            from: job.state,
+            to,
+            message,
+            not_before,
+        })
+    }
+
+    /// After a committed [`Queue::finish`]: forgets the control channel and, for a retry,
+    /// wakes a worker once the backoff has passed.
+    pub fn finished(&self, id: i64, f: &Finished) {
+        self.controls.remove(id);
+        if f.to == JobState::Queued {
             let q = self.clone();
-            let delay = Duration::from_millis((not_before.unwrap_or(0) - now_ms()).max(0) as u64);
+            let delay = Duration::from_millis((f.not_before.unwrap_or(0) - now_ms()).max(0) as u64);
             tokio::spawn(async move {
                 tokio::time::sleep(delay).await;
                 q.wake_workers();
             });
         }
-        self.get(id).await
     }
 
-    /// Cancels a queued or interrupted job at once; asks a running one to stop at its next safe
-    /// point (it then reports [`JobOutcome::Cancelled`]).
-    pub async fn cancel(&self, id: i64) -> Result<Job, QueueError> {
-        let job = self.get(id).await?;
+    /// Cancels a queued or interrupted job at once; marks a running one `cancel_requested`
+    /// (signal it with [`Control::Cancel`] after commit; it then reports
+    /// [`JobOutcome::Cancelled`] at its next safe point).
+    pub async fn cancel(&self, tx: &mut Tx, job: &Job) -> Result<Cancelled, QueueError> {
         match job.state {
             JobState::Queued | JobState::Interrupted => {
                 self.transition(
-                    &job,
+                    tx,
+                    job,
                     Change::new(JobState::Cancelled, "cancelled by the operator"),
                 )
                 .await?;
+                Ok(Cancelled::Now { from: job.state })
             }
             JobState::Running => {
                 sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = ?")
-                    .bind(id)
-                    .execute(self.store.pool())
+                    .bind(job.id)
+                    .execute(tx.conn())
                     .await
                     .map_err(StoreError::db("cancel job"))?;
-                self.signal(id, Control::Cancel);
-                tracing::info!(job = id, "cancel requested for running job");
+                Ok(Cancelled::Requested)
             }
-            s => {
-                return Err(QueueError::Transition {
-                    id,
-                    state: s,
-                    to: JobState::Cancelled,
-                });
-            }
+            s => Err(QueueError::Transition {
+                id: job.id,
+                state: s,
+                to: JobState::Cancelled,
+            }),
         }
-        self.get(id).await
     }
 
-    /// Puts an interrupted job back in the queue (a sweep then resumes after its stored points).
-    pub async fn resume(&self, id: i64) -> Result<Job, QueueError> {
-        let job = self.get(id).await?;
+    /// Puts an interrupted job back in the queue with a fresh budget of attempts, inside `tx`
+    /// (a sweep then resumes after its stored points). Wake the workers after commit.
+    pub async fn resume(&self, tx: &mut Tx, job: &Job, message: &str) -> Result<(), QueueError> {
         // Running → queued is in the table for retries only; resuming is for interrupted jobs.
         if job.state != JobState::Interrupted {
             return Err(QueueError::Transition {
-                id,
+                id: job.id,
                 state: job.state,
                 to: JobState::Queued,
             });
         }
-        self.transition(
-            &job,
-            Change::new(JobState::Queued, "resumed by the operator"),
-        )
-        .await?;
-        // A resumed job gets a fresh budget of attempts.
+        self.transition(tx, job, Change::new(JobState::Queued, message))
+            .await?;
         sqlx::query("UPDATE jobs SET attempts = 0 WHERE id = ?")
-            .bind(id)
-            .execute(self.store.pool())
+            .bind(job.id)
+            .execute(tx.conn())
             .await
             .map_err(StoreError::db("resume job"))?;
-        self.wake_workers();
-        self.get(id).await
+        Ok(())
     }
 
     /// Sends a control signal to a running job; false if it is not running here.
@@ -274,25 +390,20 @@ impl Queue {
         priority: Option<i64>,
         before: Option<i64>,
     ) -> Result<Job, QueueError> {
-        let job = self.get(id).await?;
+        let mut tx = self.store.begin().await?;
+        let job = self.get_in(&mut tx, id).await?;
         if job.state != JobState::Queued {
             return Err(QueueError::Invalid {
                 id,
                 message: format!("only queued jobs can be reordered; it is {}", job.state),
             });
         }
-        let mut tx = self
-            .store
-            .pool()
-            .begin()
-            .await
-            .map_err(StoreError::db("reorder job"))?;
         let mut priority = priority.unwrap_or(job.priority);
         let mut position = job.position;
         if let Some(other) = before {
             let r = sqlx::query("SELECT priority, position, state FROM jobs WHERE id = ?")
                 .bind(other)
-                .fetch_optional(&mut *tx)
+                .fetch_optional(tx.conn())
                 .await
                 .map_err(StoreError::db("reorder job"))?
                 .ok_or(QueueError::NotFound { id: other })?;
@@ -307,7 +418,7 @@ impl Queue {
             // Make room: everything from `other` on moves one back.
             sqlx::query("UPDATE jobs SET position = position + 1 WHERE position >= ?")
                 .bind(position)
-                .execute(&mut *tx)
+                .execute(tx.conn())
                 .await
                 .map_err(StoreError::db("reorder job"))?;
         }
@@ -315,18 +426,18 @@ impl Queue {
             .bind(priority)
             .bind(position)
             .bind(id)
-            .execute(&mut *tx)
+            .execute(tx.conn())
             .await
             .map_err(StoreError::db("reorder job"))?;
         history(
-            &mut tx,
+            tx.conn(),
             id,
             Some(JobState::Queued),
             JobState::Queued,
             &format!("reordered: priority {priority}"),
         )
         .await?;
-        tx.commit().await.map_err(StoreError::db("reorder job"))?;
+        tx.commit().await?;
         self.get(id).await
     }
 
@@ -340,18 +451,23 @@ impl Queue {
         Ok(())
     }
 
-    /// Start-up: jobs the previous process left running are marked interrupted.
-    pub async fn recover(&self) -> Result<Vec<Job>, QueueError> {
-        let mut out = Vec::new();
-        for job in self.list(Some(JobState::Running)).await? {
+    /// Start-up, inside `tx`: jobs the previous process left running are marked interrupted;
+    /// returns them as they were (state running).
+    pub async fn recover(&self, tx: &mut Tx) -> Result<Vec<Job>, QueueError> {
+        let rows = sqlx::query("SELECT * FROM jobs WHERE state = 'running' ORDER BY id")
+            .fetch_all(tx.conn())
+            .await
+            .map_err(StoreError::db("recover jobs"))?;
+        let jobs = rows.iter().map(row_to_job).collect::<Result<Vec<_>, _>>()?;
+        for job in &jobs {
             self.transition(
-                &job,
+                tx,
+                job,
                 Change::new(JobState::Interrupted, "server stopped while it ran"),
             )
             .await?;
-            out.push(self.get(job.id).await?);
         }
-        Ok(out)
+        Ok(jobs)
     }
 }
 
@@ -367,11 +483,86 @@ mod tests {
         (Queue::new(store, 3, Duration::from_millis(0)), dir)
     }
 
-    /// A queued compute job for prediction `id` at `priority`.
-    async fn predict_job(q: &Queue, id: i64, priority: i64) -> Job {
-        q.enqueue(JobSpec::Predict { prediction_id: id }, priority)
+    /// A sample named `name` with one pending prediction (the job's link column is a foreign
+    /// key, so the prediction must exist); returns the prediction id.
+    async fn prediction_row(q: &Queue, name: &str) -> i64 {
+        let s = q
+            .store
+            .sample_create(crate::store::samples::NewSample {
+                name: name.into(),
+                material: "Al".into(),
+                notes: String::new(),
+            })
             .await
-            .unwrap()
+            .unwrap();
+        let mut tx = q.store.begin().await.unwrap();
+        let id = q
+            .store
+            .prediction_insert(&mut tx, s.id, "macf", &serde_json::json!({}), &[])
+            .await
+            .unwrap();
+        tx.commit().await.unwrap();
+        id
+    }
+
+    /// A queued compute job for a new prediction at `priority`.
+    async fn predict_job(q: &Queue, n: i64, priority: i64) -> Job {
+        let id = prediction_row(q, &format!("s{n}")).await;
+        let j = q
+            .enqueue_now(JobSpec::Predict { prediction_id: id }, priority)
+            .await
+            .unwrap();
+        assert_eq!(q.job_for_prediction(id).await.unwrap().unwrap().id, j.id);
+        j
+    }
+
+    // Each operation in a transaction of its own, as the service would do it.
+    impl Queue {
+        async fn claim_now(&self, lane: Lane) -> Result<Option<(Job, ControlRx)>, QueueError> {
+            let mut tx = self.store.begin().await?;
+            let job = self.claim(&mut tx, lane).await?;
+            tx.commit().await?;
+            Ok(job.map(|j| {
+                let rx = self.open_control(j.id);
+                (j, rx)
+            }))
+        }
+        async fn finish_now(&self, id: i64, outcome: JobOutcome) -> Result<Job, QueueError> {
+            let mut tx = self.store.begin().await?;
+            let job = self.get_in(&mut tx, id).await?;
+            let f = self.finish(&mut tx, &job, outcome).await?;
+            tx.commit().await?;
+            self.finished(id, &f);
+            self.get(id).await
+        }
+        async fn cancel_now(&self, id: i64) -> Result<Job, QueueError> {
+            let mut tx = self.store.begin().await?;
+            let job = self.get_in(&mut tx, id).await?;
+            let c = self.cancel(&mut tx, &job).await?;
+            tx.commit().await?;
+            if c == Cancelled::Requested {
+                self.signal(id, Control::Cancel);
+            }
+            self.get(id).await
+        }
+        async fn resume_now(&self, id: i64) -> Result<Job, QueueError> {
+            let mut tx = self.store.begin().await?;
+            let job = self.get_in(&mut tx, id).await?;
+            self.resume(&mut tx, &job, "resumed by the operator")
+                .await?;
+            tx.commit().await?;
+            self.get(id).await
+        }
+        async fn recover_now(&self) -> Result<Vec<Job>, QueueError> {
+            let mut tx = self.store.begin().await?;
+            let jobs = self.recover(&mut tx).await?;
+            tx.commit().await?;
+            let mut out = Vec::new();
+            for j in jobs {
+                out.push(self.get(j.id).await?);
+            }
+            Ok(out)
+        }
     }
 
     #[tokio::test]
@@ -380,16 +571,19 @@ mod tests {
         let a = predict_job(&q, 1, 0).await;
         let b = predict_job(&q, 2, 0).await;
         let c = predict_job(&q, 3, 5).await;
-        let h = q.enqueue(JobSpec::Home, 0).await.unwrap();
+        let h = q.enqueue_now(JobSpec::Home, 0).await.unwrap();
         let order: Vec<i64> = [
-            q.claim(Lane::Compute).await.unwrap().unwrap().0.id,
-            q.claim(Lane::Compute).await.unwrap().unwrap().0.id,
-            q.claim(Lane::Compute).await.unwrap().unwrap().0.id,
+            q.claim_now(Lane::Compute).await.unwrap().unwrap().0.id,
+            q.claim_now(Lane::Compute).await.unwrap().unwrap().0.id,
+            q.claim_now(Lane::Compute).await.unwrap().unwrap().0.id,
         ]
         .into();
         assert_eq!(order, vec![c.id, a.id, b.id]);
-        assert!(q.claim(Lane::Compute).await.unwrap().is_none());
-        assert_eq!(q.claim(Lane::Instrument).await.unwrap().unwrap().0.id, h.id);
+        assert!(q.claim_now(Lane::Compute).await.unwrap().is_none());
+        assert_eq!(
+            q.claim_now(Lane::Instrument).await.unwrap().unwrap().0.id,
+            h.id
+        );
     }
 
     #[tokio::test]
@@ -399,30 +593,36 @@ mod tests {
         let b = predict_job(&q, 2, 0).await;
         let c = predict_job(&q, 3, 0).await;
         q.reorder(c.id, None, Some(a.id)).await.unwrap();
-        let first = q.claim(Lane::Compute).await.unwrap().unwrap().0;
+        let first = q.claim_now(Lane::Compute).await.unwrap().unwrap().0;
         assert_eq!(first.id, c.id);
         let err = q.reorder(c.id, Some(1), None).await.unwrap_err();
         assert!(
             matches!(err, QueueError::Invalid { .. }),
             "running jobs are not reordered: {err}"
         );
-        assert_eq!(q.claim(Lane::Compute).await.unwrap().unwrap().0.id, a.id);
-        assert_eq!(q.claim(Lane::Compute).await.unwrap().unwrap().0.id, b.id);
+        assert_eq!(
+            q.claim_now(Lane::Compute).await.unwrap().unwrap().0.id,
+            a.id
+        );
+        assert_eq!(
+            q.claim_now(Lane::Compute).await.unwrap().unwrap().0.id,
+            b.id
+        );
     }
 
     #[tokio::test]
     async fn transient_failures_retry_until_attempts_run_out_and_history_keeps_errors() {
         let (q, _d) = queue().await;
-        let j = q.enqueue(JobSpec::Home, 0).await.unwrap();
+        let j = q.enqueue_now(JobSpec::Home, 0).await.unwrap();
         for attempt in 1..=3 {
             let (got, _) = q
-                .claim(Lane::Instrument)
+                .claim_now(Lane::Instrument)
                 .await
                 .unwrap()
                 .expect("ready (zero backoff)");
             assert_eq!(got.attempts, attempt);
             let after = q
-                .finish(
+                .finish_now(
                     j.id,
                     JobOutcome::Failed {
                         error: format!("timeout {attempt}"),
@@ -455,10 +655,10 @@ mod tests {
     async fn backoff_delays_the_retry() {
         let (store, _d) = temp_store().await;
         let q = Queue::new(store, 3, Duration::from_secs(3600));
-        let j = q.enqueue(JobSpec::Home, 0).await.unwrap();
-        q.claim(Lane::Instrument).await.unwrap().unwrap();
+        let j = q.enqueue_now(JobSpec::Home, 0).await.unwrap();
+        q.claim_now(Lane::Instrument).await.unwrap().unwrap();
         let after = q
-            .finish(
+            .finish_now(
                 j.id,
                 JobOutcome::Failed {
                     error: "busy".into(),
@@ -470,7 +670,7 @@ mod tests {
         assert_eq!(after.state, JobState::Queued);
         assert!(after.not_before.unwrap() > now_ms() + 3_000_000);
         assert!(
-            q.claim(Lane::Instrument).await.unwrap().is_none(),
+            q.claim_now(Lane::Instrument).await.unwrap().is_none(),
             "not before the backoff"
         );
     }
@@ -478,14 +678,14 @@ mod tests {
     #[tokio::test]
     async fn cancel_queued_at_once_and_running_cooperatively() {
         let (q, _d) = queue().await;
-        let a = q.enqueue(JobSpec::Home, 0).await.unwrap();
+        let a = q.enqueue_now(JobSpec::Home, 0).await.unwrap();
         let b = q
-            .enqueue(JobSpec::Move { position_deg: 3.0 }, 0)
+            .enqueue_now(JobSpec::Move { position_deg: 3.0 }, 0)
             .await
             .unwrap();
-        let (_, mut ctl) = q.claim(Lane::Instrument).await.unwrap().unwrap();
-        assert_eq!(q.cancel(b.id).await.unwrap().state, JobState::Cancelled);
-        let still = q.cancel(a.id).await.unwrap();
+        let (_, mut ctl) = q.claim_now(Lane::Instrument).await.unwrap().unwrap();
+        assert_eq!(q.cancel_now(b.id).await.unwrap().state, JobState::Cancelled);
+        let still = q.cancel_now(a.id).await.unwrap();
         assert_eq!(still.state, JobState::Running);
         assert!(still.cancel_requested);
         tokio::time::timeout(Duration::from_secs(5), ctl.changed())
@@ -493,13 +693,13 @@ mod tests {
             .unwrap()
             .unwrap();
         assert_eq!(*ctl.borrow(), Control::Cancel);
-        let done = q.finish(a.id, JobOutcome::Cancelled).await.unwrap();
+        let done = q.finish_now(a.id, JobOutcome::Cancelled).await.unwrap();
         assert_eq!(
             (done.state, done.exit_status),
             (JobState::Cancelled, Some(ExitStatus::Aborted))
         );
         assert!(matches!(
-            q.cancel(a.id).await,
+            q.cancel_now(a.id).await,
             Err(QueueError::Transition { .. })
         ));
     }
@@ -508,23 +708,49 @@ mod tests {
     async fn recovery_marks_running_jobs_interrupted_and_resume_requeues_them() {
         let (store, dir) = temp_store().await;
         let q = Queue::new(store.clone(), 3, Duration::ZERO);
-        let j = q.enqueue(JobSpec::Sweep { sweep_id: 7 }, 0).await.unwrap();
-        q.claim(Lane::Instrument).await.unwrap().unwrap();
+        let sample = store
+            .sample_create(crate::store::samples::NewSample {
+                name: "s".into(),
+                material: "Al".into(),
+                notes: String::new(),
+            })
+            .await
+            .unwrap();
+        let mut tx = store.begin().await.unwrap();
+        let sweep = store
+            .sweep_insert(
+                &mut tx,
+                &crate::store::sweeps::NewSweep {
+                    sample_id: sample.id,
+                    plan: &serde_json::json!({}),
+                    theta_v_deg: 24.6,
+                    azimuths_deg: &[0.0],
+                    total_steps: 1,
+                },
+            )
+            .await
+            .unwrap();
+        tx.commit().await.unwrap();
+        let j = q
+            .enqueue_now(JobSpec::Sweep { sweep_id: sweep }, 0)
+            .await
+            .unwrap();
+        q.claim_now(Lane::Instrument).await.unwrap().unwrap();
         // A new process on the same database.
         store.close().await;
         let store2 = Store::open(dir.path()).await.unwrap();
         let q2 = Queue::new(store2, 3, Duration::ZERO);
-        let rec = q2.recover().await.unwrap();
+        let rec = q2.recover_now().await.unwrap();
         assert_eq!(rec.len(), 1);
         assert_eq!(rec[0].state, JobState::Interrupted);
-        assert_eq!(q2.job_for_sweep(7).await.unwrap().unwrap().id, j.id);
-        assert_eq!(q2.resume(j.id).await.unwrap().state, JobState::Queued);
+        assert_eq!(q2.job_for_sweep(sweep).await.unwrap().unwrap().id, j.id);
+        assert_eq!(q2.resume_now(j.id).await.unwrap().state, JobState::Queued);
         assert_eq!(
-            q2.claim(Lane::Instrument).await.unwrap().unwrap().0.id,
+            q2.claim_now(Lane::Instrument).await.unwrap().unwrap().0.id,
             j.id
         );
         assert!(matches!(
-            q2.resume(j.id).await,
+            q2.resume_now(j.id).await,
             Err(QueueError::Transition { .. })
         ));
     }

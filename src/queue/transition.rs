@@ -3,16 +3,17 @@
 //! A change is described by a [`Change`] with named fields (target state, history message,
 //! error text, retry time, exit status); the transition checks it against the table in
 //! [`super::state`], updates the row optimistically (`WHERE state = <the state it was read
-//! in>`), appends history and logs, all in one transaction.
+//! in>`) and appends history, inside the caller's [`Tx`], so the service commits it together
+//! with the change of the job's sweep or prediction.
 
 use super::job::Job;
 use super::state::{self, ExitStatus, JobState};
 use super::{Queue, QueueError};
-use crate::store::{StoreError, now_ms};
+use crate::store::{StoreError, Tx, now_ms};
 
 /// One state change of a job, as [`Queue::transition`] writes it.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub(super) struct Change<'a> {
+pub struct Change<'a> {
     pub to: JobState,
     /// Kept in the history row.
     pub message: &'a str,
@@ -49,8 +50,14 @@ fn exit_status_str(e: ExitStatus) -> &'static str {
 
 impl Queue {
     /// The single writer of state changes: checks the table, updates optimistically (the row
-    /// must still be in `job.state`), logs and appends history, all in one transaction.
-    pub(super) async fn transition(&self, job: &Job, change: Change<'_>) -> Result<(), QueueError> {
+    /// must still be in `job.state`) and appends history, inside `tx`. Logged once committed
+    /// by whoever commits (the service publishes the change as an event).
+    pub(crate) async fn transition(
+        &self,
+        tx: &mut Tx,
+        job: &Job,
+        change: Change<'_>,
+    ) -> Result<(), QueueError> {
         let Change {
             to,
             message,
@@ -66,12 +73,6 @@ impl Queue {
             });
         }
         let now = now_ms();
-        let mut tx = self
-            .store
-            .pool()
-            .begin()
-            .await
-            .map_err(StoreError::db("change job state"))?;
         let done = sqlx::query(
             "UPDATE jobs SET state = ?1, error = coalesce(?4, error), not_before = ?5, exit_status = ?6,
                     finished_at = CASE WHEN ?6 IS NULL THEN finished_at ELSE ?7 END
@@ -84,23 +85,20 @@ impl Queue {
         .bind(not_before)
         .bind(exit_status.map(exit_status_str))
         .bind(now)
-        .execute(&mut *tx)
+        .execute(tx.conn())
         .await
         .map_err(StoreError::db("change job state"))?;
         if done.rows_affected() == 0 {
             // Someone else changed it first; report the state it is really in.
-            let current = self.get(job.id).await?;
+            let current = self.get_in(tx, job.id).await?;
             return Err(QueueError::Transition {
                 id: job.id,
                 state: current.state,
                 to,
             });
         }
-        history(&mut tx, job.id, Some(job.state), to, message).await?;
-        tx.commit()
-            .await
-            .map_err(StoreError::db("change job state"))?;
-        tracing::info!(job = job.id, kind = job.spec.kind(), from = %job.state, to = %to, message, "job state changed");
+        history(tx.conn(), job.id, Some(job.state), to, message).await?;
+        tracing::debug!(job = job.id, kind = job.spec.kind(), from = %job.state, to = %to, message, "job state change written");
         Ok(())
     }
 }

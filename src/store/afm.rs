@@ -173,9 +173,25 @@ impl Store {
             .map_err(StoreError::db("list AFM batches"))
     }
 
-    pub async fn afm_batch_list(&self, sample_id: i64) -> Result<Vec<AfmBatch>> {
+    /// A sample's batches newest first: at most `limit` with ids below `before`.
+    pub async fn afm_batch_list(
+        &self,
+        sample_id: i64,
+        before: Option<i64>,
+        limit: u32,
+    ) -> Result<Vec<AfmBatch>> {
+        let ids: Vec<i64> = sqlx::query_scalar(
+            "SELECT id FROM afm_batches WHERE sample_id = ?1 AND (?2 IS NULL OR id < ?2)
+             ORDER BY id DESC LIMIT ?3",
+        )
+        .bind(sample_id)
+        .bind(before)
+        .bind(i64::from(limit))
+        .fetch_all(self.pool())
+        .await
+        .map_err(StoreError::db("list AFM batches"))?;
         let mut out = Vec::new();
-        for id in self.afm_batch_ids(sample_id).await? {
+        for id in ids {
             out.push(self.afm_batch_get(id).await?);
         }
         Ok(out)

@@ -80,11 +80,20 @@ impl Store {
             })
     }
 
-    pub async fn calibration_list(&self) -> Result<Vec<Calibration>> {
-        let rows = sqlx::query("SELECT * FROM calibrations ORDER BY id DESC")
-            .fetch_all(self.pool())
-            .await
-            .map_err(StoreError::db("list calibrations"))?;
+    /// Calibrations newest first: at most `limit` with ids below `before`.
+    pub async fn calibration_list(
+        &self,
+        before: Option<i64>,
+        limit: u32,
+    ) -> Result<Vec<Calibration>> {
+        let rows = sqlx::query(
+            "SELECT * FROM calibrations WHERE (?1 IS NULL OR id < ?1) ORDER BY id DESC LIMIT ?2",
+        )
+        .bind(before)
+        .bind(i64::from(limit))
+        .fetch_all(self.pool())
+        .await
+        .map_err(StoreError::db("list calibrations"))?;
         Ok(rows.iter().map(row_to_calibration).collect())
     }
 

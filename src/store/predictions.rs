@@ -1,7 +1,7 @@
 //! Predictions: the request as submitted, then (once the compute job ran) the curves, the
 //! physics report and the CSV renderings.
 
-use super::{Result, Store, StoreError, from_json, now_ms, to_json};
+use super::{Result, Store, StoreError, Tx, from_json, now_ms, to_json};
 use serde::{Deserialize, Serialize};
 use sqlx::Row;
 
@@ -14,14 +14,14 @@ pub enum PredictionState {
 }
 
 impl PredictionState {
-    fn as_str(self) -> &'static str {
+    pub fn as_str(self) -> &'static str {
         match self {
             PredictionState::Pending => "pending",
             PredictionState::Done => "done",
             PredictionState::Failed => "failed",
         }
     }
-    fn parse(s: &str) -> Option<Self> {
+    pub fn parse(s: &str) -> Option<Self> {
         [
             PredictionState::Pending,
             PredictionState::Done,
@@ -79,6 +79,19 @@ pub enum CsvKind {
     Components,
 }
 
+/// A prediction ends once: only a pending one takes a result or a failure.
+fn pending_or_transition(rows: u64, id: i64, to: &'static str) -> Result<()> {
+    if rows == 0 {
+        return Err(StoreError::Transition {
+            what: "prediction",
+            id,
+            from: "not pending",
+            to,
+        });
+    }
+    Ok(())
+}
+
 fn row_to_prediction(r: &sqlx::sqlite::SqliteRow) -> Result<PredictionRow> {
     let state: String = r.get("state");
     Ok(PredictionRow {
@@ -104,14 +117,16 @@ fn row_to_prediction(r: &sqlx::sqlite::SqliteRow) -> Result<PredictionRow> {
 }
 
 impl Store {
-    pub async fn prediction_create(
+    /// Inserts a pending prediction inside `tx` (with its job, by the service); returns its id.
+    pub async fn prediction_insert(
         &self,
+        tx: &mut Tx,
         sample_id: i64,
         method: &str,
         params: &serde_json::Value,
         batch_ids: &[i64],
-    ) -> Result<PredictionRow> {
-        let id: i64 = sqlx::query_scalar(
+    ) -> Result<i64> {
+        sqlx::query_scalar(
             "INSERT INTO predictions (sample_id, method, params, batch_ids, state, created_at)
              VALUES (?, ?, ?, ?, 'pending', ?) RETURNING id",
         )
@@ -120,10 +135,9 @@ impl Store {
         .bind(to_json("prediction params", params)?)
         .bind(to_json("prediction batches", &batch_ids)?)
         .bind(now_ms())
-        .fetch_one(self.pool())
+        .fetch_one(tx.conn())
         .await
-        .map_err(StoreError::db("create prediction"))?;
-        self.prediction_get(id).await
+        .map_err(StoreError::db("create prediction"))
     }
 
     pub async fn prediction_get(&self, id: i64) -> Result<PredictionRow> {
@@ -139,28 +153,39 @@ impl Store {
         row_to_prediction(&r)
     }
 
-    pub async fn prediction_list(&self, sample_id: Option<i64>) -> Result<Vec<PredictionRow>> {
+    /// Predictions newest first: at most `limit` with ids below `before`.
+    pub async fn prediction_list(
+        &self,
+        sample_id: Option<i64>,
+        before: Option<i64>,
+        limit: u32,
+    ) -> Result<Vec<PredictionRow>> {
         let rows = sqlx::query(
-            "SELECT * FROM predictions WHERE (?1 IS NULL OR sample_id = ?1) ORDER BY id DESC",
+            "SELECT * FROM predictions WHERE (?1 IS NULL OR sample_id = ?1) AND (?2 IS NULL OR id < ?2)
+             ORDER BY id DESC LIMIT ?3",
         )
         .bind(sample_id)
+        .bind(before)
+        .bind(i64::from(limit))
         .fetch_all(self.pool())
         .await
         .map_err(StoreError::db("list predictions"))?;
         rows.iter().map(row_to_prediction).collect()
     }
 
+    /// Stores the result of a pending prediction (inside the transaction that ends its job).
     pub async fn prediction_finish(
         &self,
+        tx: &mut Tx,
         id: i64,
         result: &PredictedCurves,
         report: &serde_json::Value,
         csv: &str,
         csv_components: &str,
     ) -> Result<()> {
-        sqlx::query(
+        let done = sqlx::query(
             "UPDATE predictions SET state = 'done', result = ?, report = ?, csv = ?, csv_components = ?,
-             error = NULL, finished_at = ? WHERE id = ?",
+             error = NULL, finished_at = ? WHERE id = ? AND state = 'pending'",
         )
         .bind(to_json("prediction result", result)?)
         .bind(to_json("prediction report", report)?)
@@ -168,23 +193,25 @@ impl Store {
         .bind(csv_components)
         .bind(now_ms())
         .bind(id)
-        .execute(self.pool())
+        .execute(tx.conn())
         .await
         .map_err(StoreError::db("store prediction result"))?;
-        Ok(())
+        pending_or_transition(done.rows_affected(), id, "done")
     }
 
-    pub async fn prediction_fail(&self, id: i64, error: &str) -> Result<()> {
-        sqlx::query(
-            "UPDATE predictions SET state = 'failed', error = ?, finished_at = ? WHERE id = ?",
+    /// Marks a pending prediction failed (inside the transaction that ends its job).
+    pub async fn prediction_fail(&self, tx: &mut Tx, id: i64, error: &str) -> Result<()> {
+        let done = sqlx::query(
+            "UPDATE predictions SET state = 'failed', error = ?, finished_at = ?
+             WHERE id = ? AND state = 'pending'",
         )
         .bind(error)
         .bind(now_ms())
         .bind(id)
-        .execute(self.pool())
+        .execute(tx.conn())
         .await
         .map_err(StoreError::db("store prediction failure"))?;
-        Ok(())
+        pending_or_transition(done.rows_affected(), id, "failed")
     }
 
     /// The stored CSV text, `None` while the prediction is not done.

@@ -72,11 +72,16 @@ impl Store {
             .ok_or(StoreError::NotFound { what: "sample", id })
     }
 
-    pub async fn sample_list(&self) -> Result<Vec<Sample>> {
-        let rows = sqlx::query("SELECT * FROM samples ORDER BY id")
-            .fetch_all(self.pool())
-            .await
-            .map_err(StoreError::db("list samples"))?;
+    /// Samples newest first: at most `limit` with ids below `before`.
+    pub async fn sample_list(&self, before: Option<i64>, limit: u32) -> Result<Vec<Sample>> {
+        let rows = sqlx::query(
+            "SELECT * FROM samples WHERE (?1 IS NULL OR id < ?1) ORDER BY id DESC LIMIT ?2",
+        )
+        .bind(before)
+        .bind(i64::from(limit))
+        .fetch_all(self.pool())
+        .await
+        .map_err(StoreError::db("list samples"))?;
         Ok(rows.iter().map(row_to_sample).collect())
     }
 
@@ -162,7 +167,7 @@ mod tests {
             .await
             .unwrap();
         assert_eq!((u.name.as_str(), u.notes.as_str()), ("Al-1", "polished"));
-        assert_eq!(store.sample_list().await.unwrap().len(), 1);
+        assert_eq!(store.sample_list(None, 10).await.unwrap().len(), 1);
         store.sample_delete(s.id).await.unwrap();
         assert!(matches!(
             store.sample_get(s.id).await,

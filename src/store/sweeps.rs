@@ -2,56 +2,21 @@
 //! connection; `UNIQUE(sweep_id, step_index)` makes a duplicate point a hard error rather than
 //! a silent second row, and resumption starts after the stored steps.
 
-use super::{Result, Store, StoreError, from_json, now_ms, to_json};
+use super::sweep_state::{self, SweepState};
+use super::{Result, Store, StoreError, Tx, from_json, now_ms, to_json};
+use crate::instrument::camera::hdr::Roi;
 use serde::{Deserialize, Serialize};
 use sqlx::Row;
 
-/// Life of a sweep as the operator sees it (the job that runs it has its own states).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum SweepState {
-    Queued,
-    Running,
-    Paused,
-    Completed,
-    Aborted,
-    Failed,
-    Interrupted,
-}
-
-impl SweepState {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            SweepState::Queued => "queued",
-            SweepState::Running => "running",
-            SweepState::Paused => "paused",
-            SweepState::Completed => "completed",
-            SweepState::Aborted => "aborted",
-            SweepState::Failed => "failed",
-            SweepState::Interrupted => "interrupted",
-        }
-    }
-
-    pub fn parse(s: &str) -> Option<SweepState> {
-        [
-            SweepState::Queued,
-            SweepState::Running,
-            SweepState::Paused,
-            SweepState::Completed,
-            SweepState::Aborted,
-            SweepState::Failed,
-            SweepState::Interrupted,
-        ]
-        .into_iter()
-        .find(|v| v.as_str() == s)
-    }
-
-    pub fn is_final(self) -> bool {
-        matches!(
-            self,
-            SweepState::Completed | SweepState::Aborted | SweepState::Failed
-        )
-    }
+/// A sweep to insert, already validated and expanded by the service.
+#[derive(Clone, Debug)]
+pub struct NewSweep<'a> {
+    pub sample_id: i64,
+    /// The full plan (defaults merged with the request), stored as submitted.
+    pub plan: &'a serde_json::Value,
+    pub theta_v_deg: f64,
+    pub azimuths_deg: &'a [f64],
+    pub total_steps: usize,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -82,7 +47,8 @@ pub struct SweepPoint {
     pub flux: f64,
     pub sigma: f64,
     pub valid_pixels: i64,
-    pub roi: serde_json::Value,
+    /// The fixed ROI of the sweep, pixels of the green mosaic.
+    pub roi: Roi,
     pub frame_paths: Vec<String>,
     pub map_path: Option<String>,
     pub moved_at: i64,
@@ -109,28 +75,31 @@ fn row_to_sweep(r: &sqlx::sqlite::SqliteRow) -> Result<Sweep> {
 }
 
 impl Store {
-    pub async fn sweep_create(
-        &self,
-        sample_id: i64,
-        plan: &serde_json::Value,
-        theta_v_deg: f64,
-        azimuths_deg: &[f64],
-        total_steps: usize,
-    ) -> Result<Sweep> {
-        let id: i64 = sqlx::query_scalar(
+    /// Inserts a queued sweep inside `tx` (with its job, by the service); returns its id.
+    pub async fn sweep_insert(&self, tx: &mut Tx, new: &NewSweep<'_>) -> Result<i64> {
+        sqlx::query_scalar(
             "INSERT INTO sweeps (sample_id, plan, theta_v_deg, azimuths_deg, total_steps, state, created_at)
              VALUES (?, ?, ?, ?, ?, 'queued', ?) RETURNING id",
         )
-        .bind(sample_id)
-        .bind(to_json("sweep plan", plan)?)
-        .bind(theta_v_deg)
-        .bind(to_json("sweep azimuths", &azimuths_deg)?)
-        .bind(total_steps as i64)
+        .bind(new.sample_id)
+        .bind(to_json("sweep plan", new.plan)?)
+        .bind(new.theta_v_deg)
+        .bind(to_json("sweep azimuths", &new.azimuths_deg)?)
+        .bind(new.total_steps as i64)
         .bind(now_ms())
-        .fetch_one(self.pool())
+        .fetch_one(tx.conn())
         .await
-        .map_err(StoreError::db("create sweep"))?;
-        self.sweep_get(id).await
+        .map_err(|e| match StoreError::db("create sweep")(e) {
+            StoreError::Db { source: sqlx::Error::Database(d), .. }
+                if d.is_foreign_key_violation() =>
+            {
+                StoreError::NotFound {
+                    what: "sample",
+                    id: new.sample_id,
+                }
+            }
+            other => other,
+        })
     }
 
     pub async fn sweep_get(&self, id: i64) -> Result<Sweep> {
@@ -143,43 +112,67 @@ impl Store {
         row_to_sweep(&r)
     }
 
-    /// All sweeps, or those of one sample, newest first.
-    pub async fn sweep_list(&self, sample_id: Option<i64>) -> Result<Vec<Sweep>> {
+    /// All sweeps, or those of one sample, newest first: at most `limit` with ids below
+    /// `before`.
+    pub async fn sweep_list(
+        &self,
+        sample_id: Option<i64>,
+        before: Option<i64>,
+        limit: u32,
+    ) -> Result<Vec<Sweep>> {
         let rows = sqlx::query(SWEEP_LIST)
             .bind(sample_id)
+            .bind(before)
+            .bind(i64::from(limit))
             .fetch_all(self.pool())
             .await
             .map_err(StoreError::db("list sweeps"))?;
         rows.iter().map(row_to_sweep).collect()
     }
 
-    pub async fn sweep_set_state(
+    /// Moves sweep `id` to `to` inside `tx` if the table in [`sweep_state`] allows it from the
+    /// state it is in; returns that state. Stamps `started_at` on the first run and
+    /// `finished_at` on a final state; `error` replaces `last_error` when given. Only the
+    /// service layer calls this, together with the change of the sweep's job.
+    pub async fn sweep_transition(
         &self,
+        tx: &mut Tx,
         id: i64,
-        state: SweepState,
+        to: SweepState,
         error: Option<&str>,
-    ) -> Result<()> {
+    ) -> Result<SweepState> {
+        let state: String = sqlx::query_scalar("SELECT state FROM sweeps WHERE id = ?")
+            .bind(id)
+            .fetch_optional(tx.conn())
+            .await
+            .map_err(StoreError::db("read sweep state"))?
+            .ok_or(StoreError::NotFound { what: "sweep", id })?;
+        let from = SweepState::parse(&state)
+            .ok_or_else(|| StoreError::Conflict(format!("sweep {id} has unknown state {state}")))?;
+        if sweep_state::check(from, to).is_none() {
+            return Err(StoreError::Transition {
+                what: "sweep",
+                id,
+                from: from.as_str(),
+                to: to.as_str(),
+            });
+        }
         let now = now_ms();
-        let done = sqlx::query(
-            "UPDATE sweeps SET state = ?, last_error = coalesce(?, last_error),
-             started_at = CASE WHEN ? = 'running' THEN coalesce(started_at, ?) ELSE started_at END,
-             finished_at = CASE WHEN ? IN ('completed','aborted','failed') THEN ? ELSE NULL END
-             WHERE id = ?",
+        sqlx::query(
+            "UPDATE sweeps SET state = ?1, last_error = coalesce(?2, last_error),
+             started_at = CASE WHEN ?1 = 'running' THEN coalesce(started_at, ?3) ELSE started_at END,
+             finished_at = CASE WHEN ?1 IN ('completed','aborted','failed') THEN ?3 ELSE NULL END
+             WHERE id = ?4 AND state = ?5",
         )
-        .bind(state.as_str())
+        .bind(to.as_str())
         .bind(error)
-        .bind(state.as_str())
-        .bind(now)
-        .bind(state.as_str())
         .bind(now)
         .bind(id)
-        .execute(self.pool())
+        .bind(from.as_str())
+        .execute(tx.conn())
         .await
         .map_err(StoreError::db("set sweep state"))?;
-        if done.rows_affected() == 0 {
-            return Err(StoreError::NotFound { what: "sweep", id });
-        }
-        Ok(())
+        Ok(from)
     }
 
     /// Stores one point durably (FULL sync) before the executor moves on.
@@ -211,12 +204,28 @@ impl Store {
         Ok(())
     }
 
+    /// Every stored point in step order.
     pub async fn sweep_points(&self, sweep_id: i64) -> Result<Vec<SweepPoint>> {
-        let rows = sqlx::query("SELECT * FROM sweep_points WHERE sweep_id = ? ORDER BY step_index")
-            .bind(sweep_id)
-            .fetch_all(self.pool())
-            .await
-            .map_err(StoreError::db("list sweep points"))?;
+        self.sweep_points_page(sweep_id, None, u32::MAX).await
+    }
+
+    /// Stored points in step order: at most `limit` with step indices above `after`.
+    pub async fn sweep_points_page(
+        &self,
+        sweep_id: i64,
+        after: Option<i64>,
+        limit: u32,
+    ) -> Result<Vec<SweepPoint>> {
+        let rows = sqlx::query(
+            "SELECT * FROM sweep_points WHERE sweep_id = ?1 AND (?2 IS NULL OR step_index > ?2)
+             ORDER BY step_index LIMIT ?3",
+        )
+        .bind(sweep_id)
+        .bind(after)
+        .bind(i64::from(limit))
+        .fetch_all(self.pool())
+        .await
+        .map_err(StoreError::db("list sweep points"))?;
         rows.iter()
             .map(|r| {
                 Ok(SweepPoint {
@@ -239,6 +248,14 @@ impl Store {
             .collect()
     }
 
+    /// Points stored over all sweeps (for metrics).
+    pub async fn sweep_point_count(&self) -> Result<i64> {
+        sqlx::query_scalar("SELECT count(*) FROM sweep_points")
+            .fetch_one(self.pool())
+            .await
+            .map_err(StoreError::db("count sweep points"))
+    }
+
     /// Step indices already stored, ascending: what a resumed sweep skips.
     pub async fn sweep_stored_steps(&self, sweep_id: i64) -> Result<Vec<i64>> {
         sqlx::query_scalar(
@@ -257,7 +274,8 @@ const SWEEP_BY_ID: &str =
 
 const SWEEP_LIST: &str =
     "SELECT s.*, (SELECT count(*) FROM sweep_points p WHERE p.sweep_id = s.id) AS points_stored
-     FROM sweeps s WHERE (?1 IS NULL OR s.sample_id = ?1) ORDER BY s.id DESC";
+     FROM sweeps s WHERE (?1 IS NULL OR s.sample_id = ?1) AND (?2 IS NULL OR s.id < ?2)
+     ORDER BY s.id DESC LIMIT ?3";
 
 #[cfg(test)]
 mod tests {
@@ -276,7 +294,12 @@ mod tests {
             flux: 100.0 * step as f64,
             sigma: 1.0,
             valid_pixels: 400,
-            roi: serde_json::json!({"x": 0, "y": 0, "size": 20}),
+            roi: Roi {
+                x: 0,
+                y: 0,
+                w: 20,
+                h: 20,
+            },
             frame_paths: vec![format!("frames/{step}.dng")],
             map_path: None,
             moved_at: 1,
@@ -295,10 +318,23 @@ mod tests {
             })
             .await
             .unwrap();
-        let sw = store
-            .sweep_create(s.id, &serde_json::json!({}), 24.6, &[0.0], 3)
+        let mut tx = store.begin().await.unwrap();
+        let plan = serde_json::json!({});
+        let id = store
+            .sweep_insert(
+                &mut tx,
+                &NewSweep {
+                    sample_id: s.id,
+                    plan: &plan,
+                    theta_v_deg: 24.6,
+                    azimuths_deg: &[0.0],
+                    total_steps: 3,
+                },
+            )
             .await
             .unwrap();
+        tx.commit().await.unwrap();
+        let sw = store.sweep_get(id).await.unwrap();
         store.sweep_point_insert(sw.id, &point(0)).await.unwrap();
         store.sweep_point_insert(sw.id, &point(1)).await.unwrap();
         let dup = store
@@ -309,14 +345,52 @@ mod tests {
         assert_eq!(store.sweep_stored_steps(sw.id).await.unwrap(), vec![0, 1]);
         assert_eq!(store.sweep_points(sw.id).await.unwrap()[1], point(1));
         assert_eq!(store.sweep_get(sw.id).await.unwrap().points_stored, 2);
-        store
-            .sweep_set_state(sw.id, SweepState::Running, None)
+        let mut tx = store.begin().await.unwrap();
+        let from = store
+            .sweep_transition(&mut tx, sw.id, SweepState::Running, None)
             .await
             .unwrap();
+        tx.commit().await.unwrap();
+        assert_eq!(from, SweepState::Queued);
         let got = store.sweep_get(sw.id).await.unwrap();
         assert_eq!(got.state, SweepState::Running);
         assert!(got.started_at.is_some() && got.finished_at.is_none());
-        assert_eq!(store.sweep_list(Some(s.id)).await.unwrap().len(), 1);
-        assert_eq!(store.sweep_list(Some(s.id + 1)).await.unwrap().len(), 0);
+        // The table refuses what it does not list, and nothing is written.
+        let mut tx = store.begin().await.unwrap();
+        let e = store
+            .sweep_transition(&mut tx, sw.id, SweepState::Interrupted, None)
+            .await
+            .unwrap();
+        assert_eq!(e, SweepState::Running);
+        let e = store
+            .sweep_transition(&mut tx, sw.id, SweepState::Paused, None)
+            .await
+            .unwrap_err();
+        assert!(matches!(e, StoreError::Transition { .. }), "{e}");
+        drop(tx);
+        assert_eq!(
+            store.sweep_get(sw.id).await.unwrap().state,
+            SweepState::Running,
+            "a dropped transaction rolls back"
+        );
+        assert_eq!(
+            store.sweep_list(Some(s.id), None, 10).await.unwrap().len(),
+            1
+        );
+        assert_eq!(
+            store
+                .sweep_list(Some(s.id + 1), None, 10)
+                .await
+                .unwrap()
+                .len(),
+            0
+        );
+        assert_eq!(
+            store.sweep_list(None, Some(sw.id), 10).await.unwrap().len(),
+            0
+        );
+        let page = store.sweep_points_page(sw.id, Some(0), 1).await.unwrap();
+        assert_eq!(page.len(), 1);
+        assert_eq!(page[0].step_index, 1);
     }
 }

@@ -181,7 +181,12 @@ mod tests {
             flux,
             sigma,
             valid_pixels: 1,
-            roi: serde_json::Value::Null,
+            roi: crate::instrument::camera::hdr::Roi {
+                x: 0,
+                y: 0,
+                w: 1,
+                h: 1,
+            },
             frame_paths: vec![],
             map_path: None,
             moved_at: 0,

@@ -4,6 +4,10 @@
 //! device actors; [`Instruments`] is the pair plus the last error, shared with the API for
 //! status and emergency stop.
 
+use super::plan::BracketOverrides;
+use crate::instrument::camera::CameraError;
+use crate::instrument::camera::hdr::{HdrError, Roi};
+use crate::instrument::motor::{LimitViolation, MotorError};
 use serde::Serialize;
 use std::future::Future;
 use std::pin::Pin;
@@ -12,12 +16,35 @@ use std::time::SystemTime;
 
 pub type BoxFut<'a, T> = Pin<Box<dyn Future<Output = T> + Send + 'a>>;
 
-/// A device failure; `transient` ones (timeouts, busy) are worth a retry of the job.
-#[derive(Clone, Debug, PartialEq, thiserror::Error)]
-#[error("{message}")]
-pub struct DeviceError {
-    pub message: String,
-    pub transient: bool,
+/// A device failure, with the driver's own error kept; [`DeviceError::is_transient`] ones
+/// (timeouts, busy, a link being re-established) are worth a retry of the job.
+#[derive(Debug, thiserror::Error)]
+pub enum DeviceError {
+    #[error(transparent)]
+    Motor(#[from] MotorError),
+    #[error(transparent)]
+    Camera(#[from] CameraError),
+    #[error("HDR: {0}")]
+    Hdr(#[from] HdrError),
+    /// A move the stage limits refuse (checked before anything is sent).
+    #[error("refused: {0}")]
+    Limits(#[from] LimitViolation),
+    /// The exposure bracket of the plan does not combine with the camera's policy.
+    #[error("plan field bracket: {0}")]
+    Bracket(String),
+    #[error("{what} panicked: {detail}")]
+    Panicked { what: &'static str, detail: String },
+}
+
+impl DeviceError {
+    /// The drivers' own classification: motor link and reply losses, camera timeouts and busy.
+    pub fn is_transient(&self) -> bool {
+        match self {
+            DeviceError::Motor(e) => e.is_transient(),
+            DeviceError::Camera(e) => e.is_transient(),
+            _ => false,
+        }
+    }
 }
 
 /// A stage reading with its time.
@@ -53,7 +80,7 @@ pub struct Acquisition {
     pub flux: f64,
     pub sigma: f64,
     pub valid_pixels: i64,
-    pub roi: serde_json::Value,
+    pub roi: Roi,
     pub frames: Vec<FrameFile>,
     /// The linear intensity map, encoded for storage (e.g. 16-bit PNG), if the detector makes one.
     pub map: Option<FrameFile>,
@@ -67,15 +94,15 @@ pub trait Acquirer: Send {
 }
 
 pub trait Detector: Send + Sync {
-    /// Starts a sweep's acquisition with the plan's bracket policy JSON (`None`: default).
-    /// `roi` re-uses a stored ROI when a sweep resumes.
+    /// Starts a sweep's acquisition with the plan's bracket overrides (`None`: the camera's
+    /// policy). `roi` re-uses a stored ROI when a sweep resumes.
     fn start(
         &self,
-        bracket: Option<&serde_json::Value>,
-        roi: Option<serde_json::Value>,
+        bracket: Option<&BracketOverrides>,
+        roi: Option<Roi>,
     ) -> Result<Box<dyn Acquirer>, DeviceError>;
     /// Seconds one acquisition takes with this policy (exposures plus overhead), for estimates.
-    fn capture_time_s(&self, bracket: Option<&serde_json::Value>) -> Result<f64, String>;
+    fn capture_time_s(&self, bracket: Option<&BracketOverrides>) -> Result<f64, DeviceError>;
     /// Identification and health for the status endpoint.
     fn describe(&self) -> BoxFut<'_, Result<serde_json::Value, DeviceError>>;
 }
@@ -152,5 +179,100 @@ impl Instruments {
             tracing::error!(error = %e, "stage stop failed");
             self.record_error(&format!("stop failed: {e}"));
         }
+    }
+}
+
+/// Fake devices for tests of the executor and the service: a stage that records every command
+/// and reaches positions exactly, and a detector whose flux is 1000 + the stage position.
+#[cfg(test)]
+pub(crate) mod fakes {
+    use super::*;
+
+    #[derive(Default)]
+    pub struct Log {
+        pub moves: Mutex<Vec<f64>>,
+        pub stops: Mutex<u32>,
+    }
+
+    struct FakeStage(Arc<Log>);
+
+    fn at(p: f64) -> StageReading {
+        StageReading {
+            position_deg: p,
+            homed: true,
+            moving: false,
+            at: SystemTime::now(),
+        }
+    }
+
+    impl Stage for FakeStage {
+        fn move_to(&self, deg: f64) -> BoxFut<'_, Result<StageReading, DeviceError>> {
+            self.0.moves.lock().unwrap().push(deg);
+            Box::pin(async move { Ok(at(deg)) })
+        }
+        fn home(&self) -> BoxFut<'_, Result<StageReading, DeviceError>> {
+            Box::pin(async { Ok(at(0.0)) })
+        }
+        fn stop(&self) -> BoxFut<'_, Result<StageReading, DeviceError>> {
+            *self.0.stops.lock().unwrap() += 1;
+            Box::pin(async { Ok(at(0.0)) })
+        }
+        fn status(&self) -> BoxFut<'_, Result<StageReading, DeviceError>> {
+            let p = self.0.moves.lock().unwrap().last().copied().unwrap_or(0.0);
+            Box::pin(async move { Ok(at(p)) })
+        }
+    }
+
+    struct FakeDetector(Arc<Log>);
+    struct FakeAcq(Arc<Log>);
+
+    impl Acquirer for FakeAcq {
+        fn acquire(&mut self) -> BoxFut<'_, Result<Acquisition, DeviceError>> {
+            let p = self.0.moves.lock().unwrap().last().copied().unwrap_or(0.0);
+            Box::pin(async move {
+                Ok(Acquisition {
+                    exposures_s: vec![0.01],
+                    flux: 1000.0 + p,
+                    sigma: 1.0,
+                    valid_pixels: 4,
+                    roi: Roi {
+                        x: 1,
+                        y: 2,
+                        w: 3,
+                        h: 4,
+                    },
+                    frames: vec![FrameFile {
+                        file_name: "f.dng".into(),
+                        bytes: vec![1, 2, 3],
+                    }],
+                    map: None,
+                    captured_at: SystemTime::now(),
+                })
+            })
+        }
+    }
+
+    impl Detector for FakeDetector {
+        fn start(
+            &self,
+            _: Option<&BracketOverrides>,
+            _: Option<Roi>,
+        ) -> Result<Box<dyn Acquirer>, DeviceError> {
+            Ok(Box::new(FakeAcq(self.0.clone())))
+        }
+        fn capture_time_s(&self, _: Option<&BracketOverrides>) -> Result<f64, DeviceError> {
+            Ok(0.0)
+        }
+        fn describe(&self) -> BoxFut<'_, Result<serde_json::Value, DeviceError>> {
+            Box::pin(async { Ok(serde_json::Value::Null) })
+        }
+    }
+
+    pub fn fake_instruments(log: &Arc<Log>) -> Instruments {
+        Instruments::new(
+            Arc::new(FakeStage(log.clone())),
+            Arc::new(FakeDetector(log.clone())),
+            true,
+        )
     }
 }

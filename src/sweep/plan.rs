@@ -2,14 +2,20 @@
 //! with fine steps near specular (θl = −θv) and coarse steps elsewhere, blocked ranges where
 //! the source arm shadows the camera left out, for each sample azimuth and repeat.
 //!
-//! Flow: [`SweepPlan::from_json`] (defaults merged with the request, unknown keys refused) →
-//! [`SweepPlan::validate`] (numbers that make no sense) → [`SweepPlan::expand`] (the ordered
-//! [`Step`]s) → [`check_limits`] (soft limits and forbidden stage ranges, including the path
-//! between steps) and [`estimate_duration`]. Nothing here touches a device, which is what makes
-//! dry runs free. Angles in degrees, times in seconds.
+//! Flow: [`SweepPlan::with`] (the configured defaults with a request's typed [`PlanOverrides`])
+//! → [`SweepPlan::validate`] (numbers that make no sense) → [`SweepPlan::expand`] (the ordered
+//! [`Step`]s) → [`check_limits`] (the stage's [`Limits`]: soft limits and forbidden ranges,
+//! including the path between steps) and [`estimate_duration`]. Nothing here touches a device,
+//! which is what makes dry runs free. Angles in degrees, times in seconds.
+//!
+//! A range may be given either way round: `theta_l_from_deg`/`theta_l_to_deg` and each blocked
+//! `[a, b]` mean the angles between the two ends.
 //!
 //! The stage angle equals θl: stage zero puts the source on the sample normal.
 
+use crate::instrument::camera::bracket::BracketPolicy;
+use crate::instrument::motor::LimitViolation;
+pub use crate::instrument::motor::Limits;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -46,9 +52,77 @@ pub struct SweepPlan {
     /// Explicit θl list instead of the fine/coarse grid (blocked ranges still apply).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub theta_l_deg: Option<Vec<f64>>,
-    /// Exposure bracket policy of the camera, as its own JSON; `None` uses the camera default.
+    /// Changes to the camera's exposure bracket policy for this sweep; `None` uses it as
+    /// configured.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub bracket: Option<serde_json::Value>,
+    pub bracket: Option<BracketOverrides>,
+}
+
+/// Fields of the camera's [`BracketPolicy`] a plan may change; `None` keeps the configured one.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BracketOverrides {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub initial: Option<Vec<f64>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shutter_min_s: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shutter_max_s: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target_peak_fraction: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub headroom: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise_floor_dn: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub step_ratio: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_frames: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub snap_to_nikon: Option<bool>,
+}
+
+impl BracketOverrides {
+    /// `base` with these fields replaced, validated (the message names the field).
+    pub fn apply(&self, base: &BracketPolicy) -> Result<BracketPolicy, String> {
+        let mut p = base.clone();
+        if let Some(v) = &self.initial {
+            p.initial = v.clone();
+        }
+        macro_rules! set {
+            ($($f:ident),*) => { $( if let Some(v) = self.$f { p.$f = v; } )* };
+        }
+        set!(
+            shutter_min_s,
+            shutter_max_s,
+            target_peak_fraction,
+            headroom,
+            noise_floor_dn,
+            step_ratio,
+            max_frames,
+            snap_to_nikon
+        );
+        p.validate()?;
+        Ok(p)
+    }
+}
+
+/// The plan fields a sweep request may change; `None` keeps the configured default.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PlanOverrides {
+    pub theta_v_deg: Option<f64>,
+    pub theta_l_from_deg: Option<f64>,
+    pub theta_l_to_deg: Option<f64>,
+    pub fine_step_deg: Option<f64>,
+    pub coarse_step_deg: Option<f64>,
+    pub fine_half_width_deg: Option<f64>,
+    pub blocked_deg: Option<Vec<(f64, f64)>>,
+    pub azimuths_deg: Option<Vec<f64>>,
+    pub repeats: Option<u32>,
+    pub settle_s: Option<f64>,
+    pub pause_between_azimuths: Option<bool>,
+    pub theta_l_deg: Option<Vec<f64>>,
+    pub bracket: Option<BracketOverrides>,
 }
 
 /// One measurement: move to `theta_l_deg`, settle, capture the bracket, HDR, store, checkpoint.
@@ -60,88 +134,6 @@ pub struct Step {
     pub theta_l_deg: f64,
 }
 
-/// Travel limits of the stage, from the motor configuration.
-#[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct Limits {
-    pub soft_min_deg: f64,
-    pub soft_max_deg: f64,
-    pub forbidden_deg: Vec<(f64, f64)>,
-    pub velocity_deg_s: f64,
-    pub acceleration_deg_s2: f64,
-}
-
-impl Limits {
-    /// Reads the keys the motor driver documents in `[motor]`, with the driver defaults.
-    pub fn from_motor_table(t: &toml::Table) -> Result<Limits, PlanError> {
-        let num = |key: &'static str, default: f64| -> Result<f64, PlanError> {
-            match t.get(key) {
-                None => Ok(default),
-                Some(v) => v
-                    .as_float()
-                    .or_else(|| v.as_integer().map(|i| i as f64))
-                    .ok_or_else(|| PlanError::Field {
-                        field: key,
-                        message: format!("motor.{key} must be a number, got {v}"),
-                    }),
-            }
-        };
-        let pair = |v: &toml::Value| -> Option<(f64, f64)> {
-            let a = v.as_array()?;
-            let f = |x: &toml::Value| x.as_float().or_else(|| x.as_integer().map(|i| i as f64));
-            match a.as_slice() {
-                [lo, hi] => Some((f(lo)?, f(hi)?)),
-                _ => None,
-            }
-        };
-        let (soft_min_deg, soft_max_deg) = match t.get("soft_limits_deg") {
-            None => (-180.0, 180.0),
-            Some(v) => pair(v).ok_or_else(|| PlanError::Field {
-                field: "soft_limits_deg",
-                message: "motor.soft_limits_deg must be [min, max]".into(),
-            })?,
-        };
-        let forbidden_deg = match t.get("forbidden_deg") {
-            None => Vec::new(),
-            Some(toml::Value::Array(a)) => a
-                .iter()
-                .map(|v| {
-                    pair(v).ok_or_else(|| PlanError::Field {
-                        field: "forbidden_deg",
-                        message: "motor.forbidden_deg must be a list of [from, to]".into(),
-                    })
-                })
-                .collect::<Result<_, _>>()?,
-            Some(_) => {
-                return Err(PlanError::Field {
-                    field: "forbidden_deg",
-                    message: "must be a list of [from, to]".into(),
-                });
-            }
-        };
-        Ok(Limits {
-            soft_min_deg,
-            soft_max_deg,
-            forbidden_deg,
-            velocity_deg_s: num("velocity_deg_s", 10.0)?,
-            acceleration_deg_s2: num("acceleration_deg_s2", 10.0)?,
-        })
-    }
-
-    /// Time for a point-to-point move of `d` degrees with a trapezoidal velocity profile.
-    pub fn move_time_s(&self, d: f64) -> f64 {
-        let (v, a, d) = (
-            self.velocity_deg_s.max(1e-9),
-            self.acceleration_deg_s2.max(1e-9),
-            d.abs(),
-        );
-        if d * a < v * v {
-            2.0 * (d / a).sqrt() // triangle: never reaches cruise speed
-        } else {
-            d / v + v / a
-        }
-    }
-}
-
 /// Something the plan asks for that the stage must not do.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Violation {
@@ -151,23 +143,33 @@ pub struct Violation {
 }
 
 impl SweepPlan {
-    /// The defaults with the keys of `overrides` (a JSON object) replaced; unknown keys and
-    /// wrong types are errors naming the key.
-    pub fn from_json(
-        defaults: &SweepPlan,
-        overrides: &serde_json::Value,
-    ) -> Result<SweepPlan, PlanError> {
-        let mut base = serde_json::to_value(defaults).expect("plan serialises");
-        let (Some(b), Some(o)) = (base.as_object_mut(), overrides.as_object()) else {
-            return Err(PlanError::Shape("the plan must be a JSON object".into()));
-        };
-        for (k, v) in o {
-            b.insert(k.clone(), v.clone());
+    /// This plan (the configured defaults) with the request's overrides, validated.
+    pub fn with(&self, o: &PlanOverrides) -> Result<SweepPlan, PlanError> {
+        let mut p = self.clone();
+        macro_rules! set {
+            ($($f:ident),*) => { $( if let Some(v) = &o.$f { p.$f = v.clone(); } )* };
         }
-        let plan: SweepPlan =
-            serde_json::from_value(base).map_err(|e| PlanError::Shape(e.to_string()))?;
-        plan.validate()?;
-        Ok(plan)
+        set!(
+            theta_v_deg,
+            theta_l_from_deg,
+            theta_l_to_deg,
+            fine_step_deg,
+            coarse_step_deg,
+            fine_half_width_deg,
+            blocked_deg,
+            azimuths_deg,
+            repeats,
+            settle_s,
+            pause_between_azimuths
+        );
+        if o.theta_l_deg.is_some() {
+            p.theta_l_deg = o.theta_l_deg.clone();
+        }
+        if o.bracket.is_some() {
+            p.bracket = o.bracket.clone();
+        }
+        p.validate()?;
+        Ok(p)
     }
 
     /// Rejects numbers that cannot describe a sweep.
@@ -191,17 +193,13 @@ impl SweepPlan {
                 format!("{} is not a view angle in (-90, 90)", self.theta_v_deg),
             );
         }
-        if self.theta_l_from_deg > self.theta_l_to_deg {
-            return field(
-                "theta_l_from_deg",
-                format!(
-                    "from {} is above to {}",
-                    self.theta_l_from_deg, self.theta_l_to_deg
-                ),
-            );
-        }
-        if self.theta_l_from_deg < -90.0 || self.theta_l_to_deg > 90.0 {
-            return field("theta_l_to_deg", "θl must lie within [-90, 90]".into());
+        for (name, v) in [
+            ("theta_l_from_deg", self.theta_l_from_deg),
+            ("theta_l_to_deg", self.theta_l_to_deg),
+        ] {
+            if !(-90.0..=90.0).contains(&v) {
+                return field(name, format!("{v} is not an angle in [-90, 90]"));
+            }
         }
         if self.fine_step_deg <= 0.0 || self.coarse_step_deg <= 0.0 {
             return field("fine_step_deg", "step sizes must be positive".into());
@@ -227,7 +225,7 @@ impl SweepPlan {
         if let Some((lo, hi)) = self
             .blocked_deg
             .iter()
-            .find(|(lo, hi)| !(lo.is_finite() && hi.is_finite() && lo <= hi))
+            .find(|(lo, hi)| !(lo.is_finite() && hi.is_finite()))
         {
             return field("blocked_deg", format!("[{lo}, {hi}] is not a range"));
         }
@@ -258,15 +256,19 @@ impl SweepPlan {
     }
 
     fn blocked(&self, t: f64) -> bool {
-        self.blocked_deg
-            .iter()
-            .any(|&(lo, hi)| t >= lo - 1e-9 && t <= hi + 1e-9)
+        self.blocked_deg.iter().any(|&(a, b)| {
+            let (lo, hi) = (a.min(b), a.max(b));
+            t >= lo - 1e-9 && t <= hi + 1e-9
+        })
     }
 
     /// θl values of one pass, ascending, blocked ones left out. Fine points sit on a grid
     /// through specular, so the specular angle itself is always measured (unless blocked).
     pub fn angles(&self) -> Vec<f64> {
-        let (from, to) = (self.theta_l_from_deg, self.theta_l_to_deg);
+        let (from, to) = (
+            self.theta_l_from_deg.min(self.theta_l_to_deg),
+            self.theta_l_from_deg.max(self.theta_l_to_deg),
+        );
         let mut out: Vec<f64> = match &self.theta_l_deg {
             Some(list) => list.clone(),
             None => {
@@ -322,38 +324,29 @@ impl SweepPlan {
 
 /// Steps outside the soft limits or inside a forbidden range, and moves that would cross a
 /// forbidden range on the way (starting from `start_deg`, the stage position before the sweep).
+/// Uses the stage's own [`Limits`]; a move out of a range that a previous step was already
+/// reported inside is not reported again.
 pub fn check_limits(steps: &[Step], limits: &Limits, start_deg: f64) -> Vec<Violation> {
     let mut out = Vec::new();
     let mut prev = start_deg;
     for s in steps {
         let t = s.theta_l_deg;
-        if t < limits.soft_min_deg || t > limits.soft_max_deg {
+        let v = match limits.check_target(t) {
+            Err(v) => Some(v),
+            Ok(()) => limits
+                .crossed_leaving(prev, t)
+                .map(|range_deg| LimitViolation::Crosses {
+                    from_deg: prev,
+                    target_deg: t,
+                    range_deg,
+                }),
+        };
+        if let Some(v) = v {
             out.push(Violation {
                 step_index: Some(s.index),
                 theta_l_deg: t,
-                message: format!(
-                    "θl {t}° is outside the soft limits [{}, {}]°",
-                    limits.soft_min_deg, limits.soft_max_deg
-                ),
+                message: format!("θl {v}"),
             });
-        }
-        for &(lo, hi) in &limits.forbidden_deg {
-            let (a, b) = (prev.min(t), prev.max(t));
-            if t >= lo && t <= hi {
-                out.push(Violation {
-                    step_index: Some(s.index),
-                    theta_l_deg: t,
-                    message: format!("θl {t}° is inside the forbidden stage range [{lo}, {hi}]°"),
-                });
-            } else if a < hi && b > lo && !(prev >= lo && prev <= hi) {
-                out.push(Violation {
-                    step_index: Some(s.index),
-                    theta_l_deg: t,
-                    message: format!(
-                        "the move {prev}° → {t}° crosses the forbidden stage range [{lo}, {hi}]°"
-                    ),
-                });
-            }
         }
         prev = t;
     }
@@ -381,10 +374,25 @@ pub fn estimate_duration(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::Config;
 
+    /// The thesis set-up of `config/default.toml`'s `[sweep]` (the config module checks that
+    /// its table parses to a plan; this module does not depend on it).
     fn plan() -> SweepPlan {
-        Config::default().sweep
+        SweepPlan {
+            theta_v_deg: 24.6,
+            theta_l_from_deg: -90.0,
+            theta_l_to_deg: 90.0,
+            fine_step_deg: 0.5,
+            coarse_step_deg: 2.0,
+            fine_half_width_deg: 10.0,
+            blocked_deg: vec![(18.0, 31.0)],
+            azimuths_deg: vec![0.0],
+            repeats: 1,
+            settle_s: 0.5,
+            pause_between_azimuths: true,
+            theta_l_deg: None,
+            bracket: None,
+        }
     }
 
     fn limits() -> Limits {
@@ -447,24 +455,68 @@ mod tests {
     }
 
     #[test]
-    fn overrides_merge_and_unknown_or_bad_fields_are_named() {
-        let d = Config::default().sweep;
-        let p = SweepPlan::from_json(
-            &d,
-            &serde_json::json!({"theta_l_from_deg": -40, "theta_l_to_deg": -10}),
-        )
-        .unwrap();
-        assert_eq!(p.theta_l_from_deg, -40.0);
+    fn overrides_merge_and_bad_fields_are_named() {
+        let d = plan();
+        let p = d
+            .with(&PlanOverrides {
+                theta_l_from_deg: Some(-10.0),
+                theta_l_to_deg: Some(-40.0),
+                ..Default::default()
+            })
+            .unwrap();
+        assert_eq!(p.theta_l_from_deg, -10.0);
         assert_eq!(p.fine_step_deg, 0.5);
-        let e = SweepPlan::from_json(&d, &serde_json::json!({"theta_l_form_deg": 1})).unwrap_err();
-        assert!(e.to_string().contains("theta_l_form_deg"), "{e}");
-        let e = SweepPlan::from_json(&d, &serde_json::json!({"fine_step_deg": 0})).unwrap_err();
-        assert!(e.to_string().contains("fine_step_deg"), "{e}");
-        let e = SweepPlan::from_json(&d, &serde_json::json!({"fine_step_deg": 1e-6})).unwrap_err();
-        assert!(e.to_string().contains("limit"), "{e}");
-        let e =
-            SweepPlan::from_json(&d, &serde_json::json!({"theta_l_deg": [20, 25]})).unwrap_err();
-        assert!(e.to_string().contains("no steps"), "blocked list: {e}");
+        let reversed = p.angles();
+        let forward = d
+            .with(&PlanOverrides {
+                theta_l_from_deg: Some(-40.0),
+                theta_l_to_deg: Some(-10.0),
+                ..Default::default()
+            })
+            .unwrap()
+            .angles();
+        assert_eq!(reversed, forward, "a range means the same either way round");
+        let bad = |o: PlanOverrides| d.with(&o).unwrap_err().to_string();
+        let e = bad(PlanOverrides {
+            fine_step_deg: Some(0.0),
+            ..Default::default()
+        });
+        assert!(e.contains("fine_step_deg"), "{e}");
+        let e = bad(PlanOverrides {
+            fine_step_deg: Some(1e-6),
+            ..Default::default()
+        });
+        assert!(e.contains("limit"), "{e}");
+        let e = bad(PlanOverrides {
+            theta_l_deg: Some(vec![20.0, 25.0]),
+            ..Default::default()
+        });
+        assert!(e.contains("no steps"), "blocked list: {e}");
+        let e = bad(PlanOverrides {
+            theta_l_to_deg: Some(95.0),
+            ..Default::default()
+        });
+        assert!(e.contains("theta_l_to_deg"), "{e}");
+    }
+
+    #[test]
+    fn bracket_overrides_change_only_their_fields() {
+        let base = BracketPolicy::default();
+        let o = BracketOverrides {
+            headroom: Some(4.0),
+            max_frames: Some(3),
+            ..Default::default()
+        };
+        let p = o.apply(&base).unwrap();
+        assert_eq!((p.headroom, p.max_frames), (4.0, 3));
+        assert_eq!(p.initial, base.initial);
+        let e = BracketOverrides {
+            headroom: Some(0.5),
+            ..Default::default()
+        }
+        .apply(&base)
+        .unwrap_err();
+        assert!(e.contains("headroom"), "{e}");
     }
 
     #[test]
@@ -494,6 +546,7 @@ mod tests {
     fn duration_uses_trapezoid_and_triangle_move_profiles() {
         let l = limits(); // v = 10 °/s, a = 10 °/s²: cruise needs d >= v²/a = 10°
         assert!((l.move_time_s(40.0) - (4.0 + 1.0)).abs() < 1e-12);
+        assert_eq!(l.move_time_s(0.0), 0.0);
         assert!((l.move_time_s(2.5) - 2.0 * (0.25f64).sqrt()).abs() < 1e-12);
         let steps = vec![
             Step {

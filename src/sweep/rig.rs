@@ -9,16 +9,60 @@ use super::devices::{
     Acquirer, Acquisition, BoxFut, Detector, DeviceError, FrameFile, Instruments, Stage,
     StageReading,
 };
-use crate::config::{CameraBackendKind, Config};
+use super::plan::BracketOverrides;
 use crate::instrument::camera::bracket::BracketPolicy;
 use crate::instrument::camera::hdr::{self, FluxEstimate, HdrOptions, Roi};
 use crate::instrument::camera::sim::{SimCamera, SimCameraConfig};
-use crate::instrument::camera::{CameraConfig, CameraError, CameraHandle, RawFrame};
+use crate::instrument::camera::{CameraConfig, CameraHandle, RawFrame};
 use crate::instrument::motor::emulator::{Emulator, EmulatorConfig, EmulatorHandle};
 use crate::instrument::motor::{MotorConfig, MotorError, MotorHandle, MotorStatus};
 use crate::physics::{material, truth};
+use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use thiserror::Error;
+
+/// Which camera backend to open.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum CameraBackendKind {
+    Sim,
+    Gphoto2,
+}
+
+/// The synthetic surface seen by the simulated camera (the `[sim]` table).
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SimSurface {
+    pub sigma_um: f64,
+    pub correlation_um: f64,
+    pub material: String,
+    pub time_scale: f64,
+}
+
+/// Everything [`open`] needs, taken from the service configuration by its caller (this module
+/// does not know the configuration file).
+#[derive(Clone, Debug)]
+pub struct RigSettings {
+    /// A serial device path, or `sim` for the PTY emulator.
+    pub motor_port: String,
+    /// The driver settings, parsed and validated once.
+    pub motor: MotorConfig,
+    pub camera_backend: CameraBackendKind,
+    /// The camera module's own table (its `CameraConfig` keys, `[camera.sim]`, gphoto2 target).
+    pub camera: toml::Table,
+    /// Per-frame overhead beyond the exposure, s, for duration estimates.
+    pub camera_overhead_s: f64,
+    pub sim: SimSurface,
+    /// The fixed camera angle of the set-up (the simulated camera's specular), degrees.
+    pub theta_v_deg: f64,
+    pub wavelength_um: f64,
+}
+
+impl RigSettings {
+    pub fn motor_is_sim(&self) -> bool {
+        self.motor_port == "sim"
+    }
+}
 
 #[derive(Debug, Error)]
 pub enum RigError {
@@ -34,26 +78,6 @@ pub enum RigError {
     Sim(String),
     #[error("camera: {0}")]
     Camera(String),
-}
-
-fn motor_err(e: MotorError) -> DeviceError {
-    // A dropped link is transient too: the motor actor reconnects by itself, so a retried job
-    // finds the stage again (the driver's own classification, not a copy of it).
-    DeviceError {
-        transient: e.is_transient(),
-        message: e.to_string(),
-    }
-}
-
-fn camera_err(e: CameraError) -> DeviceError {
-    let transient = matches!(
-        e,
-        CameraError::Timeout { .. } | CameraError::Busy { .. } | CameraError::Io { .. }
-    );
-    DeviceError {
-        message: e.to_string(),
-        transient,
-    }
 }
 
 fn reading(s: MotorStatus) -> StageReading {
@@ -79,17 +103,35 @@ impl Stage for MotorStage {
                 .move_to(deg)
                 .await
                 .map(reading)
-                .map_err(motor_err)
+                .map_err(DeviceError::from)
         })
     }
     fn home(&self) -> BoxFut<'_, Result<StageReading, DeviceError>> {
-        Box::pin(async move { self.motor.home().await.map(reading).map_err(motor_err) })
+        Box::pin(async move {
+            self.motor
+                .home()
+                .await
+                .map(reading)
+                .map_err(DeviceError::from)
+        })
     }
     fn stop(&self) -> BoxFut<'_, Result<StageReading, DeviceError>> {
-        Box::pin(async move { self.motor.stop().await.map(reading).map_err(motor_err) })
+        Box::pin(async move {
+            self.motor
+                .stop()
+                .await
+                .map(reading)
+                .map_err(DeviceError::from)
+        })
     }
     fn status(&self) -> BoxFut<'_, Result<StageReading, DeviceError>> {
-        Box::pin(async move { self.motor.status().await.map(reading).map_err(motor_err) })
+        Box::pin(async move {
+            self.motor
+                .status()
+                .await
+                .map(reading)
+                .map_err(DeviceError::from)
+        })
     }
 }
 
@@ -101,23 +143,12 @@ pub struct CameraDetector {
 }
 
 impl CameraDetector {
-    /// The configured policy with the plan's overrides (a JSON object of policy fields).
-    fn policy(&self, bracket: Option<&serde_json::Value>) -> Result<BracketPolicy, String> {
-        let Some(over) = bracket else {
-            return Ok(self.cfg.bracket.clone());
-        };
-        let mut base = serde_json::to_value(&self.cfg.bracket).map_err(|e| e.to_string())?;
-        let (Some(b), Some(o)) = (base.as_object_mut(), over.as_object()) else {
-            return Err("plan field bracket must be a JSON object of bracket policy fields".into());
-        };
-        for (k, v) in o {
-            b.insert(k.clone(), v.clone());
+    /// The configured policy with the plan's overrides.
+    fn policy(&self, bracket: Option<&BracketOverrides>) -> Result<BracketPolicy, DeviceError> {
+        match bracket {
+            None => Ok(self.cfg.bracket.clone()),
+            Some(o) => o.apply(&self.cfg.bracket).map_err(DeviceError::Bracket),
         }
-        let p: BracketPolicy =
-            serde_json::from_value(base).map_err(|e| format!("plan field bracket: {e}"))?;
-        p.validate()
-            .map_err(|e| format!("plan field bracket: {e}"))?;
-        Ok(p)
     }
 }
 
@@ -138,7 +169,7 @@ impl Acquirer for CameraAcquirer {
             };
             let mut frames: Vec<RawFrame> = Vec::with_capacity(exposures.len());
             for &t in &exposures {
-                frames.push(self.camera.capture(t).await.map_err(camera_err)?);
+                frames.push(self.camera.capture(t).await.map_err(DeviceError::from)?);
             }
             let captured_at = frames
                 .last()
@@ -150,14 +181,10 @@ impl Acquirer for CameraAcquirer {
             let (est, map, roi) =
                 tokio::task::spawn_blocking(move || hdr::measure_with(&for_hdr, roi, &opts))
                     .await
-                    .map_err(|e| DeviceError {
-                        message: format!("HDR worker panicked: {e}"),
-                        transient: false,
-                    })?
-                    .map_err(|e| DeviceError {
-                        message: format!("HDR: {e}"),
-                        transient: false,
-                    })?;
+                    .map_err(|e| DeviceError::Panicked {
+                        what: "HDR worker",
+                        detail: e.to_string(),
+                    })??;
             self.roi = Some(roi);
             self.prev = Some((est, exposures.clone()));
             let mut npy = Vec::new();
@@ -176,7 +203,7 @@ impl Acquirer for CameraAcquirer {
                 flux: est.phi,
                 sigma: est.sigma,
                 valid_pixels: est.valid_pixels as i64,
-                roi: serde_json::to_value(roi).unwrap_or_default(),
+                roi,
                 frames: frames
                     .into_iter()
                     .map(|f| FrameFile {
@@ -194,21 +221,10 @@ impl Acquirer for CameraAcquirer {
 impl Detector for CameraDetector {
     fn start(
         &self,
-        bracket: Option<&serde_json::Value>,
-        roi: Option<serde_json::Value>,
+        bracket: Option<&BracketOverrides>,
+        roi: Option<Roi>,
     ) -> Result<Box<dyn Acquirer>, DeviceError> {
-        let bad = |message: String| DeviceError {
-            message,
-            transient: false,
-        };
-        let policy = self.policy(bracket).map_err(bad)?;
-        let roi = match roi {
-            Some(v) => Some(
-                serde_json::from_value::<Roi>(v)
-                    .map_err(|e| bad(format!("stored ROI unreadable: {e}")))?,
-            ),
-            None => None,
-        };
+        let policy = self.policy(bracket)?;
         Ok(Box::new(CameraAcquirer {
             camera: self.camera.clone(),
             policy,
@@ -218,15 +234,15 @@ impl Detector for CameraDetector {
         }))
     }
 
-    fn capture_time_s(&self, bracket: Option<&serde_json::Value>) -> Result<f64, String> {
+    fn capture_time_s(&self, bracket: Option<&BracketOverrides>) -> Result<f64, DeviceError> {
         let first = self.policy(bracket)?.first();
         Ok(first.iter().sum::<f64>() + first.len() as f64 * self.overhead_s)
     }
 
     fn describe(&self) -> BoxFut<'_, Result<serde_json::Value, DeviceError>> {
         Box::pin(async move {
-            let info = self.camera.identify().await.map_err(camera_err)?;
-            let health = self.camera.health().await.map_err(camera_err)?;
+            let info = self.camera.identify().await.map_err(DeviceError::from)?;
+            let health = self.camera.health().await.map_err(DeviceError::from)?;
             Ok(serde_json::json!({ "info": info, "health": health }))
         })
     }
@@ -234,15 +250,15 @@ impl Detector for CameraDetector {
 
 /// Φ of the simulated surface, normalised to 1 at specular so the simulated camera's
 /// `peak_dn_per_s` sets the brightness. Angles in degrees at this interface.
-fn sim_reflectance(cfg: &Config) -> Result<Arc<dyn Fn(f64) -> f64 + Send + Sync>, RigError> {
+fn sim_reflectance(cfg: &RigSettings) -> Result<Arc<dyn Fn(f64) -> f64 + Send + Sync>, RigError> {
     let sim = cfg.sim.clone();
-    let wavelength = cfg.optics.wavelength_um;
+    let wavelength = cfg.wavelength_um;
     let mat = material::lookup(&sim.material)
         .ok_or_else(|| RigError::Sim(format!("unknown material {:?}", sim.material)))?;
     let index = mat
         .index_at(wavelength)
         .map_err(|e| RigError::Sim(e.to_string()))?;
-    let theta_v = cfg.sweep.theta_v_deg.to_radians();
+    let theta_v = cfg.theta_v_deg.to_radians();
     // Eq. 4.6 via the Beckmann-Kirchhoff series; the coherent window is left out (window 0).
     let phi = move |theta_l_deg: f64| {
         truth::beckmann_flux(
@@ -255,7 +271,7 @@ fn sim_reflectance(cfg: &Config) -> Result<Arc<dyn Fn(f64) -> f64 + Send + Sync>
             0.0,
         )
     };
-    let peak = phi(-cfg.sweep.theta_v_deg);
+    let peak = phi(-cfg.theta_v_deg);
     if !(peak.is_finite() && peak > 0.0) {
         return Err(RigError::Sim(format!(
             "the simulated surface gives Φ = {peak} at specular"
@@ -272,14 +288,12 @@ fn sim_reflectance(cfg: &Config) -> Result<Arc<dyn Fn(f64) -> f64 + Send + Sync>
 }
 
 /// Opens the configured motor and camera (emulated / simulated ones for `sim`).
-pub async fn open(cfg: &Config) -> Result<Instruments, RigError> {
-    let motor_cfg: MotorConfig = toml::Value::Table(cfg.motor.driver.clone())
-        .try_into()
-        .map_err(|e: toml::de::Error| RigError::MotorConfig(e.to_string()))?;
+pub async fn open(cfg: &RigSettings) -> Result<Instruments, RigError> {
+    let motor_cfg = cfg.motor.clone();
     motor_cfg
         .validate()
         .map_err(|e| RigError::MotorConfig(e.to_string()))?;
-    let mut camera_table = cfg.camera.driver.clone();
+    let mut camera_table = cfg.camera.clone();
     let sim_table = camera_table.remove("sim");
     let text = |v: Option<toml::Value>| {
         v.and_then(|v| v.as_str().map(str::to_string))
@@ -294,7 +308,7 @@ pub async fn open(cfg: &Config) -> Result<Instruments, RigError> {
         .validate()
         .map_err(|e| RigError::CameraConfig(e.to_string()))?;
 
-    let (port, emulator) = if cfg.motor.is_sim() {
+    let (port, emulator) = if cfg.motor_is_sim() {
         let emu = Emulator::spawn(EmulatorConfig {
             counts_per_degree: motor_cfg.counts_per_degree,
             time_scale: cfg.sim.time_scale,
@@ -305,7 +319,7 @@ pub async fn open(cfg: &Config) -> Result<Instruments, RigError> {
         tracing::info!(pty = %path, "motor: APT emulator on a pseudo-terminal");
         (path, Some(Arc::new(emu)))
     } else {
-        (cfg.motor.port.clone(), None)
+        (cfg.motor_port.clone(), None)
     };
     let motor = MotorHandle::connect(&port, motor_cfg)
         .await
@@ -314,7 +328,7 @@ pub async fn open(cfg: &Config) -> Result<Instruments, RigError> {
             source,
         })?;
 
-    let camera = match cfg.camera.backend {
+    let camera = match cfg.camera_backend {
         CameraBackendKind::Sim => {
             let sim_cfg: SimCameraConfig = match sim_table {
                 Some(t) => t.try_into().map_err(|e: toml::de::Error| {
@@ -343,7 +357,7 @@ pub async fn open(cfg: &Config) -> Result<Instruments, RigError> {
         .configure(&cam_cfg)
         .await
         .map_err(|e| RigError::Camera(e.to_string()))?;
-    let simulated = emulator.is_some() || cfg.camera.backend == CameraBackendKind::Sim;
+    let simulated = emulator.is_some() || cfg.camera_backend == CameraBackendKind::Sim;
     let stage = MotorStage {
         motor,
         _emulator: emulator,
@@ -351,7 +365,7 @@ pub async fn open(cfg: &Config) -> Result<Instruments, RigError> {
     let detector = CameraDetector {
         camera,
         cfg: cam_cfg,
-        overhead_s: cfg.camera.overhead_s,
+        overhead_s: cfg.camera_overhead_s,
     };
     Ok(Instruments::new(
         Arc::new(stage),

@@ -218,7 +218,7 @@ async fn sample_upload_sweep_predict_plot_and_calibrate_over_http() {
     let points = api
         .get_json(&format!("/api/v1/sweeps/{sweep}/points"))
         .await;
-    let points = points.as_array().unwrap();
+    let points = points["items"].as_array().unwrap();
     assert_eq!(points.len(), angles.len());
     for (p, a) in points.iter().zip(&angles) {
         assert!(
@@ -401,7 +401,7 @@ async fn sample_upload_sweep_predict_plot_and_calibrate_over_http() {
         .await;
     assert_eq!(
         r.status(),
-        StatusCode::BAD_REQUEST,
+        StatusCode::UNPROCESSABLE_ENTITY,
         "outside the soft limits"
     );
     timeout(Duration::from_secs(90), srv.shutdown())
@@ -498,7 +498,7 @@ async fn mutations_need_a_key_and_reads_are_open_by_default() {
         .unwrap();
     assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
     assert_eq!(
-        api.get_json("/api/v1/samples").await,
+        api.get_json("/api/v1/samples").await["items"],
         json!([]),
         "nothing was created"
     );
@@ -547,7 +547,7 @@ async fn a_bad_file_rejects_the_whole_upload_and_stores_nothing() {
         ],
     )
     .await;
-    assert_eq!(r.status(), StatusCode::BAD_REQUEST);
+    assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
     let e: Value = r.json().await.unwrap();
     let msg = e["error"]["message"].as_str().unwrap();
     assert!(
@@ -560,16 +560,16 @@ async fn a_bad_file_rejects_the_whole_upload_and_stores_nothing() {
         vec![("good.gsf", synthetic_gsf(1)), ("cut.x3p", truncated)],
     )
     .await;
-    assert_eq!(r.status(), StatusCode::BAD_REQUEST);
+    assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
     let e: Value = r.json().await.unwrap();
     assert!(
         e["error"]["message"].as_str().unwrap().contains("cut.x3p"),
         "{e}"
     );
     let r = upload(&api, sample, vec![]).await;
-    assert_eq!(r.status(), StatusCode::BAD_REQUEST);
+    assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
     assert_eq!(
-        api.get_json(&format!("/api/v1/samples/{sample}/afm")).await,
+        api.get_json(&format!("/api/v1/samples/{sample}/afm")).await["items"],
         json!([])
     );
     assert!(
@@ -619,18 +619,18 @@ async fn dry_run_expands_the_plan_and_limit_violations_refuse_the_sweep() {
     assert!(dry["violations"].as_array().unwrap().is_empty());
     assert!(dry["estimated_duration_s"].as_f64().unwrap() > steps.len() as f64 * 0.5);
     assert_eq!(
-        api.get_json("/api/v1/sweeps").await,
+        api.get_json("/api/v1/sweeps").await["items"],
         json!([]),
         "a dry run stores nothing"
     );
-    // Numbers that cannot describe a sweep are a 400 naming the field.
+    // Numbers that cannot describe a sweep are a 422 naming the field.
     let r = api
         .post(
             "/api/v1/sweeps",
             json!({"sample_id": sample, "plan": {"fine_step_deg": -1}}),
         )
         .await;
-    assert_eq!(r.status(), StatusCode::BAD_REQUEST);
+    assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
     let e: Value = r.json().await.unwrap();
     assert!(
         e["error"]["message"]
@@ -646,10 +646,7 @@ async fn dry_run_expands_the_plan_and_limit_violations_refuse_the_sweep() {
     // With a forbidden stage range configured, the dry run lists the violations and a real
     // submission is refused with 422 and the same list.
     let mut cfg = test_config(dir.path());
-    cfg.motor.driver.insert(
-        "forbidden_deg".into(),
-        toml::Value::try_from(vec![vec![-30.0, -28.0]]).unwrap(),
-    );
+    cfg.motor.driver.forbidden_deg = vec![(-30.0, -28.0)];
     let srv = timeout(Duration::from_secs(60), server::start(cfg))
         .await
         .unwrap()
@@ -675,7 +672,7 @@ async fn dry_run_expands_the_plan_and_limit_violations_refuse_the_sweep() {
     assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
     let e: Value = r.json().await.unwrap();
     assert_eq!(e["error"]["details"].as_array().unwrap().len(), 2);
-    assert_eq!(api.get_json("/api/v1/sweeps").await, json!([]));
+    assert_eq!(api.get_json("/api/v1/sweeps").await["items"], json!([]));
     timeout(Duration::from_secs(30), srv.shutdown())
         .await
         .unwrap();
@@ -755,7 +752,7 @@ async fn sigkill_mid_sweep_then_resume_loses_and_duplicates_no_point() {
     let before = api
         .get_json(&format!("/api/v1/sweeps/{sweep}/points"))
         .await;
-    let before = before.as_array().unwrap().clone();
+    let before = before["items"].as_array().unwrap().clone();
     let n0 = before.len();
     assert!(
         n0 >= 4 && n0 < angles.len(),
@@ -777,7 +774,7 @@ async fn sigkill_mid_sweep_then_resume_loses_and_duplicates_no_point() {
     let after = api
         .get_json(&format!("/api/v1/sweeps/{sweep}/points"))
         .await;
-    let after = after.as_array().unwrap();
+    let after = after["items"].as_array().unwrap();
     let steps: Vec<i64> = after
         .iter()
         .map(|p| p["step_index"].as_i64().unwrap())

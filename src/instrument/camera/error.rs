@@ -56,6 +56,16 @@ impl CameraError {
     pub fn is_busy(&self) -> bool {
         matches!(self, CameraError::Busy { .. })
     }
+
+    /// Whether a job that failed with this may succeed when simply run again later: a hung or
+    /// busy camera, a USB transfer that failed. Settings, refusals and a missing camera need a
+    /// change first.
+    pub fn is_transient(&self) -> bool {
+        matches!(
+            self,
+            CameraError::Timeout { .. } | CameraError::Busy { .. } | CameraError::Io { .. }
+        )
+    }
 }
 
 /// libgphoto2 result codes (`gphoto2-result.h`, `gphoto2-port-result.h`); stable ABI values.

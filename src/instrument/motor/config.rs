@@ -1,7 +1,12 @@
-//! Motor configuration, unit scaling (degrees ⇄ APT counts) and the motion-time model that
-//! move timeouts are derived from.
+//! Motor configuration, unit scaling (degrees ⇄ APT counts), the travel [`Limits`] and the
+//! motion-time model that move timeouts are derived from.
+//!
+//! [`MotorConfig`] is parsed once, from the `[motor]` table of the service configuration or
+//! the `gonio motor` flags, and [`MotorConfig::limits`] is the one copy of the travel limits:
+//! the driver refuses moves with it, the sweep plan's dry-run check and the API's move check
+//! use the same value, so they cannot disagree on a default.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use std::time::Duration;
 
 /// Sampling interval of the TDC001 servo loop, s: T = 2048 / 6e6 (protocol document, "DC servo
@@ -10,7 +15,7 @@ pub const SERVO_PERIOD_S: f64 = 2048.0 / 6.0e6;
 
 /// Settings of the rotation stage and its controller. Degrees at this interface; the driver
 /// converts to counts with [`Scaling`].
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MotorConfig {
     /// Encoder counts per degree of stage rotation. 1638.4 for the CR1-Z7 by Thorlabs' stage
@@ -41,8 +46,8 @@ impl Default for MotorConfig {
     fn default() -> Self {
         MotorConfig {
             counts_per_degree: 1638.4,
-            velocity_deg_s: 5.0,
-            acceleration_deg_s2: 5.0,
+            velocity_deg_s: 10.0,
+            acceleration_deg_s2: 10.0,
             home_velocity_deg_s: 5.0,
             soft_limits_deg: (-180.0, 180.0),
             forbidden_deg: Vec::new(),
@@ -54,7 +59,7 @@ impl Default for MotorConfig {
 }
 
 /// Every bound the driver puts on waiting, seconds.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Timeouts {
     /// Wait for the reply to one request (HW_GET_INFO, GET_VELPARAMS, status…).
@@ -192,11 +197,131 @@ impl MotorConfig {
         Ok(())
     }
 
+    /// The travel limits and motion parameters of this stage.
+    pub fn limits(&self) -> Limits {
+        Limits {
+            soft_min_deg: self.soft_limits_deg.0,
+            soft_max_deg: self.soft_limits_deg.1,
+            forbidden_deg: self.forbidden_deg.clone(),
+            velocity_deg_s: self.velocity_deg_s,
+            acceleration_deg_s2: self.acceleration_deg_s2,
+        }
+    }
+
     /// The unit conversion this configuration implies.
     pub fn scaling(&self) -> Scaling {
         Scaling {
             counts_per_degree: self.counts_per_degree,
         }
+    }
+}
+
+/// Where the stage may go and how fast it gets there, degrees on the homed position counter.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Limits {
+    pub soft_min_deg: f64,
+    pub soft_max_deg: f64,
+    /// Closed ranges the stage must neither stop in nor pass through.
+    pub forbidden_deg: Vec<(f64, f64)>,
+    pub velocity_deg_s: f64,
+    pub acceleration_deg_s2: f64,
+}
+
+/// A target or a move the limits refuse.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LimitViolation {
+    #[error("{target_deg} is not a finite angle")]
+    NotFinite { target_deg: f64 },
+    #[error("{target_deg}° is outside the soft limits [{min_deg}, {max_deg}]°")]
+    SoftLimit {
+        target_deg: f64,
+        min_deg: f64,
+        max_deg: f64,
+    },
+    #[error("{target_deg}° is inside the forbidden stage range [{}, {}]°", range_deg.0, range_deg.1)]
+    Inside {
+        target_deg: f64,
+        range_deg: (f64, f64),
+    },
+    #[error("the move {from_deg}° → {target_deg}° crosses the forbidden stage range [{}, {}]°", range_deg.0, range_deg.1)]
+    Crosses {
+        from_deg: f64,
+        target_deg: f64,
+        range_deg: (f64, f64),
+    },
+}
+
+impl Limits {
+    /// Whether a stage may stop at `deg`: finite, inside the soft limits, outside every
+    /// forbidden range.
+    pub fn check_target(&self, deg: f64) -> Result<(), LimitViolation> {
+        if !deg.is_finite() {
+            return Err(LimitViolation::NotFinite { target_deg: deg });
+        }
+        if deg < self.soft_min_deg || deg > self.soft_max_deg {
+            return Err(LimitViolation::SoftLimit {
+                target_deg: deg,
+                min_deg: self.soft_min_deg,
+                max_deg: self.soft_max_deg,
+            });
+        }
+        if let Some(&range_deg) = self.inside(deg) {
+            return Err(LimitViolation::Inside {
+                target_deg: deg,
+                range_deg,
+            });
+        }
+        Ok(())
+    }
+
+    /// The forbidden range containing `deg`, if any.
+    pub fn inside(&self, deg: f64) -> Option<&(f64, f64)> {
+        self.forbidden_deg
+            .iter()
+            .find(|&&(a, b)| deg >= a && deg <= b)
+    }
+
+    /// The first forbidden range that the straight path from `from` to `to` touches (closed
+    /// ranges: ending on a boundary counts), if any.
+    pub fn crossed(&self, from: f64, to: f64) -> Option<(f64, f64)> {
+        let (lo, hi) = if from <= to { (from, to) } else { (to, from) };
+        self.forbidden_deg
+            .iter()
+            .copied()
+            .find(|&(a, b)| lo <= b && a <= hi)
+    }
+
+    /// Like [`Limits::crossed`], but ignoring a range that `from` already lies in (for a plan
+    /// check that has reported that position already: leaving is the way out).
+    pub fn crossed_leaving(&self, from: f64, to: f64) -> Option<(f64, f64)> {
+        let (lo, hi) = if from <= to { (from, to) } else { (to, from) };
+        self.forbidden_deg
+            .iter()
+            .copied()
+            .find(|&(a, b)| lo <= b && a <= hi && !(from >= a && from <= b))
+    }
+
+    /// Whether the stage may move from `from` to `to`: the target is allowed and the path
+    /// touches no forbidden range (APT absolute moves travel the straight way on the counter).
+    pub fn check_move(&self, from: f64, to: f64) -> Result<(), LimitViolation> {
+        self.check_target(to)?;
+        match self.crossed(from, to) {
+            Some(range_deg) => Err(LimitViolation::Crosses {
+                from_deg: from,
+                target_deg: to,
+                range_deg,
+            }),
+            None => Ok(()),
+        }
+    }
+
+    /// Seconds for a point-to-point move of `d` degrees (trapezoidal velocity profile).
+    pub fn move_time_s(&self, d: f64) -> f64 {
+        trapezoid_time_s(
+            d,
+            self.velocity_deg_s.max(1e-9),
+            self.acceleration_deg_s2.max(1e-9),
+        )
     }
 }
 
@@ -307,6 +432,43 @@ mod tests {
             ..MotorConfig::default()
         };
         assert!(matches!(cfg.validate(), Err(ConfigError::SoftLimits(..))));
+    }
+
+    #[test]
+    fn limits_refuse_targets_outside_and_paths_through_forbidden_ranges() {
+        let l = MotorConfig {
+            soft_limits_deg: (-50.0, 95.0),
+            forbidden_deg: vec![(80.0, 90.0)],
+            ..MotorConfig::default()
+        }
+        .limits();
+        assert_eq!(l.check_target(0.0), Ok(()));
+        assert!(matches!(
+            l.check_target(-60.0),
+            Err(LimitViolation::SoftLimit { .. })
+        ));
+        assert!(matches!(
+            l.check_target(f64::NAN),
+            Err(LimitViolation::NotFinite { .. })
+        ));
+        assert!(matches!(
+            l.check_target(80.0),
+            Err(LimitViolation::Inside { .. })
+        ));
+        assert_eq!(l.check_move(0.0, 79.9), Ok(()));
+        assert_eq!(
+            l.check_move(0.0, 95.0),
+            Err(LimitViolation::Crosses {
+                from_deg: 0.0,
+                target_deg: 95.0,
+                range_deg: (80.0, 90.0)
+            })
+        );
+        assert!(l.check_move(95.0, 0.0).is_err(), "either direction");
+        assert_eq!(l.check_move(90.1, 95.0), Ok(()));
+        // 10 °/s, 10 °/s²: 40° is a trapezoid of 4 s cruise + 1 s ramps.
+        let d = MotorConfig::default().limits();
+        assert!((d.move_time_s(40.0) - 5.0).abs() < 1e-12);
     }
 
     #[test]

@@ -29,5 +29,5 @@ pub mod error;
 pub mod transport;
 
 pub use actor::{HwInfo, LinkState, MotorHandle, MotorStatus};
-pub use config::{MotorConfig, Scaling, Timeouts};
+pub use config::{LimitViolation, Limits, MotorConfig, Scaling, Timeouts};
 pub use error::{MotorError, TransportError};

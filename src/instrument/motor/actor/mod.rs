@@ -285,10 +285,17 @@ impl Actor {
     }
 }
 
-/// The first forbidden range that the path from `from` to `to` (degrees) touches, if any.
+/// The first forbidden range that the path from `from` to `to` (degrees) touches, if any
+/// ([`super::Limits::crossed`], the one definition the plan check and the API share).
 pub fn crossed_forbidden(from: f64, to: f64, forbidden: &[(f64, f64)]) -> Option<(f64, f64)> {
-    let (lo, hi) = if from <= to { (from, to) } else { (to, from) };
-    forbidden.iter().copied().find(|&(a, b)| lo <= b && a <= hi)
+    super::config::Limits {
+        soft_min_deg: f64::NEG_INFINITY,
+        soft_max_deg: f64::INFINITY,
+        forbidden_deg: forbidden.to_vec(),
+        velocity_deg_s: 1.0,
+        acceleration_deg_s2: 1.0,
+    }
+    .crossed(from, to)
 }
 
 #[cfg(test)]

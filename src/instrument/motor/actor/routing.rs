@@ -3,8 +3,9 @@
 //! to them by message id, never by arrival order, and every status frame updates the cache.
 
 use super::connect::controller_error;
-use super::{Actor, CHAN, Command, HwInfo, MotorStatus, Reply, crossed_forbidden};
+use super::{Actor, CHAN, Command, HwInfo, MotorStatus, Reply};
 use crate::instrument::motor::codec::{self, DcStatus, Message, StopMode, status_bits};
+use crate::instrument::motor::config::LimitViolation;
 use crate::instrument::motor::config::{secs, trapezoid_time_s};
 use crate::instrument::motor::error::MotorError;
 use std::time::Duration;
@@ -151,28 +152,44 @@ impl Actor {
 
     /// Validates a target before anything is sent: finite, homed, soft limits, forbidden path.
     pub(super) fn check_move(&self, deg: f64) -> Result<MotionKind, MotorError> {
-        if !deg.is_finite() {
-            return Err(MotorError::BadTarget { target_deg: deg });
-        }
-        let (min_deg, max_deg) = self.cfg.soft_limits_deg;
-        if deg < min_deg || deg > max_deg {
-            return Err(MotorError::SoftLimit {
-                target_deg: deg,
+        // The configuration's one copy of the limits (the plan check and the API use it too).
+        let limits = self.cfg.limits();
+        let from = self.scaling.counts_to_deg(self.last_dc.position);
+        let refused = |v: LimitViolation| match v {
+            LimitViolation::NotFinite { target_deg } => MotorError::BadTarget { target_deg },
+            LimitViolation::SoftLimit {
+                target_deg,
                 min_deg,
                 max_deg,
-            });
+            } => MotorError::SoftLimit {
+                target_deg,
+                min_deg,
+                max_deg,
+            },
+            LimitViolation::Inside {
+                target_deg,
+                range_deg,
+            }
+            | LimitViolation::Crosses {
+                target_deg,
+                range_deg,
+                ..
+            } => MotorError::Forbidden {
+                from_deg: from,
+                target_deg,
+                range_deg,
+            },
+        };
+        // Finite and inside the soft limits first; the path only means something once homed.
+        if let Err(v @ (LimitViolation::NotFinite { .. } | LimitViolation::SoftLimit { .. })) =
+            limits.check_target(deg)
+        {
+            return Err(refused(v));
         }
         if self.cfg.require_homed && self.last_dc.status & status_bits::HOMED == 0 {
             return Err(MotorError::NotHomed);
         }
-        let from = self.scaling.counts_to_deg(self.last_dc.position);
-        if let Some(range) = crossed_forbidden(from, deg, &self.cfg.forbidden_deg) {
-            return Err(MotorError::Forbidden {
-                from_deg: from,
-                target_deg: deg,
-                range_deg: range,
-            });
-        }
+        limits.check_move(from, deg).map_err(refused)?;
         Ok(MotionKind::Move {
             target_counts: self.scaling.deg_to_counts(deg),
             target_deg: deg,

@@ -1,0 +1,492 @@
+//! Predictions and calibrations: validate a request and queue it (prediction and job in one
+//! transaction), read results as JSON or CSV, compare with a sweep in measured units, plot,
+//! and fix G from a reference sample ([`Service::calibrate`]).
+//!
+//! Physics options live in one struct, [`PhysicsOptions`], which the HTTP request embeds as
+//! it is and the stored [`PredictionParams`](super::compute::PredictionParams) flattens in: a
+//! new physics knob is a field there plus one line in [`PhysicsOptions::apply`].
+
+use super::compute::PredictionParams;
+use super::lifecycle::NewPrediction;
+use super::plot::{PlotFormat, PlotSpec, Series, render};
+use super::{Page, Paged, Result, Service, ServiceError};
+use crate::physics::{Method, PredictRequest, material};
+use crate::queue::Job;
+use crate::store::calibrations::{Calibration, NewCalibration};
+use crate::store::predictions::{CsvKind, PredictionRow, PredictionState};
+use crate::store::samples::Sample;
+use crate::store::sweeps::SweepPoint;
+use crate::sweep::compare::{self, Agreement};
+use serde::{Deserialize, Serialize};
+
+/// Most θl angles one prediction computes.
+pub const MAX_ANGLES: usize = 10_000;
+/// Most sample azimuths one prediction computes.
+pub const MAX_AZIMUTHS: usize = 64;
+
+/// How the physics is computed: the method and its knobs (the HTTP request's `physics`
+/// object, stored flattened into the prediction's parameters).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PhysicsOptions {
+    /// Prediction method.
+    #[serde(default)]
+    #[schema(value_type = String, example = "macf")]
+    pub method: Method,
+}
+
+impl PhysicsOptions {
+    /// The names [`Method`] accepts, for the API schema. Listing a new variant here is checked
+    /// by the exhaustive match below.
+    pub fn method_names() -> Vec<&'static str> {
+        let name = |m: Method| match m {
+            Method::Macf => "macf",
+        };
+        vec![name(Method::Macf)]
+    }
+
+    /// Puts these options into a physics request.
+    pub fn apply(&self, req: &mut PredictRequest) {
+        req.method = self.method;
+    }
+}
+
+/// A θl range, degrees, both ends included.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AngleRange {
+    pub from: f64,
+    pub to: f64,
+    pub step: f64,
+}
+
+/// A prediction request in interface units; `None` takes the default the field documents.
+#[derive(Clone, Debug, Default)]
+pub struct PredictionInput {
+    pub sample_id: i64,
+    pub physics: PhysicsOptions,
+    /// Camera angle (default `[sweep] theta_v_deg`).
+    pub theta_v_deg: Option<f64>,
+    pub theta_l_deg: Option<Vec<f64>>,
+    /// Alternative to the list (default −89..89 step 1).
+    pub theta_l: Option<AngleRange>,
+    /// Default `[optics] wavelength_um`.
+    pub wavelength_um: Option<f64>,
+    /// Complex index like "0.8126+6.0481i" …
+    pub index: Option<String>,
+    /// … or a material name (default: the sample's material).
+    pub material: Option<String>,
+    pub azimuths_deg: Option<Vec<f64>>,
+    /// Default: all of the sample's batches.
+    pub batch_ids: Option<Vec<i64>>,
+    pub priority: i64,
+}
+
+/// A prediction in measured units next to a sweep.
+#[derive(Clone, Debug)]
+pub struct Comparison {
+    pub prediction_id: i64,
+    pub sweep_id: i64,
+    pub calibration_id: i64,
+    /// Counts/s per um² of predicted flux.
+    pub g: f64,
+    pub theta_l_deg: Vec<f64>,
+    pub measured: Vec<f64>,
+    pub measured_sigma: Vec<f64>,
+    /// G·Φ, counts/s.
+    pub predicted: Vec<f64>,
+    pub agreement: Agreement,
+}
+
+fn expand_range(r: &AngleRange) -> Result<Vec<f64>> {
+    if !(r.from.is_finite() && r.to.is_finite() && r.step.is_finite() && r.step > 0.0) {
+        return Err(ServiceError::invalid(
+            "theta_l",
+            "needs finite ends and a positive step",
+        ));
+    }
+    // Either way round: the angles between the two ends.
+    let (from, to) = (r.from.min(r.to), r.from.max(r.to));
+    let n = ((to - from) / r.step + 1e-9).floor() as usize + 1;
+    if n > MAX_ANGLES {
+        return Err(ServiceError::invalid(
+            "theta_l",
+            format!("gives {n} angles; at most {MAX_ANGLES}"),
+        ));
+    }
+    Ok((0..n)
+        .map(|k| ((from + k as f64 * r.step) * 1e9).round() / 1e9)
+        .collect())
+}
+
+fn paired(p: &PredictionRow, points: &[SweepPoint]) -> compare::Paired {
+    let curves = p.result.as_ref().expect("done predictions have results");
+    compare::pair(
+        &compare::measured_curve(points),
+        &curves.theta_l_deg,
+        &curves.mean_intensity(),
+    )
+}
+
+impl Service {
+    /// Validates and queues a prediction (prediction and job in one transaction).
+    pub async fn prediction_create(&self, b: PredictionInput) -> Result<(PredictionRow, Job)> {
+        let sample = self.store.sample_get(b.sample_id).await?;
+        let theta_v_deg = b.theta_v_deg.unwrap_or(self.config.sweep.theta_v_deg);
+        if !(theta_v_deg.is_finite() && theta_v_deg.abs() < 90.0) {
+            return Err(ServiceError::invalid(
+                "theta_v_deg",
+                format!("{theta_v_deg} must be in (-90, 90)"),
+            ));
+        }
+        let theta_l_deg = match (&b.theta_l_deg, &b.theta_l) {
+            (Some(_), Some(_)) => {
+                return Err(ServiceError::invalid(
+                    "theta_l",
+                    "give theta_l_deg or theta_l, not both",
+                ));
+            }
+            (Some(list), None) => list.clone(),
+            (None, Some(r)) => expand_range(r)?,
+            (None, None) => expand_range(&AngleRange {
+                from: -89.0,
+                to: 89.0,
+                step: 1.0,
+            })?,
+        };
+        if theta_l_deg.is_empty()
+            || theta_l_deg.len() > MAX_ANGLES
+            || theta_l_deg
+                .iter()
+                .any(|t| !(t.is_finite() && t.abs() < 90.0))
+        {
+            return Err(ServiceError::invalid(
+                "theta_l_deg",
+                format!("give 1 to {MAX_ANGLES} finite angles inside (-90, 90)"),
+            ));
+        }
+        let wavelength_um = b.wavelength_um.unwrap_or(self.config.optics.wavelength_um);
+        if !(wavelength_um.is_finite() && wavelength_um > 0.0) {
+            return Err(ServiceError::invalid(
+                "wavelength_um",
+                format!("{wavelength_um} must be positive"),
+            ));
+        }
+        let (index, material_name) = match (&b.index, &b.material) {
+            (Some(_), Some(_)) => {
+                return Err(ServiceError::invalid(
+                    "index",
+                    "give index or material, not both",
+                ));
+            }
+            (Some(text), None) => (
+                material::parse_index(text)
+                    .map_err(|e| ServiceError::invalid("index", e.to_string()))?,
+                None,
+            ),
+            (None, m) => {
+                let name = m.clone().unwrap_or_else(|| sample.material.clone());
+                let mat = material::lookup(&name).ok_or_else(|| {
+                    let known: Vec<&str> = material::all().iter().map(|m| m.name).collect();
+                    ServiceError::invalid(
+                        "material",
+                        format!(
+                            "unknown material {name:?}; known: {}; or give `index` as n+κi",
+                            known.join(", ")
+                        ),
+                    )
+                })?;
+                (
+                    mat.index_at(wavelength_um)
+                        .map_err(|e| ServiceError::invalid("wavelength_um", e.to_string()))?,
+                    Some(mat.name.to_string()),
+                )
+            }
+        };
+        let azimuths_deg = b.azimuths_deg.unwrap_or_else(|| vec![0.0]);
+        if azimuths_deg.is_empty()
+            || azimuths_deg.len() > MAX_AZIMUTHS
+            || azimuths_deg.iter().any(|a| !a.is_finite())
+        {
+            return Err(ServiceError::invalid(
+                "azimuths_deg",
+                format!("give 1 to {MAX_AZIMUTHS} finite angles"),
+            ));
+        }
+        let all = self.store.afm_batch_ids(sample.id).await?;
+        let batch_ids = match b.batch_ids {
+            Some(ids) => {
+                if let Some(bad) = ids.iter().find(|id| !all.contains(id)) {
+                    return Err(ServiceError::Conflict(format!(
+                        "AFM batch {bad} does not belong to sample {}",
+                        sample.id
+                    )));
+                }
+                ids
+            }
+            None => all,
+        };
+        if batch_ids.is_empty() {
+            return Err(ServiceError::Conflict(format!(
+                "sample {} has no AFM batches; upload profiles to /api/v1/samples/{}/afm first",
+                sample.id, sample.id
+            )));
+        }
+        let params = PredictionParams {
+            physics: b.physics,
+            theta_v_deg,
+            theta_l_deg,
+            wavelength_um,
+            index: [index.re, index.im],
+            material: material_name,
+            azimuths_deg,
+        };
+        let method = serde_json::to_value(params.physics.method)
+            .ok()
+            .and_then(|v| v.as_str().map(str::to_string))
+            .unwrap_or_default();
+        let params_json =
+            serde_json::to_value(&params).map_err(|e| ServiceError::Internal(e.to_string()))?;
+        let (id, job) = self
+            .create_prediction_with_job(
+                &NewPrediction {
+                    sample_id: sample.id,
+                    method: &method,
+                    params: &params_json,
+                    batch_ids: &batch_ids,
+                },
+                b.priority,
+            )
+            .await?;
+        Ok((
+            self.store.prediction_get(id).await?,
+            self.queue.get(job).await?,
+        ))
+    }
+
+    pub async fn prediction_list(
+        &self,
+        sample_id: Option<i64>,
+        page: Page,
+    ) -> Result<Paged<PredictionRow>> {
+        let rows = self
+            .store
+            .prediction_list(sample_id, page.before, page.limit + 1)
+            .await?;
+        Ok(Paged::from_fetched(rows, page.limit, |p| p.id))
+    }
+
+    pub async fn prediction_get(&self, id: i64) -> Result<PredictionRow> {
+        Ok(self.store.prediction_get(id).await?)
+    }
+
+    /// The stored CSV; a conflict while the prediction is not done.
+    pub async fn prediction_csv(&self, id: i64, kind: CsvKind) -> Result<String> {
+        self.store.prediction_csv(id, kind).await?.ok_or_else(|| {
+            ServiceError::Conflict(format!("prediction {id} is not done yet; poll its job"))
+        })
+    }
+
+    async fn done_prediction(&self, id: i64) -> Result<(PredictionRow, Sample)> {
+        let p = self.store.prediction_get(id).await?;
+        if p.state != PredictionState::Done {
+            return Err(ServiceError::Conflict(format!(
+                "prediction {id} is {}, not done",
+                p.state.as_str()
+            )));
+        }
+        let sample = self.store.sample_get(p.sample_id).await?;
+        Ok((p, sample))
+    }
+
+    /// The given sweep (checked to be of `sample`), or the sample's newest with ≥ 2 points.
+    async fn sweep_for(&self, sample: &Sample, sweep_id: Option<i64>) -> Result<Option<i64>> {
+        if let Some(id) = sweep_id {
+            let sw = self.store.sweep_get(id).await?;
+            if sw.sample_id != sample.id {
+                return Err(ServiceError::Conflict(format!(
+                    "sweep {id} measured sample {}, not sample {}",
+                    sw.sample_id, sample.id
+                )));
+            }
+            return Ok(Some(id));
+        }
+        // Newest first, page by page, until one has points to compare with.
+        let mut before = None;
+        loop {
+            let page = self.store.sweep_list(Some(sample.id), before, 100).await?;
+            if let Some(sw) = page.iter().find(|sw| sw.points_stored >= 2) {
+                return Ok(Some(sw.id));
+            }
+            match page.last() {
+                Some(last) if page.len() == 100 => before = Some(last.id),
+                _ => return Ok(None),
+            }
+        }
+    }
+
+    async fn calibration_for(
+        &self,
+        sample: &Sample,
+        calibration_id: Option<i64>,
+    ) -> Result<Option<Calibration>> {
+        Ok(match calibration_id {
+            Some(cid) => Some(self.store.calibration_get(cid).await?),
+            None => {
+                self.store
+                    .calibration_latest(&sample.material, &self.config.optics.setup)
+                    .await?
+            }
+        })
+    }
+
+    /// The prediction in measured units with NRMSE and peak-ratio error.
+    pub async fn prediction_compare(
+        &self,
+        id: i64,
+        sweep_id: Option<i64>,
+        calibration_id: Option<i64>,
+    ) -> Result<Comparison> {
+        let (p, sample) = self.done_prediction(id).await?;
+        let cal = self.calibration_for(&sample, calibration_id).await?.ok_or_else(|| {
+            ServiceError::Conflict(format!(
+                "no calibration for material {:?} and setup {:?}; POST /api/v1/calibrations with a reference sweep first",
+                sample.material, self.config.optics.setup
+            ))
+        })?;
+        let sweep_id = self.sweep_for(&sample, sweep_id).await?.ok_or_else(|| {
+            ServiceError::Conflict(format!(
+                "sample {} has no sweep with points to compare with",
+                sample.id
+            ))
+        })?;
+        let points = self.store.sweep_points(sweep_id).await?;
+        let pr = paired(&p, &points);
+        let agreement =
+            compare::agreement(&pr, cal.g).map_err(|e| ServiceError::Conflict(e.to_string()))?;
+        Ok(Comparison {
+            prediction_id: id,
+            sweep_id,
+            calibration_id: cal.id,
+            g: cal.g,
+            predicted: pr.predicted.iter().map(|v| v * cal.g).collect(),
+            theta_l_deg: pr.theta_l_deg,
+            measured: pr.measured,
+            measured_sigma: pr.sigma,
+            agreement,
+        })
+    }
+
+    /// Predicted curves, and the measured sweep when it can be put in the same units, as SVG
+    /// or PNG bytes.
+    pub async fn prediction_plot(
+        &self,
+        id: i64,
+        format: PlotFormat,
+        sweep_id: Option<i64>,
+        calibration_id: Option<i64>,
+    ) -> Result<Vec<u8>> {
+        let (p, sample) = self.done_prediction(id).await?;
+        let curves = p.result.clone().expect("done predictions have results");
+        let cal = self.calibration_for(&sample, calibration_id).await?;
+        let sweep = self.sweep_for(&sample, sweep_id).await?;
+        // Measured points are drawn only when the prediction is in counts/s too: with a
+        // calibration, or (uncalibrated) scaled to the sweep by least squares.
+        let (scale, in_counts, note) = match (&cal, sweep) {
+            (Some(c), _) => (c.g, true, format!("G from calibration {}", c.id)),
+            (None, Some(sw)) => {
+                let pr = paired(&p, &self.store.sweep_points(sw).await?);
+                match compare::fit_scale(&pr) {
+                    Ok(g) => (g, true, "scaled to fit, uncalibrated".to_string()),
+                    Err(_) => (1.0, false, String::new()),
+                }
+            }
+            (None, None) => (1.0, false, String::new()),
+        };
+        let mut series = Vec::new();
+        for c in &curves.curves {
+            series.push(Series {
+                label: format!("predicted, φ = {}°", c.azimuth_deg),
+                theta_l_deg: curves.theta_l_deg.clone(),
+                values: c.intensity.iter().map(|v| v * scale).collect(),
+                points: false,
+            });
+        }
+        if let (Some(sw), true) = (sweep, in_counts) {
+            let m = compare::measured_curve(&self.store.sweep_points(sw).await?);
+            series.push(Series {
+                label: format!("measured, sweep {sw}"),
+                theta_l_deg: m.iter().map(|p| p.theta_l_deg).collect(),
+                values: m.iter().map(|p| p.flux).collect(),
+                points: true,
+            });
+        }
+        let y_label = if in_counts {
+            "counts/s".to_string()
+        } else {
+            "flux Φ (um², G = 1)".to_string()
+        };
+        let spec = PlotSpec {
+            title: format!(
+                "{} — prediction {id}{}",
+                sample.name,
+                if note.is_empty() {
+                    String::new()
+                } else {
+                    format!(" ({note})")
+                }
+            ),
+            y_label,
+            series,
+        };
+        tokio::task::spawn_blocking(move || render(&spec, format))
+            .await
+            .map_err(|e| ServiceError::Internal(e.to_string()))?
+            .map_err(|e| ServiceError::Internal(e.to_string()))
+    }
+
+    /// Fixes G for the sample's material and `setup` (default `[optics] setup`) from a sweep
+    /// and a finished prediction of the same sample.
+    pub async fn calibrate(
+        &self,
+        sweep_id: i64,
+        prediction_id: i64,
+        setup: Option<String>,
+    ) -> Result<Calibration> {
+        let (p, sample) = self.done_prediction(prediction_id).await?;
+        let sweep = self.store.sweep_get(sweep_id).await?;
+        if sweep.sample_id != sample.id {
+            return Err(ServiceError::Conflict(format!(
+                "sweep {} measured sample {}, but prediction {} is of sample {}",
+                sweep.id, sweep.sample_id, p.id, sample.id
+            )));
+        }
+        let pr = paired(&p, &self.store.sweep_points(sweep.id).await?);
+        let g = compare::fit_scale(&pr).map_err(|e| ServiceError::Conflict(e.to_string()))?;
+        let a = compare::agreement(&pr, g).map_err(|e| ServiceError::Conflict(e.to_string()))?;
+        Ok(self
+            .store
+            .calibration_create(NewCalibration {
+                material: sample.material.clone(),
+                setup: setup.unwrap_or_else(|| self.config.optics.setup.clone()),
+                g,
+                reference_sweep: sweep.id,
+                reference_prediction: p.id,
+                nrmse: a.nrmse,
+                peak_ratio_error: a.peak_ratio_error,
+                points: a.points as i64,
+            })
+            .await?)
+    }
+
+    pub async fn calibration_list(&self, page: Page) -> Result<Paged<Calibration>> {
+        let rows = self
+            .store
+            .calibration_list(page.before, page.limit + 1)
+            .await?;
+        Ok(Paged::from_fetched(rows, page.limit, |c| c.id))
+    }
+
+    pub async fn calibration_get(&self, id: i64) -> Result<Calibration> {
+        Ok(self.store.calibration_get(id).await?)
+    }
+}
