@@ -12,7 +12,7 @@ use crate::config::Config;
 use crate::service::Service;
 use crate::service::runtime::{self, Running, StartError};
 use crate::store::StoreError;
-use rand::RngCore;
+use rand::TryRng;
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
@@ -67,7 +67,11 @@ fn api_keys(cfg: &Config, service: &Service) -> Result<(Vec<String>, bool), Serv
         }
     }
     let mut raw = [0u8; 24];
-    rand::rngs::OsRng.fill_bytes(&mut raw);
+    rand::rngs::SysRng.try_fill_bytes(&mut raw).map_err(|e| {
+        err(std::io::Error::other(format!(
+            "the system random source failed: {e}"
+        )))
+    })?;
     let key: String = raw.iter().map(|b| format!("{b:02x}")).collect();
     data.write_atomic(KEY_FILE, format!("{key}\n").as_bytes())
         .map_err(|e| match e {
