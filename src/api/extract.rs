@@ -4,20 +4,84 @@
 
 use super::ApiError;
 use crate::service::Page;
-use axum::extract::{FromRequest, FromRequestParts};
+use axum::extract::{FromRequest, FromRequestParts, Request};
 use axum::response::{IntoResponse, Response};
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use utoipa::IntoParams;
 
 /// A JSON body (rejections: 400 unreadable, 413 too large, 422 wrong shape).
-#[derive(FromRequest)]
-#[from_request(via(axum::Json), rejection(ApiError))]
+///
+/// JSON has one number type, and JSON Schema's `integer` is any number without a fractional
+/// part: `3.0` is an integer there. The body is therefore read as a JSON value first and such
+/// numbers are made integers before the typed deserialisation, so an integer field accepts
+/// every value its schema admits (a float field accepts integers anyway).
 pub struct Json<T>(pub T);
+
+impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for Json<T> {
+    type Rejection = ApiError;
+
+    async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
+        let axum::Json(mut v) = axum::Json::<serde_json::Value>::from_request(req, state).await?;
+        integral_floats_to_ints(&mut v);
+        serde_json::from_value(v)
+            .map(Json)
+            .map_err(|e| ApiError::invalid(format!("request body: {e}")))
+    }
+}
+
+/// Turns every float with no fractional part inside the i64 range into an integer.
+fn integral_floats_to_ints(v: &mut serde_json::Value) {
+    match v {
+        serde_json::Value::Number(n) if n.is_f64() => {
+            let f = n.as_f64().unwrap_or(f64::NAN);
+            // 2^63 itself does not fit: the range is [-2^63, 2^63).
+            if f.fract() == 0.0
+                && (-9_223_372_036_854_775_808.0..9_223_372_036_854_775_808.0).contains(&f)
+            {
+                *v = serde_json::Value::from(f as i64);
+            }
+        }
+        serde_json::Value::Array(a) => a.iter_mut().for_each(integral_floats_to_ints),
+        serde_json::Value::Object(o) => o.values_mut().for_each(integral_floats_to_ints),
+        _ => {}
+    }
+}
 
 impl<T: Serialize> IntoResponse for Json<T> {
     fn into_response(self) -> Response {
         axum::Json(self.0).into_response()
     }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn integral_floats_become_integers_and_the_rest_stays() {
+        let mut v = serde_json::json!({"a": 126.0, "b": [1.5, -3.0, 1e300], "c": "4.0", "d": 7});
+        integral_floats_to_ints(&mut v);
+        assert_eq!(
+            v,
+            serde_json::json!({"a": 126, "b": [1.5, -3, 1e300], "c": "4.0", "d": 7})
+        );
+        #[derive(Deserialize)]
+        struct T {
+            a: i64,
+            b: Vec<f64>,
+        }
+        let t: T = serde_json::from_value(v).unwrap();
+        assert_eq!((t.a, t.b[1]), (126, -3.0));
+    }
+}
+
+/// For an optional body field that may be left out but not given as `null`
+/// (`#[serde(default, deserialize_with = "non_null")]`).
+pub fn non_null<'de, D: serde::Deserializer<'de>, T: Deserialize<'de>>(
+    d: D,
+) -> Result<Option<T>, D::Error> {
+    T::deserialize(d).map(Some)
 }
 
 /// Path parameters (rejection: 400).

@@ -58,8 +58,7 @@ fn queued(job: crate::queue::Job) -> Response {
 
 #[utoipa::path(post, path = "/api/v1/instrument/home", operation_id = "instrument_home", tag = "instrument",
     responses((status = 202, description = "homing queued on the instrument lane", body = JobBody,
-                  headers(("Location" = String, description = "URL of the job")),
-                  links(("GetHomeJob" = (operation_id = "job_get", parameters(("id" = "$response.body#/id")))))),
+                  headers(("Location" = String, description = "URL of the job"))),
               (status = 401, description = "no or wrong API key", body = ErrorBody)))]
 pub async fn instrument_home(State(s): State<AppState>) -> ApiResult<Response> {
     Ok(queued(s.service.instrument_home().await?))
@@ -75,8 +74,7 @@ pub struct MoveRequest {
 
 #[utoipa::path(post, path = "/api/v1/instrument/move", operation_id = "instrument_move", tag = "instrument", request_body = MoveRequest,
     responses((status = 202, description = "move queued", body = JobBody,
-                  headers(("Location" = String, description = "URL of the job")),
-                  links(("GetMoveJob" = (operation_id = "job_get", parameters(("id" = "$response.body#/id")))))),
+                  headers(("Location" = String, description = "URL of the job"))),
               (status = 400, description = "unreadable body", body = ErrorBody),
               (status = 401, description = "no or wrong API key", body = ErrorBody),
               (status = 413, description = "body too large", body = ErrorBody),

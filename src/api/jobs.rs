@@ -195,6 +195,7 @@ pub struct JobPage {
 #[into_params(parameter_in = Query)]
 pub struct JobFilter {
     /// Only jobs in this state.
+    #[param(inline)]
     pub state: Option<JobStateBody>,
 }
 
@@ -202,8 +203,10 @@ pub struct JobFilter {
 #[serde(deny_unknown_fields)]
 pub struct JobReorder {
     /// New priority (higher runs first).
+    #[serde(default, deserialize_with = "super::extract::non_null")]
     pub priority: Option<i64>,
     /// Put the job just before this queued job (taking its priority).
+    #[serde(default, deserialize_with = "super::extract::non_null")]
     pub before: Option<i64>,
 }
 

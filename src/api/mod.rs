@@ -5,9 +5,10 @@
 //! Core types: [`AppState`] (the service, API keys, metrics), [`ApiError`] (one error type, one
 //! JSON shape [`ErrorBody`] for every rejection, including malformed JSON, paths, queries,
 //! unknown routes and methods), the extractors of [`extract`], [`router`] (every route,
-//! separate from binding a socket so tests call it directly) and [`openapi`] (the OpenAPI
-//! document: every operation with every status it can return, its response schema and its
-//! security requirement, served at `/api/openapi.json` with Swagger UI at `/api/docs`).
+//! separate from binding a socket so tests call it directly) and [`openapi::document`] (the
+//! OpenAPI document: every operation with every status it can return, its response schema,
+//! its security requirement, the limits the handlers enforce and the links between
+//! operations, served at `/api/openapi.json` with Swagger UI at `/api/docs`).
 //! Handlers are `<resource>_<verb>` in one file per resource; request and response types live
 //! beside them and convert from the domain types. [`server`] serves the running service.
 //!
@@ -23,6 +24,7 @@ pub mod extract;
 pub mod instrument;
 pub mod jobs;
 pub mod metrics;
+pub mod openapi;
 pub mod predictions;
 pub mod samples;
 pub mod server;
@@ -35,7 +37,7 @@ use axum::Router;
 use axum::extract::DefaultBodyLimit;
 use axum::http::{HeaderValue, Method, StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use axum::routing::{get, post};
+use axum::routing::{MethodRouter, get, post};
 use serde::Serialize;
 use std::sync::Arc;
 use tower_http::cors::{AllowOrigin, CorsLayer};
@@ -103,35 +105,6 @@ impl utoipa::Modify for SecurityAddon {
     }
 }
 
-/// The OpenAPI document for this configuration: every operation that needs a key (all
-/// mutating ones; reads too unless `api.read_only_open`) says so; open ones document no 401.
-pub fn openapi(read_only_open: bool) -> utoipa::openapi::OpenApi {
-    use utoipa::openapi::security::SecurityRequirement;
-    let mut doc = ApiDoc::openapi();
-    for (path, item) in doc.paths.paths.iter_mut() {
-        let open_path = path == "/healthz";
-        for (method, op) in [
-            ("get", item.get.as_mut()),
-            ("post", item.post.as_mut()),
-            ("patch", item.patch.as_mut()),
-            ("delete", item.delete.as_mut()),
-        ] {
-            let Some(op) = op else { continue };
-            let needs_key = !open_path && (method != "get" || !read_only_open);
-            if needs_key {
-                op.security = Some(vec![
-                    SecurityRequirement::new("bearer", Vec::<String>::new()),
-                    SecurityRequirement::new("api_key", Vec::<String>::new()),
-                ]);
-            } else {
-                op.security = None;
-                op.responses.responses.remove("401");
-            }
-        }
-    }
-    doc
-}
-
 fn cors(origins: &[String]) -> Option<CorsLayer> {
     if origins.is_empty() {
         return None;
@@ -164,73 +137,81 @@ async fn method_not_allowed() -> ApiError {
 /// Every route with its middleware; binding a socket is the caller's business.
 #[allow(deprecated)] // the deprecated `abort` route is still served
 pub fn router(state: AppState) -> Router {
-    let cfg = state.service.config();
-    let upload_limit = (cfg.api.max_upload_mib as usize).saturating_mul(1024 * 1024);
-    let read_only_open = cfg.api.read_only_open;
-    let v1 = Router::new()
-        .route(
-            "/samples",
-            get(samples::samples_list).post(samples::samples_create),
-        )
-        .route(
-            "/samples/{id}",
-            get(samples::sample_get)
-                .patch(samples::sample_update)
-                .delete(samples::sample_delete),
-        )
-        .route(
-            "/samples/{id}/afm",
-            get(afm::afm_list)
-                .post(afm::afm_upload)
-                .layer(DefaultBodyLimit::max(upload_limit)),
-        )
-        .route("/afm/{id}", get(afm::afm_get))
-        .route(
-            "/sweeps",
-            get(sweeps::sweeps_list).post(sweeps::sweeps_create),
-        )
-        .route("/sweeps/{id}", get(sweeps::sweep_get))
-        .route("/sweeps/{id}/points", get(sweeps::sweep_points))
-        .route("/sweeps/{id}/pause", post(sweeps::sweep_pause))
-        .route("/sweeps/{id}/resume", post(sweeps::sweep_resume))
-        .route("/sweeps/{id}/cancel", post(sweeps::sweep_cancel))
-        .route("/sweeps/{id}/abort", post(sweeps::sweep_abort))
-        .route(
-            "/predictions",
-            get(predictions::predictions_list).post(predictions::predictions_create),
-        )
-        .route("/predictions/{id}", get(predictions::prediction_get))
-        .route(
-            "/predictions/{id}/compare",
-            get(predictions::prediction_compare),
-        )
-        .route("/predictions/{id}/plot", get(predictions::prediction_plot))
-        .route(
-            "/calibrations",
-            get(predictions::calibrations_list).post(predictions::calibrations_create),
-        )
-        .route("/calibrations/{id}", get(predictions::calibration_get))
-        .route("/jobs", get(jobs::jobs_list))
-        .route("/jobs/{id}", get(jobs::job_get))
-        .route("/jobs/{id}/cancel", post(jobs::job_cancel))
-        .route("/jobs/{id}/reorder", post(jobs::job_reorder))
-        .route("/instrument", get(instrument::instrument_status))
-        .route("/instrument/home", post(instrument::instrument_home))
-        .route("/instrument/move", post(instrument::instrument_move))
-        .route("/instrument/stop", post(instrument::instrument_stop))
-        .method_not_allowed_fallback(method_not_allowed)
-        // route_layer: an unknown method is a 405 (with Allow), not a 401.
-        .route_layer(axum::middleware::from_fn_with_state(
-            state.clone(),
-            auth::require_key,
-        ));
-    let ops = Router::new()
-        .route("/metrics", get(metrics::metrics))
-        .method_not_allowed_fallback(method_not_allowed)
-        .route_layer(axum::middleware::from_fn_with_state(
+    // The key check wraps each method's handler, not the route: a method the path does not
+    // take is a 405 (with Allow) for everyone, not a 401.
+    let guard = |m: MethodRouter<AppState>| {
+        m.route_layer(axum::middleware::from_fn_with_state(
             state.clone(),
             auth::require_key,
         ))
+    };
+    let cfg = state.service.config();
+    let upload_limit = (cfg.api.max_upload_mib as usize).saturating_mul(1024 * 1024);
+    let v1 = Router::new()
+        .route(
+            "/samples",
+            guard(get(samples::samples_list).post(samples::samples_create)),
+        )
+        .route(
+            "/samples/{id}",
+            guard(
+                get(samples::sample_get)
+                    .patch(samples::sample_update)
+                    .delete(samples::sample_delete),
+            ),
+        )
+        .route(
+            "/samples/{id}/afm",
+            guard(
+                get(afm::afm_list)
+                    .post(afm::afm_upload)
+                    .layer(DefaultBodyLimit::max(upload_limit)),
+            ),
+        )
+        .route("/afm/{id}", guard(get(afm::afm_get)))
+        .route(
+            "/sweeps",
+            guard(get(sweeps::sweeps_list).post(sweeps::sweeps_create)),
+        )
+        .route("/sweeps/{id}", guard(get(sweeps::sweep_get)))
+        .route("/sweeps/{id}/points", guard(get(sweeps::sweep_points)))
+        .route("/sweeps/{id}/pause", guard(post(sweeps::sweep_pause)))
+        .route("/sweeps/{id}/resume", guard(post(sweeps::sweep_resume)))
+        .route("/sweeps/{id}/cancel", guard(post(sweeps::sweep_cancel)))
+        .route("/sweeps/{id}/abort", guard(post(sweeps::sweep_abort)))
+        .route(
+            "/predictions",
+            guard(get(predictions::predictions_list).post(predictions::predictions_create)),
+        )
+        .route("/predictions/{id}", guard(get(predictions::prediction_get)))
+        .route(
+            "/predictions/{id}/compare",
+            guard(get(predictions::prediction_compare)),
+        )
+        .route(
+            "/predictions/{id}/plot",
+            guard(get(predictions::prediction_plot)),
+        )
+        .route(
+            "/calibrations",
+            guard(get(predictions::calibrations_list).post(predictions::calibrations_create)),
+        )
+        .route(
+            "/calibrations/{id}",
+            guard(get(predictions::calibration_get)),
+        )
+        .route("/jobs", guard(get(jobs::jobs_list)))
+        .route("/jobs/{id}", guard(get(jobs::job_get)))
+        .route("/jobs/{id}/cancel", guard(post(jobs::job_cancel)))
+        .route("/jobs/{id}/reorder", guard(post(jobs::job_reorder)))
+        .route("/instrument", guard(get(instrument::instrument_status)))
+        .route("/instrument/home", guard(post(instrument::instrument_home)))
+        .route("/instrument/move", guard(post(instrument::instrument_move)))
+        .route("/instrument/stop", guard(post(instrument::instrument_stop)))
+        .method_not_allowed_fallback(method_not_allowed);
+    let ops = Router::new()
+        .route("/metrics", guard(get(metrics::metrics)))
+        .method_not_allowed_fallback(method_not_allowed)
         .route("/healthz", get(metrics::healthz))
         .method_not_allowed_fallback(method_not_allowed);
     let mut app = Router::new()
@@ -243,7 +224,10 @@ pub fn router(state: AppState) -> Router {
             metrics::count_requests,
         ))
         .with_state(state.clone())
-        .merge(SwaggerUi::new("/api/docs").url("/api/openapi.json", openapi(read_only_open)));
+        .merge(
+            SwaggerUi::new("/api/docs")
+                .external_url_unchecked("/api/openapi.json", openapi::document(cfg)),
+        );
     if let Some(c) = cors(&state.service.config().api.cors_origins) {
         app = app.layer(c);
     }

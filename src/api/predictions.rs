@@ -163,9 +163,7 @@ pub struct PredictionPage {
 
 #[utoipa::path(post, path = "/api/v1/predictions", operation_id = "predictions_create", tag = "predictions", request_body = PredictionCreate,
     responses((status = 202, description = "queued as a compute job", body = PredictionCreated,
-                  headers(("Location" = String, description = "URL of the new prediction")),
-                  links(("GetPrediction" = (operation_id = "prediction_get", parameters(("id" = "$response.body#/prediction/id")))),
-                        ("GetPredictionJob" = (operation_id = "job_get", parameters(("id" = "$response.body#/job/id")))))),
+                  headers(("Location" = String, description = "URL of the new prediction"))),
               (status = 400, description = "unreadable body", body = ErrorBody),
               (status = 401, description = "no or wrong API key", body = ErrorBody),
               (status = 404, description = "no such sample", body = ErrorBody),
@@ -240,6 +238,7 @@ pub enum DataFormat {
 #[into_params(parameter_in = Query)]
 pub struct GetFormat {
     /// json (default) or csv; `Accept: text/csv` also selects CSV.
+    #[param(inline)]
     pub format: Option<DataFormat>,
     /// CSV with diffuse and coherent columns.
     #[serde(default)]
@@ -357,6 +356,7 @@ pub enum PlotFormatBody {
 #[into_params(parameter_in = Query)]
 pub struct PlotQuery {
     /// svg (default) or png.
+    #[param(inline)]
     pub format: Option<PlotFormatBody>,
     pub sweep_id: Option<i64>,
     pub calibration_id: Option<i64>,
@@ -442,8 +442,7 @@ pub struct CalibrationPage {
 
 #[utoipa::path(post, path = "/api/v1/calibrations", operation_id = "calibrations_create", tag = "calibrations", request_body = CalibrationCreate,
     responses((status = 201, description = "G fixed for the sample's material and the setup", body = CalibrationBody,
-                  headers(("Location" = String, description = "URL of the new calibration")),
-                  links(("GetCalibration" = (operation_id = "calibration_get", parameters(("id" = "$response.body#/id")))))),
+                  headers(("Location" = String, description = "URL of the new calibration"))),
               (status = 400, description = "unreadable body", body = ErrorBody),
               (status = 401, description = "no or wrong API key", body = ErrorBody),
               (status = 404, description = "no such sweep or prediction", body = ErrorBody),

@@ -73,9 +73,7 @@ const _: () =
 #[utoipa::path(post, path = "/api/v1/samples", operation_id = "samples_create", tag = "samples", request_body = SampleCreate,
     responses(
         (status = 201, description = "created", body = SampleBody,
-            headers(("Location" = String, description = "URL of the new sample")),
-            links(("GetSample" = (operation_id = "sample_get", parameters(("id" = "$response.body#/id")))),
-                  ("ListAfm" = (operation_id = "afm_list", parameters(("id" = "$response.body#/id")))))),
+            headers(("Location" = String, description = "URL of the new sample"))),
         (status = 400, description = "unreadable body", body = super::ErrorBody),
         (status = 401, description = "no or wrong API key", body = super::ErrorBody),
         (status = 409, description = "name taken", body = super::ErrorBody),

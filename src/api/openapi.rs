@@ -1,0 +1,224 @@
+//! The OpenAPI document as this server answers it: [`ApiDoc`](super::ApiDoc) (every operation
+//! with every status it can return and its response schema, from the handlers' annotations)
+//! completed by [`document`] with what depends on the configuration or spans operations:
+//!
+//! - security: every operation that needs a key says so (all mutating ones; reads too unless
+//!   `api.read_only_open`); open ones document no 401;
+//! - limits the handlers enforce that come from the configuration: a move's target lies inside
+//!   the soft limits and outside every forbidden range;
+//! - constraints the derive cannot state (a reorder names a priority or a job to go before; a
+//!   blocked range is two angles; the physics method is one of the known names);
+//! - links from each creating operation to the ones that use what it created ([`LINKS`]), so
+//!   a stateful client (or fuzzer) can chain create → get → act.
+
+use crate::config::Config;
+use serde_json::{Value, json};
+use utoipa::OpenApi;
+
+/// (from operation, status, link name, to operation, parameters, request body) — the values
+/// are OpenAPI runtime expressions.
+type Link = (
+    &'static str,
+    &'static str,
+    &'static str,
+    &'static str,
+    &'static [(&'static str, &'static str)],
+    Option<&'static str>,
+);
+
+/// How operations chain: each new resource's id feeds the operations on it.
+#[rustfmt::skip]
+pub const LINKS: &[Link] = &[
+    ("samples_create", "201", "GetSample", "sample_get", &[("id", "$response.body#/id")], None),
+    ("samples_create", "201", "UpdateSample", "sample_update", &[("id", "$response.body#/id")], None),
+    ("samples_create", "201", "DeleteSample", "sample_delete", &[("id", "$response.body#/id")], None),
+    ("samples_create", "201", "ListAfm", "afm_list", &[("id", "$response.body#/id")], None),
+    ("samples_create", "201", "UploadAfm", "afm_upload", &[("id", "$response.body#/id")], None),
+    ("samples_create", "201", "CreateSweep", "sweeps_create", &[], Some("sample_id")),
+    ("samples_create", "201", "CreatePrediction", "predictions_create", &[], Some("sample_id")),
+    ("sample_get", "200", "ListAfmOfSample", "afm_list", &[("id", "$response.body#/id")], None),
+    ("afm_upload", "201", "GetAfmBatch", "afm_get", &[("id", "$response.body#/id")], None),
+    ("sweeps_create", "202", "GetSweep", "sweep_get", &[("id", "$response.body#/sweep/id")], None),
+    ("sweeps_create", "202", "SweepPoints", "sweep_points", &[("id", "$response.body#/sweep/id")], None),
+    ("sweeps_create", "202", "PauseSweep", "sweep_pause", &[("id", "$response.body#/sweep/id")], None),
+    ("sweeps_create", "202", "ResumeSweep", "sweep_resume", &[("id", "$response.body#/sweep/id")], None),
+    ("sweeps_create", "202", "CancelSweep", "sweep_cancel", &[("id", "$response.body#/sweep/id")], None),
+    ("sweeps_create", "202", "GetSweepJob", "job_get", &[("id", "$response.body#/job/id")], None),
+    ("sweeps_create", "202", "CancelSweepJob", "job_cancel", &[("id", "$response.body#/job/id")], None),
+    ("predictions_create", "202", "GetPrediction", "prediction_get", &[("id", "$response.body#/prediction/id")], None),
+    ("predictions_create", "202", "ComparePrediction", "prediction_compare", &[("id", "$response.body#/prediction/id")], None),
+    ("predictions_create", "202", "PlotPrediction", "prediction_plot", &[("id", "$response.body#/prediction/id")], None),
+    ("predictions_create", "202", "GetPredictionJob", "job_get", &[("id", "$response.body#/job/id")], None),
+    ("predictions_create", "202", "CancelPredictionJob", "job_cancel", &[("id", "$response.body#/job/id")], None),
+    ("calibrations_create", "201", "GetCalibration", "calibration_get", &[("id", "$response.body#/id")], None),
+    ("instrument_home", "202", "GetHomeJob", "job_get", &[("id", "$response.body#/id")], None),
+    ("instrument_home", "202", "CancelHomeJob", "job_cancel", &[("id", "$response.body#/id")], None),
+    ("instrument_move", "202", "GetMoveJob", "job_get", &[("id", "$response.body#/id")], None),
+    ("instrument_move", "202", "ReorderMoveJob", "job_reorder", &[("id", "$response.body#/id")], None),
+];
+
+const METHODS: [&str; 4] = ["get", "post", "patch", "delete"];
+
+fn operations(doc: &mut Value) -> impl Iterator<Item = (String, String, &mut Value)> {
+    doc["paths"]
+        .as_object_mut()
+        .into_iter()
+        .flat_map(|paths| paths.iter_mut())
+        .flat_map(|(path, item)| {
+            let path = path.clone();
+            item.as_object_mut()
+                .into_iter()
+                .flat_map(|m| m.iter_mut())
+                .filter(|(method, _)| METHODS.contains(&method.as_str()))
+                .map(move |(method, op)| (path.clone(), method.clone(), op))
+        })
+}
+
+fn security(doc: &mut Value, read_only_open: bool) {
+    for (path, method, op) in operations(doc) {
+        let needs_key = path != "/healthz" && (method != "get" || !read_only_open);
+        if needs_key {
+            op["security"] = json!([{"bearer": []}, {"api_key": []}]);
+        } else if let Some(o) = op.as_object_mut() {
+            o.remove("security");
+            if let Some(r) = o.get_mut("responses").and_then(Value::as_object_mut) {
+                r.remove("401");
+            }
+        }
+    }
+}
+
+fn limits(doc: &mut Value, cfg: &Config) {
+    let l = cfg.motor.driver.limits();
+    let target = &mut doc["components"]["schemas"]["MoveRequest"]["properties"]["position_deg"];
+    target["minimum"] = json!(l.soft_min_deg);
+    target["maximum"] = json!(l.soft_max_deg);
+    if !l.forbidden_deg.is_empty() {
+        target["allOf"] = Value::Array(
+            l.forbidden_deg
+                .iter()
+                .map(|(a, b)| json!({"not": {"minimum": a, "maximum": b}}))
+                .collect(),
+        );
+    }
+}
+
+/// What the derive cannot say about a few schemas.
+fn shapes(doc: &mut Value) {
+    let schemas = &mut doc["components"]["schemas"];
+    // The methods the physics knows (the service lists them; the field is a string enum).
+    schemas["PhysicsOptions"]["properties"]["method"]["enum"] =
+        json!(crate::service::predictions::PhysicsOptions::method_names());
+    // A blocked range is exactly two angles.
+    schemas["PlanBody"]["properties"]["blocked_deg"]["items"] =
+        json!({"type": "array", "items": {"type": "number"}, "minItems": 2, "maxItems": 2});
+    // The upload takes these parts and no others (the handler refuses unknown fields).
+    schemas["AfmUploadForm"]["additionalProperties"] = json!(false);
+}
+
+fn reorder_needs_a_field(doc: &mut Value) {
+    let s = &mut doc["components"]["schemas"]["JobReorder"];
+    // Given fields are integers (not null): a reorder must say what to change.
+    for f in ["priority", "before"] {
+        s["properties"][f]["type"] = json!("integer");
+        s["properties"][f]["format"] = json!("int64");
+    }
+    s["anyOf"] = json!([{"required": ["priority"]}, {"required": ["before"]}]);
+}
+
+fn links(doc: &mut Value) {
+    for &(from, status, name, to, params, body_field) in LINKS {
+        let mut link = json!({"operationId": to});
+        if !params.is_empty() {
+            link["parameters"] = Value::Object(
+                params
+                    .iter()
+                    .map(|(k, v)| (k.to_string(), json!(v)))
+                    .collect(),
+            );
+        }
+        if let Some(field) = body_field {
+            // Schemathesis fills runtime expressions inside an object body.
+            link["requestBody"] = json!({ field: "$response.body#/id" });
+        }
+        let mut found = false;
+        for (_, _, op) in operations(doc) {
+            if op["operationId"] == from {
+                op["responses"][status]["links"][name] = link.clone();
+                found = true;
+            }
+        }
+        debug_assert!(found, "link source {from} is not an operation");
+    }
+}
+
+/// The OpenAPI document for this configuration.
+pub fn document(cfg: &Config) -> Value {
+    let mut doc = serde_json::to_value(super::ApiDoc::openapi()).expect("the document serialises");
+    security(&mut doc, cfg.api.read_only_open);
+    limits(&mut doc, cfg);
+    reorder_needs_a_field(&mut doc);
+    shapes(&mut doc);
+    links(&mut doc);
+    doc
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_link_joins_two_operations_and_names_existing_parameters() {
+        let doc = document(&Config::default());
+        let mut ops = std::collections::HashMap::new();
+        let mut d = doc.clone();
+        for (_, _, op) in operations(&mut d) {
+            ops.insert(op["operationId"].as_str().unwrap().to_string(), op.clone());
+        }
+        for &(from, status, name, to, params, _) in LINKS {
+            let src = &ops[from];
+            assert!(
+                src["responses"][status].is_object(),
+                "{from} has no {status}"
+            );
+            assert_eq!(src["responses"][status]["links"][name]["operationId"], to);
+            let target = ops.get(to).unwrap_or_else(|| panic!("no operation {to}"));
+            for (p, _) in params {
+                let names: Vec<&str> = target["parameters"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x["name"].as_str().unwrap())
+                    .collect();
+                assert!(names.contains(p), "{to} has no parameter {p}");
+            }
+        }
+    }
+
+    #[test]
+    fn security_follows_read_only_open_and_moves_state_the_soft_limits() {
+        let mut cfg = Config::default();
+        cfg.motor.driver.forbidden_deg = vec![(10.0, 20.0)];
+        let doc = document(&cfg);
+        let samples = &doc["paths"]["/api/v1/samples"];
+        assert!(samples["get"].get("security").is_none());
+        assert!(samples["get"]["responses"].get("401").is_none());
+        assert_eq!(samples["post"]["security"][0], json!({"bearer": []}));
+        assert!(doc["paths"]["/healthz"]["get"].get("security").is_none());
+        let p = &doc["components"]["schemas"]["MoveRequest"]["properties"]["position_deg"];
+        assert_eq!(
+            (p["minimum"].as_f64(), p["maximum"].as_f64()),
+            (Some(-95.0), Some(95.0))
+        );
+        assert_eq!(
+            p["allOf"][0]["not"],
+            json!({"minimum": 10.0, "maximum": 20.0})
+        );
+        cfg.api.read_only_open = false;
+        let doc = document(&cfg);
+        assert_eq!(
+            doc["paths"]["/api/v1/samples"]["get"]["security"][1],
+            json!({"api_key": []})
+        );
+    }
+}
