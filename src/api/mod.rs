@@ -79,6 +79,7 @@ pub(crate) fn created<T: Serialize>(location: String, body: T) -> Response {
         predictions::calibrations_create, predictions::calibrations_list, predictions::calibration_get,
         jobs::jobs_list, jobs::job_get, jobs::job_cancel, jobs::job_reorder,
         instrument::instrument_status, instrument::instrument_home, instrument::instrument_move, instrument::instrument_stop,
+        instrument::instrument_ports,
         metrics::healthz, metrics::metrics,
     ),
     modifiers(&SecurityAddon),
@@ -208,6 +209,10 @@ pub fn router(state: AppState) -> Router {
         .route("/instrument/home", guard(post(instrument::instrument_home)))
         .route("/instrument/move", guard(post(instrument::instrument_move)))
         .route("/instrument/stop", guard(post(instrument::instrument_stop)))
+        .route(
+            "/instrument/ports",
+            guard(get(instrument::instrument_ports)),
+        )
         .method_not_allowed_fallback(method_not_allowed);
     let ops = Router::new()
         .route("/metrics", guard(get(metrics::metrics)))
