@@ -6,6 +6,7 @@
 use crate::afm::AfmError;
 use crate::physics::PhysicsError;
 use crate::service::ServiceError;
+use crate::sweep::plan::PlanError;
 use axum::extract::multipart::MultipartError;
 use axum::extract::rejection::{JsonRejection, PathRejection, QueryRejection};
 use axum::http::StatusCode;
@@ -22,6 +23,11 @@ pub enum ApiError {
     NotFound(String),
     MethodNotAllowed,
     Conflict(String),
+    /// A conflict with structured detail (e.g. the limit violations of a sweep plan).
+    ConflictWith {
+        message: String,
+        details: serde_json::Value,
+    },
     /// The request is well-formed but a value in it cannot be used; `details` may list why
     /// (e.g. limit violations of a sweep plan).
     Unprocessable {
@@ -72,7 +78,7 @@ impl ApiError {
             ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
             ApiError::NotFound(_) => StatusCode::NOT_FOUND,
             ApiError::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
-            ApiError::Conflict(_) => StatusCode::CONFLICT,
+            ApiError::Conflict(_) | ApiError::ConflictWith { .. } => StatusCode::CONFLICT,
             ApiError::Unprocessable { .. } => StatusCode::UNPROCESSABLE_ENTITY,
             ApiError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
@@ -100,6 +106,9 @@ impl IntoResponse for ApiError {
                 None,
             ),
             ApiError::Conflict(m) => ("conflict", m, None),
+            ApiError::ConflictWith { message, details } => {
+                ("conflict", message, Some(details).filter(|d| !d.is_null()))
+            }
             ApiError::Unprocessable { message, details } => {
                 ("unprocessable", message, Some(details).filter(|d| !d.is_null()))
             }
@@ -137,17 +146,21 @@ impl From<ServiceError> for ApiError {
         match e {
             ServiceError::NotFound { .. } => ApiError::NotFound(e.to_string()),
             ServiceError::Conflict(m) => ApiError::Conflict(m),
-            ServiceError::Invalid { .. } | ServiceError::Plan(_) => {
+            // A value outside what its field's schema states: 422. Values that are each
+            // valid but not usable together, or not with the configured stage (a plan with no
+            // steps or too many, limit violations, an empty shutter range): 409.
+            ServiceError::Invalid { .. } | ServiceError::Plan(PlanError::Field { .. }) => {
                 ApiError::invalid(e.to_string())
             }
-            ServiceError::Limits { ref violations } => ApiError::Unprocessable {
+            ServiceError::Plan(PlanError::Shape(_)) => ApiError::Conflict(e.to_string()),
+            ServiceError::Limits { ref violations } => ApiError::ConflictWith {
                 details: serde_json::to_value(violations).unwrap_or_default(),
                 message: e.to_string(),
             },
             ServiceError::Upload(a) => a.into(),
             ServiceError::Physics(p) => p.into(),
             ServiceError::Device(d @ crate::sweep::DeviceError::Bracket(_)) => {
-                ApiError::invalid(d.to_string())
+                ApiError::Conflict(d.to_string())
             }
             ServiceError::Device(d) => ApiError::Unavailable(format!("instrument: {d}")),
             ServiceError::Store(s) => ApiError::Internal(s.to_string()),

@@ -74,6 +74,35 @@ mod tests {
         let t: T = serde_json::from_value(v).unwrap();
         assert_eq!((t.a, t.b[1]), (126, -3.0));
     }
+
+    #[test]
+    fn integer_query_values_may_be_written_as_integral_decimals_only() {
+        let page = |q: &str| {
+            let uri: axum::http::Uri = format!("/x?{q}").parse().unwrap();
+            axum::extract::Query::<PageQuery>::try_from_uri(&uri).map(|q| q.0)
+        };
+        let p = page("limit=3.0&before=-12").unwrap();
+        assert_eq!((p.limit, p.before), (Some(3), Some(-12)));
+        assert_eq!(page("before=%2B7.000").unwrap().before, Some(7));
+        assert_eq!(page("").unwrap().limit, None);
+        assert_eq!(
+            page("before=-9223372036854775808.0").unwrap().before,
+            Some(i64::MIN)
+        );
+        for bad in [
+            "limit=3.5",
+            "limit=-1",
+            "limit=1e2",
+            "before=inf",
+            "before=x",
+            "limit=4294967296",
+            "before=-9223372036854775809.0",
+            "before=9223372036854775808",
+            "before=1.0.0",
+        ] {
+            assert!(page(bad).is_err(), "{bad} accepted");
+        }
+    }
 }
 
 /// For an optional body field that may be left out but not given as `null`
@@ -82,6 +111,32 @@ pub fn non_null<'de, D: serde::Deserializer<'de>, T: Deserialize<'de>>(
     d: D,
 ) -> Result<Option<T>, D::Error> {
     T::deserialize(d).map(Some)
+}
+
+/// For an optional integer query parameter (`#[serde(default, deserialize_with =
+/// "super::extract::query_int")]`): a query value is text, and `3.0` spells the integer 3 as
+/// JSON Schema reads `integer`, so integral decimals are taken too; anything else is a 400.
+pub fn query_int<'de, D, T>(d: D) -> Result<Option<T>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: TryFrom<i64>,
+{
+    let text = String::deserialize(d)?;
+    parse_query_int(&text)
+        .and_then(|v| T::try_from(v).ok())
+        .map(Some)
+        .ok_or_else(|| serde::de::Error::custom(format!("{text:?} is not an integer in range")))
+}
+
+/// `text` as an i64: digits with an optional sign, or those followed by a decimal point and
+/// zeros only (`-3.0`, `12.000`); no exponents, no `inf`/`nan`. The integer part is parsed as
+/// an integer, not through a float, so the range is exactly i64's.
+fn parse_query_int(text: &str) -> Option<i64> {
+    let (int, frac) = text.split_once('.').unwrap_or((text, ""));
+    if !frac.bytes().all(|c| c == b'0') {
+        return None;
+    }
+    int.parse::<i64>().ok()
 }
 
 /// Path parameters (rejection: 400).
@@ -101,8 +156,10 @@ pub struct Query<T>(pub T);
 pub struct PageQuery {
     /// Items per page (default 100).
     #[param(minimum = 1, maximum = 500)]
+    #[serde(default, deserialize_with = "query_int")]
     pub limit: Option<u32>,
     /// Only items with an id below this (the `next_before` of the previous page).
+    #[serde(default, deserialize_with = "query_int")]
     pub before: Option<i64>,
 }
 

@@ -114,6 +114,22 @@ fn shapes(doc: &mut Value) {
         json!({"type": "array", "items": {"type": "number"}, "minItems": 2, "maxItems": 2});
     // The upload takes these parts and no others (the handler refuses unknown fields).
     schemas["AfmUploadForm"]["additionalProperties"] = json!(false);
+    // The material spellings the prediction handler takes.
+    // (null, too: the field is optional and null leaves it out.)
+    let mut names: Vec<Value> = super::predictions::material_names()
+        .into_iter()
+        .map(Value::from)
+        .collect();
+    names.push(Value::Null);
+    schemas["PredictionCreate"]["properties"]["material"]["enum"] = Value::Array(names);
+    // Angle items: a prediction's inside the open (-90, 90), a plan's in [-90, 90]; exposures
+    // positive.
+    schemas["PredictionCreate"]["properties"]["theta_l_deg"]["items"] =
+        json!({"type": "number", "exclusiveMinimum": -90.0, "exclusiveMaximum": 90.0});
+    schemas["PlanBody"]["properties"]["theta_l_deg"]["items"] =
+        json!({"type": "number", "minimum": -90.0, "maximum": 90.0});
+    schemas["BracketBody"]["properties"]["initial"]["items"] =
+        json!({"type": "number", "exclusiveMinimum": 0.0});
 }
 
 fn reorder_needs_a_field(doc: &mut Value) {

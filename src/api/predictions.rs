@@ -29,9 +29,13 @@ pub struct AngleRangeBody {
     pub from: f64,
     #[schema(exclusive_minimum = -90.0, exclusive_maximum = 90.0)]
     pub to: f64,
-    #[schema(exclusive_minimum = 0.0)]
+    /// At least 0.02°, so that a range inside (-90, 90) gives at most 10000 angles.
+    #[schema(minimum = 0.02)]
     pub step: f64,
 }
+
+/// Smallest step of a θl range: (-90, 90) spans less than 180°, so at most 9000 steps.
+pub const MIN_RANGE_STEP_DEG: f64 = 0.02;
 
 /// The parameters of `gonio predict`, in degrees and um.
 #[derive(Debug, Deserialize, ToSchema)]
@@ -52,9 +56,15 @@ pub struct PredictionCreate {
     /// Default from `[optics] wavelength_um`.
     #[schema(exclusive_minimum = 0.0)]
     pub wavelength_um: Option<f64>,
-    /// Complex index like "0.8126+6.0481i" …
+    /// Complex index `n+κi` like "0.8126+6.0481i" (n > 0, κ ≥ 0, decimals with an optional
+    /// two-digit exponent, `i` or `j`) or a real `n` …
+    #[schema(
+        pattern = r"^(?:[0-9]*[1-9][0-9]*(?:\.[0-9]*)?|[0-9]*\.[0-9]*[1-9][0-9]*)(?:[eE][+-]?[0-9]{1,2})?(?:\+(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]{1,2})?[ij])?$",
+        max_length = 40
+    )]
     pub index: Option<String>,
-    /// … or a material name (default: the sample's material).
+    /// … or a material of the optics table (default: the sample's material); the schema
+    /// lists the accepted spellings.
     pub material: Option<String>,
     /// Sample azimuths of the plane of incidence (default [0]).
     #[schema(min_items = 1, max_items = 64)]
@@ -66,6 +76,101 @@ pub struct PredictionCreate {
 }
 
 const _: () = assert!(MAX_ANGLES == 10_000 && MAX_AZIMUTHS == 64);
+
+/// The spellings of a material the API takes (the schema's enum of `material`): each
+/// material's symbol in lower case and capitalised, its English name, and "aluminum".
+pub fn material_names() -> Vec<String> {
+    let mut names = Vec::new();
+    for m in crate::physics::material::all() {
+        let mut cap = m.name.to_string();
+        cap[..1].make_ascii_uppercase();
+        names.extend([m.name.to_string(), cap, m.full_name.to_string()]);
+        if m.name == "al" {
+            names.push("aluminum".into());
+        }
+    }
+    names
+}
+
+/// Whether `text` is an index as the schema's pattern of `index` spells it: n (a decimal with a
+/// non-zero digit, an optional exponent of one or two digits), then optionally `+κ` and `i`
+/// or `j`; at most 40 characters. Within those bounds n is a finite positive number and κ a
+/// finite non-negative one, so every such text parses.
+pub fn index_text_ok(text: &str) -> bool {
+    /// Consumes one decimal from the front; returns the rest and whether a digit was non-zero.
+    fn number(s: &[u8]) -> Option<(&[u8], bool)> {
+        let digits = |s: &[u8]| s.iter().take_while(|c| c.is_ascii_digit()).count();
+        let d1 = digits(s);
+        let mut nonzero = s[..d1].iter().any(|&c| c != b'0');
+        let mut rest = &s[d1..];
+        let mut d2 = 0;
+        if let Some((b'.', r)) = rest.split_first() {
+            d2 = digits(r);
+            nonzero |= r[..d2].iter().any(|&c| c != b'0');
+            rest = &r[d2..];
+        }
+        if d1 + d2 == 0 {
+            return None;
+        }
+        if let Some((b'e' | b'E', r)) = rest.split_first() {
+            let r = match r.split_first() {
+                Some((b'+' | b'-', r2)) => r2,
+                _ => r,
+            };
+            let d = digits(r);
+            if !(1..=2).contains(&d) {
+                return None;
+            }
+            rest = &r[d..];
+        }
+        Some((rest, nonzero))
+    }
+    if text.chars().count() > 40 {
+        return false;
+    }
+    let Some((rest, nonzero)) = number(text.as_bytes()) else {
+        return false;
+    };
+    if !nonzero {
+        return false;
+    }
+    match rest.split_first() {
+        None => true,
+        Some((b'+', r)) => matches!(number(r), Some((tail, _)) if tail == b"i" || tail == b"j"),
+        Some(_) => false,
+    }
+}
+
+impl PredictionCreate {
+    /// The per-field constraints the schema states that the service does not check the same
+    /// way (422 naming the field); combinations are the service's (409).
+    fn check(&self) -> Result<(), ApiError> {
+        if let Some(m) = &self.material
+            && !material_names().contains(m)
+        {
+            return Err(ApiError::invalid(format!(
+                "material: {m:?} is not one of {}",
+                material_names().join(", ")
+            )));
+        }
+        if let Some(i) = &self.index
+            && !index_text_ok(i)
+        {
+            return Err(ApiError::invalid(format!(
+                "index: {i:?} is not n or n+κi (n > 0, κ ≥ 0, e.g. \"0.8126+6.0481i\")"
+            )));
+        }
+        if let Some(r) = &self.theta_l
+            && r.step < MIN_RANGE_STEP_DEG
+        {
+            return Err(ApiError::invalid(format!(
+                "theta_l.step: {} is below the smallest step {MIN_RANGE_STEP_DEG}°",
+                r.step
+            )));
+        }
+        Ok(())
+    }
+}
 
 #[derive(Debug, Serialize, ToSchema)]
 #[serde(rename_all = "lowercase")]
@@ -167,13 +272,14 @@ pub struct PredictionPage {
               (status = 400, description = "unreadable body", body = ErrorBody),
               (status = 401, description = "no or wrong API key", body = ErrorBody),
               (status = 404, description = "no such sample", body = ErrorBody),
-              (status = 409, description = "the sample has no (such) AFM batches", body = ErrorBody),
+              (status = 409, description = "fields each valid but not usable together or with what is stored: the sample has no (such) AFM batches, its material is not in the optics table (give `material` or `index`), the material is not tabulated at the wavelength, both `index` and `material`, both `theta_l_deg` and `theta_l`", body = ErrorBody),
               (status = 413, description = "body too large", body = ErrorBody),
-              (status = 422, description = "a parameter is unusable (named)", body = ErrorBody)))]
+              (status = 422, description = "a field outside what its schema states (named)", body = ErrorBody)))]
 pub async fn predictions_create(
     State(s): State<AppState>,
     Json(b): Json<PredictionCreate>,
 ) -> ApiResult<Response> {
+    b.check()?;
     let input = PredictionInput {
         sample_id: b.sample_id,
         physics: b.physics,
@@ -207,6 +313,7 @@ pub async fn predictions_create(
 #[into_params(parameter_in = Query)]
 pub struct ListFilter {
     /// Only predictions of this sample.
+    #[serde(default, deserialize_with = "super::extract::query_int")]
     pub sample_id: Option<i64>,
 }
 
@@ -282,8 +389,10 @@ pub async fn prediction_get(
 #[into_params(parameter_in = Query)]
 pub struct CompareQuery {
     /// The sweep to compare with (default: the sample's newest sweep with points).
+    #[serde(default, deserialize_with = "super::extract::query_int")]
     pub sweep_id: Option<i64>,
     /// The calibration giving G (default: newest for the sample's material and this setup).
+    #[serde(default, deserialize_with = "super::extract::query_int")]
     pub calibration_id: Option<i64>,
 }
 
@@ -494,4 +603,48 @@ pub async fn calibration_get(
     Path(id): Path<i64>,
 ) -> ApiResult<Json<CalibrationBody>> {
     Ok(Json(s.service.calibration_get(id).await?.into()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::physics::material;
+
+    #[test]
+    fn index_texts_the_schema_admits_parse_and_the_others_do_not_pass() {
+        for ok in [
+            "1",
+            "0.8126+6.0481i",
+            "1.5e+2+0.3e-1j",
+            ".5",
+            "5.",
+            "05+0i",
+            "1E-99+99E99i",
+            "0.1+.0i",
+        ] {
+            assert!(index_text_ok(ok), "{ok} refused");
+            let n = material::parse_index(ok).unwrap();
+            assert!(n.re > 0.0 && n.im >= 0.0 && n.re.is_finite() && n.im.is_finite());
+        }
+        for bad in [
+            "", "0", "0.0+1i", ".", "1-0.5i", "1+0.5", "1+0.5k", "1 +2i", "1e100", "1e", "inf",
+            "nan", "-1", "+1", "1+2I", "1+i", "1.2.3", "1+2i\n", "١",
+        ] {
+            assert!(!index_text_ok(bad), "{bad:?} accepted");
+        }
+        assert!(!index_text_ok(&format!("1.{}", "0".repeat(39))));
+        assert!(index_text_ok(&format!("1.{}", "0".repeat(38))));
+    }
+
+    #[test]
+    fn every_material_spelling_is_one_the_optics_table_knows_and_every_material_has_one() {
+        let names = material_names();
+        for n in &names {
+            assert!(material::lookup(n).is_some(), "{n}");
+        }
+        for m in material::all() {
+            assert!(names.iter().any(|n| n == m.name) && names.iter().any(|n| n == m.full_name));
+        }
+        assert!(names.contains(&"Al".to_string()) && names.contains(&"aluminum".to_string()));
+    }
 }

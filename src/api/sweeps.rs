@@ -3,7 +3,7 @@
 
 use super::extract::{Json, PageQuery, Path, Query};
 use super::jobs::JobBody;
-use super::{ApiResult, AppState, ErrorBody};
+use super::{ApiError, ApiResult, AppState, ErrorBody};
 use crate::instrument::camera::hdr::Roi;
 use crate::service::sweeps::{DryRun, SweepCreated};
 use crate::store::SweepState;
@@ -22,14 +22,68 @@ pub struct BracketBody {
     /// Exposures of the first angle, s.
     #[schema(min_items = 1, max_items = 20, inline)]
     pub initial: Option<Vec<f64>>,
+    /// Shortest exposure, s (below the longest, the configured one if not given).
+    #[schema(exclusive_minimum = 0.0)]
     pub shutter_min_s: Option<f64>,
+    /// Longest exposure, s.
+    #[schema(exclusive_minimum = 0.0)]
     pub shutter_max_s: Option<f64>,
+    #[schema(exclusive_minimum = 0.0, maximum = 1.0)]
     pub target_peak_fraction: Option<f64>,
+    #[schema(minimum = 1.0)]
     pub headroom: Option<f64>,
+    #[schema(exclusive_minimum = 0.0)]
     pub noise_floor_dn: Option<f64>,
+    #[schema(exclusive_minimum = 1.0)]
     pub step_ratio: Option<f64>,
+    #[schema(minimum = 1, maximum = 1000)]
     pub max_frames: Option<usize>,
     pub snap_to_nikon: Option<bool>,
+}
+
+/// Most frames one bracket may take.
+pub const MAX_BRACKET_FRAMES: usize = 1000;
+
+impl BracketBody {
+    /// Each field inside the range its schema states (422 naming it). Whether the fields fit
+    /// together with the configured policy (shortest below longest exposure) is the plan's
+    /// check (409).
+    fn check(&self) -> Result<(), ApiError> {
+        let bad = |f: &str, why: &str| Err(ApiError::invalid(format!("plan.bracket.{f}: {why}")));
+        if let Some(v) = &self.initial
+            && (v.is_empty() || v.len() > 20 || v.iter().any(|t| *t <= 0.0))
+        {
+            return bad("initial", "give 1 to 20 positive exposures (s)");
+        }
+        for (f, v) in [
+            ("shutter_min_s", self.shutter_min_s),
+            ("shutter_max_s", self.shutter_max_s),
+            ("noise_floor_dn", self.noise_floor_dn),
+        ] {
+            if v.is_some_and(|v| v <= 0.0) {
+                return bad(f, "must be positive");
+            }
+        }
+        if self
+            .target_peak_fraction
+            .is_some_and(|v| !(v > 0.0 && v <= 1.0))
+        {
+            return bad("target_peak_fraction", "must be in (0, 1]");
+        }
+        if self.headroom.is_some_and(|v| v < 1.0) {
+            return bad("headroom", "must be at least 1");
+        }
+        if self.step_ratio.is_some_and(|v| v <= 1.0) {
+            return bad("step_ratio", "must be above 1");
+        }
+        if self
+            .max_frames
+            .is_some_and(|v| !(1..=MAX_BRACKET_FRAMES).contains(&v))
+        {
+            return bad("max_frames", "give 1 to 1000");
+        }
+        Ok(())
+    }
 }
 
 impl From<BracketBody> for BracketOverrides {
@@ -77,24 +131,42 @@ pub struct PlanBody {
     #[schema(minimum = -90.0, maximum = 90.0)]
     pub theta_l_to_deg: Option<f64>,
     /// Step near specular.
+    #[schema(exclusive_minimum = 0.0)]
     pub fine_step_deg: Option<f64>,
     /// Step elsewhere.
+    #[schema(exclusive_minimum = 0.0)]
     pub coarse_step_deg: Option<f64>,
     /// Half width of the fine zone around specular (θl = −θv).
+    #[schema(minimum = 0.0)]
     pub fine_half_width_deg: Option<f64>,
     /// θl ranges `[a, b]` left out (the source arm shadowing the camera).
     pub blocked_deg: Option<Vec<[f64; 2]>>,
     /// Sample azimuths, one pass each.
+    #[schema(min_items = 1)]
     pub azimuths_deg: Option<Vec<f64>>,
     /// Passes per azimuth.
+    #[schema(minimum = 1)]
     pub repeats: Option<u32>,
     /// Wait after each move, s.
+    #[schema(minimum = 0.0, maximum = 600.0)]
     pub settle_s: Option<f64>,
     /// Pause for the operator to turn the sample between azimuths.
     pub pause_between_azimuths: Option<bool>,
-    /// Explicit θl list instead of the fine/coarse grid (blocked ranges still apply).
+    /// Explicit θl list instead of the fine/coarse grid (blocked ranges still apply); each
+    /// in [-90, 90].
     pub theta_l_deg: Option<Vec<f64>>,
     pub bracket: Option<BracketBody>,
+}
+
+impl PlanBody {
+    /// The per-field ranges the schema states that the plan's own validation does not check
+    /// the same way (the bracket's); the plan checks the rest, naming the field.
+    fn check(&self) -> Result<(), ApiError> {
+        match &self.bracket {
+            Some(b) => b.check(),
+            None => Ok(()),
+        }
+    }
 }
 
 impl From<PlanBody> for PlanOverrides {
@@ -406,8 +478,10 @@ pub struct PointPage {
 pub struct PointQuery {
     /// Points per page (default 1000).
     #[param(minimum = 1, maximum = 5000)]
+    #[serde(default, deserialize_with = "super::extract::query_int")]
     pub limit: Option<u32>,
     /// Only points with a step index above this (the `next_after` of the previous page).
+    #[serde(default, deserialize_with = "super::extract::query_int")]
     pub after: Option<i64>,
 }
 
@@ -415,6 +489,7 @@ pub struct PointQuery {
 #[into_params(parameter_in = Query)]
 pub struct ListFilter {
     /// Only sweeps of this sample.
+    #[serde(default, deserialize_with = "super::extract::query_int")]
     pub sample_id: Option<i64>,
 }
 
@@ -426,12 +501,14 @@ pub struct ListFilter {
               (status = 401, description = "no or wrong API key", body = ErrorBody),
               (status = 404, description = "no such sample", body = ErrorBody),
               (status = 413, description = "body too large", body = ErrorBody),
-              (status = 422, description = "the plan is unusable or violates the stage limits (details list them)", body = ErrorBody)))]
+              (status = 409, description = "the plan's fields are each valid but not usable together or on this stage: no steps, more than 20000, a move the stage limits forbid (details list the violations), an empty shutter range", body = ErrorBody),
+              (status = 422, description = "a plan field outside the range its schema states (named)", body = ErrorBody)))]
 pub async fn sweeps_create(
     State(s): State<AppState>,
     Query(q): Query<CreateQuery>,
     Json(b): Json<SweepCreate>,
 ) -> ApiResult<Response> {
+    b.plan.check()?;
     let overrides: PlanOverrides = b.plan.into();
     if q.dry_run {
         let dry = s.service.sweep_dry_run(b.sample_id, &overrides).await?;

@@ -140,9 +140,8 @@ impl Service {
         }
         let theta_l_deg = match (&b.theta_l_deg, &b.theta_l) {
             (Some(_), Some(_)) => {
-                return Err(ServiceError::invalid(
-                    "theta_l",
-                    "give theta_l_deg or theta_l, not both",
+                return Err(ServiceError::Conflict(
+                    "theta_l: give theta_l_deg or theta_l, not both".into(),
                 ));
             }
             (Some(list), None) => list.clone(),
@@ -173,9 +172,8 @@ impl Service {
         }
         let (index, material_name) = match (&b.index, &b.material) {
             (Some(_), Some(_)) => {
-                return Err(ServiceError::invalid(
-                    "index",
-                    "give index or material, not both",
+                return Err(ServiceError::Conflict(
+                    "index: give index or material, not both".into(),
                 ));
             }
             (Some(text), None) => (
@@ -187,17 +185,24 @@ impl Service {
                 let name = m.clone().unwrap_or_else(|| sample.material.clone());
                 let mat = material::lookup(&name).ok_or_else(|| {
                     let known: Vec<&str> = material::all().iter().map(|m| m.name).collect();
-                    ServiceError::invalid(
-                        "material",
-                        format!(
-                            "unknown material {name:?}; known: {}; or give `index` as n+κi",
-                            known.join(", ")
-                        ),
-                    )
+                    let msg = format!(
+                        "unknown material {name:?}; known: {}; or give `index` as n+κi",
+                        known.join(", ")
+                    );
+                    // The request's own name is a bad value; the sample's (free text) is what is
+                    // stored, which the request is fine to meet with a `material` or `index`.
+                    match m {
+                        Some(_) => ServiceError::invalid("material", msg),
+                        None => ServiceError::Conflict(format!(
+                            "material: sample {}'s material: {msg}",
+                            sample.id
+                        )),
+                    }
                 })?;
                 (
+                    // The material and wavelength are each valid; together they may not be.
                     mat.index_at(wavelength_um)
-                        .map_err(|e| ServiceError::invalid("wavelength_um", e.to_string()))?,
+                        .map_err(|e| ServiceError::Conflict(format!("wavelength_um: {e}")))?,
                     Some(mat.name.to_string()),
                 )
             }

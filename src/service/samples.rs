@@ -33,6 +33,13 @@ pub struct AfmUpload {
 
 fn check_text(field: &str, text: &str, max: usize, required: bool) -> Result<()> {
     let n = text.chars().count();
+    // SQLite measures text up to its first NUL, so such a value cannot be stored faithfully.
+    if let Some(at) = text.chars().position(|c| c == '\0') {
+        return Err(ServiceError::invalid(
+            field,
+            format!("contains a NUL character (at character {at})"),
+        ));
+    }
     if required && n == 0 {
         return Err(ServiceError::invalid(field, "must not be empty"));
     }

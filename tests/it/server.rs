@@ -15,12 +15,12 @@ use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 use tokio::time::timeout;
 
-const KEY: &str = "it-key-0123456789";
+pub(crate) const KEY: &str = "it-key-0123456789";
 /// The simulated surface of `[sim]` in config/default.toml: σ = 0.2 um, T = 2 um.
 const SIGMA_UM: f64 = 0.2;
 const T_UM: f64 = 2.0;
 
-fn test_config(dir: &Path) -> Config {
+pub(crate) fn test_config(dir: &Path) -> Config {
     let mut cfg = Config {
         listen: "127.0.0.1:0".parse().unwrap(),
         data_dir: dir.to_path_buf(),
@@ -101,7 +101,7 @@ async fn start(dir: &Path) -> (RunningServer, Api) {
 }
 
 /// A GSF file of synthetic Gaussian profiles of the simulated surface (heights in metres).
-fn synthetic_gsf(seed: u64) -> Vec<u8> {
+pub(crate) fn synthetic_gsf(seed: u64) -> Vec<u8> {
     let (lines, points, length) = (256, 2048, 64.0);
     let rows = synth::gaussian_profiles(SIGMA_UM, T_UM, lines, points, length, seed);
     let ch = Channel {
@@ -694,7 +694,8 @@ async fn dry_run_expands_the_plan_and_limit_violations_refuse_the_sweep() {
         .unwrap();
 
     // With a forbidden stage range configured, the dry run lists the violations and a real
-    // submission is refused with 422 and the same list.
+    // submission is refused with 409 (each field is valid; the stage cannot do them) and the
+    // same list.
     let mut cfg = test_config(dir.path());
     cfg.motor.driver.forbidden_deg = vec![(-30.0, -28.0)];
     let srv = timeout(Duration::from_secs(60), server::start(cfg))
@@ -719,8 +720,9 @@ async fn dry_run_expands_the_plan_and_limit_violations_refuse_the_sweep() {
     assert!(v[0]["message"].as_str().unwrap().contains("crosses"));
     assert!(v[1]["message"].as_str().unwrap().contains("inside"));
     let r = api.post("/api/v1/sweeps", plan).await;
-    assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    assert_eq!(r.status(), StatusCode::CONFLICT);
     let e: Value = r.json().await.unwrap();
+    assert_eq!(e["error"]["code"], "conflict");
     assert_eq!(e["error"]["details"].as_array().unwrap().len(), 2);
     assert_eq!(api.get_json("/api/v1/sweeps").await["items"], json!([]));
     timeout(Duration::from_secs(30), srv.shutdown())
