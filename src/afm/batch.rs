@@ -196,16 +196,30 @@ pub struct Screened {
 
 /// Splits the rows of a height map (um, `nx` per row) into usable lines and rejected ones.
 pub fn screen(heights_um: &[f64], nx: usize) -> Screened {
-    let rows: Vec<&[f64]> = heights_um.chunks_exact(nx.max(1)).collect();
+    let rejected = screen_rows(heights_um, nx);
+    let mut bad = rejected.iter().map(|r| r.0).peekable();
+    let mut lines = Vec::new();
+    for (j, row) in heights_um.chunks_exact(nx.max(1)).enumerate() {
+        if bad.peek() == Some(&j) {
+            bad.next();
+        } else {
+            lines.push(row.to_vec());
+        }
+    }
+    Screened { lines, rejected }
+}
+
+/// The rejected rows of a height map (um, `nx` per row), in row order, with the reason: NaN or
+/// infinite heights, a constant row (the tip was not tracking), or clipping at the scan's
+/// extreme value.
+fn screen_rows(heights_um: &[f64], nx: usize) -> Vec<(usize, RejectReason)> {
+    let rows = heights_um.chunks_exact(nx.max(1));
     let finite = heights_um.iter().copied().filter(|v| v.is_finite());
     let (lo, hi) = finite.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
         (a.min(v), b.max(v))
     });
-    let mut out = Screened {
-        lines: Vec::new(),
-        rejected: Vec::new(),
-    };
-    for (j, row) in rows.iter().enumerate() {
+    let mut rejected = Vec::new();
+    for (j, row) in rows.enumerate() {
         let reason = if row.iter().any(|v| !v.is_finite()) {
             Some(RejectReason::NonFinite)
         } else if row.iter().all(|&v| v == row[0]) {
@@ -217,12 +231,11 @@ pub fn screen(heights_um: &[f64], nx: usize) -> Screened {
         } else {
             None
         };
-        match reason {
-            Some(r) => out.rejected.push((j, r)),
-            None => out.lines.push(row.to_vec()),
+        if let Some(r) = reason {
+            rejected.push((j, r));
         }
     }
-    out
+    rejected
 }
 
 /// Statistics of one batch after tilt removal (thesis §5.3), for reports and the API.
@@ -383,28 +396,81 @@ pub struct Batch {
     pub stats: BatchStats,
 }
 
-/// Screens every scan's lines, builds the profile sets, removes the batch's one tilt and
-/// computes its statistics. Fails if a scan's units are not lengths or no line survives.
-pub fn prepare(batch: &str, inputs: &[BatchInput<'_>]) -> Result<Batch, super::AfmError> {
-    let mut sets = Vec::with_capacity(inputs.len());
-    let mut screened = Vec::with_capacity(inputs.len());
-    for input in inputs {
-        let heights = input.channel.heights_um()?;
-        let dx = input.channel.dx_um()?;
-        let s = screen(&heights, input.channel.nx);
-        sets.push(ProfileSet::new(
-            input.label.clone(),
-            input.azimuth_rad,
-            batch,
-            dx,
-            &s.lines,
-        )?);
-        screened.push((input.label.clone(), s));
+/// One scan screened and turned into a profile set (tilt not yet removed): the first half of
+/// [`prepare`], so a caller reading many files can drop each scan before opening the next.
+#[derive(Clone, Debug)]
+pub struct ScreenedScan {
+    pub set: ProfileSet,
+    /// `(row, reason)` of each rejected line.
+    pub rejected: Vec<(usize, RejectReason)>,
+}
+
+/// Screens the lines of `input` ([`screen`]'s rules) and builds its profile set, moving the
+/// converted heights rather than copying them line by line. Fails if the units are not
+/// lengths or no line survives.
+pub fn screen_scan(batch: &str, input: &BatchInput<'_>) -> Result<ScreenedScan, super::AfmError> {
+    let mut heights = input.channel.heights_um()?;
+    let dx = input.channel.dx_um()?;
+    let nx = input.channel.nx.max(1);
+    let rejected = screen_rows(&heights, nx);
+    if !rejected.is_empty() {
+        // Keep the surviving rows in place, in order.
+        let mut keep = 0;
+        let mut next_bad = rejected.iter().map(|r| r.0).peekable();
+        for row in 0..heights.len() / nx {
+            if next_bad.peek() == Some(&row) {
+                next_bad.next();
+                continue;
+            }
+            if keep != row {
+                heights.copy_within(row * nx..(row + 1) * nx, keep * nx);
+            }
+            keep += 1;
+        }
+        heights.truncate(keep * nx);
+    }
+    heights.truncate(heights.len() / nx * nx);
+    let set = ProfileSet::from_rows(
+        input.label.clone(),
+        input.azimuth_rad,
+        batch,
+        dx,
+        nx,
+        heights,
+    )?;
+    Ok(ScreenedScan { set, rejected })
+}
+
+/// The second half of [`prepare`]: removes the batch's one tilt from the screened scans and
+/// computes the statistics, `labels` naming each scan for the rejection examples.
+pub fn finish_batch(batch: &str, scans: Vec<ScreenedScan>) -> Batch {
+    let mut sets = Vec::with_capacity(scans.len());
+    let mut screenings = Vec::with_capacity(scans.len());
+    for s in scans {
+        screenings.push((
+            s.set.label.clone(),
+            Screened {
+                lines: Vec::new(),
+                rejected: s.rejected,
+            },
+        ));
+        sets.push(s.set);
     }
     let tilt = remove_tilt(&mut sets);
-    let refs: Vec<(String, &Screened)> = screened.iter().map(|(l, s)| (l.clone(), s)).collect();
+    let refs: Vec<(String, &Screened)> = screenings.iter().map(|(l, s)| (l.clone(), s)).collect();
     let stats = BatchStats::new(batch, &sets, tilt, &refs);
-    Ok(Batch { sets, stats })
+    Batch { sets, stats }
+}
+
+/// Screens every scan's lines, builds the profile sets, removes the batch's one tilt and
+/// computes its statistics: the one preparation of AFM files, for uploads and `gonio predict`
+/// alike. Fails if a scan's units are not lengths or no line survives.
+pub fn prepare(batch: &str, inputs: &[BatchInput<'_>]) -> Result<Batch, super::AfmError> {
+    let scans = inputs
+        .iter()
+        .map(|input| screen_scan(batch, input))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(finish_batch(batch, scans))
 }
 
 #[cfg(test)]

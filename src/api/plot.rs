@@ -8,9 +8,11 @@ use std::sync::Once;
 
 /// Licence: `fonts/LICENSE-DejaVu.txt` (Bitstream Vera licence, DejaVu changes public domain).
 static FONT: &[u8] = include_bytes!("fonts/DejaVuSans.ttf");
-const FAMILY: &str = "sans-serif";
+/// The family name the bundled font is registered under (shared with other plot writers).
+pub(crate) const FAMILY: &str = "sans-serif";
 
-fn register_font() {
+/// Registers the bundled font once per process (shared with other plot writers).
+pub(crate) fn register_font() {
     static ONCE: Once = Once::new();
     ONCE.call_once(|| {
         if plotters::style::register_font(FAMILY, FontStyle::Normal, FONT).is_err() {

@@ -54,6 +54,12 @@ pub struct PredictionCreate {
     pub batch_ids: Option<Vec<i64>>,
     #[serde(default)]
     pub priority: i64,
+    /// Discretisation knobs, as `gonio predict`'s flags: `lines`, `dx` ("auto", "native" or
+    /// um), `hz` (bound or "per-hz"), `padding`, `bandlimit` ("auto", "3um", "x1.5"),
+    /// `precision` ("auto", "f64", "f32"), `tolerance_pct`, `exact`, `error_blocks`.
+    #[serde(default)]
+    #[schema(value_type = Object)]
+    pub accuracy: crate::physics::Accuracy,
 }
 
 #[derive(Serialize)]
@@ -177,6 +183,7 @@ pub async fn predictions_create(
         index: [index.re, index.im],
         material: material_name,
         azimuths_deg,
+        accuracy: b.accuracy,
     };
     let method = serde_json::to_value(params.method)
         .ok()

@@ -6,6 +6,9 @@
 //! curves, and times the raw FFTs alone (same count and size, same two-core pattern) to show
 //! how close the pipeline comes to raw FFT throughput. Build with `--release`.
 
+pub mod accuracy;
+mod accuracy_plot;
+
 use super::predict::{InputSpec, load, parse_sweep};
 use crate::afm::{self, Channel};
 use crate::physics::mpsd::{Plans, fft_len_for};
@@ -28,6 +31,8 @@ pub struct BenchArgs {
 pub enum BenchWhat {
     /// `gonio predict` against the NumPy peer and against raw FFT throughput.
     Predict(PredictBench),
+    /// Error against run time: the accuracy knobs on synthetic surfaces with known truth.
+    Accuracy(accuracy::AccuracyBench),
 }
 
 #[derive(Debug, Args)]
@@ -64,6 +69,7 @@ pub struct PredictBench {
 pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
     match args.what {
         BenchWhat::Predict(b) => bench_predict(b),
+        BenchWhat::Accuracy(b) => accuracy::run(b),
     }
 }
 
@@ -128,11 +134,12 @@ fn run_gonio(paths: &[PathBuf], theta_l_deg: &[f64], repeat: usize) -> anyhow::R
         wavelength: WAVELENGTH,
         index: INDEX,
         azimuths: vec![0.0],
+        accuracy: physics::Accuracy::default(),
     };
     let mut best: Option<GonioRun> = None;
     for _ in 0..repeat.max(1) {
         let t0 = Instant::now();
-        let (sets, _) = load(&inputs, None)?;
+        let (sets, _) = load(&inputs, None, &super::predict::TermProgress::new())?;
         let read_tilt_s = t0.elapsed().as_secs_f64();
         let prediction = physics::predict(&sets, &req)?;
         let total_s = t0.elapsed().as_secs_f64();

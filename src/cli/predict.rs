@@ -56,9 +56,69 @@ pub struct PredictArgs {
     /// Height channel by name or 0-based index (default: the topography channel).
     #[arg(long)]
     pub channel: Option<String>,
+    #[command(flatten)]
+    pub accuracy: AccuracyArgs,
     /// AFM files, each optionally FILE@AZIMUTH_DEG or FILE@AZIMUTH_DEG:BATCH.
     #[arg(required = true, value_name = "FILE[@AZIMUTH_DEG[:BATCH]]")]
     pub files: Vec<String>,
+}
+
+/// The discretisation knobs (`physics::Accuracy`); every default is automatic.
+#[derive(Debug, Clone, Args)]
+pub struct AccuracyArgs {
+    /// Use this many lines in total (an evenly spaced subset) instead of all.
+    #[arg(long)]
+    pub lines: Option<usize>,
+    /// Resampling along the lines: auto (decimate when the phase and MACF allow), native, or
+    /// a spacing in um.
+    #[arg(long, default_value = "auto")]
+    pub dx: physics::Resample,
+    /// hz sampling: an interpolation bound on every MACF value, or per-hz transforms.
+    #[arg(long, default_value = "1e-9")]
+    pub hz_tolerance: physics::HzSampling,
+    /// Zero padding: FFT length ≥ this × points (≥ 2).
+    #[arg(long, default_value_t = 2.0)]
+    pub padding: f64,
+    /// Bandlimit: auto (§8.4.2), a length like 3.5um, or a factor on auto like x1.5.
+    #[arg(long, default_value = "auto")]
+    pub bandlimit: physics::Bandlimit,
+    /// Precision of the line transforms: auto, f64 or f32.
+    #[arg(long, default_value = "auto")]
+    pub precision: physics::Precision,
+    /// Cheapest settings whose estimated error (relative NRMSE) stays below this percentage.
+    #[arg(long, value_name = "PCT")]
+    pub tolerance: Option<f64>,
+    /// Today's full computation: every shortcut off.
+    #[arg(long, conflicts_with_all = ["lines", "tolerance"])]
+    pub exact: bool,
+    /// Blocks of lines for the jackknife error estimate (0: none).
+    #[arg(long, default_value_t = physics::predict::accuracy::DEFAULT_ERROR_BLOCKS)]
+    pub error_blocks: usize,
+}
+
+impl AccuracyArgs {
+    pub fn accuracy(&self) -> physics::Accuracy {
+        let a = physics::Accuracy {
+            lines: self.lines,
+            dx: self.dx,
+            hz: self.hz_tolerance,
+            padding: self.padding,
+            bandlimit: self.bandlimit,
+            precision: self.precision,
+            tolerance_pct: self.tolerance,
+            exact: false,
+            error_blocks: self.error_blocks,
+        };
+        if self.exact {
+            physics::Accuracy {
+                error_blocks: self.error_blocks,
+                hz: self.hz_tolerance,
+                ..physics::Accuracy::exact()
+            }
+        } else {
+            a
+        }
+    }
 }
 
 /// One input as the user wrote it.
@@ -148,6 +208,8 @@ pub(crate) struct BatchReport {
     files: Vec<String>,
     tilt: afm::batch::TiltEstimate,
     description: String,
+    /// Lines used and offered, rejections with reasons, roughness figures: as for uploads.
+    stats: afm::batch::BatchStats,
 }
 
 #[derive(Debug, Serialize)]
@@ -160,47 +222,122 @@ struct CliReport<'a> {
     prediction: &'a physics::PredictionReport,
 }
 
-/// Reads every input and removes one tilt per batch, as `gonio predict` does. Returns the
-/// sets (in input order) and what was done per batch.
+/// Progress on stderr when it is a terminal (one rewritten line), nothing otherwise.
+pub(crate) struct TermProgress {
+    on: bool,
+    last: std::sync::Mutex<(String, std::time::Instant)>,
+}
+
+impl TermProgress {
+    pub fn new() -> Self {
+        use std::io::IsTerminal;
+        TermProgress {
+            on: std::io::stderr().is_terminal(),
+            last: std::sync::Mutex::new((String::new(), std::time::Instant::now())),
+        }
+    }
+    /// Clears the progress line (before ordinary messages).
+    pub fn clear(&self) {
+        if self.on {
+            eprint!("\r\x1b[2K");
+        }
+    }
+}
+
+impl physics::Progress for TermProgress {
+    fn update(&self, what: &str, done: usize, total: usize) {
+        if !self.on {
+            return;
+        }
+        let Ok(mut last) = self.last.lock() else {
+            return;
+        };
+        // At most ten redraws a second, but always the first of a new stage and the last.
+        if last.0 == what && last.1.elapsed().as_millis() < 100 && done < total {
+            return;
+        }
+        *last = (what.to_string(), std::time::Instant::now());
+        let pct = 100.0 * done as f64 / total.max(1) as f64;
+        eprint!("\r\x1b[2K{what}: {done}/{total} ({pct:.0} %)");
+    }
+}
+
+/// Reads every input and prepares each batch exactly as uploads are prepared
+/// (`afm::batch::screen_scan` per file: channel, line screening; then
+/// `afm::batch::finish_batch`: one tilt per batch, statistics). Each scan is dropped once its
+/// lines are taken, so at most one file's raw data is held beside the profile sets. Returns
+/// the sets (in input order) and what was done per batch.
 pub(crate) fn load(
     inputs: &[InputSpec],
     channel: Option<&ChannelSelector>,
+    progress: &TermProgress,
 ) -> anyhow::Result<(Vec<ProfileSet>, Vec<BatchReport>)> {
-    let mut sets = Vec::with_capacity(inputs.len());
-    for input in inputs {
-        let name = input.path.display().to_string();
-        let scan = afm::open(&input.path).with_context(|| format!("reading {name}"))?;
-        let ch = scan
-            .height_channel(channel)
-            .with_context(|| format!("{name}: choosing the height channel"))?;
-        let set = ch
-            .profile_set(&name, input.azimuth_deg.to_radians(), &input.batch)
-            .with_context(|| format!("{name}: channel `{}`", ch.name))?;
-        eprintln!(
-            "read {name}: {}, channel `{}`, {} lines × {} points, dx = {:.4} um, azimuth {}°, batch {:?}",
-            scan.format,
-            ch.name,
-            set.len(),
-            set.points(),
-            set.dx(),
-            input.azimuth_deg,
-            input.batch
-        );
-        sets.push(set);
-    }
+    use physics::Progress;
     let mut by_batch: BTreeMap<String, Vec<usize>> = BTreeMap::new();
     for (i, input) in inputs.iter().enumerate() {
         by_batch.entry(input.batch.clone()).or_default().push(i);
     }
+    let mut sets: Vec<Option<ProfileSet>> = vec![None; inputs.len()];
     let mut reports = Vec::new();
+    let mut read = 0;
     for (batch, idx) in by_batch {
-        let mut members: Vec<ProfileSet> = idx.iter().map(|&i| sets[i].clone()).collect();
-        let tilt = afm::batch::remove_tilt(&mut members);
-        for (&i, s) in idx.iter().zip(members) {
-            sets[i] = s;
+        let mut scans = Vec::with_capacity(idx.len());
+        for &i in &idx {
+            progress.update("reading files", read, inputs.len());
+            let input = &inputs[i];
+            let name = input.path.display().to_string();
+            let scan = afm::open(&input.path).with_context(|| format!("reading {name}"))?;
+            let ch = scan
+                .height_channel(channel)
+                .with_context(|| format!("{name}: choosing the height channel"))?;
+            let screened = afm::batch::screen_scan(
+                &batch,
+                &afm::batch::BatchInput {
+                    label: name.clone(),
+                    azimuth_rad: input.azimuth_deg.to_radians(),
+                    channel: ch,
+                },
+            )
+            .with_context(|| format!("{name}: channel `{}`", ch.name))?;
+            progress.clear();
+            let set = &screened.set;
+            eprintln!(
+                "read {name}: {}, channel `{}`, {} lines × {} points, dx = {:.4} um, azimuth {}°, batch {:?}{}",
+                scan.format,
+                ch.name,
+                set.len(),
+                set.points(),
+                set.dx(),
+                input.azimuth_deg,
+                input.batch,
+                if screened.rejected.is_empty() {
+                    String::new()
+                } else {
+                    format!(", {} line(s) rejected", screened.rejected.len())
+                }
+            );
+            scans.push(screened);
+            read += 1;
         }
+        let prepared = afm::batch::finish_batch(&batch, scans);
+        let tilt = prepared.stats.tilt.clone();
         let description = tilt.describe();
         eprintln!("batch {batch:?}: {description}");
+        for r in &prepared.stats.rejected {
+            eprintln!(
+                "batch {batch:?}: {} line(s) rejected as {:?}, e.g. {}",
+                r.lines,
+                r.reason,
+                r.examples
+                    .iter()
+                    .map(|(f, row)| format!("{f} row {row}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
+        for (&i, s) in idx.iter().zip(prepared.sets) {
+            sets[i] = Some(s);
+        }
         reports.push(BatchReport {
             batch,
             files: idx
@@ -209,8 +346,13 @@ pub(crate) fn load(
                 .collect(),
             tilt,
             description,
+            stats: prepared.stats,
         });
     }
+    let sets = sets
+        .into_iter()
+        .map(|s| s.expect("every input belongs to one batch"))
+        .collect();
     Ok((sets, reports))
 }
 
@@ -254,8 +396,9 @@ pub fn run(args: PredictArgs) -> anyhow::Result<ExitCode> {
         .collect::<anyhow::Result<_>>()?;
     let channel = args.channel.as_deref().map(selector);
 
+    let progress = TermProgress::new();
     let t0 = std::time::Instant::now();
-    let (sets, batches) = load(&inputs, channel.as_ref())?;
+    let (sets, batches) = load(&inputs, channel.as_ref(), &progress)?;
     let read_and_tilt = t0.elapsed().as_secs_f64();
     let req = PredictRequest {
         method: match args.method {
@@ -266,6 +409,7 @@ pub fn run(args: PredictArgs) -> anyhow::Result<ExitCode> {
         wavelength: args.wavelength,
         index,
         azimuths,
+        accuracy: args.accuracy.accuracy(),
     };
     eprintln!(
         "predicting {} angle(s) × {} azimuth(s) from {} line(s), index {}",
@@ -274,13 +418,33 @@ pub fn run(args: PredictArgs) -> anyhow::Result<ExitCode> {
         sets.iter().map(ProfileSet::len).sum::<usize>(),
         index
     );
-    let prediction = physics::predict(&sets, &req)?;
+    let prediction = physics::predict_observed(&sets, &req, &progress);
+    progress.clear();
+    let prediction = prediction?;
     for w in &prediction.report.warnings {
         eprintln!("warning: {w}");
     }
     eprintln!(
-        "done in {:.2} s (reading and tilt {:.2} s)",
-        prediction.report.timings.total_s, read_and_tilt
+        "done in {:.2} s (reading and tilt {:.2} s); estimated error {:.2} % of the peak (statistical {}){}",
+        prediction.report.timings.total_s,
+        read_and_tilt,
+        100.0 * prediction.report.error.total,
+        prediction
+            .report
+            .error
+            .statistical
+            .map_or("not estimated".to_string(), |s| format!(
+                "{:.2} %",
+                100.0 * s
+            )),
+        prediction
+            .report
+            .settings
+            .as_ref()
+            .map_or(String::new(), |s| format!(
+                "; {} lines, dx {:.4} um, {}",
+                s.lines, s.dx_um, s.precision
+            ))
     );
 
     match &args.out {

@@ -20,7 +20,7 @@ pub mod synth;
 pub mod truth;
 
 pub use predict::{
-    AzimuthCurve, HZ_MIN, Method, PhysicsError, PredictRequest, Prediction, PredictionReport,
-    predict,
+    Accuracy, AzimuthCurve, Bandlimit, HZ_MIN, HzSampling, Method, PhysicsError, Precision,
+    PredictRequest, Prediction, PredictionReport, Progress, Resample, predict, predict_observed,
 };
 pub use profile::{ProfileError, ProfileSet};

@@ -15,7 +15,7 @@
 //! phase factors use a vectorisable sincos (`fast_sincos`) instead of libm.
 
 use super::ProfileSet;
-use rustfft::num_complex::Complex64;
+use rustfft::num_complex::{Complex32, Complex64};
 use rustfft::{Fft, FftPlanner};
 use serde::Serialize;
 use std::collections::HashMap;
@@ -87,7 +87,12 @@ impl Mpsd1d {
 
 /// Smallest FFT length ≥ 2·points of the form 2^a 3^b (fast in rustfft).
 pub fn fft_len_for(points: usize) -> usize {
-    let want = 2 * points;
+    fft_len_at_least(2 * points)
+}
+
+/// Smallest length ≥ `want` of the form 2^a 3^b (fast in rustfft).
+pub fn fft_len_at_least(want: usize) -> usize {
+    let want = want.max(1);
     let mut best = want.next_power_of_two();
     let mut p3 = 1usize;
     while p3 < best {
@@ -138,13 +143,122 @@ impl Plans {
     }
 }
 
-/// Per-thread buffers for [`mpsd_1d_with`]; reused across calls so the hot loop never allocates.
+/// Per-thread buffers for [`mpsd_1d_with`] and [`block_sums`]; reused across calls so the hot
+/// loop never allocates.
 #[derive(Default)]
 pub struct Workspace {
     phase: Vec<f64>,
     buf: Vec<Complex64>,
     scratch: Vec<Complex64>,
     acc: Vec<f64>,
+    buf32: Vec<Complex32>,
+    scratch32: Vec<Complex32>,
+}
+
+/// A forward line transform in the precision chosen for the run.
+#[derive(Clone)]
+pub enum Forward {
+    F64(Arc<dyn Fft<f64>>),
+    F32(Arc<dyn Fft<f32>>),
+}
+
+impl Forward {
+    /// FFT length M.
+    pub fn len(&self) -> usize {
+        match self {
+            Forward::F64(f) => f.len(),
+            Forward::F32(f) => f.len(),
+        }
+    }
+    /// Always false: a plan has a length of at least 1.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Plans a forward transform of length `len` in f64 or f32.
+pub fn forward_plan(plans: &mut Plans, len: usize, f32: bool) -> Forward {
+    if f32 {
+        Forward::F32(FftPlanner::<f32>::new().plan_fft_forward(len))
+    } else {
+        Forward::F64(plans.forward(len))
+    }
+}
+
+/// Raw autocorrelation sums `A(d) = Σ_j Σ_n m_j(x_n + d) m_j*(x_n)` (lags d = 0..`keep`, in
+/// samples) of the lines `lines` of `set` at phase factor `a = 2k hz` (rad/um), and their phase
+/// sampling. The lines are modulated one at a time (never all held), zero-padded to the plan's
+/// length M (≥ 2·points: the linear correlation), transformed forward in the plan's precision;
+/// |F|² is accumulated in f64 and one f64 inverse transform `ifft` of length M gives M·A.
+/// Summing the result over blocks of lines gives the sums of their union exactly (linear).
+///
+/// # Panics
+/// If `fwd.len() < 2 * set.points()` or `ifft.len() != fwd.len()` (programmer error).
+pub fn block_sums(
+    set: &ProfileSet,
+    lines: std::ops::Range<usize>,
+    a: f64,
+    fwd: &Forward,
+    ifft: &dyn Fft<f64>,
+    keep: usize,
+    ws: &mut Workspace,
+) -> (Vec<Complex64>, PhaseSampling) {
+    let (points, m) = (set.points(), fwd.len());
+    assert!(
+        m >= 2 * points && ifft.len() == m,
+        "FFT length {m} does not fit {points} points"
+    );
+    let zero = Complex64::new(0.0, 0.0);
+    ws.acc.clear();
+    ws.acc.resize(m, 0.0);
+    ws.phase.resize(points, 0.0);
+    ws.buf.resize(m, zero);
+    let (mut max_step, mut above) = (0.0_f64, 0usize);
+    let n_lines = lines.len();
+    for j in lines {
+        let line = set.line(j);
+        let mean = line.iter().sum::<f64>() / points as f64;
+        let (line_max, line_above) = modulate(line, mean, a, &mut ws.phase, &mut ws.buf[..points]);
+        max_step = max_step.max(line_max);
+        above += line_above;
+        match fwd {
+            Forward::F64(fft) => {
+                ws.buf[points..].fill(zero);
+                ws.scratch.resize(fft.get_inplace_scratch_len(), zero);
+                fft.process_with_scratch(&mut ws.buf, &mut ws.scratch);
+                accumulate_power(&ws.buf, &mut ws.acc);
+            }
+            Forward::F32(fft) => {
+                let z32 = Complex32::new(0.0, 0.0);
+                ws.buf32.clear();
+                ws.buf32.extend(
+                    ws.buf[..points]
+                        .iter()
+                        .map(|c| Complex32::new(c.re as f32, c.im as f32)),
+                );
+                ws.buf32.resize(m, z32);
+                ws.scratch32.resize(fft.get_inplace_scratch_len(), z32);
+                fft.process_with_scratch(&mut ws.buf32, &mut ws.scratch32);
+                for (acc, v) in ws.acc.iter_mut().zip(&ws.buf32) {
+                    *acc += (v.re as f64) * (v.re as f64) + (v.im as f64) * (v.im as f64);
+                }
+            }
+        }
+    }
+    let mut out: Vec<Complex64> = ws.acc.iter().map(|&v| Complex64::new(v, 0.0)).collect();
+    ws.scratch.resize(ifft.get_inplace_scratch_len(), zero);
+    ifft.process_with_scratch(&mut out, &mut ws.scratch);
+    out.truncate(keep.min(points));
+    let inv_m = 1.0 / m as f64;
+    out.iter_mut().for_each(|c| *c *= inv_m);
+    let steps = (n_lines * (points - 1)).max(1) as f64;
+    (
+        out,
+        PhaseSampling {
+            max_step,
+            fraction_above_half_pi: above as f64 / steps,
+        },
+    )
 }
 
 /// 1D MPSD of `set` at `hz` for wavenumber `k = 2π/λ` (rad/um), planning its own FFT.
@@ -397,6 +511,50 @@ mod tests {
         for (x, y) in a.p.iter().zip(&b.p) {
             assert!((x - y).abs() < 1e-9 * peak);
         }
+    }
+
+    #[test]
+    fn block_sums_add_up_and_f32_stays_close() {
+        let lines = synth::exponential_profiles(0.1, 0.5, 6, 64, 2.0, 8);
+        let set = ProfileSet::new("a", 0.0, "b", 2.0 / 64.0, &lines).unwrap();
+        let a = 2.0 * 2.0 * std::f64::consts::PI / 0.5 * 0.8;
+        let mut plans = Plans::new();
+        let m = fft_len_at_least(3 * 64);
+        assert_eq!(m, 192);
+        let (fwd, ifft) = (forward_plan(&mut plans, m, false), plans.inverse(m));
+        let mut ws = Workspace::default();
+        let (all, phase) = block_sums(&set, 0..6, a, &fwd, ifft.as_ref(), 40, &mut ws);
+        let (b1, _) = block_sums(&set, 0..2, a, &fwd, ifft.as_ref(), 40, &mut ws);
+        let (b2, _) = block_sums(&set, 2..6, a, &fwd, ifft.as_ref(), 40, &mut ws);
+        assert_eq!(all.len(), 40);
+        // Direct sums, lag by lag.
+        for d in [0usize, 1, 9, 39] {
+            let mut want = Complex64::new(0.0, 0.0);
+            for l in set.lines() {
+                let m: Vec<Complex64> = l
+                    .iter()
+                    .map(|z| Complex64::new(0.0, -a * z).exp())
+                    .collect();
+                for n in 0..64 - d {
+                    want += m[n + d] * m[n].conj();
+                }
+            }
+            assert!(
+                (all[d] - want).norm() < 1e-9,
+                "lag {d}: {} vs {want}",
+                all[d]
+            );
+            assert!((b1[d] + b2[d] - all[d]).norm() < 1e-9);
+        }
+        assert!(phase.max_step > 0.0);
+        let f32 = forward_plan(&mut plans, m, true);
+        let (low, _) = block_sums(&set, 0..6, a, &f32, ifft.as_ref(), 40, &mut ws);
+        let worst = low
+            .iter()
+            .zip(&all)
+            .map(|(x, y)| (x - y).norm() / all[0].re)
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-6, "f32 MACF error {worst}");
     }
 
     #[test]

@@ -106,6 +106,56 @@ impl ProfileSet {
         })
     }
 
+    /// Builds a set from a row-major buffer of `points` heights per line (um), taking the
+    /// buffer without copying it; the same checks as [`ProfileSet::new`].
+    pub fn from_rows(
+        label: impl Into<String>,
+        azimuth: f64,
+        batch: impl Into<String>,
+        dx: f64,
+        points: usize,
+        heights: Vec<f64>,
+    ) -> Result<Self, ProfileError> {
+        let label = label.into();
+        if !(dx.is_finite() && dx > 0.0) {
+            return Err(ProfileError::BadSpacing { label, dx });
+        }
+        if points == 0 || heights.is_empty() {
+            return Err(ProfileError::Empty { label });
+        }
+        if points < 4 {
+            return Err(ProfileError::TooShort {
+                label,
+                line: 0,
+                got: points,
+            });
+        }
+        if !heights.len().is_multiple_of(points) {
+            return Err(ProfileError::UnequalLength {
+                label,
+                line: heights.len() / points,
+                got: heights.len() % points,
+                expected: points,
+            });
+        }
+        if let Some((i, &value)) = heights.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(ProfileError::NonFinite {
+                label,
+                line: i / points,
+                point: i % points,
+                value,
+            });
+        }
+        Ok(ProfileSet {
+            label,
+            azimuth,
+            batch: batch.into(),
+            dx,
+            points,
+            heights,
+        })
+    }
+
     /// Sample spacing, um.
     pub fn dx(&self) -> f64 {
         self.dx
@@ -176,6 +226,25 @@ mod tests {
                 ..
             }
         ));
+    }
+
+    #[test]
+    fn rows_build_the_same_set_as_lines() {
+        let lines = vec![vec![1.0, 2.0, 3.0, 4.0], vec![5.0, 6.0, 7.0, 8.0]];
+        let a = ProfileSet::new("x", 0.5, "b", 0.25, &lines).unwrap();
+        let b = ProfileSet::from_rows("x", 0.5, "b", 0.25, 4, lines.concat()).unwrap();
+        assert_eq!(a, b);
+        let mut bad = lines.concat();
+        bad[6] = f64::INFINITY;
+        assert!(matches!(
+            ProfileSet::from_rows("x", 0.0, "b", 0.25, 4, bad),
+            Err(ProfileError::NonFinite {
+                line: 1,
+                point: 2,
+                ..
+            })
+        ));
+        assert!(ProfileSet::from_rows("x", 0.0, "b", 0.25, 4, vec![0.0; 7]).is_err());
     }
 
     #[test]

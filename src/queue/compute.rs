@@ -4,7 +4,7 @@
 
 use super::worker::Runner;
 use super::{Control, ControlRx, Job, JobOutcome, JobSpec};
-use crate::physics::{self, Method, PredictRequest, Prediction};
+use crate::physics::{self, Accuracy, Method, PredictRequest, Prediction};
 use crate::store::predictions::{PredictedCurve, PredictedCurves};
 use crate::store::{Store, StoreError};
 use num_complex::Complex64;
@@ -23,6 +23,9 @@ pub struct PredictionParams {
     /// Where the index came from, when looked up by material name.
     pub material: Option<String>,
     pub azimuths_deg: Vec<f64>,
+    /// Discretisation knobs (absent in rows stored before they existed: the defaults).
+    #[serde(default)]
+    pub accuracy: Accuracy,
 }
 
 impl PredictionParams {
@@ -34,6 +37,7 @@ impl PredictionParams {
             wavelength: self.wavelength_um,
             index: Complex64::new(self.index[0], self.index[1]),
             azimuths: self.azimuths_deg.iter().map(|a| a.to_radians()).collect(),
+            accuracy: self.accuracy.clone(),
         }
     }
 }
@@ -50,6 +54,7 @@ pub fn curves_of(p: &Prediction) -> PredictedCurves {
                 intensity: c.intensity.clone(),
                 diffuse: c.diffuse.clone(),
                 coherent: c.coherent.clone(),
+                intensity_std: c.intensity_std.clone(),
             })
             .collect(),
     }

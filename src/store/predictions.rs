@@ -45,6 +45,10 @@ pub struct PredictedCurve {
     pub intensity: Vec<f64>,
     pub diffuse: Vec<f64>,
     pub coherent: Vec<f64>,
+    /// Jackknife standard error of `intensity` (absent when not estimated, and in results
+    /// stored before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub intensity_std: Option<Vec<f64>>,
 }
 
 impl PredictedCurves {

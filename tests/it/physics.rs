@@ -28,6 +28,7 @@ fn request(theta_l: Vec<f64>, index: Complex64) -> PredictRequest {
         wavelength: 0.5,
         index,
         azimuths: vec![0.0],
+        accuracy: Default::default(),
     }
 }
 
@@ -509,5 +510,94 @@ fn two_measured_azimuths_of_an_isotropic_surface_interpolate_to_the_series() {
     for c in &p.curves {
         let e = nrmse(&c.intensity, &want);
         assert!(e <= 0.03, "azimuth {}°: NRMSE {e}", c.azimuth.to_degrees());
+    }
+}
+
+// ---- the error estimate ----
+
+/// The ±2σ jackknife band holds the truth at ≥ 90 % of the angles where Φ is above 1 % of
+/// its peak. Sizes: 64 lines of 2048 points over 40 um (σ = 0.2, T = 2, g ≈ 21 at specular)
+/// keep the statistical error (~2–4 % of the peak per angle) well above the estimator's
+/// systematic error (window, bandlimit and lag sampling, < 0.5 %), so the band is tested
+/// rather than the bias; four seeds × ~100 angles make the coverage a pooled statistic whose
+/// sampling spread (angles are correlated: ~20 independent lobes per seed) stays a few points
+/// around the nominal ~94 % of a 16-block jackknife.
+#[test]
+fn jackknife_band_covers_the_series() {
+    let (sigma, t) = (0.2, 2.0);
+    let (lines, points, length) = (64, 2048, 40.0);
+    let (mut inside, mut counted) = (0usize, 0usize);
+    for seed in [101, 202, 303, 404] {
+        let set = surface(Acf::Gaussian, sigma, t, lines, points, length, seed);
+        let p = predict(&[set], &request(sweep(), AL)).unwrap();
+        let want = gaussian_truth(&p, sigma, t, length);
+        let peak = want.iter().cloned().fold(0.0, f64::max);
+        let c = &p.curves[0];
+        let std = c
+            .intensity_std
+            .as_ref()
+            .expect("a standard error per angle");
+        let (mut i_seed, mut n_seed) = (0, 0);
+        for ((got, w), s) in c.intensity.iter().zip(&want).zip(std) {
+            if *w > 0.01 * peak {
+                n_seed += 1;
+                i_seed += usize::from((got - w).abs() <= 2.0 * s);
+            }
+        }
+        eprintln!(
+            "seed {seed}: {i_seed}/{n_seed} inside ±2σ; statistical {:.4}, total {:.4}, NRMSE {:.4}",
+            p.report.error.statistical.unwrap_or(f64::NAN),
+            p.report.error.total,
+            nrmse(&c.intensity, &want)
+        );
+        inside += i_seed;
+        counted += n_seed;
+    }
+    let coverage = inside as f64 / counted as f64;
+    eprintln!("coverage {coverage:.3} over {counted} angles");
+    assert!(coverage >= 0.9, "coverage {coverage}");
+}
+
+/// The estimated error tracks the actual one: on a larger scan the reported total is within
+/// a factor of three of the NRMSE against the series, and the report names its parts.
+#[test]
+fn estimated_error_tracks_the_actual_error() {
+    let (sigma, t) = (0.25, 2.5);
+    let (lines, points, length) = (256, 4096, 80.0);
+    let set = surface(Acf::Gaussian, sigma, t, lines, points, length, 505);
+    let mut req = request(sweep(), AL);
+    for acc in [
+        gonio::physics::Accuracy::default(),
+        gonio::physics::Accuracy::exact(),
+    ] {
+        req.accuracy = acc;
+        let p = predict(std::slice::from_ref(&set), &req).unwrap();
+        let want = gaussian_truth(&p, sigma, t, length);
+        let actual = nrmse(&p.curves[0].intensity, &want);
+        let e = &p.report.error;
+        eprintln!(
+            "exact {}: actual {actual:.4}, estimated {:.4} ({:?}), stride {}, {:.3} s",
+            req.accuracy.exact,
+            e.total,
+            e.discretisation
+                .iter()
+                .map(|d| (d.what.clone(), d.error))
+                .collect::<Vec<_>>(),
+            p.report.settings.as_ref().unwrap().stride,
+            p.report.timings.total_s
+        );
+        assert!(e.statistical.is_some());
+        assert!(e.discretisation.iter().any(|d| d.what == "lag_sampling"));
+        assert!(
+            e.total > actual / 3.0 && e.total < actual * 3.0,
+            "estimated {} vs actual {actual}",
+            e.total
+        );
+        assert!(
+            p.report
+                .left_out
+                .iter()
+                .any(|l| l.what == "modulated_lines")
+        );
     }
 }

@@ -71,6 +71,7 @@ pub(crate) fn curves(
             intensity: Vec::with_capacity(angles.len()),
             diffuse: Vec::with_capacity(angles.len()),
             coherent: Vec::with_capacity(angles.len()),
+            intensity_std: None,
         })
         .collect();
     for (gi, g) in angles.iter().enumerate() {

@@ -28,14 +28,20 @@
 //! (profiles used, bandlimits, plateaus and phase sampling per hz, warnings and wall time per
 //! stage) in [`report`]. CPU-heavy and synchronous: call from a worker thread.
 
+pub mod accuracy;
 pub(crate) mod angles;
 pub(crate) mod assemble;
+pub(crate) mod error;
 pub(crate) mod evaluate;
 pub(crate) mod report;
 pub(crate) mod request;
 pub(crate) mod sampling;
 pub(crate) mod slices;
 
+pub use accuracy::{
+    Accuracy, Bandlimit, DiscretisationPart, ErrorEstimate, HzSampling, LeftOut, Precision,
+    Resample, Settings,
+};
 pub use report::{
     AzimuthCurve, HzReport, Prediction, PredictionReport, ProfilesUsed, SliceReport, StageTimings,
 };
@@ -43,47 +49,330 @@ pub use request::{HZ_MIN, Method, PhysicsError, PredictRequest};
 pub use sampling::MpsdSampling;
 
 use super::ProfileSet;
+use crate::physics::mpsd::fft_len_at_least;
+use error::{EstimateInputs, Stages};
+use slices::{CutRule, Pooled};
+use std::borrow::Cow;
 use std::f64::consts::TAU;
 use std::time::Instant;
 
 /// Predicts Φ(θl) for every requested sample azimuth (see the module docs for the flow).
 pub fn predict(sets: &[ProfileSet], req: &PredictRequest) -> Result<Prediction, PhysicsError> {
+    predict_observed(sets, req, &NoProgress)
+}
+
+/// Told how far a long prediction has come (from any thread): `what` names the work,
+/// `done` of `total` units are finished.
+pub trait Progress: Sync {
+    fn update(&self, what: &str, done: usize, total: usize);
+}
+
+/// A [`Progress`] that ignores everything.
+pub struct NoProgress;
+
+impl Progress for NoProgress {
+    fn update(&self, _: &str, _: usize, _: usize) {}
+}
+
+/// [`predict`], reporting progress of the long stages to `progress`.
+pub fn predict_observed(
+    sets: &[ProfileSet],
+    req: &PredictRequest,
+    progress: &dyn Progress,
+) -> Result<Prediction, PhysicsError> {
     request::validate(req)?;
     if sets.is_empty() {
         return Err(PhysicsError::NoProfiles);
     }
     match req.method {
-        Method::Macf => predict_macf(sets, req, true),
+        Method::Macf => predict_macf_observed(sets, req, progress),
     }
 }
 
-/// The MACF route (thesis ch. 8) for a validated request and at least one set; the five
-/// stages of the module doc. `allow_interpolation: false` forces per-hz line transforms.
+/// The MACF route (thesis ch. 8) for a validated request and at least one set: the five
+/// stages of the module doc with the knobs of `req.accuracy`, or, under a tolerance, the
+/// cheapest knobs whose estimated error stays below it ([`within_tolerance`]).
+#[cfg(test)]
 pub(crate) fn predict_macf(
     sets: &[ProfileSet],
     req: &PredictRequest,
-    allow_interpolation: bool,
+) -> Result<Prediction, PhysicsError> {
+    predict_macf_observed(sets, req, &NoProgress)
+}
+
+fn predict_macf_observed(
+    sets: &[ProfileSet],
+    req: &PredictRequest,
+    progress: &dyn Progress,
+) -> Result<Prediction, PhysicsError> {
+    match req.accuracy.tolerance_pct {
+        Some(pct) if !req.accuracy.exact => within_tolerance(sets, req, pct / 100.0, progress),
+        _ => run_macf(sets, req, &req.accuracy, progress),
+    }
+}
+
+/// Lines of a pilot run under a tolerance: enough for a stable error estimate.
+const PILOT_LINES: usize = 256;
+
+/// `--tolerance`: a pilot run on an evenly spaced subset of the lines with the automatic
+/// knobs gives the statistical error per line count (it falls as 1/√N) and the
+/// discretisation errors; the final run takes the fewest lines whose predicted statistical
+/// error is below 70 % of the tolerance, a finer stride if the lag-sampling error exceeds 40 %
+/// of it (that error falls as dx²), and the loosest hz interpolation bound that keeps its part
+/// below 10 %. If even all lines cannot meet the tolerance, all are used and a warning says so.
+fn within_tolerance(
+    sets: &[ProfileSet],
+    req: &PredictRequest,
+    tol: f64,
+    progress: &dyn Progress,
+) -> Result<Prediction, PhysicsError> {
+    let t0 = Instant::now();
+    let total: usize = sets.iter().map(ProfileSet::len).sum();
+    let base = Accuracy {
+        tolerance_pct: None,
+        ..req.accuracy.clone()
+    };
+    let cap = base.lines.unwrap_or(total).min(total);
+    let pilot_lines = cap.min(PILOT_LINES.max(cap / 8));
+    let pilot = run_macf(
+        sets,
+        req,
+        &Accuracy {
+            lines: Some(pilot_lines),
+            ..base.clone()
+        },
+        progress,
+    )?;
+    let e = pilot.report.error.clone();
+    let part = |what: &str| {
+        e.discretisation
+            .iter()
+            .find(|p| p.what == what)
+            .map_or(0.0, |p| p.error)
+    };
+    let settings = pilot
+        .report
+        .settings
+        .clone()
+        .expect("the MACF route reports settings");
+    let mut note = Vec::new();
+    let lines = match e.statistical {
+        Some(stat) if stat > 0.0 => {
+            let need = (pilot_lines as f64 * (stat / (0.7 * tol)).powi(2)).ceil() as usize;
+            need.clamp(pilot_lines.min(cap), cap)
+        }
+        _ => cap,
+    };
+    let mut stride = settings.stride;
+    let lag = part("lag_sampling");
+    if lag > 0.4 * tol && stride > 1 {
+        stride = ((stride as f64) * (0.4 * tol / lag).sqrt())
+            .floor()
+            .max(1.0) as usize;
+    }
+    let hz_part = part("hz_interpolation");
+    let hz = match (base.hz, settings.hz_tolerance) {
+        (HzSampling::Tolerance(_), Some(bound)) if hz_part > 0.0 => {
+            HzSampling::Tolerance((bound * 0.1 * tol / hz_part).clamp(bound, 1e-3))
+        }
+        (h, _) => h,
+    };
+    let dx = if stride == settings.stride {
+        base.dx
+    } else {
+        Resample::Um(settings.dx_um / settings.stride as f64 * stride as f64)
+    };
+    let same = lines == pilot_lines && stride == settings.stride && hz == base.hz;
+    note.push(format!(
+        "pilot on {pilot_lines} line(s) estimated {:.3} % statistical and {:.3} % lag-sampling error; chose {lines} line(s), stride {stride}",
+        100.0 * e.statistical.unwrap_or(0.0),
+        100.0 * lag
+    ));
+    let mut result = if same {
+        pilot
+    } else {
+        run_macf(
+            sets,
+            req,
+            &Accuracy {
+                lines: Some(lines),
+                dx,
+                hz,
+                ..base
+            },
+            progress,
+        )?
+    };
+    if result.report.error.total > tol {
+        result.report.warnings.push(format!(
+            "estimated error {:.3} % exceeds the tolerance {:.3} %: more (or longer) scan lines are needed",
+            100.0 * result.report.error.total,
+            100.0 * tol
+        ));
+    }
+    result.report.left_out.push(LeftOut {
+        what: "tolerance".into(),
+        detail: note.join("; "),
+        error: Some(result.report.error.total),
+        saved_s: None,
+    });
+    result.report.timings.total_s = t0.elapsed().as_secs_f64();
+    Ok(result)
+}
+
+/// The analysed lines: an evenly spaced subset of `lines` in total (spread over the sets in
+/// proportion to their lines), every `stride`-th sample of each (line j starting at sample
+/// j mod stride, so the retained positions rotate over the lines). Borrowed when neither
+/// applies.
+fn analysed_sets(
+    sets: &[ProfileSet],
+    lines: Option<usize>,
+    stride: usize,
+) -> Result<Cow<'_, [ProfileSet]>, PhysicsError> {
+    let total: usize = sets.iter().map(ProfileSet::len).sum();
+    let lines = lines.filter(|&n| n < total);
+    if lines.is_none() && stride == 1 {
+        return Ok(Cow::Borrowed(sets));
+    }
+    let mut out = Vec::with_capacity(sets.len());
+    for s in sets {
+        let n = s.len();
+        let keep = match lines {
+            Some(want) => ((want * n) as f64 / total as f64)
+                .round()
+                .clamp(1.0, n as f64) as usize,
+            None => n,
+        };
+        let points = s.points() / stride;
+        let chosen: Vec<Vec<f64>> = (0..keep)
+            .map(|i| {
+                let j = if keep == n {
+                    i
+                } else {
+                    ((2 * i + 1) * n) / (2 * keep)
+                };
+                let line = s.line(j);
+                let o = j % stride;
+                (0..points).map(|p| line[o + p * stride]).collect()
+            })
+            .collect();
+        out.push(ProfileSet::new(
+            s.label.clone(),
+            s.azimuth,
+            s.batch.clone(),
+            s.dx() * stride as f64,
+            &chosen,
+        )?);
+    }
+    Ok(Cow::Owned(out))
+}
+
+/// Fewest points a line keeps under an explicit `dx`.
+const MIN_POINTS_EXPLICIT: usize = 16;
+
+/// One MACF run with the knobs `acc` (no tolerance search).
+fn run_macf(
+    sets: &[ProfileSet],
+    req: &PredictRequest,
+    acc: &Accuracy,
+    progress: &dyn Progress,
 ) -> Result<Prediction, PhysicsError> {
     let t_start = Instant::now();
     let k = TAU / req.wavelength;
-    let groups = slices::group_by_azimuth(sets)?;
     let window = sets.iter().map(ProfileSet::scan_length).fold(0.0, f64::max);
     let mut warnings = Vec::new();
 
     // 1. Geometry; refuse meaningless angles.
     let geometry = angles::geometry(req, &mut warnings)?;
     slices::few_lines_warnings(sets, &mut warnings);
+
+    // The knobs against the data: stride, lines, precision, hz sampling.
+    let hz_max = geometry.hz_values[geometry.hz_values.len() - 1];
+    let q_max = 2.0 * k * hz_max;
+    let u_max = geometry
+        .angles
+        .iter()
+        .map(|g| g.frequency(k).abs())
+        .fold(0.0, f64::max);
+    let min_points = sets.iter().map(ProfileSet::points).min().unwrap_or(0);
+    let native_dx = sets
+        .iter()
+        .map(ProfileSet::dx)
+        .fold(f64::INFINITY, f64::min);
+    let stride = if acc.exact {
+        1
+    } else {
+        match acc.dx {
+            Resample::Auto => accuracy::auto_stride(sets, q_max, u_max),
+            Resample::Native => 1,
+            Resample::Um(v) => {
+                let f = accuracy::stride_for(native_dx, v);
+                if f == 1 && v < native_dx * (1.0 - 1e-9) {
+                    warnings.push(format!(
+                        "dx {v} um is finer than the measured spacing {native_dx:.4} um: the measured spacing is used"
+                    ));
+                }
+                if min_points / f < MIN_POINTS_EXPLICIT {
+                    return Err(PhysicsError::BadRequest {
+                        field: "accuracy.dx",
+                        why: format!(
+                            "{v} um leaves {} point(s) per line of {min_points}; at least {MIN_POINTS_EXPLICIT} are needed",
+                            min_points / f
+                        ),
+                    });
+                }
+                f
+            }
+        }
+    };
+    let lines = if acc.exact { None } else { acc.lines };
+    let analysed = analysed_sets(sets, lines, stride)?;
+    let sets_a: &[ProfileSet] = &analysed;
+    let groups = slices::group_by_azimuth(sets_a)?;
+    let blocks = sampling::block_layout(sets_a, acc.error_blocks.max(1));
+    let fft_len = sets_a
+        .iter()
+        .map(|s| fft_len_at_least((acc.padding * s.points() as f64).ceil() as usize))
+        .max()
+        .unwrap_or(2);
+    let f32 = match (acc.exact, acc.precision) {
+        (true, _) | (false, Precision::F64) => false,
+        (false, Precision::F32) => true,
+        (false, Precision::Auto) => {
+            let c_est = coherent_estimate(sets_a, 2.0 * k * geometry.hz_values[0]);
+            accuracy::f32_macf_error(fft_len) < accuracy::F32_MAX_RELATIVE * (1.0 - c_est)
+        }
+    };
+    let hz_tolerance = match acc.hz {
+        HzSampling::Tolerance(t) => Some(t),
+        HzSampling::PerHz => None,
+    };
+    let opts = sampling::SamplingOptions {
+        hz_tolerance,
+        padding: acc.padding,
+        f32,
+    };
     let t_geometry = t_start.elapsed().as_secs_f64();
 
-    // 2. MPSD per (set, hz), both cores: directly, or at Chebyshev nodes in hz and
-    //    interpolated when that needs fewer transforms for the same answer.
+    // 2. MPSD sums per (set, hz, block), both cores: directly, or at Chebyshev nodes in hz
+    //    and interpolated when that needs fewer transforms under the bound.
     let t0 = Instant::now();
-    let spectra = sampling::set_spectra(sets, k, &geometry.hz_values, allow_interpolation);
+    let spectra = sampling::set_spectra(sets_a, k, &geometry.hz_values, &blocks, &opts, progress);
     let t_mpsd = t0.elapsed().as_secs_f64();
 
     // 3. MACF slices per (hz, group).
     let t0 = Instant::now();
-    let macf = slices::macf_slices(sets, &groups, &geometry, &spectra)?;
+    let pooled = Pooled::new(&groups, geometry.hz_values.len(), &spectra);
+    let r = pooled.macfs(sets_a, &groups, &spectra, None);
+    let macf = slices::macf_slices(
+        sets_a,
+        &groups,
+        &geometry,
+        &r,
+        &spectra,
+        CutRule::Auto(acc.bandlimit),
+        1,
+    )?;
     slices::phase_warnings(&macf.hz_reports, &mut warnings);
     let t_macf = t0.elapsed().as_secs_f64();
 
@@ -91,8 +380,79 @@ pub(crate) fn predict_macf(
     // 5. Eq. 4.6 per (θl, φ).
     let t0 = Instant::now();
     let p_bar = evaluate::evaluate(&geometry, &macf, &req.azimuths, k, window, &mut warnings);
-    let curves = assemble::curves(&geometry.angles, &req.azimuths, req.index, &p_bar);
+    let mut curves = assemble::curves(&geometry.angles, &req.azimuths, req.index, &p_bar);
     let t_evaluate = t0.elapsed().as_secs_f64();
+
+    // The error estimate from the same sums: jackknife, Richardson, bandlimit, bounds.
+    let t0 = Instant::now();
+    let stages = Stages {
+        sets: sets_a,
+        groups: &groups,
+        geometry: &geometry,
+        spectra: &spectra,
+        azimuths: &req.azimuths,
+        k,
+        window,
+        index: req.index,
+    };
+    let f32_bound = if f32 {
+        accuracy::f32_macf_error(fft_len)
+    } else {
+        0.0
+    };
+    let (std, error) = error::estimate(
+        &stages,
+        &EstimateInputs {
+            pooled: &pooled,
+            r: &r,
+            main: &macf,
+            p_bar: &p_bar,
+            curves: &curves,
+            hz_bound: spectra.sampling.macf_error_bound,
+            f32_bound,
+            jackknife: acc.error_blocks >= 2,
+        },
+        progress,
+    );
+    if let Some(std) = std {
+        for (c, s) in curves.iter_mut().zip(std) {
+            c.intensity_std = Some(s);
+        }
+    }
+    let t_error = t0.elapsed().as_secs_f64();
+
+    let analysed_lines: usize = sets_a.iter().map(ProfileSet::len).sum();
+    let all_lines: usize = sets.iter().map(ProfileSet::len).sum();
+    let settings = Settings {
+        lines: analysed_lines,
+        stride,
+        dx_um: native_dx * stride as f64,
+        hz_tolerance,
+        padding: acc.padding,
+        bandlimit: acc.bandlimit,
+        precision: if f32 { "f32" } else { "f64" },
+        error_blocks: if acc.error_blocks >= 2 {
+            spectra.blocks.iter().map(Vec::len).sum()
+        } else {
+            0
+        },
+    };
+    let left_out = left_out(&LeftOutInputs {
+        settings: &settings,
+        all_lines,
+        native_fft_len: sets
+            .iter()
+            .map(|s| fft_len_at_least((acc.padding * s.points() as f64).ceil() as usize))
+            .max()
+            .unwrap_or(2),
+        fft_len,
+        n_hz: geometry.hz_values.len(),
+        n_azimuths: req.azimuths.len(),
+        sampling: &spectra.sampling,
+        error: &error,
+        t_mpsd,
+        macf: &macf,
+    });
 
     let report = PredictionReport {
         method: req.method,
@@ -103,13 +463,17 @@ pub(crate) fn predict_macf(
         isotropic: groups.len() == 1,
         profiles: sets.iter().map(ProfilesUsed::from).collect(),
         hz: macf.hz_reports,
-        mpsd_sampling: spectra.sampling,
+        mpsd_sampling: spectra.sampling.clone(),
+        settings: Some(settings),
+        error,
+        left_out,
         warnings,
         timings: StageTimings {
             geometry_s: t_geometry,
             mpsd_s: t_mpsd,
             macf_s: t_macf,
             evaluate_s: t_evaluate,
+            error_s: t_error,
             total_s: t_start.elapsed().as_secs_f64(),
         },
     };
@@ -118,6 +482,139 @@ pub(crate) fn predict_macf(
         curves,
         report,
     })
+}
+
+/// Mean over (a few) lines of `|mean_n exp(−iq (z_n − z̄))|²`: an upper estimate of the
+/// coherent fraction c = |E[m]|² at `q` (the per-line mean adds ~1/L), before any transform.
+fn coherent_estimate(sets: &[ProfileSet], q: f64) -> f64 {
+    let lines: Vec<&[f64]> = sets.iter().flat_map(ProfileSet::lines).collect();
+    let every = (lines.len() / 32).max(1);
+    let (mut sum, mut n) = (0.0, 0usize);
+    for line in lines.iter().step_by(every) {
+        let mean = line.iter().sum::<f64>() / line.len() as f64;
+        let (mut re, mut im) = (0.0, 0.0);
+        for z in line.iter() {
+            let (s, c) = (q * (z - mean)).sin_cos();
+            re += c;
+            im -= s;
+        }
+        let l = line.len() as f64;
+        sum += (re * re + im * im) / (l * l);
+        n += 1;
+    }
+    (sum / n.max(1) as f64).min(1.0)
+}
+
+/// What [`left_out`] needs.
+struct LeftOutInputs<'a> {
+    settings: &'a Settings,
+    all_lines: usize,
+    native_fft_len: usize,
+    fft_len: usize,
+    n_hz: usize,
+    n_azimuths: usize,
+    sampling: &'a MpsdSampling,
+    error: &'a ErrorEstimate,
+    t_mpsd: f64,
+    macf: &'a slices::MacfSlices,
+}
+
+/// Each shortcut taken and term left out, with its estimated error and the time it saved
+/// (line transforms cost ∝ lines × M log M; the saving is scaled from this run's stage 2).
+fn left_out(inp: &LeftOutInputs<'_>) -> Vec<LeftOut> {
+    let s = inp.settings;
+    let part = |what: &str| {
+        inp.error
+            .discretisation
+            .iter()
+            .find(|p| p.what == what)
+            .map(|p| p.error)
+    };
+    let cost = |m: usize| m as f64 * (m as f64).log2();
+    let mut out = Vec::new();
+    if s.stride > 1 {
+        let f = s.stride as f64;
+        out.push(LeftOut {
+            what: "resampling".into(),
+            detail: format!(
+                "every {}th sample kept (dx {:.4} → {:.4} um): the phase and the MACF stay resolved at the highest hz",
+                s.stride,
+                s.dx_um / f,
+                s.dx_um
+            ),
+            error: part("lag_sampling").map(|e| e * (1.0 - 1.0 / (f * f))),
+            saved_s: Some(inp.t_mpsd * (cost(inp.native_fft_len) / cost(inp.fft_len) - 1.0)),
+        });
+    }
+    if s.lines < inp.all_lines {
+        let ratio = inp.all_lines as f64 / s.lines as f64;
+        out.push(LeftOut {
+            what: "lines".into(),
+            detail: format!(
+                "{} of {} lines used (an evenly spaced subset)",
+                s.lines, inp.all_lines
+            ),
+            error: inp
+                .error
+                .statistical
+                .map(|e| e * (1.0 - 1.0 / ratio.sqrt())),
+            saved_s: Some(inp.t_mpsd * (ratio - 1.0)),
+        });
+    }
+    if inp.sampling.scheme == "chebyshev" {
+        out.push(LeftOut {
+            what: "hz_interpolation".into(),
+            detail: format!(
+                "lines transformed at {} Chebyshev nodes in q instead of at each of the {} distinct hz (MACF error bound {:.1e})",
+                inp.sampling.transforms_per_set, inp.n_hz, inp.sampling.macf_error_bound
+            ),
+            error: part("hz_interpolation"),
+            saved_s: Some(
+                inp.t_mpsd * (inp.n_hz as f64 / inp.sampling.transforms_per_set as f64 - 1.0),
+            ),
+        });
+    }
+    if s.precision == "f32" {
+        out.push(LeftOut {
+            what: "precision".into(),
+            detail: "line transforms in f32 (power and correlation sums in f64): its rounding is far below the diffuse MACF".into(),
+            error: part("precision"),
+            saved_s: None,
+        });
+    }
+    let tail_limit = inp
+        .macf
+        .hz_reports
+        .iter()
+        .flat_map(|h| h.slices.iter())
+        .map(|sl| sl.tail_mean.max(0.0))
+        .fold(0.0, f64::max);
+    if inp.macf.coherent.iter().all(|&c| c == 0.0) {
+        out.push(LeftOut {
+            what: "coherent_term".into(),
+            detail: format!(
+                "no coherent plateau stands above the MACF tail noise at any hz (largest tail mean {tail_limit:.1e}): the specular term is left out"
+            ),
+            error: part("coherent_term"),
+            saved_s: None,
+        });
+    }
+    out.push(LeftOut {
+        what: "hz_not_requested".into(),
+        detail: format!(
+            "only the {} distinct hz of the requested angles and the in-plane slices of {} azimuth(s) are evaluated, no full 2D map",
+            inp.n_hz, inp.n_azimuths
+        ),
+        error: Some(0.0),
+        saved_s: None,
+    });
+    out.push(LeftOut {
+        what: "modulated_lines".into(),
+        detail: "lines are modulated and transformed one at a time per thread; no modulated line is held".into(),
+        error: Some(0.0),
+        saved_s: None,
+    });
+    out
 }
 
 #[cfg(test)]
@@ -137,6 +634,7 @@ mod tests {
             wavelength: 0.5,
             index: Complex64::new(0.8126, 6.0481),
             azimuths: vec![0.0],
+            accuracy: Accuracy::default(),
         }
     }
 

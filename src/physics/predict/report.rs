@@ -2,6 +2,7 @@
 //! azimuth) and its [`PredictionReport`] (profiles used, per-hz figures, sampling, warnings,
 //! stage timings), and the CSV of the `gonio predict` contract ([`Prediction::write_csv`]).
 
+use super::accuracy::{ErrorEstimate, LeftOut, Settings};
 use super::request::Method;
 use super::sampling::MpsdSampling;
 use crate::physics::ProfileSet;
@@ -17,6 +18,9 @@ pub struct AzimuthCurve {
     pub intensity: Vec<f64>,
     pub diffuse: Vec<f64>,
     pub coherent: Vec<f64>,
+    /// Standard error of `intensity` (jackknife over blocks of lines), when it could be formed.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub intensity_std: Option<Vec<f64>>,
 }
 
 /// Result of [`predict`](super::predict).
@@ -46,6 +50,12 @@ pub struct PredictionReport {
     pub hz: Vec<HzReport>,
     /// How the 1D MPSDs for those hz were obtained.
     pub mpsd_sampling: MpsdSampling,
+    /// The discretisation actually used (knobs resolved against the data).
+    pub settings: Option<Settings>,
+    /// Estimated error, relative NRMSE (statistical and discretisation parts).
+    pub error: ErrorEstimate,
+    /// Each shortcut taken or term left out, with its estimated error and the time it saved.
+    pub left_out: Vec<LeftOut>,
     pub warnings: Vec<String>,
     pub timings: StageTimings,
 }
@@ -97,14 +107,17 @@ pub struct StageTimings {
     pub mpsd_s: f64,
     pub macf_s: f64,
     pub evaluate_s: f64,
+    /// The error estimate (jackknife replicates, Richardson and bandlimit re-evaluations).
+    pub error_s: f64,
     pub total_s: f64,
 }
 
 impl Prediction {
     /// Writes the CSV of the `gonio predict` contract: `theta_l_deg,intensity` for one azimuth,
     /// `theta_l_deg,intensity_az<DEG>,…` for several (`azimuth_labels_deg` as the user typed
-    /// them; formatted from the azimuths when not given one per curve). `components` adds
-    /// `diffuse` and `coherent` columns after each intensity column.
+    /// them; formatted from the azimuths when not given one per curve). When every curve has a
+    /// standard error, `intensity_std` (`intensity_az<DEG>_std`) follows each intensity column;
+    /// `components` adds `diffuse` and `coherent` columns after those.
     pub fn write_csv(
         &self,
         w: &mut impl std::io::Write,
@@ -120,6 +133,12 @@ impl Prediction {
                 .collect()
         };
         let single = self.curves.len() == 1;
+        let with_std = !self.curves.is_empty()
+            && self.curves.iter().all(|c| {
+                c.intensity_std
+                    .as_ref()
+                    .is_some_and(|s| s.len() == c.intensity.len())
+            });
         let mut header = String::from("theta_l_deg");
         for label in &labels {
             let suffix = if single {
@@ -128,6 +147,9 @@ impl Prediction {
                 format!("_az{label}")
             };
             header.push_str(&format!(",intensity{suffix}"));
+            if with_std {
+                header.push_str(&format!(",intensity{suffix}_std"));
+            }
             if components {
                 header.push_str(&format!(",diffuse{suffix},coherent{suffix}"));
             }
@@ -137,6 +159,9 @@ impl Prediction {
             let mut row = format_number(t.to_degrees());
             for c in &self.curves {
                 row.push_str(&format!(",{:.8e}", c.intensity[i]));
+                if let (true, Some(std)) = (with_std, &c.intensity_std) {
+                    row.push_str(&format!(",{:.8e}", std[i]));
+                }
                 if components {
                     row.push_str(&format!(",{:.8e},{:.8e}", c.diffuse[i], c.coherent[i]));
                 }
@@ -184,6 +209,7 @@ mod tests {
             intensity: vec![3.0],
             diffuse: vec![1.0],
             coherent: vec![2.0],
+            intensity_std: None,
         };
         let mut p = Prediction {
             theta_l: vec![-0.5_f64.to_radians()],
@@ -204,6 +230,16 @@ mod tests {
         assert_eq!(
             text.lines().next().unwrap(),
             "theta_l_deg,intensity_az0,diffuse_az0,coherent_az0,intensity_az90,diffuse_az90,coherent_az90"
+        );
+        for c in &mut p.curves {
+            c.intensity_std = Some(vec![0.25]);
+        }
+        let mut out = Vec::new();
+        p.write_csv(&mut out, false, &["0".into(), "90".into()])
+            .unwrap();
+        assert_eq!(
+            String::from_utf8(out).unwrap(),
+            "theta_l_deg,intensity_az0,intensity_az0_std,intensity_az90,intensity_az90_std\n-0.5,3.00000000e0,2.50000000e-1,3.00000000e0,2.50000000e-1\n"
         );
     }
 }

@@ -1,6 +1,7 @@
 //! What a prediction is asked for ([`PredictRequest`], [`Method`]), its validation, and why one
 //! cannot be made ([`PhysicsError`]). Angles in rad, wavelength in um.
 
+use super::accuracy::Accuracy;
 use crate::physics::ProfileError;
 use crate::physics::material::MaterialError;
 use num_complex::Complex64;
@@ -35,6 +36,8 @@ pub struct PredictRequest {
     pub index: Complex64,
     /// Sample azimuths φ of the plane of incidence, rad; one curve each.
     pub azimuths: Vec<f64>,
+    /// Discretisation knobs (default: automatic; [`Accuracy::exact`]: every shortcut off).
+    pub accuracy: Accuracy,
 }
 
 /// Why a prediction cannot be made.
@@ -115,5 +118,5 @@ pub(crate) fn validate(req: &PredictRequest) -> Result<(), PhysicsError> {
     if let Some(a) = req.azimuths.iter().find(|a| !a.is_finite()) {
         return bad("azimuths", format!("contains {a}"));
     }
-    Ok(())
+    req.accuracy.validate()
 }

@@ -3,12 +3,13 @@
 //! bandlimit, giving one diffuse slice; the slices of all groups form the 2D diffuse MACF
 //! ([`macf_slices`], thesis Eq. 8.18–8.19).
 
+use super::accuracy::Bandlimit;
 use super::angles::Geometry;
 use super::report::{HzReport, SliceReport, format_number};
 use super::request::PhysicsError;
 use super::sampling::Spectra;
 use crate::physics::ProfileSet;
-use crate::physics::macf::{DiffuseSlice, Macf2d, Plateau, bandlimit, pooled_macf};
+use crate::physics::macf::{DiffuseSlice, Macf2d, Plateau, bandlimit};
 use crate::physics::mpsd::PhaseSampling;
 use num_complex::Complex64;
 use std::f64::consts::{PI, TAU};
@@ -88,37 +89,135 @@ pub(crate) struct MacfSlices {
     pub macfs: Vec<Macf2d>,
     /// Coherent fraction c, line-weighted over the groups.
     pub coherent: Vec<f64>,
+    /// `[hz][group]`: the cut (samples of the unit lag stride) and plateau used.
+    pub cuts: Vec<Vec<usize>>,
+    pub plateaus: Vec<Vec<f64>>,
     pub hz_reports: Vec<HzReport>,
 }
 
-/// Stage 3: the diffuse MACF and coherent fraction per hz from the stage-2 spectra. Fails
-/// with [`PhysicsError::WindowTooShort`] when a slice still decays at half the scan length.
+/// Pooled numerators `Σ_sets A(d)` per `[hz][group]` (reversed sets conjugated), lags up to
+/// the group's shortest line: everything stage 3 needs from stage 2 besides line counts.
+pub(crate) struct Pooled {
+    num: Vec<Vec<Vec<Complex64>>>,
+}
+
+impl Pooled {
+    /// Pools every set's total sums, per hz and group.
+    pub fn new(groups: &[Group], n_hz: usize, spectra: &Spectra) -> Pooled {
+        let num = (0..n_hz)
+            .map(|hi| {
+                groups
+                    .iter()
+                    .map(|g| {
+                        let mut acc: Option<Vec<Complex64>> = None;
+                        for &(si, rev) in &g.members {
+                            let mut s = spectra.total(si, hi);
+                            if rev {
+                                s.iter_mut().for_each(|v| *v = v.conj());
+                            }
+                            acc = Some(match acc {
+                                None => s,
+                                Some(mut a) => {
+                                    a.truncate(s.len());
+                                    a.iter_mut().zip(&s).for_each(|(x, y)| *x += y);
+                                    a
+                                }
+                            });
+                        }
+                        acc.unwrap_or_default()
+                    })
+                    .collect()
+            })
+            .collect();
+        Pooled { num }
+    }
+
+    /// The unbiased MACF `r(d) = Σ A(d) / Σ N (L − d)` per `[hz][group]` (Eq. 8.9 pooled over
+    /// sets), with block `leave_out = (set, block)` removed from numerator and line count: a
+    /// jackknife replicate formed by subtraction, without new transforms.
+    pub fn macfs(
+        &self,
+        sets: &[ProfileSet],
+        groups: &[Group],
+        spectra: &Spectra,
+        leave_out: Option<(usize, usize)>,
+    ) -> Vec<Vec<Vec<Complex64>>> {
+        self.num
+            .iter()
+            .enumerate()
+            .map(|(hi, per_group)| {
+                groups
+                    .iter()
+                    .zip(per_group)
+                    .map(|(g, num)| {
+                        let mut num = num.clone();
+                        let mut lines: Vec<(usize, usize)> = g
+                            .members
+                            .iter()
+                            .map(|&(si, _)| (sets[si].len(), sets[si].points()))
+                            .collect();
+                        if let Some((ls, lb)) = leave_out
+                            && let Some(pos) = g.members.iter().position(|&(si, _)| si == ls)
+                        {
+                            let rev = g.members[pos].1;
+                            let b = spectra.block(ls, hi, lb);
+                            for (x, y) in num.iter_mut().zip(&b) {
+                                *x -= if rev { y.conj() } else { *y };
+                            }
+                            lines[pos].0 -= spectra.blocks[ls][lb].len();
+                        }
+                        num.iter()
+                            .enumerate()
+                            .map(|(d, v)| {
+                                let den: usize =
+                                    lines.iter().map(|&(n, l)| n * l.saturating_sub(d)).sum();
+                                v / den.max(1) as f64
+                            })
+                            .collect()
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+}
+
+/// How stage 3 chooses the cut and the plateau.
+#[derive(Clone, Copy)]
+pub(crate) enum CutRule<'a> {
+    /// From the data: plateau, then the bandlimit of the request.
+    Auto(Bandlimit),
+    /// Exactly these cuts (scaled by `factor`) and plateaus (discretisation estimates).
+    Fixed(&'a MacfSlices, f64),
+    /// These cuts; the plateau re-estimated as the tail mean where these slices have one
+    /// (jackknife replicates: the cut is a discontinuous function of the data, for which the
+    /// jackknife is inconsistent, while the plateau level is a smooth one).
+    FixedCuts(&'a MacfSlices),
+}
+
+/// Stage 3: the diffuse MACF and coherent fraction per hz from the pooled MACFs
+/// `r[hz][group]` ([`Pooled::macfs`]), keeping every `lag_stride`-th lag (2: the coarser grid
+/// of a Richardson estimate). Fails with [`PhysicsError::WindowTooShort`] when a slice still
+/// decays at half the scan length.
 pub(crate) fn macf_slices(
     sets: &[ProfileSet],
     groups: &[Group],
     geometry: &Geometry,
+    r_all: &[Vec<Vec<Complex64>>],
     spectra: &Spectra,
+    rule: CutRule<'_>,
+    lag_stride: usize,
 ) -> Result<MacfSlices, PhysicsError> {
-    let mut macfs = Vec::with_capacity(geometry.hz_values.len());
-    let mut hz_reports = Vec::with_capacity(geometry.hz_values.len());
-    let mut coherent = Vec::with_capacity(geometry.hz_values.len());
+    let n_hz = geometry.hz_values.len();
+    let mut macfs = Vec::with_capacity(n_hz);
+    let mut hz_reports = Vec::with_capacity(n_hz);
+    let mut coherent = Vec::with_capacity(n_hz);
+    let (mut cuts, mut plateaus) = (Vec::with_capacity(n_hz), Vec::with_capacity(n_hz));
     for (hi, &hz) in geometry.hz_values.iter().enumerate() {
         let mut slices = Vec::with_capacity(groups.len());
         let mut slice_reports = Vec::with_capacity(groups.len());
+        let (mut hz_cuts, mut hz_plateaus) = (Vec::new(), Vec::new());
         let mut c_weighted = 0.0;
-        for g in groups {
-            let parts: Vec<(&[Complex64], usize, usize, bool)> = g
-                .members
-                .iter()
-                .map(|&(si, rev)| {
-                    (
-                        spectra.get(si, hi).sums.as_slice(),
-                        sets[si].len(),
-                        sets[si].points(),
-                        rev,
-                    )
-                })
-                .collect();
+        for (gi, g) in groups.iter().enumerate() {
             // The pooled sums cover lags up to half the shortest line (+1): extend r to the
             // full lag range it stands for so Plateau/bandlimit see L/2 as the limit.
             let points = g
@@ -127,32 +226,73 @@ pub(crate) fn macf_slices(
                 .map(|&(si, _)| sets[si].points())
                 .min()
                 .unwrap_or(0);
-            let mut r = pooled_macf(&parts);
+            let mut r = r_all[hi][gi].clone();
             r.truncate(points / 2 + 1);
-            let full = pad_to(&r, points);
-            let plateau = Plateau::estimate(&full);
-            let Some(cut) = bandlimit(&full, plateau.c) else {
-                return Err(PhysicsError::WindowTooShort {
-                    azimuth_deg: g.beta.to_degrees(),
-                    theta_l_deg: geometry
-                        .theta_l_deg(hz)
-                        .first()
-                        .copied()
-                        .unwrap_or(f64::NAN),
-                    hz,
-                    half_window_um: points as f64 * g.dx / 2.0,
-                });
+            let too_short = || PhysicsError::WindowTooShort {
+                azimuth_deg: g.beta.to_degrees(),
+                theta_l_deg: geometry
+                    .theta_l_deg(hz)
+                    .first()
+                    .copied()
+                    .unwrap_or(f64::NAN),
+                hz,
+                half_window_um: points as f64 * g.dx / 2.0,
             };
-            let slice = DiffuseSlice::new(g.beta, g.dx, &r, plateau.c, cut.min(r.len()));
-            let phase = g
-                .members
-                .iter()
-                .map(|&(si, _)| spectra.get(si, hi).phase)
-                .fold(PhaseSampling::default(), |a, b| PhaseSampling {
+            let (plateau, cut) = match rule {
+                CutRule::Fixed(m, factor) => {
+                    let p = Plateau {
+                        c: m.plateaus[hi][gi],
+                        ..Plateau::estimate(&pad_to(&r, points))
+                    };
+                    let cut = ((m.cuts[hi][gi] as f64 * factor).round() as usize).max(1);
+                    (p, cut)
+                }
+                CutRule::FixedCuts(m) => {
+                    let p = Plateau::estimate(&pad_to(&r, points));
+                    let c = if m.plateaus[hi][gi] > 0.0 {
+                        p.tail_mean.clamp(0.0, 1.0)
+                    } else {
+                        0.0
+                    };
+                    (Plateau { c, ..p }, m.cuts[hi][gi])
+                }
+                CutRule::Auto(bl) => {
+                    let full = pad_to(&r, points);
+                    let plateau = Plateau::estimate(&full);
+                    let auto = bandlimit(&full, plateau.c);
+                    let cut = match (bl, auto) {
+                        (Bandlimit::Um(v), _) => ((v / g.dx).round() as usize).max(1),
+                        (Bandlimit::Auto, Some(c)) => c,
+                        (Bandlimit::Factor(f), Some(c)) => ((c as f64 * f).round() as usize).max(1),
+                        (_, None) => return Err(too_short()),
+                    };
+                    (plateau, cut)
+                }
+            };
+            let cut = cut.min(r.len());
+            let slice = if lag_stride > 1 {
+                let coarse: Vec<Complex64> = r.iter().step_by(lag_stride).copied().collect();
+                let coarse_cut = cut.div_ceil(lag_stride).clamp(1, coarse.len());
+                DiffuseSlice::new(
+                    g.beta,
+                    g.dx * lag_stride as f64,
+                    &coarse,
+                    plateau.c,
+                    coarse_cut,
+                )
+            } else {
+                DiffuseSlice::new(g.beta, g.dx, &r, plateau.c, cut)
+            };
+            let phase = g.members.iter().map(|&(si, _)| spectra.phase(si, hi)).fold(
+                PhaseSampling::default(),
+                |a, b| PhaseSampling {
                     max_step: a.max_step.max(b.max_step),
                     fraction_above_half_pi: a.fraction_above_half_pi.max(b.fraction_above_half_pi),
-                });
+                },
+            );
             c_weighted += plateau.c * g.lines as f64;
+            hz_cuts.push(cut);
+            hz_plateaus.push(plateau.c);
             slice_reports.push(SliceReport {
                 azimuth_deg: g.beta.to_degrees(),
                 lines: g.lines,
@@ -168,6 +308,8 @@ pub(crate) fn macf_slices(
         let total_lines: usize = groups.iter().map(|g| g.lines).sum();
         let c = c_weighted / total_lines as f64;
         coherent.push(c);
+        cuts.push(hz_cuts);
+        plateaus.push(hz_plateaus);
         macfs.push(Macf2d::new(slices));
         hz_reports.push(HzReport {
             hz,
@@ -179,6 +321,8 @@ pub(crate) fn macf_slices(
     Ok(MacfSlices {
         macfs,
         coherent,
+        cuts,
+        plateaus,
         hz_reports,
     })
 }

@@ -1,0 +1,306 @@
+//! The error estimate of a MACF prediction ([`estimate`] → [`ErrorEstimate`] and a standard
+//! error per angle), formed from the stage-2 sums without new line transforms.
+//!
+//! - *Statistical*: delete-one-block jackknife. The pooled sums are linear in the lines, so
+//!   each leave-one-block-out replicate is the total minus one block's sums
+//!   ([`Pooled::macfs`]); stages 3–5 then run per replicate with the main run's cuts (the
+//!   bandlimit is a discontinuous function of the data, for which the jackknife is
+//!   inconsistent: its jumps inflated the estimate up to fivefold on rough surfaces; its
+//!   effect is the separate bandlimit part) and the plateau re-estimated, and
+//!   `var = (B − 1)/B Σ_b (Φ_(−b) − Φ_(·))²` per angle.
+//! - *Lag sampling* (resampling along the lines and the projection quadrature): Richardson.
+//!   Stages 3–5 on every second lag of the same MACF (spacing 2h, same cuts and plateaus) give
+//!   Φ_2h; the piecewise-linear MACF and the trapezoid projection are second order, so the
+//!   error at h is ≈ (Φ_2h − Φ_h)/3.
+//! - *Bandlimit*: the change when every cut moves 25 % outward (same plateaus).
+//! - *hz interpolation* and *f32 rounding*: their bounds on every MACF value times the support
+//!   area π R², relative to the peak P̄ (a bound on the P̄ error, since |Λ_W| ≤ 1).
+//!
+//! All parts are relative NRMSE: RMS over the angles and azimuths, divided by the peak of Φ.
+
+use super::accuracy::{DiscretisationPart, ErrorEstimate};
+use super::angles::Geometry;
+use super::assemble::{self, PBarTable};
+use super::evaluate;
+use super::report::AzimuthCurve;
+use super::request::PhysicsError;
+use super::sampling::Spectra;
+use super::slices::{self, CutRule, Group, MacfSlices, Pooled};
+use crate::physics::ProfileSet;
+use num_complex::Complex64;
+
+/// What stages 3–5 need, shared by the main run and every estimate.
+pub(crate) struct Stages<'a> {
+    pub sets: &'a [ProfileSet],
+    pub groups: &'a [Group],
+    pub geometry: &'a Geometry,
+    pub spectra: &'a Spectra,
+    pub azimuths: &'a [f64],
+    pub k: f64,
+    pub window: f64,
+    pub index: Complex64,
+}
+
+impl Stages<'_> {
+    /// Stages 3, 4 and 5 on the pooled MACFs `r` under `rule`, every `lag_stride`-th lag.
+    pub fn run(
+        &self,
+        r: &[Vec<Vec<Complex64>>],
+        rule: CutRule<'_>,
+        lag_stride: usize,
+        warnings: &mut Vec<String>,
+    ) -> Result<(MacfSlices, PBarTable, Vec<AzimuthCurve>), PhysicsError> {
+        let macf = slices::macf_slices(
+            self.sets,
+            self.groups,
+            self.geometry,
+            r,
+            self.spectra,
+            rule,
+            lag_stride,
+        )?;
+        let p_bar = evaluate::evaluate(
+            self.geometry,
+            &macf,
+            self.azimuths,
+            self.k,
+            self.window,
+            warnings,
+        );
+        let curves = assemble::curves(&self.geometry.angles, self.azimuths, self.index, &p_bar);
+        Ok((macf, p_bar, curves))
+    }
+}
+
+/// RMS of `a − b` over every angle and azimuth, relative to the peak of `reference`.
+pub(crate) fn relative_nrmse(a: &[AzimuthCurve], b: &[AzimuthCurve], peak: f64) -> f64 {
+    let (mut sum, mut n) = (0.0, 0usize);
+    for (ca, cb) in a.iter().zip(b) {
+        for (x, y) in ca.intensity.iter().zip(&cb.intensity) {
+            sum += (x - y).powi(2);
+            n += 1;
+        }
+    }
+    if n == 0 || peak <= 0.0 {
+        return 0.0;
+    }
+    (sum / n as f64).sqrt() / peak
+}
+
+/// Largest intensity over every curve.
+pub(crate) fn peak(curves: &[AzimuthCurve]) -> f64 {
+    curves
+        .iter()
+        .flat_map(|c| c.intensity.iter())
+        .cloned()
+        .fold(0.0, f64::max)
+}
+
+/// The jackknife standard error of every intensity, `[azimuth][angle]`, or why there is none.
+pub(crate) fn jackknife(
+    stages: &Stages<'_>,
+    pooled: &Pooled,
+    main: &MacfSlices,
+    progress: &dyn super::Progress,
+) -> Result<Vec<Vec<f64>>, String> {
+    let blocks: Vec<(usize, usize)> = stages
+        .spectra
+        .blocks
+        .iter()
+        .enumerate()
+        .flat_map(|(s, b)| (0..b.len()).map(move |i| (s, i)))
+        .collect();
+    let b = blocks.len();
+    if b < 2 {
+        return Err(format!(
+            "{b} block of lines: a jackknife needs at least 2 (give more lines or error_blocks ≥ 2)"
+        ));
+    }
+    // Leaving out a group's only block would remove that azimuth, not resample it.
+    for g in stages.groups {
+        let nb: usize = g
+            .members
+            .iter()
+            .map(|&(si, _)| stages.spectra.blocks[si].len())
+            .sum();
+        if nb < 2 {
+            return Err(format!(
+                "the lines along azimuth {:.1}° form {nb} block: a jackknife needs at least 2 per azimuth",
+                g.beta.to_degrees()
+            ));
+        }
+    }
+    let mut sum: Vec<Vec<f64>> = Vec::new();
+    let mut sum_sq: Vec<Vec<f64>> = Vec::new();
+    let mut ignored = Vec::new();
+    for (i, &(s, blk)) in blocks.iter().enumerate() {
+        progress.update("error estimate", i, b);
+        let r = pooled.macfs(stages.sets, stages.groups, stages.spectra, Some((s, blk)));
+        let (_, _, curves) = stages
+            .run(&r, CutRule::FixedCuts(main), 1, &mut ignored)
+            .map_err(|e| format!("a jackknife replicate failed: {e}"))?;
+        if sum.is_empty() {
+            sum = curves
+                .iter()
+                .map(|c| vec![0.0; c.intensity.len()])
+                .collect();
+            sum_sq = sum.clone();
+        }
+        for (ci, c) in curves.iter().enumerate() {
+            for (i, v) in c.intensity.iter().enumerate() {
+                sum[ci][i] += v;
+                sum_sq[ci][i] += v * v;
+            }
+        }
+    }
+    let bf = b as f64;
+    Ok(sum
+        .iter()
+        .zip(&sum_sq)
+        .map(|(s, q)| {
+            s.iter()
+                .zip(q)
+                .map(|(s, q)| {
+                    // (B − 1)/B Σ (θ_b − θ̄)² = (B − 1)/B (Σθ² − (Σθ)²/B), clamped at 0 against
+                    // rounding.
+                    let var = (bf - 1.0) / bf * (q - s * s / bf);
+                    var.max(0.0).sqrt()
+                })
+                .collect()
+        })
+        .collect())
+}
+
+/// Inputs of [`estimate`] beyond the stages.
+pub(crate) struct EstimateInputs<'a> {
+    pub pooled: &'a Pooled,
+    pub r: &'a [Vec<Vec<Complex64>>],
+    pub main: &'a MacfSlices,
+    pub p_bar: &'a PBarTable,
+    pub curves: &'a [AzimuthCurve],
+    /// Bound on every MACF value from hz interpolation (0 when per hz).
+    pub hz_bound: f64,
+    /// Bound on every MACF value from f32 transforms (0 in f64).
+    pub f32_bound: f64,
+    /// Whether to run the jackknife.
+    pub jackknife: bool,
+}
+
+/// The full estimate: per-angle standard errors (when available) and the [`ErrorEstimate`].
+pub(crate) fn estimate(
+    stages: &Stages<'_>,
+    inp: &EstimateInputs<'_>,
+    progress: &dyn super::Progress,
+) -> (Option<Vec<Vec<f64>>>, ErrorEstimate) {
+    let peak = peak(inp.curves);
+    let mut est = ErrorEstimate::default();
+    let mut ignored = Vec::new();
+    let std = if inp.jackknife {
+        match jackknife(stages, inp.pooled, inp.main, progress) {
+            Ok(std) => {
+                let (mut sum, mut n) = (0.0, 0usize);
+                for v in std.iter().flatten() {
+                    sum += v * v;
+                    n += 1;
+                }
+                est.statistical = Some(if peak > 0.0 && n > 0 {
+                    (sum / n as f64).sqrt() / peak
+                } else {
+                    0.0
+                });
+                est.statistical_method = format!(
+                    "delete-one-block jackknife over {} contiguous blocks of lines (replicates by subtracting each block's sums)",
+                    stages.spectra.blocks.iter().map(Vec::len).sum::<usize>()
+                );
+                Some(std)
+            }
+            Err(why) => {
+                est.statistical_method = format!("not estimated: {why}");
+                None
+            }
+        }
+    } else {
+        est.statistical_method = "not estimated: error_blocks = 0".into();
+        None
+    };
+    if let Ok((_, _, coarse)) = stages.run(inp.r, CutRule::Fixed(inp.main, 1.0), 2, &mut ignored) {
+        est.discretisation.push(DiscretisationPart {
+            what: "lag_sampling".into(),
+            error: relative_nrmse(&coarse, inp.curves, peak) / 3.0,
+            method: "Richardson: (Φ at twice the lag spacing − Φ)/3, same cuts and plateaus".into(),
+        });
+    }
+    if let Ok((_, _, wide)) = stages.run(inp.r, CutRule::Fixed(inp.main, 1.25), 1, &mut ignored) {
+        est.discretisation.push(DiscretisationPart {
+            what: "bandlimit".into(),
+            error: relative_nrmse(&wide, inp.curves, peak),
+            method: "change when every cut moves 25 % outward, same plateaus".into(),
+        });
+    }
+    let radius = inp
+        .main
+        .macfs
+        .iter()
+        .map(|m| m.radius())
+        .fold(0.0, f64::max);
+    let p_peak = (0..stages.geometry.angles.len())
+        .flat_map(|i| (0..stages.azimuths.len()).map(move |a| (i, a)))
+        .map(|(i, a)| {
+            let p = inp.p_bar.get(i, a);
+            p.diffuse + p.coherent
+        })
+        .fold(0.0, f64::max);
+    let area = std::f64::consts::PI * radius * radius;
+    let rel_bound = |b: f64| if p_peak > 0.0 { b * area / p_peak } else { 0.0 };
+    if inp.hz_bound > 0.0 {
+        est.discretisation.push(DiscretisationPart {
+            what: "hz_interpolation".into(),
+            error: rel_bound(inp.hz_bound),
+            method: "proven bound on every MACF value × support area π R², over the peak P̄".into(),
+        });
+    }
+    if inp.f32_bound > 0.0 {
+        est.discretisation.push(DiscretisationPart {
+            what: "precision".into(),
+            error: rel_bound(inp.f32_bound),
+            method: "f32 rounding bound on every MACF value × support area π R², over the peak P̄"
+                .into(),
+        });
+    }
+    // A plateau rejected as indistinguishable from the tail noise was left out (c = 0): the
+    // specular term of its measured level (the tail mean, when positive). On a rough surface
+    // that mean is noise about 0; on a surface with c just below the noise it is c.
+    let hidden: Vec<f64> = inp
+        .main
+        .hz_reports
+        .iter()
+        .map(|h| {
+            if h.coherent_fraction > 0.0 {
+                0.0
+            } else {
+                h.slices.iter().map(|s| s.tail_mean).fold(0.0, f64::max)
+            }
+        })
+        .collect();
+    if hidden.iter().any(|&c| c > 0.0) && peak > 0.0 {
+        let (mut sum, mut n) = (0.0, 0usize);
+        for g in &stages.geometry.angles {
+            let c = hidden[stages.geometry.hz_index(g.half.hz)];
+            let u = g.frequency(stages.k);
+            for &phi in stages.azimuths {
+                let [ux, uy] = crate::physics::geometry::on_sample(u, phi);
+                let p = crate::physics::truth::coherent_window(c, stages.window, ux, uy);
+                sum += assemble::reflectance(g, stages.index, p).powi(2);
+                n += 1;
+            }
+        }
+        est.discretisation.push(DiscretisationPart {
+            what: "coherent_term".into(),
+            error: (sum / n.max(1) as f64).sqrt() / peak,
+            method: "the specular term of the rejected plateau's measured level (MACF tail mean), left out".into(),
+        });
+    }
+    let disc: f64 = est.discretisation.iter().map(|p| p.error * p.error).sum();
+    est.total = (est.statistical.unwrap_or(0.0).powi(2) + disc).sqrt();
+    (std, est)
+}
