@@ -115,10 +115,17 @@ fn write_files(b: &PredictBench, dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
 struct GonioRun {
     total_s: f64,
     read_tilt_s: f64,
+    /// Peak resident set size of the run (best repetition), MiB, where the OS reports it.
+    peak_rss_mib: Option<f64>,
     prediction: physics::Prediction,
 }
 
-fn run_gonio(paths: &[PathBuf], theta_l_deg: &[f64], repeat: usize) -> anyhow::Result<GonioRun> {
+fn run_gonio(
+    paths: &[PathBuf],
+    theta_l_deg: &[f64],
+    repeat: usize,
+    accuracy: physics::Accuracy,
+) -> anyhow::Result<GonioRun> {
     let inputs: Vec<InputSpec> = paths
         .iter()
         .map(|p| InputSpec {
@@ -134,19 +141,23 @@ fn run_gonio(paths: &[PathBuf], theta_l_deg: &[f64], repeat: usize) -> anyhow::R
         wavelength: WAVELENGTH,
         index: INDEX,
         azimuths: vec![0.0],
-        accuracy: physics::Accuracy::default(),
+        accuracy,
     };
     let mut best: Option<GonioRun> = None;
     for _ in 0..repeat.max(1) {
+        // Peak RSS counts from here: the files on disk are not in memory yet.
+        let _ = std::fs::write("/proc/self/clear_refs", "5");
         let t0 = Instant::now();
         let (sets, _) = load(&inputs, None, &super::predict::TermProgress::new())?;
         let read_tilt_s = t0.elapsed().as_secs_f64();
         let prediction = physics::predict(&sets, &req)?;
         let total_s = t0.elapsed().as_secs_f64();
+        drop(sets);
         if best.as_ref().is_none_or(|b| total_s < b.total_s) {
             best = Some(GonioRun {
                 total_s,
                 read_tilt_s,
+                peak_rss_mib: accuracy::peak_rss_mib(),
                 prediction,
             });
         }
@@ -251,7 +262,8 @@ fn bench_predict(b: PredictBench) -> anyhow::Result<ExitCode> {
     );
     let paths = write_files(&b, &dir)?;
 
-    let g = run_gonio(&paths, &theta_l_deg, b.repeat)?;
+    let exact = run_gonio(&paths, &theta_l_deg, b.repeat, physics::Accuracy::exact())?;
+    let g = run_gonio(&paths, &theta_l_deg, b.repeat, physics::Accuracy::default())?;
     let t = &g.prediction.report.timings;
     let n_hz = g.prediction.report.hz.len();
     let fft_len = fft_len_for(b.points);
@@ -326,5 +338,61 @@ fn bench_predict(b: PredictBench) -> anyhow::Result<ExitCode> {
         );
         println!("| max difference / peak | {:.2} % |", 100.0 * max_peak);
     }
+    // Default against --exact, both against the Beckmann truth of the synthetic surface.
+    let truth: Vec<f64> = g
+        .prediction
+        .theta_l
+        .iter()
+        .map(|&tl| {
+            physics::truth::beckmann_flux(
+                0.25,
+                2.5,
+                THETA_V_DEG.to_radians(),
+                tl,
+                WAVELENGTH,
+                INDEX,
+                b.length,
+            )
+        })
+        .collect();
+    let nrmse = |p: &physics::Prediction| {
+        let peak = truth.iter().cloned().fold(0.0, f64::max);
+        let ms = p.curves[0]
+            .intensity
+            .iter()
+            .zip(&truth)
+            .map(|(a, t)| (a - t).powi(2))
+            .sum::<f64>()
+            / truth.len() as f64;
+        ms.sqrt() / peak
+    };
+    let heights_mib = (b.lines * b.points * 8) as f64 / (1024.0 * 1024.0);
+    let rss = |r: &GonioRun| {
+        r.peak_rss_mib.map_or("n/a".to_string(), |m| {
+            format!("{m:.0} MiB ({:.1}× the heights)", m / heights_mib)
+        })
+    };
+    println!();
+    println!("| run | total | NRMSE vs Beckmann | estimated error | peak RSS | settings |");
+    println!("|---|---|---|---|---|---|");
+    for (name, r) in [("--exact", &exact), ("default", &g)] {
+        let s = r.prediction.report.settings.as_ref();
+        println!(
+            "| {name} | {:.3} s | {:.3} % | {:.3} % | {} | {} |",
+            r.total_s,
+            100.0 * nrmse(&r.prediction),
+            100.0 * r.prediction.report.error.total,
+            rss(r),
+            s.map_or(String::new(), |s| format!(
+                "{} lines, dx {:.4} um, {}, {} jackknife blocks",
+                s.lines, s.dx_um, s.precision, s.error_blocks
+            ))
+        );
+    }
+    println!(
+        "| default vs --exact | {:.1}× faster | {:+.3} points | | heights {heights_mib:.0} MiB | |",
+        exact.total_s / g.total_s,
+        100.0 * (nrmse(&g.prediction) - nrmse(&exact.prediction))
+    );
     Ok(ExitCode::SUCCESS)
 }

@@ -363,7 +363,7 @@ fn cli_predicts_from_gsf_files_exactly_as_the_library_does() {
         gonio(&["predict", "--theta-l", "-60:10:0.5", "--material", "al", f]);
     assert!(status.success(), "{stderr}");
     let (header, rows) = parse_csv(&stdout);
-    assert_eq!(header, "theta_l_deg,intensity");
+    assert_eq!(header, "theta_l_deg,intensity,intensity_std");
     assert_eq!(rows.len(), 141);
     assert_eq!((rows[0][0], rows[140][0]), (-60.0, 10.0));
     // Same pipeline in-process: read back (f32 on disk), one batch tilt, predict.
@@ -427,13 +427,14 @@ fn cli_writes_components_per_azimuth_and_a_report() {
     let (header, rows) = parse_csv(&std::fs::read_to_string(&out).unwrap());
     assert_eq!(
         header,
-        "theta_l_deg,intensity_az0,diffuse_az0,coherent_az0,intensity_az90,diffuse_az90,coherent_az90"
+        "theta_l_deg,intensity_az0,intensity_az0_std,diffuse_az0,coherent_az0,intensity_az90,intensity_az90_std,diffuse_az90,coherent_az90"
     );
     assert_eq!(rows.len(), 31);
     for r in &rows {
         assert!(r.iter().all(|v| v.is_finite()));
         for az in 0..2 {
-            let (i, d, c) = (r[1 + 3 * az], r[2 + 3 * az], r[3 + 3 * az]);
+            let (i, s, d, c) = (r[1 + 4 * az], r[2 + 4 * az], r[3 + 4 * az], r[4 + 4 * az]);
+            assert!(s.is_finite() && s >= 0.0, "std {s} of {i}");
             assert!(
                 (i - d - c).abs() <= 1e-7 * i.abs(),
                 "intensity = diffuse + coherent"
@@ -463,6 +464,26 @@ fn cli_writes_components_per_azimuth_and_a_report() {
     }
     assert!(json["timings"]["total_s"].as_f64().unwrap() > 0.0);
     assert!(json["warnings"].is_array());
+    // The error estimate and what was left out, as the report contract says.
+    assert!(
+        json["error"]["total"].as_f64().unwrap() > 0.0,
+        "{}",
+        json["error"]
+    );
+    assert!(json["error"]["statistical"].as_f64().is_some());
+    assert!(
+        json["left_out"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|l| l["what"] == "modulated_lines")
+    );
+    assert!(json["settings"]["lines"].as_u64().unwrap() > 0);
+    assert!(
+        json["batches"][0]["stats"]["lines_total"]
+            .as_u64()
+            .is_some()
+    );
 }
 
 #[test]

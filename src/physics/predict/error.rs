@@ -267,19 +267,42 @@ pub(crate) fn estimate(
                 .into(),
         });
     }
-    // A plateau rejected as indistinguishable from the tail noise was left out (c = 0): the
-    // specular term of its measured level (the tail mean, when positive). On a rough surface
-    // that mean is noise about 0; on a surface with c just below the noise it is c.
+    // A plateau rejected by the plateau test (its mean below 3 tail standard deviations) was
+    // left out (c = 0). Its level is still measured by the tail mean, whose standard error is
+    // the tail scatter over √(independent tail values) (tail ≈ L/4 lags, correlated over about
+    // one cut): where that mean stands 4 standard errors above 0 a coherent term of that level
+    // is probably real, and its specular term is counted here. On rough surfaces the tail mean
+    // is noise about 0 and nothing is counted.
     let hidden: Vec<f64> = inp
         .main
         .hz_reports
         .iter()
-        .map(|h| {
+        .enumerate()
+        .map(|(hi, h)| {
             if h.coherent_fraction > 0.0 {
-                0.0
-            } else {
-                h.slices.iter().map(|s| s.tail_mean).fold(0.0, f64::max)
+                return 0.0;
             }
+            h.slices
+                .iter()
+                .zip(stages.groups)
+                .enumerate()
+                .map(|(gi, (sl, g))| {
+                    let points = g
+                        .members
+                        .iter()
+                        .map(|&(si, _)| stages.sets[si].points())
+                        .min()
+                        .unwrap_or(1);
+                    let n_tail = (points as f64 / 4.0).max(1.0);
+                    let cut = inp.main.cuts[hi][gi].max(1) as f64;
+                    let se = sl.tail_std * (cut / n_tail).min(1.0).sqrt();
+                    if sl.tail_mean > 4.0 * se {
+                        sl.tail_mean
+                    } else {
+                        0.0
+                    }
+                })
+                .fold(0.0, f64::max)
         })
         .collect();
     if hidden.iter().any(|&c| c > 0.0) && peak > 0.0 {
@@ -297,7 +320,7 @@ pub(crate) fn estimate(
         est.discretisation.push(DiscretisationPart {
             what: "coherent_term".into(),
             error: (sum / n.max(1) as f64).sqrt() / peak,
-            method: "the specular term of the rejected plateau's measured level (MACF tail mean), left out".into(),
+            method: "the specular term of a rejected plateau whose tail mean stands 4 standard errors above 0, left out".into(),
         });
     }
     let disc: f64 = est.discretisation.iter().map(|p| p.error * p.error).sum();
