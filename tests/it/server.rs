@@ -910,3 +910,94 @@ async fn instrument_ports_lists_this_machine_and_is_documented() {
         .await
         .unwrap();
 }
+
+/// One preparation path: `gonio predict` on a file and the service on the same file uploaded
+/// give the same curve and the same standard errors. The file has a NaN row and a constant row,
+/// which both must screen out (the CLI used to refuse the NaN instead).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cli_and_http_prepare_the_same_files_the_same_way() {
+    let dir = tempfile::tempdir().unwrap();
+    let (lines, points, length) = (64, 1024, 32.0);
+    let mut rows = synth::gaussian_profiles(SIGMA_UM, T_UM, lines, points, length, 77);
+    rows[5][100] = f64::NAN;
+    rows[9].iter_mut().for_each(|z| *z = 0.1);
+    let ch = Channel {
+        name: "Height".into(),
+        unit: "m".into(),
+        nx: points,
+        ny: lines,
+        size_x: length * 1e-6,
+        size_y: lines as f64 * length / points as f64 * 1e-6,
+        xy_unit: "m".into(),
+        data: rows.iter().flatten().map(|h| h * 1e-6).collect(),
+    };
+    let mut bytes = Vec::new();
+    afm::gsf::write(&mut bytes, &ch).unwrap();
+    let file = dir.path().join("scan.gsf");
+    std::fs::write(&file, &bytes).unwrap();
+    let angles = sweep_angles();
+    let theta_l = format!("{}:{}:1", angles[0], angles[0] + 40.0);
+
+    let out = Command::new(env!("CARGO_BIN_EXE_gonio"))
+        .args(["predict", "--theta-l", &theta_l, "--material", "al"])
+        .arg(&file)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let cli = String::from_utf8(out.stdout).unwrap();
+
+    let (srv, api) = start(dir.path()).await;
+    let sample = create_sample(&api, "prep").await;
+    let r = upload(&api, sample, vec![("scan.gsf", bytes)]).await;
+    assert_eq!(r.status(), StatusCode::CREATED);
+    let b: Value = r.json().await.unwrap();
+    assert_eq!(b["stats"]["lines"], 62, "{b}");
+    let theta: Vec<f64> = (0..=40).map(|i| angles[0] + i as f64).collect();
+    let pred = api
+        .post_ok(
+            "/api/v1/predictions",
+            json!({"sample_id": sample, "theta_l_deg": theta, "azimuths_deg": [0.0], "theta_v_deg": 24.6, "wavelength_um": 0.5}),
+        )
+        .await;
+    let pid = pred["prediction"]["id"].as_i64().unwrap();
+    let p = api
+        .wait_for(&format!("/api/v1/predictions/{pid}"), 300, |v| {
+            v["state"] != "pending" && v["state"] != "running"
+        })
+        .await;
+    assert_eq!(p["state"], "done", "{p}");
+    let http = api
+        .get(&format!("/api/v1/predictions/{pid}?format=csv"))
+        .await
+        .text()
+        .await
+        .unwrap();
+    let parse = |t: &str| -> (String, Vec<Vec<f64>>) {
+        let mut l = t.lines();
+        let header = l.next().unwrap().to_string();
+        (
+            header,
+            l.map(|r| r.split(',').map(|v| v.parse().unwrap()).collect())
+                .collect(),
+        )
+    };
+    let ((hc, rc), (hh, rh)) = (parse(&cli), parse(&http));
+    assert_eq!(hc, "theta_l_deg,intensity,intensity_std");
+    assert_eq!(hc, hh);
+    assert_eq!(rc.len(), rh.len());
+    for (a, b) in rc.iter().zip(&rh) {
+        for (x, y) in a.iter().zip(b) {
+            assert!(
+                (x - y).abs() <= 1e-9 * x.abs().max(y.abs()) + 1e-300,
+                "{a:?} vs {b:?}"
+            );
+        }
+    }
+    timeout(Duration::from_secs(30), srv.shutdown())
+        .await
+        .unwrap();
+}
