@@ -3,7 +3,7 @@
 //! markers. SVG and PNG with the bundled font of `api::plot`.
 
 use super::accuracy::{Row, pareto};
-use crate::api::plot::{FAMILY, register_font};
+use crate::service::plot::{FAMILY, register_font};
 use anyhow::{Context, anyhow};
 use plotters::coord::Shift;
 use plotters::prelude::*;
