@@ -11,6 +11,7 @@
 
 pub mod fresnel;
 pub mod geometry;
+pub mod heightfield;
 pub mod macf;
 pub mod material;
 pub mod mpsd;
@@ -22,4 +23,5 @@ pub mod truth;
 pub use predict::{
     AzimuthCurve, Method, PhysicsError, PredictRequest, Prediction, PredictionReport, predict,
 };
+pub use heightfield::{Heightfield, HeightfieldError};
 pub use profile::{ProfileError, ProfileSet};

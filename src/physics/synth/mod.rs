@@ -1,18 +1,64 @@
-//! Synthetic AFM scan lines for tests, benchmarks and simulations (PHYSICS.md §6).
+//! Synthetic surfaces and scan lines for tests, benchmarks, simulations and the validation
+//! (PHYSICS.md §6). Lengths in um, angles in rad. Seeded ChaCha: the same seed gives the same
+//! output on every machine.
 //!
-//! A 1D cut of an isotropic 2D Gaussian random surface is a 1D Gaussian process with the same
-//! autocorrelation, so profiles are synthesised in 1D: spectral synthesis on a periodic line at
-//! least 4× longer than the profile, then one window cut from it. The spectrum is the DFT of the
-//! *sampled* autocorrelation on that periodic line, so the samples have exactly the requested
-//! covariance at lags well below the line length (no aliasing error for rough, exponential ACFs).
-//! Two independent profiles come from each complex FFT (real and imaginary parts).
-//! Lengths in um. Seeded ChaCha: the same seed gives the same profiles on every machine.
+//! - This module: 1D profiles. A 1D cut of an isotropic 2D Gaussian random surface is a 1D
+//!   Gaussian process with the same autocorrelation, so profiles are synthesised in 1D:
+//!   spectral synthesis on a periodic line at least 4× longer than the profile, then one window
+//!   cut from it. The spectrum is the DFT of the *sampled* autocorrelation on that periodic
+//!   line, so the samples have exactly the requested covariance at lags well below the line
+//!   length (no aliasing error for rough, exponential ACFs). Two independent profiles come from
+//!   each complex FFT (real and imaginary parts). [`add_drift`] and [`add_tilt`] add the AFM's
+//!   inter-line offsets and head tilt.
+//! - [`surface`]: 2D Gaussian random surfaces ([`RandomSurface`], isotropic or anisotropic,
+//!   Gaussian or exponential ACF) by 2D spectral synthesis on a periodic grid.
+//! - [`flakes`]: the leafing-flake paint model ([`FlakePaint`]): planar, tilted flakes
+//!   deposited one on another over a rough binder (thesis §5.1).
+//! - [`scanner`]: an AFM simulator ([`AfmSimulator`]) turning a 2D surface into scan lines
+//!   with a tip of finite radius, noise, inter-line drift and one head tilt per batch
+//!   (thesis §5.3).
 
+pub mod flakes;
+pub mod scanner;
+pub mod surface;
+
+pub use flakes::{FlakePaint, FlakeSurface};
+pub use scanner::{AfmSimulator, SimulatedScan};
+pub use surface::{RandomSurface, random_surface, random_surfaces};
+
+use crate::physics::heightfield::HeightfieldError;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use rustfft::FftPlanner;
 use rustfft::num_complex::Complex64;
+use thiserror::Error;
+
+/// Why a synthetic surface or scan cannot be made as asked.
+#[derive(Debug, Error, PartialEq)]
+pub enum SynthError {
+    #[error("invalid {what}: {why} (got {got})")]
+    BadParameter {
+        what: String,
+        why: String,
+        got: f64,
+    },
+    #[error("{0}")]
+    Unusable(String),
+    #[error(transparent)]
+    Heightfield(#[from] HeightfieldError),
+}
+
+impl SynthError {
+    pub(crate) fn bad(what: &str, why: &str, got: f64) -> Self {
+        SynthError::BadParameter {
+            what: what.into(),
+            why: why.into(),
+            got,
+        }
+    }
+}
+
 
 /// Shape of the height autocorrelation `C(d)`.
 #[derive(Clone, Copy, Debug, PartialEq)]
