@@ -52,6 +52,40 @@ pub fn gaussian_mpsd_1d(g: f64, t: f64, omega: f64) -> f64 {
     })
 }
 
+/// Expected periodogram per unit area of a `wx × wy` Kirchhoff window (um, the diffuse part)
+/// of an isotropic Gaussian surface: `F{Λ_W R_diffuse}(u)` with the window's triangle
+/// `Λ_W = (1 − |x|/wx)(1 − |y|/wy)`, what a windowed estimate (`kirchhoff2d`, the MACF route)
+/// converges to. Every term of the series is separable, `e^{−m|x|²/T²} = e^{−mx²/T²}
+/// e^{−my²/T²}`, so it is `e^{−g} Σ (g^m/m!) h_m(u_x; wx) h_m(u_y; wy)` with the 1D integrals
+/// `h_m(u; W) = 2∫₀^W (1 − x/W) e^{−mx²/T²} cos(ux) dx` by composite Gauss–Legendre. Slow on
+/// purpose. As `W → ∞` it tends to [`gaussian_mpsd_2d`].
+pub fn gaussian_mpsd_2d_windowed(g: f64, t: f64, wx: f64, wy: f64, ux: f64, uy: f64) -> f64 {
+    let h = |m: f64, u: f64, w: f64| {
+        // e^{−m x²/T²} is below e^{−50} beyond 7.1 T/√m.
+        let reach = (7.1 * t / m.sqrt()).min(w);
+        let panel = (t / m.sqrt() / 8.0).min(std::f64::consts::PI / (4.0 * u.abs().max(1e-300)));
+        let panels = (reach / panel).ceil().max(1.0) as usize;
+        let step = reach / panels as f64;
+        let mut sum = 0.0;
+        for p in 0..panels {
+            let mid = (p as f64 + 0.5) * step;
+            for (x, wgt) in GL8 {
+                let x = mid + 0.5 * step * x;
+                sum += wgt * (1.0 - x / w) * (-m * x * x / (t * t)).exp() * (u * x).cos();
+            }
+        }
+        sum * step
+    };
+    let m_peak = g.max(1.0);
+    let m_max = (m_peak + 40.0 * m_peak.sqrt() + 60.0).ceil() as usize;
+    (1..=m_max)
+        .map(|m| {
+            let m = m as f64;
+            log_poisson(g, m).exp() * h(m, ux, wx) * h(m, uy, wy)
+        })
+        .sum()
+}
+
 /// `sin x / x`.
 pub fn sinc(x: f64) -> f64 {
     if x.abs() < 1e-8 {
@@ -207,6 +241,22 @@ mod tests {
             let d = gaussian_mpsd_1d(g, t, w);
             assert!((s / d - 1.0).abs() < 1e-8, "{s} vs {d}");
         }
+    }
+
+    #[test]
+    fn windowed_series_tends_to_the_series_and_has_the_window_bias() {
+        let (g, t) = (30.0, 1.5);
+        for u in [0.0, 3.0, 8.0] {
+            let inf = gaussian_mpsd_2d(g, t, u);
+            let big = gaussian_mpsd_2d_windowed(g, t, 1e4, 1e4, u, 0.0);
+            assert!((big / inf - 1.0).abs() < 1e-4, "u={u}: {big} vs {inf}");
+        }
+        // At u = 0 and large g, R ≈ exp(−g r²/T²): the triangle removes 2 E|x|/W with
+        // E|x| = T/√(πg) (the half-normal mean of the x marginal).
+        let w = 20.0;
+        let got = gaussian_mpsd_2d_windowed(g, t, w, w, 0.0, 0.0) / gaussian_mpsd_2d(g, t, 0.0);
+        let want = 1.0 - 2.0 * t / (PI * g).sqrt() / w;
+        assert!((got - want).abs() < 2e-3, "{got} vs {want}");
     }
 
     #[test]
