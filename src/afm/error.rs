@@ -2,7 +2,7 @@
 //! content, the format that was tried and where in the file it went wrong.
 
 use super::scan::Format;
-use crate::physics::ProfileError;
+use crate::physics::{HeightfieldError, ProfileError};
 use std::fmt;
 use thiserror::Error;
 
@@ -91,6 +91,8 @@ pub enum AfmError {
     LateralNotALength { channel: String, unit: String },
     #[error(transparent)]
     Profile(#[from] ProfileError),
+    #[error(transparent)]
+    Heightfield(#[from] HeightfieldError),
 }
 
 impl AfmError {

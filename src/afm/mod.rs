@@ -21,6 +21,7 @@ mod error;
 pub mod gsf;
 pub mod gwy;
 pub mod ibw;
+pub mod map;
 pub mod nanoscope;
 pub mod nid;
 pub mod park;

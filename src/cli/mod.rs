@@ -8,6 +8,7 @@ pub mod inspect;
 pub mod motor;
 pub mod predict;
 pub mod serve;
+pub mod synth;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -42,6 +43,8 @@ pub enum Command {
     Serve(serve::ServeArgs),
     /// Benchmarks whose numbers go into BENCHMARKS.md.
     Bench(bench::BenchArgs),
+    /// Synthetic height maps (random surfaces, flake paint) and simulated AFM scans, as .gsf.
+    Synth(synth::SynthArgs),
 }
 
 /// Runs one parsed command line; errors are printed to stderr and give exit code 2.
@@ -54,6 +57,7 @@ pub fn run(cli: Cli) -> ExitCode {
         Command::Hdr(a) => hdr::run(a),
         Command::Serve(a) => serve::run(a),
         Command::Bench(a) => bench::run(a),
+        Command::Synth(a) => synth::run(a),
     };
     result.unwrap_or_else(|e| {
         eprintln!("error: {e:#}");

@@ -15,12 +15,13 @@
 //!    `θ = atan |g|` has `E[tan²θ] = tan² S` (Rayleigh-distributed `tan θ`) and a uniform
 //!    azimuth. With `|a_k| ≤ ε/6` the outline stays within `r₀(1 ± ε)`, and
 //!    `E[a] = π E[r₀²] (1 + ε²/36)` exactly.
-//! 3. Flakes are laid in order, each resting on what is below it: its bottom plane
-//!    `z_c + g·d − τ` (τ the thickness, `d` the offset from its centre) touches the highest
-//!    point of the current surface under its outline, and its top plane replaces the surface
-//!    there. Later flakes therefore cover earlier ones ("stacked like paint"); whether a flake
-//!    stays visible does not depend on its slant, so visible flakes keep the slant
-//!    distribution.
+//! 3. Flakes are laid in order, each settling into the still-soft paint: its bottom plane
+//!    `z_c + g·d − τ` (τ the thickness, `d` the offset from its centre) lies at the mean level
+//!    of the current surface under its outline (measured along its slant), and its top plane
+//!    replaces the surface there. Later flakes therefore cover earlier ones ("stacked like
+//!    paint", a flake on another one a thickness higher), the height grows by about τ per
+//!    layer without running away, and whether a flake stays visible does not depend on its
+//!    slant, so visible flakes keep the slant distribution.
 //!
 //! Flakes wrap across the map edges (the map is periodic), so the statistics are homogeneous.
 //! Lengths in um, angles in rad.
@@ -234,17 +235,20 @@ impl FlakePaint {
                 * flake.radius.powi(2)
                 * (2.0 + outline.iter().map(|(a, _)| a * a).sum::<f64>());
             uncovered *= 1.0 - area / (sx * sy);
-            // Pass 1: the top height at which the bottom touches the highest point below.
-            let mut top = f64::NEG_INFINITY;
+            // Pass 1: the level the flake settles at: the mean of what lies under it, measured
+            // along its own slant.
+            let (mut level, mut count) = (0.0, 0usize);
             for_points(&flake, nx, ny, dx, dy, |k, ox, oy| {
                 let g = flake.gradient;
-                top = top.max(z[k] - g[0] * ox - g[1] * oy);
+                level += z[k] - g[0] * ox - g[1] * oy;
+                count += 1;
             });
-            if top == f64::NEG_INFINITY {
+            if count == 0 {
                 // Smaller than one grid cell: it covers no point.
                 flakes.push(flake);
                 continue;
             }
+            let top = level / count as f64;
             flake.top = top + self.thickness;
             // Pass 2: the top plane replaces the surface under the outline.
             for_points(&flake, nx, ny, dx, dy, |k, ox, oy| {
