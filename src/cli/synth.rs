@@ -10,10 +10,10 @@
 //! Lengths in um, angles in degrees. Deterministic with `--seed`.
 
 use crate::afm::{self, ChannelSelector};
+use crate::physics::Heightfield;
 use crate::physics::synth::{
     self, Acf, AfmSimulator, FlakePaint, RandomSurface, flakes::FlakeSurface,
 };
-use crate::physics::Heightfield;
 use anyhow::{Context, bail};
 use clap::{Args, Subcommand, ValueEnum};
 use std::path::{Path, PathBuf};
@@ -271,10 +271,13 @@ fn flakes(a: FlakesArgs) -> anyhow::Result<ExitCode> {
 fn scans(a: AfmArgs) -> anyhow::Result<ExitCode> {
     let name = a.map.display().to_string();
     let scan = afm::open(&a.map).with_context(|| format!("reading {name}"))?;
-    let selector = a.channel.as_deref().map(|t| match t.trim().parse::<usize>() {
-        Ok(i) => ChannelSelector::Index(i),
-        Err(_) => ChannelSelector::Name(t.trim().to_string()),
-    });
+    let selector = a
+        .channel
+        .as_deref()
+        .map(|t| match t.trim().parse::<usize>() {
+            Ok(i) => ChannelSelector::Index(i),
+            Err(_) => ChannelSelector::Name(t.trim().to_string()),
+        });
     let ch = scan
         .height_channel(selector.as_ref())
         .with_context(|| format!("{name}: choosing the height channel"))?;
@@ -327,7 +330,10 @@ mod tests {
     #[test]
     fn pairs_parse_or_say_what_is_wrong() {
         assert_eq!(pair("5:20", "--diameter", ':').unwrap(), [5.0, 20.0]);
-        assert_eq!(pair("-0.002,0.001", "--tilt", ',').unwrap(), [-0.002, 0.001]);
+        assert_eq!(
+            pair("-0.002,0.001", "--tilt", ',').unwrap(),
+            [-0.002, 0.001]
+        );
         let e = pair("5", "--diameter", ':').unwrap_err().to_string();
         assert!(e.contains("--diameter") && e.contains("two numbers"), "{e}");
         assert!(pair("a:1", "--diameter", ':').is_err());

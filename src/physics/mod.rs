@@ -20,9 +20,9 @@ pub mod profile;
 pub mod synth;
 pub mod truth;
 
+pub use heightfield::{Heightfield, HeightfieldError};
 pub use predict::{
     AzimuthCurve, HZ_MIN, Method, PhysicsError, PredictRequest, Prediction, PredictionReport,
     predict,
 };
-pub use heightfield::{Heightfield, HeightfieldError};
 pub use profile::{ProfileError, ProfileSet};

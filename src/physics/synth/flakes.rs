@@ -463,10 +463,7 @@ mod tests {
                 coverage: 1.0,
                 ..ok
             },
-            FlakePaint {
-                jagged: 0.8,
-                ..ok
-            },
+            FlakePaint { jagged: 0.8, ..ok },
             FlakePaint {
                 thickness: f64::NAN,
                 ..ok

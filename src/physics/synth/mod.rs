@@ -38,11 +38,7 @@ use thiserror::Error;
 #[derive(Debug, Error, PartialEq)]
 pub enum SynthError {
     #[error("invalid {what}: {why} (got {got})")]
-    BadParameter {
-        what: String,
-        why: String,
-        got: f64,
-    },
+    BadParameter { what: String, why: String, got: f64 },
     #[error("{0}")]
     Unusable(String),
     #[error(transparent)]
@@ -58,7 +54,6 @@ impl SynthError {
         }
     }
 }
-
 
 /// Shape of the height autocorrelation `C(d)`.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -160,7 +160,10 @@ impl AfmSimulator {
                 spread(s / cols, rows, ny - fy),
             ];
             let reach = tip.reach;
-            let (i0, j0) = (origin[0].saturating_sub(reach), origin[1].saturating_sub(reach));
+            let (i0, j0) = (
+                origin[0].saturating_sub(reach),
+                origin[1].saturating_sub(reach),
+            );
             let (i1, j1) = (
                 (origin[0] + fx + reach).min(nx),
                 (origin[1] + fy + reach).min(ny),
@@ -393,7 +396,11 @@ mod tests {
         for (p, v) in line.iter().enumerate() {
             let x = (p as f64 - 20.0) * d;
             let want = (1.0 - x * x / 0.2).max(0.0);
-            assert!((v - off - want).abs() < 1e-12, "p {p}: {} vs {want}", v - off);
+            assert!(
+                (v - off - want).abs() < 1e-12,
+                "p {p}: {} vs {want}",
+                v - off
+            );
         }
     }
 
