@@ -29,7 +29,7 @@
 use super::SynthError;
 use super::surface::{RandomSurface, check_grid, random_surfaces};
 use crate::physics::Heightfield;
-use rand::{Rng, SeedableRng};
+use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::Serialize;
@@ -212,19 +212,19 @@ impl FlakePaint {
         let mut flakes = Vec::with_capacity(count);
         let mut uncovered = 1.0;
         for id in 1..=count {
-            let d = rng.gen_range(self.diameter[0]..=self.diameter[1]);
+            let d = rng.random_range(self.diameter[0]..=self.diameter[1]);
             let mut outline = [(0.0, 0.0); HARMONICS];
             for h in &mut outline {
-                let s: f64 = rng.gen_range(-1.0..=1.0);
+                let s: f64 = rng.random_range(-1.0..=1.0);
                 *h = (
                     self.jagged * s / HARMONICS as f64,
-                    rng.gen_range(0.0..std::f64::consts::TAU),
+                    rng.random_range(0.0..std::f64::consts::TAU),
                 );
             }
             let gx: f64 = StandardNormal.sample(&mut rng);
             let gy: f64 = StandardNormal.sample(&mut rng);
             let mut flake = Flake {
-                center: [rng.gen_range(0.0..sx), rng.gen_range(0.0..sy)],
+                center: [rng.random_range(0.0..sx), rng.random_range(0.0..sy)],
                 radius: d / 2.0,
                 outline,
                 gradient: [g_std * gx, g_std * gy],
