@@ -29,6 +29,7 @@ pub mod gsf;
 pub mod gwy;
 pub mod ibw;
 pub mod jpk;
+pub mod map;
 pub mod mi;
 pub mod nanoscope;
 pub mod nid;
