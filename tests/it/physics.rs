@@ -235,8 +235,9 @@ fn extreme_roughness_and_indices_give_finite_results() {
     let (lines, points, length) = (64, 1024, 40.0);
     let hz_spec = THETA_V_DEG.to_radians().cos();
     let a = 4.0 * std::f64::consts::PI / 0.5 * hz_spec;
-    for g in [1e-4_f64, 1e3] {
-        let sigma = g.sqrt() / a;
+    // σ from 1 nm to 3 um (g ≈ 5e-4 … 4700 at specular) and g = 1e-4, 1e3 exactly.
+    for sigma in [0.001, 1e-4_f64.sqrt() / a, 1e3_f64.sqrt() / a, 3.0] {
+        let g = (a * sigma).powi(2);
         let set = surface(Acf::Gaussian, sigma, 2.0, lines, points, length, 71);
         // Every 2°: the MACF work per hz, not the number of angles, is what this is about.
         let coarse: Vec<f64> = sweep().into_iter().step_by(4).collect();
@@ -625,4 +626,64 @@ fn estimated_error_tracks_the_actual_error() {
                 .any(|l| l.what == "modulated_lines")
         );
     }
+}
+
+// ---- non-differentiable surfaces at high g ----
+
+/// The exact diffuse flux of a Gaussian-height surface with exponential ACF: the numerical
+/// Hankel transform of its MACF `exp(−g(1 − ρ)) − e^{−g}` at every predicted angle.
+fn exponential_truth(p: &Prediction, req: &PredictRequest, sigma: f64, t: f64) -> Vec<f64> {
+    let k = 2.0 * std::f64::consts::PI / 0.5;
+    p.theta_l
+        .iter()
+        .map(|&tl| {
+            let geo = gonio::physics::geometry::InPlane::new(req.theta_v, tl);
+            let g = truth::roughness_g(sigma, geo.half.hz, 0.5);
+            let f = |r: f64| truth::diffuse_macf(g, Acf::Exponential.rho(r, t));
+            let pbar = truth::hankel(f, geo.frequency(k), 40.0 * t / g, t / g / 20.0);
+            geo.geometric_factor()
+                * gonio::physics::fresnel::unpolarised(geo.cos_incidence(), AL)
+                * pbar
+        })
+        .collect()
+}
+
+/// An exponential-ACF surface at g ≈ 64 (σ = 0.35 um) whose MACF collapses within two
+/// samples at specular (a dx = g dx/T ≈ 2): the sub-sample cusp model brings the level within
+/// 3 % of the exact transform (the piecewise-linear slice alone, cut a sample or two later,
+/// came out ~10 % off), and the report names the model's uncertainty.
+#[test]
+fn an_undersampled_cusp_keeps_its_level() {
+    let (sigma, t) = (0.35, 0.625);
+    let (lines, points, length) = (256, 2048, 40.0);
+    let set = surface(Acf::Exponential, sigma, t, lines, points, length, 71);
+    let req = request(sweep(), AL);
+    let p = predict(&[set], &req).unwrap();
+    let want = exponential_truth(&p, &req, sigma, t);
+    let got = &p.curves[0].intensity;
+    let level = got.iter().sum::<f64>() / want.iter().sum::<f64>();
+    let e = nrmse(got, &want);
+    let part = p
+        .report
+        .error
+        .discretisation
+        .iter()
+        .find(|d| d.what == "cusp_model")
+        .map(|d| d.error);
+    eprintln!(
+        "exponential g≈64, dx {:.4} um: level {level:.4}, NRMSE {e:.4}, cusp_model part {part:?}, total estimate {:.4}",
+        length / points as f64,
+        p.report.error.total
+    );
+    assert!((level - 1.0).abs() <= 0.03, "level {level}");
+    assert!(e <= 0.04, "NRMSE {e}");
+    assert!(
+        part.is_some(),
+        "the report names the cusp model's uncertainty"
+    );
+    assert!(
+        p.report.warnings.iter().any(|w| w.contains("cusp")),
+        "{:?}",
+        p.report.warnings
+    );
 }

@@ -244,7 +244,7 @@ pub struct ErrorEstimate {
 /// One estimated discretisation error.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct DiscretisationPart {
-    /// `lag_sampling`, `bandlimit`, `hz_interpolation`, `precision`.
+    /// `lag_sampling`, `bandlimit`, `cusp_model`, `hz_interpolation`, `precision`, `coherent_term`.
     pub what: String,
     /// Relative NRMSE.
     pub error: f64,

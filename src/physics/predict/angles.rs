@@ -64,3 +64,46 @@ pub(crate) fn geometry(
     hz_values.dedup();
     Ok(Geometry { angles, hz_values })
 }
+
+/// Refuses the angles of `geometry` whose in-plane frequency |u| (rad/um, wavenumber `k`)
+/// reaches the sampling limit π/`dx` of the analysed lines (um): beyond it the transform of
+/// the sampled MACF is periodic in u and repeats the specular peak as a ghost. A warning names
+/// them; refusing all of them is an error.
+pub(crate) fn refuse_aliased(
+    geometry: Geometry,
+    k: f64,
+    dx: f64,
+    warnings: &mut Vec<String>,
+) -> Result<Geometry, PhysicsError> {
+    let limit = std::f64::consts::PI / dx;
+    let (kept, refused): (Vec<InPlane>, Vec<InPlane>) = geometry
+        .angles
+        .into_iter()
+        .partition(|g| g.frequency(k).abs() < limit);
+    if refused.is_empty() {
+        return Ok(Geometry {
+            angles: kept,
+            hz_values: geometry.hz_values,
+        });
+    }
+    let message = format!(
+        "refused {} angle(s) beyond the sampling limit |u| < π/dx = {limit:.3} rad/um of the analysed spacing {dx:.4} um (their transform would alias: a ghost of the specular peak): θl = {}°",
+        refused.len(),
+        refused
+            .iter()
+            .map(|g| format_number(g.theta_l.to_degrees()))
+            .collect::<Vec<_>>()
+            .join("°, ")
+    );
+    if kept.is_empty() {
+        return Err(PhysicsError::NoUsableAngles(message));
+    }
+    warnings.push(message);
+    let mut hz_values: Vec<f64> = kept.iter().map(|g| g.half.hz).collect();
+    hz_values.sort_by(f64::total_cmp);
+    hz_values.dedup();
+    Ok(Geometry {
+        angles: kept,
+        hz_values,
+    })
+}

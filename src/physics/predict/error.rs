@@ -13,6 +13,8 @@
 //!   Φ_2h; the piecewise-linear MACF and the trapezoid projection are second order, so the
 //!   error at h is ≈ (Φ_2h − Φ_h)/3.
 //! - *Bandlimit*: the change when every cut moves 25 % outward (same plateaus).
+//! - *Cusp model* (where a MACF collapses within a few samples, [`super::cusp`]): the change
+//!   when the exponential's rate is fitted from lag 2 instead of lag 1.
 //! - *hz interpolation* and *f32 rounding*: their bounds on every MACF value times the support
 //!   area π R², relative to the peak P̄ (a bound on the P̄ error, since |Λ_W| ≤ 1).
 //!
@@ -235,6 +237,28 @@ pub(crate) fn estimate(
             what: "bandlimit".into(),
             error: relative_nrmse(&wide, inp.curves, peak),
             method: "change when every cut moves 25 % outward, same plateaus".into(),
+        });
+    }
+    if inp.main.has_cusps() {
+        let alt = inp.main.with_alternative_cusps();
+        let p_alt = evaluate::evaluate(
+            stages.geometry,
+            &alt,
+            stages.azimuths,
+            stages.k,
+            stages.window,
+            &mut ignored,
+        );
+        let curves = assemble::curves(
+            &stages.geometry.angles,
+            stages.azimuths,
+            stages.index,
+            &p_alt,
+        );
+        est.discretisation.push(DiscretisationPart {
+            what: "cusp_model".into(),
+            error: relative_nrmse(&curves, inp.curves, peak),
+            method: "sub-sample exponential cusp model: change when its rate is fitted from lag 2 instead of lag 1".into(),
         });
     }
     let radius = inp

@@ -7,6 +7,7 @@
 
 use super::angles::Geometry;
 use super::assemble::{PBar, PBarTable};
+use super::cusp::Correction;
 use super::slices::MacfSlices;
 use crate::physics::geometry::on_sample;
 use crate::physics::macf::Macf2d;
@@ -28,9 +29,14 @@ pub(crate) fn evaluate(
     let jobs: Vec<(usize, usize)> = (0..geometry.hz_values.len())
         .flat_map(|h| (0..azimuths.len()).map(move |a| (h, a)))
         .collect();
-    let projections: Vec<Projection> = jobs
+    let projections: Vec<(Projection, Option<Correction>)> = jobs
         .par_iter()
-        .map(|&(hi, ai)| Projection::new(&slices.macfs[hi], azimuths[ai], window))
+        .map(|&(hi, ai)| {
+            (
+                Projection::new(&slices.macfs[hi], azimuths[ai], window),
+                Correction::new(&slices.cusps[hi], azimuths[ai], window),
+            )
+        })
         .collect();
     let mut table = PBarTable::new(geometry.angles.len(), azimuths.len());
     let mut clamped = 0usize;
@@ -39,7 +45,8 @@ pub(crate) fn evaluate(
         let hi = geometry.hz_index(g.half.hz);
         let u = g.frequency(k);
         for (ai, &azimuth) in azimuths.iter().enumerate() {
-            let mut p_diffuse = projections[hi * azimuths.len() + ai].transform(u);
+            let (projection, cusp) = &projections[hi * azimuths.len() + ai];
+            let mut p_diffuse = projection.transform(u) + cusp.as_ref().map_or(0.0, |c| c.at(u));
             if p_diffuse < 0.0 {
                 clamped += 1;
                 most_negative = most_negative.min(p_diffuse);
@@ -66,7 +73,7 @@ pub(crate) fn evaluate(
 }
 
 /// `prj_φ(Λ_W R)(s)` on the grid `s_i = i δ`, i ≥ 0 (Hermitian: `prj(−s) = conj prj(s)`).
-struct Projection {
+pub(super) struct Projection {
     delta: f64,
     values: Vec<Complex64>,
 }
@@ -78,7 +85,7 @@ const FINE_SUBSTEPS: usize = 4;
 const FINE_RADIUS: usize = 8;
 
 impl Projection {
-    fn new(macf: &Macf2d, phi: f64, window: f64) -> Projection {
+    pub(super) fn new(macf: &Macf2d, phi: f64, window: f64) -> Projection {
         let delta = macf.min_dx();
         let radius = macf.radius();
         let n_s = (radius / delta).ceil() as usize + 1;
@@ -110,7 +117,7 @@ impl Projection {
 
     /// `P̄(u ê_φ) = ∫ prj(s) e^{−ius} ds` (Eq. 8.21) by the trapezoid rule, um²; real because
     /// the MACF is Hermitian.
-    fn transform(&self, u: f64) -> f64 {
+    pub(super) fn transform(&self, u: f64) -> f64 {
         let mut sum = 0.5 * self.values[0].re;
         for (i, v) in self.values.iter().enumerate().skip(1) {
             let (s, c) = (u * i as f64 * self.delta).sin_cos();

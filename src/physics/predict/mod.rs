@@ -31,6 +31,7 @@
 pub mod accuracy;
 pub(crate) mod angles;
 pub(crate) mod assemble;
+pub(crate) mod cusp;
 pub(crate) mod error;
 pub(crate) mod evaluate;
 pub(crate) mod report;
@@ -325,6 +326,8 @@ fn run_macf(
             }
         }
     };
+    // Angles at or beyond the sampling limit of the analysed spacing would alias.
+    let geometry = angles::refuse_aliased(geometry, k, native_dx * stride as f64, &mut warnings)?;
     let lines = if acc.exact { None } else { acc.lines };
     let analysed = analysed_sets(sets, lines, stride)?;
     let sets_a: &[ProfileSet] = &analysed;
@@ -374,6 +377,8 @@ fn run_macf(
         1,
     )?;
     slices::phase_warnings(&macf.hz_reports, &mut warnings);
+    slices::drift_warnings(&macf.hz_reports, &mut warnings);
+    cusp::warning(&macf, &mut warnings);
     let t_macf = t0.elapsed().as_secs_f64();
 
     // 4. Evaluate per (hz, φ): projection, then its Fourier transform at each u of that hz;
@@ -708,6 +713,74 @@ mod tests {
         assert!(
             err.to_string().contains("share the sample spacing"),
             "{err}"
+        );
+    }
+
+    #[test]
+    fn angles_beyond_the_sampling_limit_are_refused() {
+        // dx = 0.6 um: π/dx = 5.24 rad/um; θl = −60° (|u| = 5.65) and 10° (7.41) alias.
+        let lines = synth::gaussian_profiles(0.05, 3.0, 16, 512, 307.2, 5);
+        let set = ProfileSet::new("coarse", 0.0, "b", 0.6, &lines).unwrap();
+        let mut req = request(&[-60.0, -30.0, -24.6, 10.0]);
+        req.accuracy = Accuracy::exact();
+        let p = predict(std::slice::from_ref(&set), &req).unwrap();
+        let kept: Vec<f64> = p.theta_l.iter().map(|t| t.to_degrees()).collect();
+        assert_eq!(kept.len(), 2, "{kept:?}");
+        assert!((kept[0] + 30.0).abs() < 1e-9 && (kept[1] + 24.6).abs() < 1e-9);
+        let w = p
+            .report
+            .warnings
+            .iter()
+            .find(|w| w.contains("sampling limit"))
+            .expect("a warning names the aliased angles");
+        assert!(w.contains("θl = -60°, 10°"), "{w}");
+        let mut all = request(&[-60.0, 10.0]);
+        all.accuracy = Accuracy::exact();
+        assert!(matches!(
+            predict(std::slice::from_ref(&set), &all),
+            Err(PhysicsError::NoUsableAngles(m)) if m.contains("sampling limit")
+        ));
+    }
+
+    #[test]
+    fn a_dx_leaving_too_few_points_is_refused() {
+        let lines = synth::gaussian_profiles(0.05, 1.0, 8, 256, 10.0, 4);
+        let set = ProfileSet::new("s", 0.0, "b", 10.0 / 256.0, &lines).unwrap();
+        let mut req = request(&[-30.0, -24.6]);
+        // 1 um of a 10 um line at 0.039 um spacing: stride 25, 10 points left.
+        req.accuracy.dx = Resample::Um(1.0);
+        match predict(std::slice::from_ref(&set), &req) {
+            Err(PhysicsError::BadRequest {
+                field: "accuracy.dx",
+                why,
+            }) => assert!(why.contains("10 point(s)"), "{why}"),
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn absurd_indices_are_refused_and_large_ones_stay_finite() {
+        let lines = synth::gaussian_profiles(0.1, 1.0, 8, 256, 10.0, 3);
+        let set = ProfileSet::new("s", 0.0, "b", 10.0 / 256.0, &lines).unwrap();
+        let mut req = request(&[-40.0, -24.6, 0.0]);
+        req.index = Complex64::new(1e200, 1e200);
+        match predict(std::slice::from_ref(&set), &req) {
+            Err(PhysicsError::BadRequest {
+                field: "index",
+                why,
+            }) => {
+                assert!(why.contains("beyond"), "{why}")
+            }
+            other => panic!("{other:?}"),
+        }
+        // A far-infrared metal (|m| ~ 140): finite, below the perfect conductor.
+        req.index = Complex64::new(100.0, 100.0);
+        let p = predict(std::slice::from_ref(&set), &req).unwrap();
+        assert!(
+            p.curves[0]
+                .intensity
+                .iter()
+                .all(|v| v.is_finite() && *v >= 0.0)
         );
     }
 

@@ -13,6 +13,10 @@ use thiserror::Error;
 /// itself (grazing light and view) make the number meaningless.
 pub const HZ_MIN: f64 = 0.05;
 
+/// Largest |n + iκ| accepted: far beyond any material (metals in the far infrared reach ~100),
+/// far below where `m²` in the Fresnel coefficients overflows (|m| ~ 1e154).
+pub const MAX_INDEX: f64 = 1e4;
+
 /// Prediction method.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -101,6 +105,15 @@ pub(crate) fn validate(req: &PredictRequest) -> Result<(), PhysicsError> {
         return bad(
             "index",
             format!("must be n + iκ with n > 0, κ ≥ 0, got {}", req.index),
+        );
+    }
+    if req.index.norm() > MAX_INDEX {
+        return bad(
+            "index",
+            format!(
+                "|n + iκ| = {:.3e} is beyond {MAX_INDEX:e}: no material comes near (metals in the far infrared reach ~100), and the Fresnel formula would overflow",
+                req.index.norm()
+            ),
         );
     }
     if req.theta_l.is_empty() {

@@ -5,6 +5,7 @@
 
 use super::accuracy::Bandlimit;
 use super::angles::Geometry;
+use super::cusp::{self, CuspSlot};
 use super::report::{HzReport, SliceReport, format_number};
 use super::request::PhysicsError;
 use super::sampling::Spectra;
@@ -84,6 +85,7 @@ pub(super) fn few_lines_warnings(sets: &[ProfileSet], warnings: &mut Vec<String>
 }
 
 /// The result of stage 3, one entry per distinct hz (in [`Geometry::hz_values`] order).
+#[derive(Clone)]
 pub(crate) struct MacfSlices {
     /// The 2D diffuse MACF (plateau removed), unitless (r(0) = 1 − c).
     pub macfs: Vec<Macf2d>,
@@ -93,6 +95,28 @@ pub(crate) struct MacfSlices {
     pub cuts: Vec<Vec<usize>>,
     pub plateaus: Vec<Vec<f64>>,
     pub hz_reports: Vec<HzReport>,
+    /// `[hz][group]`: each slice's place in the sub-sample cusp model and its fit, if any
+    /// ([`cusp`]).
+    pub cusps: Vec<Vec<CuspSlot>>,
+}
+
+impl MacfSlices {
+    /// Whether any slice's MACF was modelled below one sample.
+    pub fn has_cusps(&self) -> bool {
+        self.cusps.iter().flatten().any(|s| s.fit.is_some())
+    }
+
+    /// The same slices with every cusp rate fitted from lag 2 instead of lag 1: evaluated,
+    /// the spread of the cusp model ([`cusp::Correction`]).
+    pub fn with_alternative_cusps(&self) -> MacfSlices {
+        let mut out = self.clone();
+        for slot in out.cusps.iter_mut().flatten() {
+            if let Some(f) = slot.fit.as_mut() {
+                f.rate = f.rate_alt;
+            }
+        }
+        out
+    }
 }
 
 /// Pooled numerators `Σ_sets A(d)` per `[hz][group]` (reversed sets conjugated), lags up to
@@ -208,14 +232,18 @@ pub(crate) fn macf_slices(
     lag_stride: usize,
 ) -> Result<MacfSlices, PhysicsError> {
     let n_hz = geometry.hz_values.len();
+    // One measured direction: the slice is revolved as Re r (Macf2d), and so is its cusp.
+    let isotropic = groups.len() == 1;
     let mut macfs = Vec::with_capacity(n_hz);
     let mut hz_reports = Vec::with_capacity(n_hz);
     let mut coherent = Vec::with_capacity(n_hz);
     let (mut cuts, mut plateaus) = (Vec::with_capacity(n_hz), Vec::with_capacity(n_hz));
+    let mut cusps = Vec::with_capacity(n_hz);
     for (hi, &hz) in geometry.hz_values.iter().enumerate() {
         let mut slices = Vec::with_capacity(groups.len());
         let mut slice_reports = Vec::with_capacity(groups.len());
         let (mut hz_cuts, mut hz_plateaus) = (Vec::new(), Vec::new());
+        let mut hz_cusps = Vec::with_capacity(groups.len());
         let mut c_weighted = 0.0;
         for (gi, g) in groups.iter().enumerate() {
             // The pooled sums cover lags up to half the shortest line (+1): extend r to the
@@ -270,19 +298,31 @@ pub(crate) fn macf_slices(
                 }
             };
             let cut = cut.min(r.len());
-            let slice = if lag_stride > 1 {
+            let (slice, slot) = if lag_stride > 1 {
                 let coarse: Vec<Complex64> = r.iter().step_by(lag_stride).copied().collect();
                 let coarse_cut = cut.div_ceil(lag_stride).clamp(1, coarse.len());
-                DiffuseSlice::new(
-                    g.beta,
-                    g.dx * lag_stride as f64,
-                    &coarse,
-                    plateau.c,
-                    coarse_cut,
+                let dx = g.dx * lag_stride as f64;
+                (
+                    DiffuseSlice::new(g.beta, dx, &coarse, plateau.c, coarse_cut),
+                    CuspSlot {
+                        beta: g.beta,
+                        dx,
+                        cut: coarse_cut,
+                        fit: cusp::fit(&coarse, plateau.c, plateau.tail_std, dx, isotropic),
+                    },
                 )
             } else {
-                DiffuseSlice::new(g.beta, g.dx, &r, plateau.c, cut)
+                (
+                    DiffuseSlice::new(g.beta, g.dx, &r, plateau.c, cut),
+                    CuspSlot {
+                        beta: g.beta,
+                        dx: g.dx,
+                        cut,
+                        fit: cusp::fit(&r, plateau.c, plateau.tail_std, g.dx, isotropic),
+                    },
+                )
             };
+            hz_cusps.push(slot);
             let phase = g.members.iter().map(|&(si, _)| spectra.phase(si, hi)).fold(
                 PhaseSampling::default(),
                 |a, b| PhaseSampling {
@@ -310,6 +350,7 @@ pub(crate) fn macf_slices(
         coherent.push(c);
         cuts.push(hz_cuts);
         plateaus.push(hz_plateaus);
+        cusps.push(hz_cusps);
         macfs.push(Macf2d::new(slices));
         hz_reports.push(HzReport {
             hz,
@@ -324,6 +365,7 @@ pub(crate) fn macf_slices(
         cuts,
         plateaus,
         hz_reports,
+        cusps,
     })
 }
 
@@ -359,11 +401,75 @@ pub(super) fn phase_warnings(hz: &[HzReport], warnings: &mut Vec<String>) {
     }
 }
 
+/// A plateau accepted only because its tail's drift is within the tail noise (the drift
+/// exceeds 10 % of the level) is uncertain by about that drift: one warning, worst case named.
+pub(super) fn drift_warnings(hz: &[HzReport], warnings: &mut Vec<String>) {
+    let drifting: Vec<(&HzReport, &SliceReport)> = hz
+        .iter()
+        .flat_map(|h| h.slices.iter().map(move |s| (h, s)))
+        .filter(|(_, s)| s.plateau > 0.0 && s.tail_drift.abs() > 0.1 * s.plateau)
+        .collect();
+    if let Some((h, s)) = drifting.iter().max_by(|a, b| {
+        (a.1.tail_drift.abs() / a.1.plateau).total_cmp(&(b.1.tail_drift.abs() / b.1.plateau))
+    }) {
+        warnings.push(format!(
+            "the MACF tail drifts within its noise at {} of {} hz value(s): worst at hz = {:.4} (azimuth {}°), plateau {:.3e} drifting by {:.3e} ({:.0} %) across the tail (scatter {:.1e}); the coherent fraction there is uncertain by about the drift (longer lines would settle it)",
+            drifting.len(),
+            hz.len(),
+            h.hz,
+            format_number(s.azimuth_deg),
+            s.plateau,
+            s.tail_drift,
+            100.0 * s.tail_drift.abs() / s.plateau,
+            s.tail_std
+        ));
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use crate::physics::ProfileSet;
     use crate::physics::predict::tests::request;
     use crate::physics::predict::{PhysicsError, predict};
+
+    #[test]
+    fn a_plateau_drifting_within_its_noise_is_warned() {
+        use super::{HzReport, SliceReport, drift_warnings};
+        let slice = |plateau: f64, drift: f64| SliceReport {
+            azimuth_deg: 0.0,
+            lines: 64,
+            bandlimit_um: 1.0,
+            plateau,
+            tail_mean: plateau,
+            tail_std: 0.01,
+            tail_drift: drift,
+            phase: Default::default(),
+        };
+        let hz = |h: f64, s: SliceReport| HzReport {
+            hz: h,
+            theta_l_deg: vec![],
+            coherent_fraction: s.plateau,
+            slices: vec![s],
+        };
+        // Flat, drifting but rejected (c = 0), and accepted while drifting by 30 %.
+        let reports = vec![
+            hz(0.5, slice(0.2, 0.001)),
+            hz(0.6, slice(0.0, 0.03)),
+            hz(0.7, slice(0.1, -0.03)),
+        ];
+        let mut w = Vec::new();
+        drift_warnings(&reports, &mut w);
+        assert_eq!(w.len(), 1, "{w:?}");
+        assert!(
+            w[0].contains("1 of 3 hz") && w[0].contains("hz = 0.7000"),
+            "{}",
+            w[0]
+        );
+        assert!(w[0].contains("(30 %)"), "{}", w[0]);
+        let mut none = Vec::new();
+        drift_warnings(&reports[..2], &mut none);
+        assert!(none.is_empty(), "{none:?}");
+    }
 
     #[test]
     fn a_window_shorter_than_the_correlation_is_an_error() {
