@@ -66,7 +66,14 @@ pub struct Config {
 #[serde(deny_unknown_fields)]
 pub struct ApiConfig {
     pub keys: Vec<String>,
-    pub read_only_open: bool,
+    /// `None` ("auto" in the file): open only when `listen` is a loopback address
+    /// ([`Config::read_only_open`]).
+    #[serde(
+        deserialize_with = "auto_or_bool::de",
+        serialize_with = "auto_or_bool::ser"
+    )]
+    pub read_only_open: Option<bool>,
+    pub auth_failures_per_minute: u32,
     pub cors_origins: Vec<String>,
     pub max_upload_mib: u64,
 }
@@ -75,6 +82,8 @@ pub struct ApiConfig {
 #[serde(deny_unknown_fields)]
 pub struct WorkersConfig {
     pub compute: usize,
+    pub compute_threads: usize,
+    pub compute_nice: i32,
     pub max_attempts: u32,
     pub retry_backoff_s: f64,
 }
@@ -194,6 +203,12 @@ impl Config {
         if self.workers.compute == 0 {
             return bad("workers.compute", "must be at least 1".into());
         }
+        if !(0..=19).contains(&self.workers.compute_nice) {
+            return bad(
+                "workers.compute_nice",
+                format!("{} is not a niceness in 0..=19", self.workers.compute_nice),
+            );
+        }
         if self.workers.max_attempts == 0 {
             return bad("workers.max_attempts", "must be at least 1".into());
         }
@@ -208,6 +223,11 @@ impl Config {
                 "optics.wavelength_um",
                 format!("{} is not a positive wavelength", self.optics.wavelength_um),
             );
+        }
+        for (i, k) in self.api.keys.iter().enumerate() {
+            if let Err(message) = crate::api::auth::check_key_entry(k) {
+                return bad(&format!("api.keys[{i}]"), message);
+            }
         }
         if self.api.keys.iter().any(|k| k.len() < 8) {
             return bad(
@@ -232,7 +252,46 @@ impl Config {
     }
 }
 
+/// `"auto"` or a boolean, for `api.read_only_open`.
+mod auto_or_bool {
+    use serde::de::Error as _;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Raw {
+        Flag(bool),
+        Word(String),
+    }
+
+    pub fn de<'de, D: Deserializer<'de>>(d: D) -> Result<Option<bool>, D::Error> {
+        match Raw::deserialize(d)? {
+            Raw::Flag(b) => Ok(Some(b)),
+            Raw::Word(w) if w == "auto" => Ok(None),
+            Raw::Word(w) => Err(D::Error::custom(format!(
+                "expected true, false or \"auto\", got {w:?}"
+            ))),
+        }
+    }
+
+    pub fn ser<S: Serializer>(v: &Option<bool>, s: S) -> Result<S::Ok, S::Error> {
+        match v {
+            Some(b) => s.serialize_bool(*b),
+            None => s.serialize_str("auto"),
+        }
+    }
+}
+
 impl Config {
+    /// Whether GET requests (and `/metrics`) are answered without a key: `api.read_only_open`
+    /// when set, else only when listening on a loopback address (so a LAN-facing service never
+    /// opens its reads by default).
+    pub fn read_only_open(&self) -> bool {
+        self.api
+            .read_only_open
+            .unwrap_or_else(|| self.listen.ip().is_loopback())
+    }
+
     /// The instrument settings `sweep::rig::open` needs.
     pub fn rig_settings(&self) -> RigSettings {
         RigSettings {
@@ -379,7 +438,20 @@ mod tests {
         assert_eq!(cfg.motor.port, "/dev/ttyUSB0");
         assert_eq!(cfg.workers.compute, 4);
         assert_eq!(cfg.api.keys, vec!["0123456789".to_string()]);
-        assert!(!cfg.api.read_only_open);
+        assert_eq!(cfg.api.read_only_open, Some(false));
+        assert!(!cfg.read_only_open());
+        // "auto": open on loopback only.
+        let (mut cfg, _) = Config::load(None, Vec::new()).unwrap();
+        assert_eq!(cfg.api.read_only_open, None);
+        assert!(cfg.read_only_open(), "default listen is loopback");
+        cfg.listen = "0.0.0.0:8620".parse().unwrap();
+        assert!(!cfg.read_only_open());
+        cfg.listen = "[::1]:8620".parse().unwrap();
+        assert!(cfg.read_only_open());
+        let err = Config::load(None, env(&[("GONIO_API__READ_ONLY_OPEN", "maybe")]))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("read_only_open"), "{err}");
         assert_eq!(ignored, vec!["GONIO_NO_SUCH".to_string()]);
     }
 

@@ -51,8 +51,8 @@ pub const MAX_JSON_BODY: usize = 1024 * 1024;
 #[derive(Clone)]
 pub struct AppState {
     pub service: Service,
-    /// Accepted API keys (configured, or the generated one).
-    pub keys: Arc<Vec<String>>,
+    /// Accepted API keys (configured, or the generated one) and the failed-attempt limiter.
+    pub keys: Arc<auth::Keys>,
     pub metrics: Arc<metrics::Metrics>,
 }
 

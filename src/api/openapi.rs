@@ -79,6 +79,11 @@ fn security(doc: &mut Value, read_only_open: bool) {
         let needs_key = path != "/healthz" && (method != "get" || !read_only_open);
         if needs_key {
             op["security"] = json!([{"bearer": []}, {"api_key": []}]);
+            // auth::require_key's failed-attempt limit.
+            op["responses"]["429"] = json!({
+                "description": "too many failed API key attempts from this address (api.auth_failures_per_minute); see Retry-After",
+                "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}}
+            });
         } else if let Some(o) = op.as_object_mut() {
             o.remove("security");
             if let Some(r) = o.get_mut("responses").and_then(Value::as_object_mut) {
@@ -155,7 +160,7 @@ fn links(doc: &mut Value) {
 /// The OpenAPI document for this configuration.
 pub fn document(cfg: &Config) -> Value {
     let mut doc = serde_json::to_value(super::ApiDoc::openapi()).expect("the document serialises");
-    security(&mut doc, cfg.api.read_only_open);
+    security(&mut doc, cfg.read_only_open());
     limits(&mut doc, cfg);
     reorder_needs_a_field(&mut doc);
     shapes(&mut doc);
@@ -214,7 +219,7 @@ mod tests {
             p["allOf"][0]["not"],
             json!({"minimum": 10.0, "maximum": 20.0})
         );
-        cfg.api.read_only_open = false;
+        cfg.api.read_only_open = Some(false);
         let doc = document(&cfg);
         assert_eq!(
             doc["paths"]["/api/v1/samples"]["get"]["security"][1],

@@ -31,6 +31,8 @@ pub enum ServerError {
         addr: SocketAddr,
         source: std::io::Error,
     },
+    #[error(transparent)]
+    Key(#[from] super::auth::KeyError),
     #[error("API key file {path}: {source}")]
     KeyFile {
         path: String,
@@ -40,7 +42,8 @@ pub enum ServerError {
 
 pub struct RunningServer {
     pub addr: SocketAddr,
-    /// The first accepted API key (the generated one when none is configured).
+    /// The first accepted key entry (the generated key when none is configured; a configured
+    /// `sha256:` entry stays a hash). Never logged.
     pub api_key: String,
     /// True when the key was generated (and stored in the data dir) rather than configured.
     pub key_generated: bool,
@@ -93,9 +96,10 @@ pub async fn start(config: Config) -> Result<RunningServer, ServerError> {
     let running = runtime::start(config).await?;
     let service = running.service.clone();
     let (keys, key_generated) = api_keys(service.config(), &service)?;
+    let fail_limit = service.config().api.auth_failures_per_minute;
     let state = AppState {
         service,
-        keys: Arc::new(keys.clone()),
+        keys: Arc::new(super::auth::Keys::new(&keys, fail_limit)?),
         metrics: Arc::new(Metrics::default()),
     };
     let listener = tokio::net::TcpListener::bind(listen)
@@ -114,9 +118,13 @@ pub async fn start(config: Config) -> Result<RunningServer, ServerError> {
         let graceful = async move {
             let _ = stop_http.wait_for(|s| *s).await;
         };
-        if let Err(e) = axum::serve(listener, app)
-            .with_graceful_shutdown(graceful)
-            .await
+        // Connection info: the failed-key limit counts per client address.
+        if let Err(e) = axum::serve(
+            listener,
+            app.into_make_service_with_connect_info::<SocketAddr>(),
+        )
+        .with_graceful_shutdown(graceful)
+        .await
         {
             tracing::error!(error = %e, "HTTP server failed");
         }

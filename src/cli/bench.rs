@@ -6,11 +6,16 @@
 //! FFTs alone (same count and size, same two-core pattern) to show how close the pipeline comes
 //! to raw FFT throughput. Build with `--release`.
 //!
+//! `gonio bench load` ([`load`]) measures the API's responsiveness while predictions compute.
+//!
 //! The peer is the repo's own reference, `tests/peer/numpy_macf.py` (found through the crate's
 //! directory at build time), unless `--peer` names another script speaking the same contract:
 //! `PEER --theta-v DEG --theta-l=FROM:TO:STEP --wavelength UM --index N+Kj --out CSV FILE.gsf…`,
 //! writing `theta_l_deg,intensity` rows. The interpreter is `--python`, else `GONIO_PYTHON`,
 //! else `python3`; it needs numpy and scipy.
+
+pub mod client;
+pub mod load;
 
 use super::predict::{InputSpec, load, parse_sweep};
 use crate::afm::{self, Channel};
@@ -34,6 +39,9 @@ pub struct BenchArgs {
 pub enum BenchWhat {
     /// `gonio predict` against the NumPy peer and against raw FFT throughput.
     Predict(PredictBench),
+    /// Status-request latency and throughput idle and while predictions run (the real daemon
+    /// as a child process), and the predictions' own time.
+    Load(load::LoadBench),
 }
 
 #[derive(Debug, Args)]
@@ -73,6 +81,7 @@ pub struct PredictBench {
 pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
     match args.what {
         BenchWhat::Predict(b) => bench_predict(b),
+        BenchWhat::Load(b) => load::run(b),
     }
 }
 

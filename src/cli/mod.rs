@@ -2,10 +2,12 @@
 //! returning the process exit code. `src/main.rs` only parses and dispatches. This is the one
 //! library module that uses `anyhow`: it is the binary's edge.
 
+pub mod backup;
 pub mod bench;
 pub mod hdr;
 pub mod inspect;
 pub mod motor;
+pub mod notify;
 pub mod predict;
 pub mod serve;
 
@@ -42,6 +44,8 @@ pub enum Command {
     Serve(serve::ServeArgs),
     /// Benchmarks whose numbers go into BENCHMARKS.md.
     Bench(bench::BenchArgs),
+    /// Write a consistent copy of the database (safe while the service runs).
+    Backup(backup::BackupArgs),
 }
 
 /// Runs one parsed command line; errors are printed to stderr and give exit code 2.
@@ -54,6 +58,7 @@ pub fn run(cli: Cli) -> ExitCode {
         Command::Hdr(a) => hdr::run(a),
         Command::Serve(a) => serve::run(a),
         Command::Bench(a) => bench::run(a),
+        Command::Backup(a) => backup::run(a),
     };
     result.unwrap_or_else(|e| {
         eprintln!("error: {e:#}");

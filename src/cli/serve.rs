@@ -61,17 +61,48 @@ pub fn run(args: ServeArgs) -> anyhow::Result<ExitCode> {
         // stdout, so scripts (and the crash test) can read where to connect.
         println!("gonio listening on http://{}", srv.addr);
         println!("API docs: http://{}/api/docs", srv.addr);
+        // The key itself never goes to stdout (under systemd: the journal), only its file.
         if srv.key_generated {
             println!(
-                "API key (generated, kept in {}): {}",
-                data_dir.join(server::KEY_FILE).display(),
-                srv.api_key
+                "API key: generated, in {} (mode 0600; read it from there)",
+                data_dir.join(server::KEY_FILE).display()
             );
         }
         if simulated {
             println!("instruments: emulated motor on a pseudo-terminal, simulated camera");
         }
+        let notifier = super::notify::Notifier::from_env()
+            .context("NOTIFY_SOCKET is set but unusable")?
+            .map(std::sync::Arc::new);
+        let mut watchdog = None;
+        if let Some(n) = &notifier {
+            n.notify("READY=1").context("cannot notify the service manager")?;
+            if let Some(every) = super::notify::watchdog_from_env() {
+                let (n, store) = (n.clone(), srv.state.service.store().clone());
+                watchdog = Some(tokio::spawn(async move {
+                    let mut tick = tokio::time::interval(every);
+                    loop {
+                        tick.tick().await;
+                        match tokio::time::timeout(every, store.ping()).await {
+                            Ok(Ok(())) => {
+                                if let Err(e) = n.notify("WATCHDOG=1") {
+                                    tracing::warn!(error = %e, "watchdog ping failed");
+                                }
+                            }
+                            Ok(Err(e)) => tracing::error!(error = %e, "watchdog: database does not answer; not pinging"),
+                            Err(_) => tracing::error!("watchdog: database check timed out; not pinging"),
+                        }
+                    }
+                }));
+            }
+        }
         wait_for_signal().await?;
+        if let Some(n) = &notifier {
+            let _ = n.notify("STOPPING=1");
+        }
+        if let Some(w) = watchdog {
+            w.abort();
+        }
         srv.shutdown().await;
         Ok(ExitCode::SUCCESS)
     })

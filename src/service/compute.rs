@@ -1,7 +1,17 @@
 //! Compute jobs: predictions. [`run`] loads the stored profile sets, builds the physics request
-//! from the stored [`PredictionParams`] and runs `physics::predict` on a blocking thread (never
-//! on the async runtime's threads); the result is stored by `lifecycle::finish` in the same
-//! transaction that ends the job.
+//! from the stored [`PredictionParams`] and runs `physics::predict` inside the service's own
+//! [`ComputePool`] (entered from a blocking thread, never from the async runtime's threads);
+//! the result is stored by `lifecycle::finish` in the same transaction that ends the job.
+//!
+//! Why a pool of its own: the physics parallelises with rayon, and on rayon's global pool a
+//! prediction takes every core from the HTTP threads (status requests went from ~3 ms to over
+//! 100 ms on two cores). The [`ComputePool`] is a bounded `rayon::ThreadPool` (so the physics'
+//! `par_iter`s run on it, through `install`), and on Linux its threads run at a lower priority
+//! (`nice`, plus `SCHED_BATCH`, which tells the scheduler they are CPU-bound and must not preempt
+//! interactive threads on wake-up). The async threads then win every wake-up race, while the
+//! prediction still gets every core the API leaves idle. The work is already chunked: each
+//! (set, hz) spectrum and each evaluated angle is one rayon task, so no stage holds a core for
+//! longer than one task, and the kernel preempts a low-priority task when an HTTP thread wakes.
 
 use super::lifecycle::PredictionResult;
 use super::predictions::PhysicsOptions;
@@ -11,6 +21,97 @@ use crate::store::predictions::{PredictedCurve, PredictedCurves};
 use crate::store::{Store, StoreError};
 use num_complex::Complex64;
 use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+
+/// The bounded, low-priority thread pool predictions run on (see the module doc). Cheap to
+/// clone.
+#[derive(Clone)]
+pub struct ComputePool {
+    pool: Arc<rayon::ThreadPool>,
+}
+
+impl std::fmt::Debug for ComputePool {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ComputePool")
+            .field("threads", &self.threads())
+            .finish()
+    }
+}
+
+impl ComputePool {
+    /// A pool of `threads` threads (0: one per available core) at niceness `nice` (0: the
+    /// service's own priority; 1–19 lower). `threads` bounds the cores a prediction may use.
+    pub fn new(threads: usize, nice: i32) -> Result<ComputePool, rayon::ThreadPoolBuildError> {
+        let threads = if threads == 0 {
+            std::thread::available_parallelism().map_or(1, |n| n.get())
+        } else {
+            threads
+        };
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .thread_name(|i| format!("gonio-compute-{i}"))
+            .start_handler(move |_| lower_priority(nice))
+            .build()?;
+        Ok(ComputePool {
+            pool: Arc::new(pool),
+        })
+    }
+
+    pub fn threads(&self) -> usize {
+        self.pool.current_num_threads()
+    }
+
+    /// Runs `f` on the pool: rayon's parallel iterators inside `f` use this pool's threads.
+    /// Blocks the calling thread; call it from `spawn_blocking`.
+    pub fn install<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
+        self.pool.install(f)
+    }
+}
+
+/// Lowers the calling thread's scheduling priority: `nice` (per thread on Linux, where
+/// `setpriority(PRIO_PROCESS, tid)` addresses one task) and `SCHED_BATCH`. Failing is not an
+/// error (a container may forbid it); it is logged, and the pool still bounds the threads.
+fn lower_priority(nice: i32) {
+    if nice <= 0 {
+        return;
+    }
+    #[cfg(target_os = "linux")]
+    {
+        let tid = nix::unistd::gettid().as_raw();
+        // SAFETY: plain syscalls on the calling thread's own id, no memory passed but the
+        // zeroed sched_param that SCHED_BATCH requires.
+        unsafe {
+            let param = libc::sched_param { sched_priority: 0 };
+            if libc::sched_setscheduler(tid, libc::SCHED_BATCH, &param) != 0 {
+                tracing::warn!(error = %std::io::Error::last_os_error(), "compute thread: SCHED_BATCH refused");
+            }
+            // Never raise priority: an already nicer service keeps its own niceness.
+            let target = thread_nice().map_or(nice, |cur| cur.max(nice)).min(19);
+            if libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, target) != 0 {
+                tracing::warn!(error = %std::io::Error::last_os_error(), target, "compute thread: nice refused");
+            }
+        }
+    }
+}
+
+/// The calling thread's niceness (Linux; `None` elsewhere or on error). For tests and the
+/// benchmark report.
+pub fn thread_nice() -> Option<i32> {
+    #[cfg(target_os = "linux")]
+    {
+        let tid = nix::unistd::gettid().as_raw();
+        // getpriority may legitimately return -1: errno tells an error apart.
+        nix::errno::Errno::clear();
+        // SAFETY: a plain syscall on the calling thread's id.
+        let n = unsafe { libc::getpriority(libc::PRIO_PROCESS, tid as libc::id_t) };
+        if n == -1 && nix::errno::Errno::last_raw() != 0 {
+            return None;
+        }
+        Some(n)
+    }
+    #[cfg(not(target_os = "linux"))]
+    None
+}
 
 /// A prediction's inputs in interface units, as stored with it (degrees, um). The physics
 /// options are flattened in, so stored rows read `{"method": "macf", "theta_v_deg": …}`.
@@ -61,7 +162,11 @@ pub fn curves_of(p: &Prediction) -> PredictedCurves {
 }
 
 /// Computes prediction `id`; `Err((error, transient))` when it cannot.
-async fn compute(store: &Store, id: i64) -> Result<PredictionResult, (String, bool)> {
+async fn compute(
+    store: &Store,
+    pool: &ComputePool,
+    id: i64,
+) -> Result<PredictionResult, (String, bool)> {
     let internal = |e: StoreError| (e.to_string(), matches!(e, StoreError::Db { .. }));
     let row = store.prediction_get(id).await.map_err(internal)?;
     let params: PredictionParams = serde_json::from_value(row.params.clone())
@@ -72,14 +177,29 @@ async fn compute(store: &Store, id: i64) -> Result<PredictionResult, (String, bo
         .map_err(internal)?;
     let labels: Vec<String> = params.azimuths_deg.iter().map(|a| format!("{a}")).collect();
     let req = params.request();
-    // CPU-heavy and synchronous: a blocking thread, so the API keeps answering.
+    // CPU-heavy and synchronous: a blocking thread enters the compute pool, so the API's
+    // threads keep answering.
+    let pool = pool.clone();
     tokio::task::spawn_blocking(move || -> Result<PredictionResult, String> {
-        let p = physics::predict(&sets, &req).map_err(|e| e.to_string())?;
+        pool.install(|| predict_and_write(&sets, &req, &labels))
+    })
+    .await
+    .map_err(|e| (format!("prediction worker panicked: {e}"), false))?
+    .map_err(|e| (e, false))
+}
+
+fn predict_and_write(
+    sets: &[physics::ProfileSet],
+    req: &PredictRequest,
+    labels: &[String],
+) -> Result<PredictionResult, String> {
+    {
+        let p = physics::predict(sets, req).map_err(|e| e.to_string())?;
         let mut csv = Vec::new();
         let mut csv_components = Vec::new();
-        p.write_csv(&mut csv, false, &labels)
+        p.write_csv(&mut csv, false, labels)
             .map_err(|e| e.to_string())?;
-        p.write_csv(&mut csv_components, true, &labels)
+        p.write_csv(&mut csv_components, true, labels)
             .map_err(|e| e.to_string())?;
         let report = serde_json::to_value(&p.report).map_err(|e| e.to_string())?;
         Ok(PredictionResult {
@@ -88,16 +208,14 @@ async fn compute(store: &Store, id: i64) -> Result<PredictionResult, (String, bo
             csv: String::from_utf8_lossy(&csv).into_owned(),
             csv_components: String::from_utf8_lossy(&csv_components).into_owned(),
         })
-    })
-    .await
-    .map_err(|e| (format!("prediction worker panicked: {e}"), false))?
-    .map_err(|e| (e, false))
+    }
 }
 
 /// Runs prediction job `id`. A prediction is one uninterruptible computation: a cancel is
 /// honoured before it starts and after it ends (the result is then discarded).
 pub async fn run(
     store: &Store,
+    pool: &ComputePool,
     prediction_id: i64,
     control: &ControlRx,
 ) -> (JobOutcome, Option<PredictionResult>) {
@@ -105,9 +223,45 @@ pub async fn run(
     if cancelled(control) {
         return (JobOutcome::Cancelled, None);
     }
-    match compute(store, prediction_id).await {
+    match compute(store, pool, prediction_id).await {
         Ok(_) if cancelled(control) => (JobOutcome::Cancelled, None),
         Ok(r) => (JobOutcome::Succeeded, Some(r)),
         Err((error, transient)) => (JobOutcome::Failed { error, transient }, None),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rayon::prelude::*;
+
+    #[test]
+    fn the_pool_is_bounded_and_its_threads_run_at_lower_priority() {
+        let pool = ComputePool::new(2, 7).unwrap();
+        assert_eq!(pool.threads(), 2);
+        // par_iter inside install runs on the pool's threads, not rayon's global pool.
+        let names: std::collections::BTreeSet<String> = pool.install(|| {
+            (0..64)
+                .into_par_iter()
+                .map(|_| {
+                    std::thread::sleep(std::time::Duration::from_millis(1));
+                    std::thread::current().name().unwrap_or("").to_string()
+                })
+                .collect()
+        });
+        assert!(
+            names.iter().all(|n| n.starts_with("gonio-compute-")),
+            "{names:?}"
+        );
+        assert_eq!(pool.install(|| rayon::current_num_threads()), 2);
+        #[cfg(target_os = "linux")]
+        {
+            let base = thread_nice().unwrap();
+            let inside = pool.install(thread_nice).unwrap();
+            // Niceness only goes up unprivileged, so the pool's thread is at max(base, 7).
+            assert_eq!(inside, base.max(7), "pool thread niceness");
+            // The caller's own priority is untouched.
+            assert_eq!(thread_nice().unwrap(), base);
+        }
     }
 }

@@ -7,6 +7,7 @@
 //! stores it, stops the motor and is marked interrupted), wait for the workers, stop the motor;
 //! then close the database.
 
+use super::compute::ComputePool;
 use super::{Service, workers};
 use crate::config::Config;
 use crate::queue::{Control, Lane};
@@ -29,6 +30,8 @@ pub enum StartError {
     Recover(#[from] super::ServiceError),
     #[error(transparent)]
     Instruments(#[from] RigError),
+    #[error("cannot start the compute pool: {0}")]
+    ComputePool(#[from] rayon::ThreadPoolBuildError),
 }
 
 /// The service with its workers running.
@@ -38,23 +41,32 @@ pub struct Running {
     workers: Vec<JoinHandle<()>>,
 }
 
-/// Opens everything and starts one instrument worker and `workers.compute` compute workers.
+/// Opens everything and starts one instrument worker and `workers.compute` compute workers,
+/// which share one [`ComputePool`] of `workers.compute_threads` low-priority threads.
 pub async fn start(config: Config) -> Result<Running, StartError> {
     let config = Arc::new(config);
     let store = Store::open(&config.data_dir).await?;
     let instruments = rig::open(&config.rig_settings()).await?;
     let service = Service::new(config.clone(), store, instruments);
     service.recover().await?;
+    let pool = ComputePool::new(config.workers.compute_threads, config.workers.compute_nice)?;
+    tracing::info!(
+        threads = pool.threads(),
+        nice = config.workers.compute_nice,
+        "compute pool"
+    );
     let (shutdown, shutdown_rx) = watch::channel(false);
     let mut workers = vec![tokio::spawn(workers::run_lane(
         service.clone(),
         Lane::Instrument,
+        pool.clone(),
         shutdown_rx.clone(),
     ))];
     for _ in 0..config.workers.compute {
         workers.push(tokio::spawn(workers::run_lane(
             service.clone(),
             Lane::Compute,
+            pool.clone(),
             shutdown_rx.clone(),
         )));
     }

@@ -1,13 +1,14 @@
 //! Worker loops: claim a job of one lane (through [`super::lifecycle`]), run it, finish it
 //! (through `lifecycle` again, so the job and its sweep or prediction end together). The
 //! instrument lane has exactly one loop (one job at a time owns the motor and camera); the
-//! compute lane has N loops whose work runs on blocking threads.
+//! compute lane has N loops whose work runs in the shared [`ComputePool`].
 //!
 //! [`SweepRecorder`] is the executor's [`Recorder`]: it keeps each measured point (frames
 //! written atomically, the row on the `synchronous=FULL` connection), stores the progress and
 //! publishes both as events, and turns the executor's pause and resume into sweep state
 //! changes through the table.
 
+use super::compute::ComputePool;
 use super::events::Event;
 use super::{Service, compute};
 use crate::queue::{ControlRx, Job, JobOutcome, JobSpec, Lane, Progress};
@@ -23,7 +24,12 @@ use tokio::sync::watch;
 const IDLE_POLL: Duration = Duration::from_millis(500);
 
 /// One worker: loops until `shutdown` turns true, finishing the job in hand first.
-pub async fn run_lane(service: Service, lane: Lane, mut shutdown: watch::Receiver<bool>) {
+pub async fn run_lane(
+    service: Service,
+    lane: Lane,
+    pool: ComputePool,
+    mut shutdown: watch::Receiver<bool>,
+) {
     let executor = Executor {
         instruments: service.instruments().clone(),
         limits: service.limits().clone(),
@@ -35,7 +41,8 @@ pub async fn run_lane(service: Service, lane: Lane, mut shutdown: watch::Receive
         match service.claim(lane).await {
             Ok(Some((job, mut control))) => {
                 let id = job.id;
-                let (outcome, result) = run_job(&service, &executor, &job, &mut control).await;
+                let (outcome, result) =
+                    run_job(&service, &executor, &pool, &job, &mut control).await;
                 if let Err(e) = service.finish(id, outcome, result).await {
                     tracing::error!(job = id, error = %e, "could not record job outcome");
                 }
@@ -62,6 +69,7 @@ pub async fn run_lane(service: Service, lane: Lane, mut shutdown: watch::Receive
 async fn run_job(
     service: &Service,
     executor: &Executor,
+    pool: &ComputePool,
     job: &Job,
     control: &mut ControlRx,
 ) -> (JobOutcome, Option<super::lifecycle::PredictionResult>) {
@@ -101,7 +109,7 @@ async fn run_job(
         JobSpec::Home => (executor.home().await, None),
         JobSpec::Move { position_deg } => (executor.move_to(position_deg).await, None),
         JobSpec::Predict { prediction_id } => {
-            compute::run(service.store(), prediction_id, control).await
+            compute::run(service.store(), pool, prediction_id, control).await
         }
     }
 }

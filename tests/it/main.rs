@@ -3,6 +3,7 @@
 
 mod afm;
 mod camera;
+mod faults;
 mod motor;
 mod peer;
 mod physics;

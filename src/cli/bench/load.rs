@@ -1,0 +1,384 @@
+//! `gonio bench load`: is the API still responsive while predictions compute?
+//!
+//! Flow: start the real daemon as a child process (`gonio serve --sim`, this same binary, a
+//! temporary data dir, a free port, a generated key), create a sample and upload a synthetic
+//! rough-surface scan, time the same prediction in this process on rayon's global pool (the
+//! pre-pool path, child idle) and once through the service with no other load; then hammer
+//! `GET /api/v1/jobs` and `GET /api/v1/instrument` from `--clients` client tasks (one
+//! keep-alive connection each) for `--seconds`, first idle, then while predictions run back to
+//! back. Reports p50 / p99 / max latency and throughput of both phases and the predictions'
+//! own times (job started → finished), as a Markdown table for BENCHMARKS.md.
+//!
+//! The child inherits the environment, so `GONIO_WORKERS__COMPUTE_NICE=0` or
+//! `GONIO_WORKERS__COMPUTE_THREADS=…` compare pool settings without rebuilding.
+
+use super::client::{Conn, multipart};
+use crate::afm::{self, Channel};
+use crate::cli::predict::{InputSpec, load, parse_sweep};
+use crate::physics::{self, Method, PredictRequest, synth};
+use anyhow::{Context, bail};
+use clap::Args;
+use num_complex::Complex64;
+use std::io::{BufRead, BufReader};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitCode, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+#[derive(Debug, Args)]
+pub struct LoadBench {
+    /// Client tasks hammering the status endpoints.
+    #[arg(long, default_value_t = 2)]
+    pub clients: usize,
+    /// Seconds of each phase (idle, under compute).
+    #[arg(long, default_value_t = 15.0)]
+    pub seconds: f64,
+    /// Scan lines of the uploaded synthetic surface.
+    #[arg(long, default_value_t = 512)]
+    pub lines: usize,
+    /// Points per line.
+    #[arg(long, default_value_t = 4096)]
+    pub points: usize,
+    /// Light angles FROM:TO:STEP, degrees.
+    #[arg(long, default_value = "-60:10:0.5", allow_hyphen_values = true)]
+    pub theta_l: String,
+    /// Repetitions of the in-process reference prediction (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    pub repeat: usize,
+    /// The gonio binary to run as the daemon (default: this one).
+    #[arg(long)]
+    pub binary: Option<PathBuf>,
+}
+
+const KEY: &str = "bench-load-key-5f1e2d3c";
+const THETA_V_DEG: f64 = 24.6;
+const LENGTH_UM: f64 = 80.0;
+
+/// The daemon as a child process; killed when dropped.
+pub struct Daemon {
+    pub child: Child,
+    pub addr: SocketAddr,
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Starts `binary serve --sim` on a free loopback port with `data_dir` and the key `key`;
+/// returns once it prints its address (bounded: 60 s).
+pub fn spawn_daemon(binary: &Path, data_dir: &Path, key: &str) -> anyhow::Result<Daemon> {
+    let mut child = Command::new(binary)
+        .args(["serve", "--sim", "--listen", "127.0.0.1:0", "--data-dir"])
+        .arg(data_dir)
+        .env("GONIO_API__KEYS", format!("[\"{key}\"]"))
+        .env(
+            "GONIO_LOG",
+            std::env::var("GONIO_LOG").unwrap_or_else(|_| "warn".into()),
+        )
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .with_context(|| format!("starting {}", binary.display()))?;
+    let stdout = child.stdout.take().context("child stdout")?;
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if let Some(a) = line.strip_prefix("gonio listening on http://") {
+                let _ = tx.send(a.trim().to_string());
+            }
+        }
+    });
+    let mut d = Daemon {
+        child,
+        addr: "127.0.0.1:0".parse().expect("literal address"),
+    };
+    let addr = rx
+        .recv_timeout(Duration::from_secs(60))
+        .context("the daemon did not print its address within 60 s")?;
+    d.addr = addr.parse().with_context(|| format!("address {addr:?}"))?;
+    Ok(d)
+}
+
+fn synthetic_gsf(b: &LoadBench, path: &Path) -> anyhow::Result<Vec<u8>> {
+    let mut z = synth::gaussian_profiles(0.25, 2.5, b.lines, b.points, LENGTH_UM, 2026);
+    synth::add_drift(&mut z, 0.3, 2027);
+    let ch = Channel {
+        name: "Height".into(),
+        unit: "um".into(),
+        nx: b.points,
+        ny: b.lines,
+        size_x: LENGTH_UM,
+        size_y: LENGTH_UM,
+        xy_unit: "um".into(),
+        data: z.concat(),
+    };
+    afm::gsf::save(path, &ch).with_context(|| format!("writing {}", path.display()))?;
+    Ok(std::fs::read(path)?)
+}
+
+/// Latency figures of one phase.
+struct Phase {
+    latencies: Vec<Duration>,
+    seconds: f64,
+    errors: usize,
+}
+
+impl Phase {
+    fn q(&self, q: f64) -> f64 {
+        if self.latencies.is_empty() {
+            return f64::NAN;
+        }
+        let i = ((self.latencies.len() - 1) as f64 * q).round() as usize;
+        self.latencies[i].as_secs_f64() * 1e3
+    }
+    fn over(&self, ms: f64) -> usize {
+        self.latencies
+            .iter()
+            .filter(|d| d.as_secs_f64() * 1e3 > ms)
+            .count()
+    }
+}
+
+/// `clients` tasks, each on its own connection, alternate the two status GETs until `stop`.
+async fn hammer(addr: SocketAddr, clients: usize, seconds: f64) -> anyhow::Result<Phase> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut tasks = Vec::new();
+    for c in 0..clients {
+        let stop = stop.clone();
+        tasks.push(tokio::spawn(async move {
+            let mut conn = Conn::new(addr, KEY);
+            let (mut lat, mut errors) = (Vec::new(), 0usize);
+            let mut i = c;
+            while !stop.load(Ordering::Relaxed) {
+                let path = if i % 2 == 0 {
+                    "/api/v1/jobs?limit=20"
+                } else {
+                    "/api/v1/instrument"
+                };
+                i += 1;
+                let t0 = Instant::now();
+                match conn.get(path).await {
+                    Ok(r) if r.status == 200 => lat.push(t0.elapsed()),
+                    _ => errors += 1,
+                }
+            }
+            (lat, errors)
+        }));
+    }
+    let t0 = Instant::now();
+    tokio::time::sleep(Duration::from_secs_f64(seconds)).await;
+    stop.store(true, Ordering::Relaxed);
+    let mut phase = Phase {
+        latencies: Vec::new(),
+        seconds: 0.0,
+        errors: 0,
+    };
+    for t in tasks {
+        let (lat, errors) = t.await?;
+        phase.latencies.extend(lat);
+        phase.errors += errors;
+    }
+    phase.seconds = t0.elapsed().as_secs_f64();
+    phase.latencies.sort();
+    Ok(phase)
+}
+
+/// Creates one prediction and waits for its job; returns the job's own run time, s.
+async fn predict_once(conn: &mut Conn, sample: i64, theta_l: &[f64]) -> anyhow::Result<f64> {
+    let r = conn
+        .post_json(
+            "/api/v1/predictions",
+            &serde_json::json!({"sample_id": sample, "theta_v_deg": THETA_V_DEG,
+                "theta_l_deg": theta_l, "wavelength_um": 0.5, "index": "0.8126+6.0481i"}),
+        )
+        .await?;
+    let v = r.json()?;
+    if r.status != 202 {
+        bail!("POST /api/v1/predictions: HTTP {}: {v}", r.status);
+    }
+    let job = v["job"]["id"].as_i64().context("job id")?;
+    let deadline = Instant::now() + Duration::from_secs(600);
+    loop {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let j = conn.get(&format!("/api/v1/jobs/{job}")).await?.json()?;
+        match j["state"].as_str() {
+            Some("succeeded") => {
+                let (s, f) = (j["started_at"].as_i64(), j["finished_at"].as_i64());
+                return Ok((f.context("finished_at")? - s.context("started_at")?) as f64 / 1e3);
+            }
+            Some("queued" | "running") if Instant::now() < deadline => {}
+            other => bail!("prediction job {job} ended {other:?}: {j}"),
+        }
+    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v[v.len() / 2]
+    }
+}
+
+pub fn run(b: LoadBench) -> anyhow::Result<ExitCode> {
+    let theta_l = parse_sweep(&b.theta_l)?;
+    let dir = std::env::temp_dir().join(format!("gonio-bench-load-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let result = run_in(&b, &theta_l, &dir);
+    let _ = std::fs::remove_dir_all(&dir);
+    result
+}
+
+fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode> {
+    let gsf_path = dir.join("surface.gsf");
+    let gsf = synthetic_gsf(b, &gsf_path)?;
+
+    // Today's path: physics::predict on rayon's global pool, in this process.
+    let inputs = [InputSpec {
+        path: gsf_path.clone(),
+        azimuth_deg: 0.0,
+        batch: "bench".into(),
+    }];
+    let (sets, _) = load(&inputs, None)?;
+    let req = PredictRequest {
+        method: Method::Macf,
+        theta_v: THETA_V_DEG.to_radians(),
+        theta_l: theta_l.iter().map(|d| d.to_radians()).collect(),
+        wavelength: 0.5,
+        index: Complex64::new(0.8126, 6.0481),
+        azimuths: vec![0.0],
+    };
+    let mut global = Vec::new();
+    for _ in 0..b.repeat.max(1) {
+        let t0 = Instant::now();
+        physics::predict(&sets, &req)?;
+        global.push(t0.elapsed().as_secs_f64());
+    }
+    drop(sets);
+    let global_s = median(global);
+    eprintln!("in-process prediction on rayon's global pool: {global_s:.3} s (median)");
+
+    let binary = match &b.binary {
+        Some(p) => p.clone(),
+        None => std::env::current_exe().context("locating this binary")?,
+    };
+    let data = dir.join("data");
+    let daemon = spawn_daemon(&binary, &data, KEY)?;
+    let addr = daemon.addr;
+    eprintln!("daemon pid {} on {addr}", daemon.child.id());
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(b.clients.max(1))
+        .enable_all()
+        .build()?;
+    let out = rt.block_on(async {
+        let mut conn = Conn::new(addr, KEY);
+        let v = conn
+            .post_json(
+                "/api/v1/samples",
+                &serde_json::json!({"name": "bench load", "material": "Al"}),
+            )
+            .await?
+            .json()?;
+        let sample = v["id"].as_i64().with_context(|| format!("sample: {v}"))?;
+        let (ct, body) = multipart(
+            &[("azimuth_deg", "0"), ("batch", "b1")],
+            ("file", "surface.gsf", &gsf),
+        );
+        let r = conn
+            .request(
+                "POST",
+                &format!("/api/v1/samples/{sample}/afm"),
+                Some(&ct),
+                &body,
+            )
+            .await?;
+        if r.status != 201 {
+            bail!(
+                "upload: HTTP {}: {}",
+                r.status,
+                String::from_utf8_lossy(&r.body)
+            );
+        }
+        let service_idle_s = predict_once(&mut conn, sample, theta_l).await?;
+        eprintln!("service prediction, no HTTP load: {service_idle_s:.3} s");
+
+        eprintln!("phase 1: {} clients, idle, {} s", b.clients, b.seconds);
+        let idle = hammer(addr, b.clients, b.seconds).await?;
+
+        eprintln!(
+            "phase 2: {} clients while predictions run, {} s",
+            b.clients, b.seconds
+        );
+        let busy = Arc::new(AtomicBool::new(true));
+        let driver = {
+            let busy = busy.clone();
+            let theta_l = theta_l.to_vec();
+            tokio::spawn(async move {
+                let mut conn = Conn::new(addr, KEY);
+                let mut times = Vec::new();
+                while busy.load(Ordering::Relaxed) {
+                    times.push(predict_once(&mut conn, sample, &theta_l).await?);
+                }
+                anyhow::Ok(times)
+            })
+        };
+        // Let the first prediction start before measuring.
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let loaded = hammer(addr, b.clients, b.seconds).await?;
+        busy.store(false, Ordering::Relaxed);
+        let times = driver.await??;
+        anyhow::Ok((service_idle_s, idle, loaded, times))
+    });
+    drop(daemon);
+    let (service_idle_s, idle, loaded, times) = out?;
+    let loaded_s = median(times.clone());
+
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    println!("| quantity | idle | under compute |");
+    println!("|---|---|---|");
+    println!(
+        "| setup | {cores} cores, {} clients, {} s per phase | {} lines × {} points, {} angles |",
+        b.clients,
+        b.seconds,
+        b.lines,
+        b.points,
+        theta_l.len()
+    );
+    let row = |name: &str, f: &dyn Fn(&Phase) -> String| {
+        println!("| {name} | {} | {} |", f(&idle), f(&loaded));
+    };
+    row("requests", &|p| p.latencies.len().to_string());
+    row("errors", &|p| p.errors.to_string());
+    row("throughput", &|p| {
+        format!("{:.0} req/s", p.latencies.len() as f64 / p.seconds)
+    });
+    row("p50", &|p| format!("{:.2} ms", p.q(0.5)));
+    row("p99", &|p| format!("{:.2} ms", p.q(0.99)));
+    row("max", &|p| format!("{:.2} ms", p.q(1.0)));
+    row("requests over 50 ms", &|p| p.over(50.0).to_string());
+    println!(
+        "| prediction, in-process on rayon's global pool (median of {}) | {global_s:.3} s | |",
+        b.repeat.max(1)
+    );
+    println!(
+        "| prediction through the service (job time) | {service_idle_s:.3} s | {loaded_s:.3} s (median of {}) |",
+        times.len()
+    );
+    println!(
+        "| prediction slowdown vs the global pool | {:+.1} % | {:+.1} % |",
+        100.0 * (service_idle_s / global_s - 1.0),
+        100.0 * (loaded_s / global_s - 1.0)
+    );
+    let ok = loaded.q(0.99) < 5.0 && loaded.over(50.0) == 0 && loaded_s <= 1.2 * global_s;
+    println!(
+        "| targets (p99 < 5 ms, none over 50 ms, ≤ 20 % slower) | | {} |",
+        if ok { "met" } else { "NOT met" }
+    );
+    Ok(ExitCode::SUCCESS)
+}

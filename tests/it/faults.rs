@@ -1,0 +1,805 @@
+//! The fault suite: the real daemon (`gonio serve`, this crate's binary) as a child process on
+//! a free port with a temporary data dir, the emulated motor and the simulated camera; faults
+//! are injected from outside and the store is checked afterwards over HTTP and on disk.
+//!
+//! Scenarios: a corrupt and a locked database at start-up (clear error, file untouched);
+//! thousands of fuzzed uploads of every supported AFM format (truncations, byte flips, huge
+//! declared sizes, wrong content types, path-traversal file names: a 4xx with a reason and
+//! nothing stored, or a clean 201, never a 5xx, the daemon alive, no file outside the data
+//! dir); the key policy of a LAN-facing daemon (reads and /metrics need the key, the
+//! failed-attempt limit answers 429, a generated key is written to its 0600 file and never
+//! printed); the systemd notify protocol against a fake socket (READY, WATCHDOG, STOPPING);
+//! `gonio backup` while the daemon runs, restored into a second daemon that must answer the
+//! same. Every wait is bounded; the whole module runs in about a minute on two cores.
+
+use reqwest::StatusCode;
+use reqwest::multipart::{Form, Part};
+use serde_json::{Value, json};
+use std::io::{BufRead, BufReader, Read};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const KEY: &str = "faults-key-0123456789";
+
+struct Daemon {
+    child: Child,
+    addr: String,
+    stdout: std::sync::mpsc::Receiver<String>,
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn gonio() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_gonio"))
+}
+
+/// Starts `gonio serve --sim` with `data_dir`, extra environment and `listen`; waits (bounded)
+/// for the address line. Every stdout line is kept for the test to inspect.
+fn spawn(data_dir: &Path, listen: &str, env: &[(&str, &str)]) -> Daemon {
+    let mut cmd = gonio();
+    cmd.args(["serve", "--sim", "--listen", listen, "--data-dir"])
+        .arg(data_dir)
+        .env("GONIO_SIM__TIME_SCALE", "50")
+        .env("GONIO_LOG", "warn")
+        .env_remove("NOTIFY_SOCKET")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null());
+    if !env.iter().any(|(k, _)| *k == "GONIO_API__KEYS") {
+        cmd.env("GONIO_API__KEYS", format!("[\"{KEY}\"]"));
+    }
+    for (k, v) in env {
+        if !v.is_empty() {
+            cmd.env(k, v);
+        } else {
+            cmd.env_remove(k);
+        }
+    }
+    let mut child = cmd.spawn().expect("spawn gonio serve");
+    let out = child.stdout.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(out).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let mut lines = Vec::new();
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        let line = rx
+            .recv_timeout(left)
+            .unwrap_or_else(|_| panic!("no address line within 60 s; stdout: {lines:?}"));
+        if let Some(a) = line.strip_prefix("gonio listening on http://") {
+            let port = a.trim().rsplit(':').next().unwrap().to_string();
+            return Daemon {
+                child,
+                addr: format!("127.0.0.1:{port}"),
+                stdout: rx,
+            };
+        }
+        lines.push(line);
+    }
+}
+
+fn client() -> reqwest::Client {
+    reqwest::Client::builder()
+        .timeout(Duration::from_secs(60))
+        .build()
+        .unwrap()
+}
+
+/// Runs `gonio serve` expecting it to fail; returns (exit success?, stderr), bounded.
+fn serve_must_fail(data_dir: &Path, secs: u64) -> (bool, String) {
+    let mut child = gonio()
+        .args(["serve", "--sim", "--listen", "127.0.0.1:0", "--data-dir"])
+        .arg(data_dir)
+        .env("GONIO_API__KEYS", format!("[\"{KEY}\"]"))
+        .env("GONIO_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("gonio serve kept running on a database it cannot use ({secs} s)");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let mut err = String::new();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut err)
+        .unwrap();
+    (status.success(), err)
+}
+
+fn sha256_file(p: &Path) -> Vec<u8> {
+    use sha2::Digest;
+    sha2::Sha256::digest(std::fs::read(p).unwrap()).to_vec()
+}
+
+#[test]
+fn a_corrupt_database_at_start_up_is_refused_and_left_untouched() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    std::fs::create_dir_all(&data).unwrap();
+    let db = data.join("gonio.sqlite");
+    // Not SQLite at all, and a real header followed by garbage pages.
+    for content in [
+        b"this is not a database, but somebody's notes\n".repeat(200),
+        [b"SQLite format 3\0".as_slice(), &[0xA5u8; 8192]].concat(),
+    ] {
+        std::fs::write(&db, &content).unwrap();
+        let before = sha256_file(&db);
+        let (ok, err) = serve_must_fail(&data, 60);
+        assert!(!ok, "gonio serve must not start on a corrupt database");
+        assert!(
+            err.contains("gonio.sqlite") || err.contains("database"),
+            "the error names the database: {err}"
+        );
+        assert_eq!(sha256_file(&db), before, "the corrupt file was modified");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_locked_database_at_start_up_is_a_clear_error_in_bounded_time() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    // A real database (a first daemon run), then another process holds its write lock.
+    drop(spawn(&data, "127.0.0.1:0", &[]));
+    let db = data.join("gonio.sqlite");
+    use sqlx::Connection;
+    let mut holder =
+        sqlx::sqlite::SqliteConnection::connect(&format!("sqlite://{}?mode=rw", db.display()))
+            .await
+            .unwrap();
+    sqlx::query("PRAGMA locking_mode = EXCLUSIVE")
+        .execute(&mut holder)
+        .await
+        .unwrap();
+    sqlx::query("BEGIN EXCLUSIVE")
+        .execute(&mut holder)
+        .await
+        .unwrap();
+    let before = sha256_file(&db);
+    let data2 = data.clone();
+    let t0 = Instant::now();
+    let (ok, err) = tokio::task::spawn_blocking(move || serve_must_fail(&data2, 90))
+        .await
+        .unwrap();
+    assert!(!ok);
+    assert!(
+        err.contains("locked") || err.contains("busy"),
+        "the error says the database is locked: {err}"
+    );
+    assert!(t0.elapsed() < Duration::from_secs(60), "{:?}", t0.elapsed());
+    sqlx::query("ROLLBACK").execute(&mut holder).await.unwrap();
+    drop(holder);
+    assert_eq!(sha256_file(&db), before, "a locked database was written");
+}
+
+/// A small seeded generator (xorshift64*), so every run tries the same cases.
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        self.0.wrapping_mul(0x2545_F491_4F6C_DD1D)
+    }
+    fn below(&mut self, n: usize) -> usize {
+        (self.next() % n.max(1) as u64) as usize
+    }
+}
+
+/// One seed file per supported format: the repo's test files, and small files of the formats
+/// the crate writes itself (GSF) or that are plain text (ASCII matrix, XYZ).
+fn seeds() -> Vec<(String, Vec<u8>)> {
+    let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/afm");
+    let mut out: Vec<(String, Vec<u8>)> = [
+        "di-3.di",
+        "example_ps.tiff",
+        "nid-1.nid",
+        "spot_1-1000nm.ibw",
+        "x3p-2.x3p",
+        "gwyddion-export-english.txt",
+    ]
+    .iter()
+    .map(|n| (n.to_string(), std::fs::read(data.join(n)).unwrap()))
+    .collect();
+    let rows = gonio::physics::synth::gaussian_profiles(0.2, 2.0, 16, 256, 20.0, 5);
+    let ch = gonio::afm::Channel {
+        name: "Height".into(),
+        unit: "um".into(),
+        nx: 256,
+        ny: 16,
+        size_x: 20.0,
+        size_y: 1.25,
+        xy_unit: "um".into(),
+        data: rows.concat(),
+    };
+    let mut gsf = Vec::new();
+    gonio::afm::gsf::write(&mut gsf, &ch).unwrap();
+    out.push(("small.gsf".into(), gsf));
+    let matrix: String = rows
+        .iter()
+        .map(|r| {
+            r.iter()
+                .map(|v| format!("{:.6e}", v * 1e-6))
+                .collect::<Vec<_>>()
+                .join("\t")
+                + "\n"
+        })
+        .collect();
+    out.push((
+        "matrix.txt".into(),
+        format!("# Width: 20 um\n# Height: 1.25 um\n# Value units: m\n{matrix}").into_bytes(),
+    ));
+    let mut xyz = String::new();
+    for (j, r) in rows.iter().enumerate().take(8) {
+        for (i, v) in r.iter().enumerate() {
+            xyz.push_str(&format!(
+                "{:e} {:e} {:e}\n",
+                i as f64 * 20e-6 / 256.0,
+                j as f64 * 20e-6 / 256.0,
+                v * 1e-6
+            ));
+        }
+    }
+    out.push(("scan.xyz".into(), xyz.into_bytes()));
+    out
+}
+
+/// One fuzz case: the file's name, bytes and the part's declared content type.
+struct Case {
+    what: String,
+    name: String,
+    bytes: Vec<u8>,
+    part_type: &'static str,
+}
+
+fn cases() -> Vec<Case> {
+    let mut rng = Rng(0x9E37_79B9_7F4A_7C15);
+    let mut out = Vec::new();
+    for (name, seed) in seeds() {
+        let n = seed.len();
+        // Truncations: log-spread lengths, all below 256 KiB so the suite stays fast.
+        for k in 0..120 {
+            let cap = n.min(256 * 1024);
+            let len = if k < 20 {
+                k
+            } else {
+                ((cap as f64).powf(rng.below(1000) as f64 / 1000.0)) as usize
+            }
+            .min(n.saturating_sub(1));
+            out.push(Case {
+                what: format!("{name} truncated to {len}"),
+                name: name.clone(),
+                bytes: seed[..len].to_vec(),
+                part_type: "application/octet-stream",
+            });
+        }
+        // Byte flips in the header region (where the declared sizes and offsets live); the
+        // large files are cut at 256 KiB first, keeping the flip inside.
+        for _ in 0..90 {
+            let cut = n.min(256 * 1024);
+            let mut b = seed[..cut].to_vec();
+            for _ in 0..1 + rng.below(8) {
+                let at = rng.below(cut.min(4096));
+                b[at] ^= 1 << rng.below(8);
+            }
+            out.push(Case {
+                what: format!("{name} with flipped header bytes (cut at {cut})"),
+                name: name.clone(),
+                bytes: b,
+                part_type: "application/octet-stream",
+            });
+        }
+        // Huge declared sizes: a 32-bit field (binary) or a number (text) overwritten.
+        for _ in 0..40 {
+            let cut = n.min(256 * 1024);
+            let mut b = seed[..cut].to_vec();
+            let text = b.iter().take(512).all(|c| c.is_ascii());
+            if text {
+                let digits: Vec<usize> = (0..cut.min(4096))
+                    .filter(|&i| b[i].is_ascii_digit())
+                    .collect();
+                if let Some(&at) = digits.get(rng.below(digits.len())) {
+                    let huge = b"4294967295999";
+                    b.splice(at..at + 1, huge.iter().copied());
+                }
+            } else {
+                let at = rng.below(cut.min(4096).saturating_sub(4).max(1));
+                let v: [u8; 4] = match rng.below(3) {
+                    0 => [0xFF; 4],
+                    1 => [0xFF, 0xFF, 0xFF, 0x7F],
+                    _ => [0x7F, 0xFF, 0xFF, 0xFF],
+                };
+                let end = (at + 4).min(b.len());
+                b[at..end].copy_from_slice(&v[..end - at]);
+            }
+            out.push(Case {
+                what: format!("{name} with a huge declared size"),
+                name: name.clone(),
+                bytes: b,
+                part_type: "application/octet-stream",
+            });
+        }
+        // Path-traversal and hostile names on the intact (or cut) file.
+        let cut = n.min(256 * 1024);
+        for evil in [
+            "../../../../etc/passwd",
+            "..\\..\\..\\windows\\system32\\x.gsf",
+            "/etc/shadow",
+            "a/../../../../outside.gsf",
+            "....//....//outside",
+            "..",
+            ".",
+            "",
+            "%2e%2e%2f%2e%2e%2foutside",
+            "name\u{0}.gsf",
+            "\u{202e}fsg.exe",
+            "con.gsf",
+        ] {
+            out.push(Case {
+                what: format!("{name} named {evil:?}"),
+                name: evil.to_string(),
+                bytes: seed[..cut].to_vec(),
+                part_type: "application/octet-stream",
+            });
+        }
+        for t in ["image/png", "text/html", "application/json"] {
+            out.push(Case {
+                what: format!("{name} declared as {t}"),
+                name: name.clone(),
+                bytes: seed[..cut.min(64 * 1024)].to_vec(),
+                part_type: t,
+            });
+        }
+    }
+    out
+}
+
+/// Uploads every case, four at a time; returns (status, body) in case order.
+async fn upload_all(http: &reqwest::Client, url: &str, all: &[Case]) -> Vec<(u16, String)> {
+    let mut results = vec![(0u16, String::new()); all.len()];
+    let mut set = tokio::task::JoinSet::new();
+    let mut next = 0;
+    loop {
+        while set.len() < 4 && next < all.len() {
+            let c = &all[next];
+            let form = Form::new()
+                .text("azimuth_deg", "0")
+                .text("batch", format!("b{next}"))
+                .part(
+                    "file",
+                    Part::bytes(c.bytes.clone())
+                        .file_name(c.name.clone())
+                        .mime_str(c.part_type)
+                        .unwrap(),
+                );
+            let req = http.post(url).bearer_auth(KEY).multipart(form);
+            let i = next;
+            set.spawn(async move {
+                let r = req.send().await.expect("the daemon answers");
+                let status = r.status().as_u16();
+                (i, status, r.text().await.unwrap_or_default())
+            });
+            next += 1;
+        }
+        match set.join_next().await {
+            Some(r) => {
+                let (i, status, body) = r.unwrap();
+                results[i] = (status, body);
+            }
+            None => break,
+        }
+    }
+    results
+}
+
+fn files_under(dir: &Path) -> usize {
+    std::fs::read_dir(dir).map_or(0, |rd| {
+        rd.flatten()
+            .map(|e| {
+                let p = e.path();
+                if p.is_dir() { files_under(&p) } else { 1 }
+            })
+            .sum()
+    })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn thousands_of_fuzzed_uploads_get_a_reason_and_store_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let d = spawn(&data, "127.0.0.1:0", &[]);
+    let http = client();
+    let base = format!("http://{}", d.addr);
+    let sample: Value = http
+        .post(format!("{base}/api/v1/samples"))
+        .bearer_auth(KEY)
+        .json(&json!({"name": "fuzz", "material": "Al"}))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let sample = sample["id"].as_i64().unwrap();
+    let url = format!("{base}/api/v1/samples/{sample}/afm");
+    let all = cases();
+    let t0 = Instant::now();
+    let (mut refused, mut stored) = (0usize, 0usize);
+    let mut statuses = std::collections::BTreeMap::new();
+    let results = upload_all(&http, &url, &all).await;
+    for (case, (status, body)) in all.iter().zip(results) {
+        *statuses.entry(status).or_insert(0usize) += 1;
+        assert!(
+            status < 500,
+            "{}: HTTP {status} (a server error on user data): {body}",
+            case.what
+        );
+        if status == 201 {
+            stored += 1;
+            continue;
+        }
+        assert!((400..500).contains(&status), "{}: HTTP {status}", case.what);
+        let v: Value = serde_json::from_str(&body)
+            .unwrap_or_else(|_| panic!("{}: error body is not JSON: {body}", case.what));
+        let msg = v["error"]["message"].as_str().unwrap_or("");
+        assert!(msg.len() > 10, "{}: no reason given: {body}", case.what);
+        refused += 1;
+    }
+    // Requests the server must refuse before reading any file: wrong request content types.
+    let gsf = seeds()
+        .into_iter()
+        .find(|(n, _)| n == "small.gsf")
+        .unwrap()
+        .1;
+    for (i, ct) in [
+        "application/json",
+        "text/plain",
+        "application/octet-stream",
+        "multipart/form-data",
+        "multipart/form-data; boundary=",
+        "multipart/mixed; boundary=x",
+        "application/x-www-form-urlencoded",
+    ]
+    .iter()
+    .enumerate()
+    {
+        for body in [gsf.clone(), b"{}".to_vec(), Vec::new()] {
+            let r = http
+                .post(&url)
+                .bearer_auth(KEY)
+                .header("content-type", *ct)
+                .body(body)
+                .send()
+                .await
+                .unwrap();
+            let status = r.status().as_u16();
+            let text = r.text().await.unwrap();
+            assert!(
+                (400..500).contains(&status),
+                "content type {ct} ({i}): HTTP {status} {text}"
+            );
+            let v: Value = serde_json::from_str(&text).expect("JSON error");
+            assert!(v["error"]["message"].as_str().unwrap().len() > 10);
+            refused += 1;
+        }
+    }
+    let elapsed = t0.elapsed();
+    eprintln!(
+        "fuzzed uploads: {} cases in {:.1} s: {refused} refused with a reason, {stored} stored; statuses {statuses:?}",
+        all.len() + 21,
+        elapsed.as_secs_f64()
+    );
+    assert!(all.len() >= 2000, "only {} cases", all.len());
+    // Nothing stored for a refusal: the batches are exactly the accepted uploads, one file
+    // each, all inside the data dir.
+    let mut batches = 0;
+    let mut before = None::<i64>;
+    loop {
+        let q = before.map_or(String::new(), |b| format!("&before={b}"));
+        let page: Value = http
+            .get(format!("{url}?limit=100{q}"))
+            .bearer_auth(KEY)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        batches += page["items"].as_array().unwrap().len();
+        match page["next_before"].as_i64() {
+            Some(b) => before = Some(b),
+            None => break,
+        }
+    }
+    assert_eq!(batches, stored, "stored batches vs accepted uploads");
+    assert_eq!(files_under(&data.join("afm")), stored, "files under afm/");
+    let outside: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name())
+        .collect();
+    assert_eq!(
+        outside,
+        vec![std::ffi::OsString::from("data")],
+        "files outside the data dir"
+    );
+    // Still alive and answering.
+    let h = http.get(format!("{base}/healthz")).send().await.unwrap();
+    assert_eq!(h.status(), StatusCode::OK);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lan_facing_daemon_asks_for_the_key_on_reads_and_limits_failed_attempts() {
+    let dir = tempfile::tempdir().unwrap();
+    // 0.0.0.0: read_only_open "auto" means closed. Connect through loopback all the same.
+    let d = spawn(
+        &dir.path().join("data"),
+        "0.0.0.0:0",
+        &[("GONIO_API__AUTH_FAILURES_PER_MINUTE", "5")],
+    );
+    let http = client();
+    let base = format!("http://{}", d.addr);
+    for path in [
+        "/api/v1/jobs",
+        "/api/v1/instrument",
+        "/metrics",
+        "/api/v1/samples",
+    ] {
+        let r = http
+            .get(format!("{base}{path}"))
+            .bearer_auth(KEY)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::OK, "{path} with the key");
+    }
+    assert_eq!(
+        http.get(format!("{base}/healthz"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        StatusCode::OK,
+        "the health check stays open"
+    );
+    for path in ["/api/v1/jobs", "/metrics", "/api/v1/instrument"] {
+        let r = http.get(format!("{base}{path}")).send().await.unwrap();
+        assert_eq!(r.status(), StatusCode::UNAUTHORIZED, "{path} without a key");
+    }
+    // 3 failures so far; two more wrong keys reach the limit of 5 …
+    for _ in 0..2 {
+        let r = http
+            .get(format!("{base}/api/v1/jobs"))
+            .bearer_auth("wrong-key-000000")
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
+    }
+    // … after which this address is refused, even with the right key, until the minute ends.
+    let r = http
+        .get(format!("{base}/api/v1/jobs"))
+        .bearer_auth(KEY)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::TOO_MANY_REQUESTS);
+    let retry: u64 = r.headers()["retry-after"]
+        .to_str()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!((1..=60).contains(&retry), "Retry-After {retry}");
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["error"]["code"], "too_many_requests");
+    // The schema documents it.
+    let doc: Value = http
+        .get(format!("{base}/api/openapi.json"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap_or(Value::Null);
+    if doc.is_object() {
+        assert!(doc["paths"]["/api/v1/jobs"]["get"]["responses"]["429"].is_object());
+    }
+}
+
+#[test]
+fn a_generated_key_goes_to_its_0600_file_and_never_to_stdout() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let d = spawn(&data, "127.0.0.1:0", &[("GONIO_API__KEYS", "")]);
+    // The lines printed after the address (the key line among them).
+    std::thread::sleep(Duration::from_millis(500));
+    let printed: Vec<String> = d.stdout.try_iter().collect();
+    let key_file = data.join("api-key");
+    let key = std::fs::read_to_string(&key_file)
+        .unwrap()
+        .trim()
+        .to_string();
+    assert!(key.len() >= 32, "generated key {key:?}");
+    use std::os::unix::fs::PermissionsExt;
+    let mode = std::fs::metadata(&key_file).unwrap().permissions().mode() & 0o777;
+    assert_eq!(mode, 0o600, "key file mode {mode:o}");
+    let all = printed.join("\n");
+    assert!(!all.contains(&key), "the key was printed: {all}");
+    assert!(
+        all.contains("api-key"),
+        "the key file's path is printed: {all}"
+    );
+}
+
+#[test]
+fn serve_notifies_ready_watchdog_and_stopping_over_a_fake_notify_socket() {
+    use std::os::unix::net::UnixDatagram;
+    let dir = tempfile::tempdir().unwrap();
+    let sock = dir.path().join("notify.sock");
+    let manager = UnixDatagram::bind(&sock).unwrap();
+    manager
+        .set_read_timeout(Some(Duration::from_secs(60)))
+        .unwrap();
+    let mut cmd = gonio();
+    cmd.args(["serve", "--sim", "--listen", "127.0.0.1:0", "--data-dir"])
+        .arg(dir.path().join("data"))
+        .env("GONIO_API__KEYS", format!("[\"{KEY}\"]"))
+        .env("GONIO_LOG", "warn")
+        .env("NOTIFY_SOCKET", &sock)
+        // 400 ms: a ping every 200 ms.
+        .env("WATCHDOG_USEC", "400000")
+        .env_remove("WATCHDOG_PID")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null());
+    let child = cmd.spawn().unwrap();
+    let mut d = Daemon {
+        child,
+        addr: String::new(),
+        stdout: std::sync::mpsc::channel().1,
+    };
+    let mut buf = [0u8; 256];
+    let mut recv = || {
+        let n = manager
+            .recv(&mut buf)
+            .expect("a notify message within 60 s");
+        String::from_utf8_lossy(&buf[..n]).into_owned()
+    };
+    assert_eq!(recv(), "READY=1");
+    let t0 = Instant::now();
+    for _ in 0..5 {
+        assert_eq!(recv(), "WATCHDOG=1");
+    }
+    // Five pings at 200 ms intervals: about a second, well under the 400 ms × 5 limit.
+    assert!(t0.elapsed() < Duration::from_secs(10), "{:?}", t0.elapsed());
+    nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(d.child.id() as i32),
+        nix::sys::signal::Signal::SIGTERM,
+    )
+    .unwrap();
+    loop {
+        let m = recv();
+        if m == "STOPPING=1" {
+            break;
+        }
+        assert_eq!(m, "WATCHDOG=1");
+    }
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while d.child.try_wait().unwrap().is_none() {
+        assert!(Instant::now() < deadline, "did not exit after SIGTERM");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn backup_while_running_restores_to_a_daemon_that_answers_the_same() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let d = spawn(&data, "127.0.0.1:0", &[]);
+    let http = client();
+    let base = format!("http://{}", d.addr);
+    for i in 0..20 {
+        let r = http
+            .post(format!("{base}/api/v1/samples"))
+            .bearer_auth(KEY)
+            .json(&json!({"name": format!("sample {i}"), "material": "Al"}))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::CREATED);
+    }
+    // A sweep runs (writing points) while the backup is taken.
+    let r = http
+        .post(format!("{base}/api/v1/sweeps"))
+        .bearer_auth(KEY)
+        .json(&json!({"sample_id": 1, "plan": {"theta_l_deg": [-40.0, -30.0, -20.0, -10.0], "settle_s": 0.0}}))
+        .send()
+        .await
+        .unwrap();
+    assert!(r.status().is_success(), "{}", r.text().await.unwrap());
+    let dest = dir.path().join("backup.sqlite");
+    let out = tokio::task::spawn_blocking({
+        let (data, dest) = (data.clone(), dest.clone());
+        move || {
+            gonio()
+                .args(["backup", "--data-dir"])
+                .arg(&data)
+                .arg(&dest)
+                .output()
+                .unwrap()
+        }
+    })
+    .await
+    .unwrap();
+    assert!(
+        out.status.success(),
+        "gonio backup: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // A second run refuses to overwrite without --force.
+    let again = gonio()
+        .args(["backup", "--data-dir"])
+        .arg(&data)
+        .arg(&dest)
+        .output()
+        .unwrap();
+    assert!(!again.status.success());
+    // Restore: a fresh data dir holding only the copy, served by a second daemon.
+    let restored = dir.path().join("restored");
+    std::fs::create_dir_all(&restored).unwrap();
+    std::fs::copy(&dest, restored.join("gonio.sqlite")).unwrap();
+    let d2 = spawn(&restored, "127.0.0.1:0", &[]);
+    let base2 = format!("http://{}", d2.addr);
+    let get = |b: String| {
+        let http = http.clone();
+        async move {
+            http.get(b)
+                .bearer_auth(KEY)
+                .send()
+                .await
+                .unwrap()
+                .json::<Value>()
+                .await
+                .unwrap()
+        }
+    };
+    let a = get(format!("{base}/api/v1/samples?limit=100")).await;
+    let b = get(format!("{base2}/api/v1/samples?limit=100")).await;
+    assert_eq!(a["items"].as_array().unwrap().len(), 20);
+    assert_eq!(a, b, "samples in the restored copy");
+    // The sweep's points in the copy are a prefix of the live ones (the copy is a snapshot),
+    // each step once.
+    let live = get(format!("{base}/api/v1/sweeps/1/points")).await;
+    let copy = get(format!("{base2}/api/v1/sweeps/1/points")).await;
+    let steps = |v: &Value| -> Vec<i64> {
+        v["items"]
+            .as_array()
+            .or_else(|| v.as_array())
+            .map(|a| a.iter().filter_map(|p| p["step_index"].as_i64()).collect())
+            .unwrap_or_default()
+    };
+    let (l, c) = (steps(&live), steps(&copy));
+    assert!(
+        c.len() <= l.len() && l.starts_with(&c),
+        "copy {c:?} vs live {l:?}"
+    );
+}
