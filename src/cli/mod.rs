@@ -4,12 +4,14 @@
 
 pub mod backup;
 pub mod bench;
+pub mod formats;
 pub mod hdr;
 pub mod inspect;
 pub mod motor;
 pub mod notify;
 pub mod predict;
 pub mod serve;
+pub mod synth;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -34,6 +36,8 @@ pub enum Command {
     Predict(predict::PredictArgs),
     /// Show the detected format and the channels of an AFM file.
     Inspect(inspect::InspectArgs),
+    /// List the AFM and profilometer file formats gonio reads.
+    Formats(formats::FormatsArgs),
     /// Bench commands for the TDC001 rotation stage: identify, home, move, status, stop.
     Motor(motor::MotorArgs),
     /// Run the TDC001 emulator on a pseudo-terminal and print its path.
@@ -46,6 +50,8 @@ pub enum Command {
     Bench(bench::BenchArgs),
     /// Write a consistent copy of the database (safe while the service runs).
     Backup(backup::BackupArgs),
+    /// Synthetic height maps (random surfaces, flake paint) and simulated AFM scans, as .gsf.
+    Synth(synth::SynthArgs),
 }
 
 /// Runs one parsed command line; errors are printed to stderr and give exit code 2.
@@ -53,12 +59,14 @@ pub fn run(cli: Cli) -> ExitCode {
     let result = match cli.command {
         Command::Predict(a) => predict::run(a),
         Command::Inspect(a) => inspect::run(a),
+        Command::Formats(a) => formats::run(a),
         Command::Motor(a) => motor::run(a),
         Command::EmulateMotor(a) => motor::run_emulator(a),
         Command::Hdr(a) => hdr::run(a),
         Command::Serve(a) => serve::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Backup(a) => backup::run(a),
+        Command::Synth(a) => synth::run(a),
     };
     result.unwrap_or_else(|e| {
         eprintln!("error: {e:#}");
