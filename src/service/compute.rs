@@ -253,7 +253,7 @@ mod tests {
             names.iter().all(|n| n.starts_with("gonio-compute-")),
             "{names:?}"
         );
-        assert_eq!(pool.install(|| rayon::current_num_threads()), 2);
+        assert_eq!(pool.install(rayon::current_num_threads), 2);
         #[cfg(target_os = "linux")]
         {
             let base = thread_nice().unwrap();

@@ -68,20 +68,24 @@ fn spawn(data_dir: &Path, listen: &str, env: &[(&str, &str)]) -> Daemon {
             let _ = tx.send(line);
         }
     });
+    // Owned at once, so a failed start still kills the child (Drop).
+    let mut d = Daemon {
+        child,
+        addr: String::new(),
+        stdout: rx,
+    };
     let deadline = Instant::now() + Duration::from_secs(60);
     let mut lines = Vec::new();
     loop {
         let left = deadline.saturating_duration_since(Instant::now());
-        let line = rx
+        let line = d
+            .stdout
             .recv_timeout(left)
             .unwrap_or_else(|_| panic!("no address line within 60 s; stdout: {lines:?}"));
         if let Some(a) = line.strip_prefix("gonio listening on http://") {
             let port = a.trim().rsplit(':').next().unwrap().to_string();
-            return Daemon {
-                child,
-                addr: format!("127.0.0.1:{port}"),
-                stdout: rx,
-            };
+            d.addr = format!("127.0.0.1:{port}");
+            return d;
         }
         lines.push(line);
     }
