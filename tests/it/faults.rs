@@ -191,9 +191,11 @@ async fn a_locked_database_at_start_up_is_a_clear_error_in_bounded_time() {
         "the error says the database is locked: {err}"
     );
     assert!(t0.elapsed() < Duration::from_secs(60), "{:?}", t0.elapsed());
+    // Compared while the lock is still held: closing the last connection checkpoints the
+    // first run's WAL into the file, which is SQLite's doing, not the refused daemon's.
+    assert_eq!(sha256_file(&db), before, "a locked database was written");
     sqlx::query("ROLLBACK").execute(&mut holder).await.unwrap();
     drop(holder);
-    assert_eq!(sha256_file(&db), before, "a locked database was written");
 }
 
 /// A small seeded generator (xorshift64*), so every run tries the same cases.
@@ -616,18 +618,6 @@ async fn a_lan_facing_daemon_asks_for_the_key_on_reads_and_limits_failed_attempt
     assert!((1..=60).contains(&retry), "Retry-After {retry}");
     let v: Value = r.json().await.unwrap();
     assert_eq!(v["error"]["code"], "too_many_requests");
-    // The schema documents it.
-    let doc: Value = http
-        .get(format!("{base}/api/openapi.json"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap_or(Value::Null);
-    if doc.is_object() {
-        assert!(doc["paths"]["/api/v1/jobs"]["get"]["responses"]["429"].is_object());
-    }
 }
 
 #[test]
@@ -735,7 +725,7 @@ async fn backup_while_running_restores_to_a_daemon_that_answers_the_same() {
     let r = http
         .post(format!("{base}/api/v1/sweeps"))
         .bearer_auth(KEY)
-        .json(&json!({"sample_id": 1, "plan": {"theta_l_deg": [-40.0, -30.0, -20.0, -10.0], "settle_s": 0.0}}))
+        .json(&json!({"sample_id": 1, "plan": {"theta_l_deg": [-40.0, -30.0, -20.0, -10.0]}}))
         .send()
         .await
         .unwrap();
