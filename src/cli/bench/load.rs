@@ -245,7 +245,7 @@ fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode
         azimuth_deg: 0.0,
         batch: "bench".into(),
     }];
-    let (sets, _) = load(&inputs, None)?;
+    let (sets, _) = load(&inputs, None, &crate::cli::predict::TermProgress::new())?;
     let req = PredictRequest {
         method: Method::Macf,
         theta_v: THETA_V_DEG.to_radians(),
@@ -253,6 +253,7 @@ fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode
         wavelength: 0.5,
         index: Complex64::new(0.8126, 6.0481),
         azimuths: vec![0.0],
+        accuracy: Default::default(),
     };
     let mut global = Vec::new();
     for _ in 0..b.repeat.max(1) {
