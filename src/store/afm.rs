@@ -63,7 +63,13 @@ impl Store {
     /// transaction; on any failure the files written so far are removed again.
     pub async fn afm_batch_insert(&self, b: NewAfmBatch) -> Result<AfmBatch> {
         let now = now_ms();
-        let stamp = format!("afm/{}/{now}-{}", b.sample_id, std::process::id());
+        // A per-process sequence number too: two uploads to one sample in the same millisecond
+        // (concurrent clients) must not share a directory, or the second overwrites the
+        // first's files and a failure of one would delete the other's (the fault suite
+        // uploads four at a time).
+        static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let seq = SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let stamp = format!("afm/{}/{now}-{}-{seq}", b.sample_id, std::process::id());
         let mut written = Vec::new();
         let result = async {
             let mut paths = Vec::new();
