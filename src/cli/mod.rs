@@ -2,11 +2,13 @@
 //! returning the process exit code. `src/main.rs` only parses and dispatches. This is the one
 //! library module that uses `anyhow`: it is the binary's edge.
 
+pub mod backup;
 pub mod bench;
 pub mod formats;
 pub mod hdr;
 pub mod inspect;
 pub mod motor;
+pub mod notify;
 pub mod predict;
 pub mod serve;
 pub mod synth;
@@ -46,6 +48,8 @@ pub enum Command {
     Serve(serve::ServeArgs),
     /// Benchmarks whose numbers go into BENCHMARKS.md.
     Bench(bench::BenchArgs),
+    /// Write a consistent copy of the database (safe while the service runs).
+    Backup(backup::BackupArgs),
     /// Synthetic height maps (random surfaces, flake paint) and simulated AFM scans, as .gsf.
     Synth(synth::SynthArgs),
 }
@@ -61,6 +65,7 @@ pub fn run(cli: Cli) -> ExitCode {
         Command::Hdr(a) => hdr::run(a),
         Command::Serve(a) => serve::run(a),
         Command::Bench(a) => bench::run(a),
+        Command::Backup(a) => backup::run(a),
         Command::Synth(a) => synth::run(a),
     };
     result.unwrap_or_else(|e| {
