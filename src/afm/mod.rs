@@ -33,6 +33,7 @@ pub mod mi;
 pub mod nanoscope;
 pub mod nid;
 pub mod npy;
+pub mod opd;
 pub mod opdx;
 pub mod park;
 pub mod plu;
@@ -171,6 +172,7 @@ pub fn parse_as(format: Format, bytes: &[u8]) -> Result<Vec<Channel>, Malformed>
         Format::Jpk => jpk::parse(bytes)?,
         Format::SensofarPlu => plu::parse(bytes)?,
         Format::DektakOpdx => opdx::parse(bytes)?,
+        Format::WykoOpd => opd::parse(bytes)?,
         Format::Bcr => bcr::parse(bytes)?,
         Format::DigitalSurf => sur::parse(bytes)?,
         Format::MolecularImaging => mi::parse(bytes)?,
@@ -226,6 +228,7 @@ pub fn detect(file_name: &str, bytes: &[u8]) -> Option<Format> {
         (Format::DigitalSurf, sur::detect),
         (Format::Bcr, bcr::detect),
         (Format::DektakOpdx, opdx::detect),
+        (Format::WykoOpd, opd::detect),
         (Format::Jpk, jpk::detect),
         // A header without a magic number: tried after every format that has one.
         (Format::SensofarPlu, plu::detect),
@@ -266,6 +269,7 @@ mod tests {
             (sur::tests::file(), Format::DigitalSurf),
             (bcr::tests::bcrf_unicode(), Format::Bcr),
             (opdx::tests::profile(), Format::DektakOpdx),
+            (opd::tests::file(), Format::WykoOpd),
             (plu::tests::file(), Format::SensofarPlu),
             (jpk::tests::file(), Format::Jpk),
         ];

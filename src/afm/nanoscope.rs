@@ -190,7 +190,18 @@ fn parse_z_scale(value: &str) -> Option<(Option<String>, f64, String)> {
         rest = r.trim_start();
     }
     if let Some(r) = rest.strip_prefix('(') {
-        rest = r.split_once(')')?.1.trim_start();
+        // The soft-scale note may itself hold parentheses (`(0.0000000075 log(Arb)/LSB)` in
+        // PeakForce files): skip to the bracket that balances the opening one.
+        let mut depth = 1usize;
+        let end = r.char_indices().find_map(|(i, ch)| {
+            match ch {
+                '(' => depth += 1,
+                ')' => depth -= 1,
+                _ => {}
+            }
+            (depth == 0).then_some(i)
+        })?;
+        rest = r[end + 1..].trim_start();
     }
     let mut parts = rest.split_whitespace();
     let hard: f64 = parts.next()?.parse().ok().filter(|v: &f64| v.is_finite())?;
@@ -257,6 +268,28 @@ fn sensitivity(
             Malformed::at_line(e.line, format!("sensitivity `{}` is not a number", e.value))
         })?;
     Ok((v, parts.collect::<Vec<_>>().join(" ")))
+}
+
+/// The name of an image from its `Image Data` value, `S [ZSensor] "Height Sensor"`: the
+/// bracketed internal name, else (PeakForce files write `S [] "Peak Force Error"`) the quoted
+/// title, else (4.x writes `Image Data: Height`) the bare value.
+fn image_name(value: &str) -> Option<String> {
+    let value = value.trim();
+    let bracket = value
+        .split_once('[')
+        .and_then(|(_, r)| r.split_once(']'))
+        .map(|(n, _)| n.trim());
+    let quoted = value
+        .split_once('"')
+        .and_then(|(_, r)| r.rsplit_once('"'))
+        .map(|(n, _)| n.trim());
+    [bracket, quoted]
+        .into_iter()
+        .flatten()
+        .find(|n| !n.is_empty())
+        .or(Some(value).filter(|v| !v.contains(['[', '"'])))
+        .filter(|n| !n.is_empty())
+        .map(str::to_string)
 }
 
 /// Counts to physical values for one image: the factor per count and the unit.
@@ -427,16 +460,7 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<Channel>, Malformed> {
             .or_else(|| s.get("@Image Data"))
             .or_else(|| s.get("Image Data"));
         let name = name_entry
-            .and_then(|e| {
-                e.value
-                    .split_once('[')
-                    .and_then(|(_, r)| r.split_once(']'))
-                    .map(|(n, _)| n.trim().to_string())
-            })
-            .or_else(|| {
-                name_entry.map(|e| e.value.trim_matches(|c| c == '"' || c == ' ').to_string())
-            })
-            .filter(|n| !n.is_empty())
+            .and_then(|e| image_name(&e.value))
             .unwrap_or_else(|| format!("Image {}", channels.len()));
         let (per_count, unit) = z_scaling(&img, &sections, bpp, &name)?;
         let raw = &bytes[offset..offset + need];
@@ -509,6 +533,33 @@ mod tests {
             b.extend_from_slice(&v.to_le_bytes());
         }
         b
+    }
+
+    #[test]
+    fn image_names_come_from_brackets_then_quotes_then_the_value() {
+        assert_eq!(
+            image_name("S [ZSensor] \"Height Sensor\"").unwrap(),
+            "ZSensor"
+        );
+        assert_eq!(
+            image_name("S [] \"Peak Force Error\"").unwrap(),
+            "Peak Force Error"
+        );
+        assert_eq!(image_name("Height").unwrap(), "Height");
+        assert_eq!(image_name("S [] \"\""), None);
+    }
+
+    #[test]
+    fn z_scale_note_may_hold_parentheses() {
+        // As PeakForce QNM writes its log-stiffness channel.
+        let (sens, hard, unit) = parse_z_scale(
+            "V [Sens. LogStiffnessSens] (0.00000000745058 log(Arb)/LSB) 32.00000 log(Arb)",
+        )
+        .unwrap();
+        assert_eq!(sens.as_deref(), Some("LogStiffnessSens"));
+        assert_eq!(hard, 32.0);
+        assert_eq!(unit, "log(Arb)");
+        assert!(parse_z_scale("V [Sens. X] (0.1 log(Arb/LSB) 32.0 V").is_none());
     }
 
     #[test]

@@ -40,11 +40,12 @@ pub enum Format {
     DektakOpdx,
     SensofarPlu,
     Jpk,
+    WykoOpd,
 }
 
 impl Format {
     /// Every format, in the order detection tries them.
-    pub const ALL: [Format; 18] = [
+    pub const ALL: [Format; 19] = [
         Format::GwyddionSimpleField,
         Format::GwyddionNative,
         Format::X3p,
@@ -56,6 +57,7 @@ impl Format {
         Format::DigitalSurf,
         Format::Bcr,
         Format::DektakOpdx,
+        Format::WykoOpd,
         Format::SensofarPlu,
         Format::Jpk,
         Format::IgorBinaryWave,
@@ -192,6 +194,12 @@ impl Format {
                     &["jpk"],
                     "TIFF whose first directory has JPK tags 0x8000 and 0x8042",
                     "SurfaceTopography 1.27.1 on AFMReader's sample_0.jpk",
+                ),
+                Format::WykoOpd => (
+                    "Wyko / Bruker Vision OPD",
+                    &["opd"],
+                    "block `Directory` after the two-byte prelude",
+                    "SurfaceTopography 1.27.1 on opd-1.opd (116 missing points)",
                 ),
             };
         FormatInfo {

@@ -15,33 +15,46 @@ fn data_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/afm")
 }
 
-/// The sample file of an EXPECTED entry: committed here, or found in `$GONIO_AFM_EXTERNAL`.
-/// `None` (with a message) when an external file is not available.
+/// The sample file of an EXPECTED entry: committed here, or found in one of the folders that
+/// `$GONIO_AFM_EXTERNAL` lists (a path list, `:`-separated on Unix, so the files of several
+/// sources can sit in their own folders; CI points it at the resources of a pinned PyPI
+/// package). `None` (with a message) when an external file is not available.
 fn sample(e: &Value) -> Option<PathBuf> {
     let file = e["file"].as_str().unwrap();
     let Some(ext) = e.get("external") else {
         return Some(data_dir().join(file));
     };
-    let from = format!(
-        "{} {} at {}",
-        ext["repository"].as_str().unwrap(),
-        ext["path"].as_str().unwrap(),
-        ext["commit"].as_str().unwrap()
-    );
-    let Some(dir) = std::env::var_os("GONIO_AFM_EXTERNAL") else {
+    let from = match ext.get("package").and_then(Value::as_str) {
+        Some(package) => format!("{}, or {package}", source(ext)),
+        None => source(ext),
+    };
+    let Some(dirs) = std::env::var_os("GONIO_AFM_EXTERNAL") else {
         eprintln!("skipped {file}: set GONIO_AFM_EXTERNAL to a folder holding it ({from})");
         return None;
     };
-    let path = PathBuf::from(dir).join(file);
-    let len = std::fs::metadata(&path).map(|m| m.len()).ok();
-    if len != ext["bytes"].as_u64() {
+    let found = std::env::split_paths(&dirs)
+        .map(|dir| dir.join(file))
+        .find(|path| std::fs::metadata(path).map(|m| m.len()).ok() == ext["bytes"].as_u64());
+    if found.is_none() {
         eprintln!(
             "skipped {file}: not in GONIO_AFM_EXTERNAL with {} bytes ({from})",
             ext["bytes"]
         );
-        return None;
     }
-    Some(path)
+    found
+}
+
+/// Where an external file comes from: repository, path and, when recorded, commit.
+fn source(ext: &Value) -> String {
+    let mut s = format!(
+        "{} {}",
+        ext["repository"].as_str().unwrap(),
+        ext["path"].as_str().unwrap()
+    );
+    if let Some(commit) = ext.get("commit").and_then(Value::as_str) {
+        s += &format!(" at {commit}");
+    }
+    s
 }
 
 /// Every EXPECTED entry whose file is available, with its path.
@@ -189,7 +202,10 @@ fn check_file(file: &str) {
         // Files may hold one name twice (trace and retrace both `Height`): take them in order.
         let k = (0..scan.channels.len())
             .find(|&k| !matched[k] && scan.channels[k].name == name)
-            .unwrap_or_else(|| panic!("{file}: no channel `{name}`"));
+            .unwrap_or_else(|| {
+                let names: Vec<_> = scan.channels.iter().map(|c| c.name.as_str()).collect();
+                panic!("{file}: no channel `{name}` among {names:?}")
+            });
         check_channel(file, &scan.channels[k], e);
         matched[k] = true;
     }
@@ -299,6 +315,11 @@ fn expected_bcrf_unicode_float() {
 }
 
 #[test]
+fn expected_wyko_opd_with_missing_points() {
+    check_file("opd-1.opd");
+}
+
+#[test]
 fn expected_dektak_opdx_line_scan() {
     check_file("opdx-3.opdx");
 }
@@ -311,6 +332,32 @@ fn expected_sensofar_plu() {
 #[test]
 fn expected_jpk_image_scan() {
     check_file("sample_0.jpk");
+}
+
+#[test]
+fn expected_nanoscope_spm_peakforce_eight_channels_from_afmreader() {
+    check_file("sample_0.spm");
+}
+
+#[test]
+fn expected_gwyddion_gwy_from_afmreader() {
+    check_file("sample_0.gwy");
+}
+
+#[test]
+fn expected_igor_ibw_from_afmreader() {
+    check_file("sample_0.ibw");
+}
+
+#[test]
+fn expected_wsxm_stp_from_afmreader() {
+    check_file("sample_0.stp");
+}
+
+#[test]
+fn expected_wsxm_um_scale_pair_from_afmreader() {
+    check_file("sample_1_um_scale.top");
+    check_file("sample_1_um_scale.stp");
 }
 
 #[test]
@@ -335,9 +382,16 @@ fn every_shared_file_is_checked() {
         "mi-1.mi",
         "sur-2.sur",
         "bcrf-1.bcrf",
+        "opd-1.opd",
         "opdx-3.opdx",
         "plu-1.plu",
         "sample_0.jpk",
+        "sample_0.spm",
+        "sample_0.gwy",
+        "sample_0.ibw",
+        "sample_0.stp",
+        "sample_1_um_scale.top",
+        "sample_1_um_scale.stp",
     ];
     for e in expected() {
         assert!(
