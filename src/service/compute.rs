@@ -37,6 +37,7 @@ impl PredictionParams {
             wavelength: self.wavelength_um,
             index: Complex64::new(self.index[0], self.index[1]),
             azimuths: self.azimuths_deg.iter().map(|a| a.to_radians()).collect(),
+            accuracy: Default::default(),
         };
         self.physics.apply(&mut req);
         req
@@ -55,6 +56,7 @@ pub fn curves_of(p: &Prediction) -> PredictedCurves {
                 intensity: c.intensity.clone(),
                 diffuse: c.diffuse.clone(),
                 coherent: c.coherent.clone(),
+                intensity_std: c.intensity_std.clone(),
             })
             .collect(),
     }

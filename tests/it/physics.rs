@@ -28,6 +28,7 @@ fn request(theta_l: Vec<f64>, index: Complex64) -> PredictRequest {
         wavelength: 0.5,
         index,
         azimuths: vec![0.0],
+        accuracy: Default::default(),
     }
 }
 
@@ -362,7 +363,7 @@ fn cli_predicts_from_gsf_files_exactly_as_the_library_does() {
         gonio(&["predict", "--theta-l", "-60:10:0.5", "--material", "al", f]);
     assert!(status.success(), "{stderr}");
     let (header, rows) = parse_csv(&stdout);
-    assert_eq!(header, "theta_l_deg,intensity");
+    assert_eq!(header, "theta_l_deg,intensity,intensity_std");
     assert_eq!(rows.len(), 141);
     assert_eq!((rows[0][0], rows[140][0]), (-60.0, 10.0));
     // Same pipeline in-process: read back (f32 on disk), one batch tilt, predict.
@@ -430,13 +431,14 @@ fn cli_writes_components_per_azimuth_and_a_report() {
     let (header, rows) = parse_csv(&std::fs::read_to_string(&out).unwrap());
     assert_eq!(
         header,
-        "theta_l_deg,intensity_az0,diffuse_az0,coherent_az0,intensity_az90,diffuse_az90,coherent_az90"
+        "theta_l_deg,intensity_az0,intensity_az0_std,diffuse_az0,coherent_az0,intensity_az90,intensity_az90_std,diffuse_az90,coherent_az90"
     );
     assert_eq!(rows.len(), 31);
     for r in &rows {
         assert!(r.iter().all(|v| v.is_finite()));
         for az in 0..2 {
-            let (i, d, c) = (r[1 + 3 * az], r[2 + 3 * az], r[3 + 3 * az]);
+            let (i, s, d, c) = (r[1 + 4 * az], r[2 + 4 * az], r[3 + 4 * az], r[4 + 4 * az]);
+            assert!(s.is_finite() && s >= 0.0, "std {s} of {i}");
             assert!(
                 (i - d - c).abs() <= 1e-7 * i.abs(),
                 "intensity = diffuse + coherent"
@@ -466,6 +468,26 @@ fn cli_writes_components_per_azimuth_and_a_report() {
     }
     assert!(json["timings"]["total_s"].as_f64().unwrap() > 0.0);
     assert!(json["warnings"].is_array());
+    // The error estimate and what was left out, as the report contract says.
+    assert!(
+        json["error"]["total"].as_f64().unwrap() > 0.0,
+        "{}",
+        json["error"]
+    );
+    assert!(json["error"]["statistical"].as_f64().is_some());
+    assert!(
+        json["left_out"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|l| l["what"] == "modulated_lines")
+    );
+    assert!(json["settings"]["lines"].as_u64().unwrap() > 0);
+    assert!(
+        json["batches"][0]["stats"]["lines_total"]
+            .as_u64()
+            .is_some()
+    );
 }
 
 #[test]
@@ -513,5 +535,94 @@ fn two_measured_azimuths_of_an_isotropic_surface_interpolate_to_the_series() {
     for c in &p.curves {
         let e = nrmse(&c.intensity, &want);
         assert!(e <= 0.03, "azimuth {}°: NRMSE {e}", c.azimuth.to_degrees());
+    }
+}
+
+// ---- the error estimate ----
+
+/// The ±2σ jackknife band holds the truth at ≥ 90 % of the angles where Φ is above 1 % of
+/// its peak. Sizes: 64 lines of 2048 points over 40 um (σ = 0.2, T = 2, g ≈ 21 at specular)
+/// keep the statistical error (~2–4 % of the peak per angle) well above the estimator's
+/// systematic error (window, bandlimit and lag sampling, < 0.5 %), so the band is tested
+/// rather than the bias; four seeds × ~100 angles make the coverage a pooled statistic whose
+/// sampling spread (angles are correlated: ~20 independent lobes per seed) stays a few points
+/// around the nominal ~94 % of a 16-block jackknife.
+#[test]
+fn jackknife_band_covers_the_series() {
+    let (sigma, t) = (0.2, 2.0);
+    let (lines, points, length) = (64, 2048, 40.0);
+    let (mut inside, mut counted) = (0usize, 0usize);
+    for seed in [101, 202, 303, 404] {
+        let set = surface(Acf::Gaussian, sigma, t, lines, points, length, seed);
+        let p = predict(&[set], &request(sweep(), AL)).unwrap();
+        let want = gaussian_truth(&p, sigma, t, length);
+        let peak = want.iter().cloned().fold(0.0, f64::max);
+        let c = &p.curves[0];
+        let std = c
+            .intensity_std
+            .as_ref()
+            .expect("a standard error per angle");
+        let (mut i_seed, mut n_seed) = (0, 0);
+        for ((got, w), s) in c.intensity.iter().zip(&want).zip(std) {
+            if *w > 0.01 * peak {
+                n_seed += 1;
+                i_seed += usize::from((got - w).abs() <= 2.0 * s);
+            }
+        }
+        eprintln!(
+            "seed {seed}: {i_seed}/{n_seed} inside ±2σ; statistical {:.4}, total {:.4}, NRMSE {:.4}",
+            p.report.error.statistical.unwrap_or(f64::NAN),
+            p.report.error.total,
+            nrmse(&c.intensity, &want)
+        );
+        inside += i_seed;
+        counted += n_seed;
+    }
+    let coverage = inside as f64 / counted as f64;
+    eprintln!("coverage {coverage:.3} over {counted} angles");
+    assert!(coverage >= 0.9, "coverage {coverage}");
+}
+
+/// The estimated error tracks the actual one: on a larger scan the reported total is within
+/// a factor of three of the NRMSE against the series, and the report names its parts.
+#[test]
+fn estimated_error_tracks_the_actual_error() {
+    let (sigma, t) = (0.25, 2.5);
+    let (lines, points, length) = (256, 4096, 80.0);
+    let set = surface(Acf::Gaussian, sigma, t, lines, points, length, 505);
+    let mut req = request(sweep(), AL);
+    for acc in [
+        gonio::physics::Accuracy::default(),
+        gonio::physics::Accuracy::exact(),
+    ] {
+        req.accuracy = acc;
+        let p = predict(std::slice::from_ref(&set), &req).unwrap();
+        let want = gaussian_truth(&p, sigma, t, length);
+        let actual = nrmse(&p.curves[0].intensity, &want);
+        let e = &p.report.error;
+        eprintln!(
+            "exact {}: actual {actual:.4}, estimated {:.4} ({:?}), stride {}, {:.3} s",
+            req.accuracy.exact,
+            e.total,
+            e.discretisation
+                .iter()
+                .map(|d| (d.what.clone(), d.error))
+                .collect::<Vec<_>>(),
+            p.report.settings.as_ref().unwrap().stride,
+            p.report.timings.total_s
+        );
+        assert!(e.statistical.is_some());
+        assert!(e.discretisation.iter().any(|d| d.what == "lag_sampling"));
+        assert!(
+            e.total > actual / 3.0 && e.total < actual * 3.0,
+            "estimated {} vs actual {actual}",
+            e.total
+        );
+        assert!(
+            p.report
+                .left_out
+                .iter()
+                .any(|l| l.what == "modulated_lines")
+        );
     }
 }
