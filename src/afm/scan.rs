@@ -109,13 +109,13 @@ impl Format {
                     "Bruker/DI NanoScope",
                     &["spm", "000", "di", "001"],
                     "first line `\\*File list` (or `\\*EC File list`, `?*File list`)",
-                    "SurfaceTopography 1.27.1 on di-1.di (7.2), di-2.di (5.31), di-3.di (9.1), di-4.di (5.12), di-5.di (10.0); 4.x by unit test",
+                    "SurfaceTopography 1.27.1 on di-1.di (7.2), di-2.di (5.31), di-3.di (9.1), di-4.di (5.12), di-5.di (10.0) and AFMReader's sample_0.spm (PeakForce QNM); 4.x by unit test",
                 ),
                 Format::IgorBinaryWave => (
                     "Igor binary wave (Asylum Research)",
                     &["ibw"],
                     "version 5 in the first two bytes and a consistent wave header",
-                    "SurfaceTopography 1.27.1 on spot_1-1000nm.ibw",
+                    "SurfaceTopography 1.27.1 on spot_1-1000nm.ibw and AFMReader's sample_0.ibw",
                 ),
                 Format::NanosurfNid => (
                     "Nanosurf NID",
@@ -133,7 +133,7 @@ impl Format {
                     "Gwyddion native",
                     &["gwy"],
                     "magic `GWYP`",
-                    "unit tests on files built to the format description",
+                    "SurfaceTopography 1.27.1 on AFMReader's sample_0.gwy; unit tests on files built to the format description",
                 ),
                 Format::X3p => (
                     "ISO 25178-72 X3P",
@@ -145,7 +145,7 @@ impl Format {
                     "WSxM",
                     &["top", "stp", "f.top", "b.top", "ch1", "cur"],
                     "first lines `WSxM file copyright …` and `SxM Image file`",
-                    "SurfaceTopography 1.27.1 on top-1.top, stp-1.stp and AFMReader's sample_0.top",
+                    "SurfaceTopography 1.27.1 on top-1.top, stp-1.stp and AFMReader's sample_0.top, sample_0.stp, sample_1_um_scale.top, sample_1_um_scale.stp",
                 ),
                 Format::NumPy => (
                     "NumPy array",
