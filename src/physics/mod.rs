@@ -13,6 +13,7 @@ pub mod fresnel;
 pub mod geometry;
 pub mod macf;
 pub mod material;
+pub mod microfacet;
 pub mod mpsd;
 pub mod predict;
 pub mod profile;
