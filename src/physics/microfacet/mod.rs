@@ -590,3 +590,157 @@ pub fn fit(
     })
 }
 
+#[cfg(test)]
+mod scratch;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::physics::synth;
+
+    fn gaussian_set(lines: usize, points: usize, length: f64, sigma: f64, t: f64) -> ProfileSet {
+        let z = synth::gaussian_profiles(sigma, t, lines, points, length, 3);
+        ProfileSet::new("g", 0.0, "b", length / points as f64, &z).unwrap()
+    }
+
+    #[test]
+    fn degenerate_inputs_are_errors_not_nan() {
+        let p = Params::default();
+        // One profile.
+        let one = gaussian_set(1, 1024, 20.0, 0.25, 1.5);
+        let err = fit(&[one], 0.5, 0.7, 0.95, &p).unwrap_err();
+        assert!(
+            matches!(err, MicrofacetError::TooFewLines { lines: 1, .. }),
+            "{err}"
+        );
+        assert!(err.to_string().contains("at least 8 profiles"), "{err}");
+        // Constant profiles.
+        let flat = ProfileSet::new("flat", 0.0, "b", 0.02, &vec![vec![0.3; 1024]; 16]).unwrap();
+        let err = fit(&[flat], 0.5, 0.7, 0.95, &p).unwrap_err();
+        assert!(
+            matches!(err, MicrofacetError::ConstantProfiles { .. }),
+            "{err}"
+        );
+        // Smooth at the wavelength scale (σ = 1 nm): no facets to fit.
+        let smooth = gaussian_set(32, 1024, 20.0, 0.001, 1.5);
+        let err = fit(&[smooth], 0.5, 0.7, 0.95, &p).unwrap_err();
+        assert!(matches!(err, MicrofacetError::TooSmooth), "{err}");
+        // Tiny windows: facets larger than the window allows, then a window shorter than the
+        // surface's correlation — ramps with Gaussian-quantile slopes, whose MACF
+        // r(d) ≈ exp(−(q σ_s d)²/2) still decays smoothly at half the 5 um window.
+        let tiny = gaussian_set(32, 128, 2.0, 0.25, 2.0);
+        let err = fit(&[tiny.clone()], 0.5, 0.7, 0.95, &p).unwrap_err();
+        assert!(
+            matches!(err, MicrofacetError::FacetTooLarge { .. }),
+            "{err}"
+        );
+        let (points, dx) = (256, 5.0 / 256.0);
+        let ramps: Vec<Vec<f64>> = (0..256)
+            .map(|j| {
+                let q = (j as f64 + 0.5) / 256.0;
+                // Quantile of N(0, 1) by bisection on erf.
+                let (mut lo, mut hi) = (-6.0, 6.0);
+                for _ in 0..60 {
+                    let mid = 0.5 * (lo + hi);
+                    if 0.5 * (1.0 + libm::erf(mid / 2.0_f64.sqrt())) < q {
+                        lo = mid
+                    } else {
+                        hi = mid
+                    }
+                }
+                (0..points).map(|i| 0.017 * lo * i as f64 * dx).collect()
+            })
+            .collect();
+        let ramps = ProfileSet::new("ramps", 0.0, "b", dx, &ramps).unwrap();
+        let small = Params {
+            r_max: Choice::Value(1.0),
+            ..Params::default()
+        };
+        let err = fit(&[ramps], 0.5, 0.7, 0.95, &small).unwrap_err();
+        assert!(
+            matches!(err, MicrofacetError::WindowTooShort { .. }),
+            "{err}"
+        );
+        assert!(err.to_string().contains("longer scans"), "{err}");
+        // Parameters out of range name their field.
+        let bad = Params {
+            n_shape: 0,
+            ..Params::default()
+        };
+        let err = fit(&[tiny.clone()], 0.5, 0.7, 0.95, &bad).unwrap_err();
+        assert!(err.to_string().contains("n_shape"), "{err}");
+        let bad = Params {
+            r_max: Choice::Value(0.3),
+            ..Params::default()
+        };
+        assert!(
+            fit(&[tiny.clone()], 0.5, 0.7, 0.95, &bad)
+                .unwrap_err()
+                .to_string()
+                .contains("r_max")
+        );
+        let bad = Params {
+            kappa_s: Choice::Value(f64::NAN),
+            ..Params::default()
+        };
+        assert!(
+            fit(&[tiny], 0.5, 0.7, 0.95, &bad)
+                .unwrap_err()
+                .to_string()
+                .contains("kappa_s")
+        );
+    }
+
+    #[test]
+    fn a_small_rough_fit_is_finite_and_reports_what_it_did() {
+        let set = gaussian_set(64, 1024, 20.0, 0.25, 1.5);
+        let p = Params {
+            n_shape: 6,
+            n_slant: 8,
+            r_max: Choice::Value(2.0),
+            facet_distribution: true,
+            ..Params::default()
+        };
+        let f = fit(&[set], 0.5, 0.7, 0.95, &p).unwrap();
+        let r = &f.report;
+        assert_eq!(r.dictionary.elements, 6 * (1 + 7 * 2));
+        assert_eq!(r.fit_hz.len(), 8);
+        assert_eq!(r.residuals.len(), 8);
+        assert!(r.condition_number.is_finite() && r.condition_number >= 1.0);
+        assert!(r.residuals.iter().all(|x| x.relative_residual.is_finite()));
+        assert_eq!(
+            r.facet_distribution.as_ref().map(Vec::len),
+            Some(r.dictionary.elements)
+        );
+        // The diffuse fraction of a rough surface is ~1 (|E[m]|² ≈ 0).
+        assert!((r.model_sum_rule - 1.0).abs() < 0.1, "{}", r.model_sum_rule);
+        for hz in [0.7, 0.8, 0.95] {
+            for u in [0.0, 3.0, -7.0] {
+                assert!(f.model.diffuse(hz, [u, 0.0]).is_finite());
+            }
+            assert!(f.coherent.at(hz).is_finite());
+        }
+        let json = serde_json::to_string(r).unwrap();
+        assert!(json.contains("\"condition_number\"") && json.contains("\"kappa_s\""));
+    }
+
+    #[test]
+    fn coherent_curve_interpolates_gaussian_log_c_exactly() {
+        // ln c = −a hz² for a Gaussian height distribution: exact between and beyond nodes.
+        let a = 3.0;
+        let hz = vec![0.6, 0.8, 1.0];
+        let c: Vec<f64> = hz.iter().map(|h: &f64| (-a * h * h).exp()).collect();
+        let curve = CoherentCurve { hz, c };
+        for h in [0.5, 0.65, 0.9, 1.0] {
+            assert!(
+                (curve.at(h) / (-a * h * h).exp() - 1.0).abs() < 1e-12,
+                "{h}"
+            );
+        }
+        let zero = CoherentCurve {
+            hz: vec![0.6, 1.0],
+            c: vec![0.2, 0.0],
+        };
+        assert!((zero.at(0.8) - 0.2 * (1.0 - (0.64 - 0.36) / 0.64)).abs() < 1e-12);
+    }
+}
