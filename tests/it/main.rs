@@ -3,6 +3,7 @@
 
 mod afm;
 mod camera;
+mod microfacet;
 mod motor;
 mod physics;
 mod server;

@@ -27,6 +27,7 @@ pub mod model;
 pub mod params;
 pub mod projection;
 mod quad;
+pub(crate) mod route;
 
 pub use dictionary::Dictionary;
 pub use model::{FacetWeight, Model};
@@ -591,9 +592,6 @@ pub fn fit(
 }
 
 #[cfg(test)]
-mod scratch;
-
-#[cfg(test)]
 mod tests {
     use super::*;
     use crate::physics::synth;
@@ -629,7 +627,7 @@ mod tests {
         // surface's correlation — ramps with Gaussian-quantile slopes, whose MACF
         // r(d) ≈ exp(−(q σ_s d)²/2) still decays smoothly at half the 5 um window.
         let tiny = gaussian_set(32, 128, 2.0, 0.25, 2.0);
-        let err = fit(&[tiny.clone()], 0.5, 0.7, 0.95, &p).unwrap_err();
+        let err = fit(std::slice::from_ref(&tiny), 0.5, 0.7, 0.95, &p).unwrap_err();
         assert!(
             matches!(err, MicrofacetError::FacetTooLarge { .. }),
             "{err}"
@@ -667,14 +665,14 @@ mod tests {
             n_shape: 0,
             ..Params::default()
         };
-        let err = fit(&[tiny.clone()], 0.5, 0.7, 0.95, &bad).unwrap_err();
+        let err = fit(std::slice::from_ref(&tiny), 0.5, 0.7, 0.95, &bad).unwrap_err();
         assert!(err.to_string().contains("n_shape"), "{err}");
         let bad = Params {
             r_max: Choice::Value(0.3),
             ..Params::default()
         };
         assert!(
-            fit(&[tiny.clone()], 0.5, 0.7, 0.95, &bad)
+            fit(std::slice::from_ref(&tiny), 0.5, 0.7, 0.95, &bad)
                 .unwrap_err()
                 .to_string()
                 .contains("r_max")

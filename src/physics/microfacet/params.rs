@@ -2,18 +2,56 @@
 //! validation. Lengths in um.
 
 use super::MicrofacetError;
-use serde::Serialize;
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
-/// A value the user fixes, or the automatic choice from the profiles alone (§7.3).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
-#[serde(rename_all = "lowercase")]
+/// A value the user fixes, or the automatic choice from the profiles alone (§7.3). In JSON and
+/// on the command line: a number or `"auto"`.
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Choice {
     Auto,
     Value(f64),
 }
 
+impl std::str::FromStr for Choice {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let s = s.trim();
+        if s.eq_ignore_ascii_case("auto") {
+            return Ok(Choice::Auto);
+        }
+        match s.parse::<f64>() {
+            Ok(v) if v.is_finite() => Ok(Choice::Value(v)),
+            _ => Err(format!("{s:?} is neither a number nor \"auto\"")),
+        }
+    }
+}
+
+impl Serialize for Choice {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        match self {
+            Choice::Auto => s.serialize_str("auto"),
+            Choice::Value(v) => s.serialize_f64(*v),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for Choice {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Repr {
+            Number(f64),
+            Text(String),
+        }
+        match Repr::deserialize(d)? {
+            Repr::Number(v) => Ok(Choice::Value(v)),
+            Repr::Text(t) => t.parse().map_err(serde::de::Error::custom),
+        }
+    }
+}
+
 /// Which half-vector heights the coefficients are fitted at (§7.2.2).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum FitHz {
     /// `n_hz` values evenly spaced over the hz range the request needs (within (0, 1]): the
@@ -26,8 +64,10 @@ pub enum FitHz {
     Unit,
 }
 
-/// Every knob of the route (thesis §7.1–7.3, §8.5.2).
-#[derive(Clone, Debug, PartialEq, Serialize)]
+/// Every knob of the route (thesis §7.1–7.3, §8.5.2). In JSON every field is optional
+/// (missing ones take the defaults) and unknown fields are refused.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct Params {
     /// Smoothness weight κs (Eq. 7.5, 7.7), dimensionless in this implementation's scaling
     /// (see [`super::fit`]); default the thesis's 5·10³.

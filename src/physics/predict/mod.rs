@@ -54,6 +54,7 @@ pub fn predict(sets: &[ProfileSet], req: &PredictRequest) -> Result<Prediction, 
     }
     match req.method {
         Method::Macf => predict_macf(sets, req, true),
+        Method::Microfacet => crate::physics::microfacet::route::predict(sets, req),
     }
 }
 
@@ -104,6 +105,7 @@ pub(crate) fn predict_macf(
         profiles: sets.iter().map(ProfilesUsed::from).collect(),
         hz: macf.hz_reports,
         mpsd_sampling: spectra.sampling,
+        microfacet: None,
         warnings,
         timings: StageTimings {
             geometry_s: t_geometry,
@@ -137,6 +139,7 @@ mod tests {
             wavelength: 0.5,
             index: Complex64::new(0.8126, 6.0481),
             azimuths: vec![0.0],
+            microfacet: Default::default(),
         }
     }
 

@@ -5,6 +5,7 @@
 use super::request::Method;
 use super::sampling::MpsdSampling;
 use crate::physics::ProfileSet;
+use crate::physics::microfacet::MicrofacetReport;
 use crate::physics::mpsd::PhaseSampling;
 use serde::Serialize;
 
@@ -46,6 +47,9 @@ pub struct PredictionReport {
     pub hz: Vec<HzReport>,
     /// How the 1D MPSDs for those hz were obtained.
     pub mpsd_sampling: MpsdSampling,
+    /// What the microfacet route chose and measured (that route only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub microfacet: Option<MicrofacetReport>,
     pub warnings: Vec<String>,
     pub timings: StageTimings,
 }

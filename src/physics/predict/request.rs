@@ -3,6 +3,7 @@
 
 use crate::physics::ProfileError;
 use crate::physics::material::MaterialError;
+use crate::physics::microfacet::{self, MicrofacetError};
 use num_complex::Complex64;
 use serde::{Deserialize, Serialize};
 use std::f64::consts::FRAC_PI_2;
@@ -19,6 +20,8 @@ pub enum Method {
     /// Modulated autocorrelation with circumferential interpolation (thesis ch. 8).
     #[default]
     Macf,
+    /// Shaped microfacets fitted by dictionary least squares (thesis ch. 6–7).
+    Microfacet,
 }
 
 /// What to predict. Angles in rad, wavelength in um.
@@ -35,6 +38,8 @@ pub struct PredictRequest {
     pub index: Complex64,
     /// Sample azimuths φ of the plane of incidence, rad; one curve each.
     pub azimuths: Vec<f64>,
+    /// Knobs of the microfacet route (ignored by the others).
+    pub microfacet: microfacet::Params,
 }
 
 /// Why a prediction cannot be made.
@@ -69,6 +74,8 @@ pub enum PhysicsError {
     Profile(#[from] ProfileError),
     #[error(transparent)]
     Material(#[from] MaterialError),
+    #[error(transparent)]
+    Microfacet(#[from] MicrofacetError),
 }
 
 /// Checks the request's numbers before any work: every route relies on them being finite and
@@ -114,6 +121,9 @@ pub(crate) fn validate(req: &PredictRequest) -> Result<(), PhysicsError> {
     }
     if let Some(a) = req.azimuths.iter().find(|a| !a.is_finite()) {
         return bad("azimuths", format!("contains {a}"));
+    }
+    if req.method == Method::Microfacet {
+        req.microfacet.validate(req.wavelength)?;
     }
     Ok(())
 }
