@@ -3,8 +3,8 @@
 
 use super::plot::{PlotFormat, PlotSpec, Series, render};
 use super::{ApiError, ApiResult, AppState};
-use crate::physics::Method;
 use crate::physics::material;
+use crate::physics::{Method, microfacet};
 use crate::queue::compute::PredictionParams;
 use crate::queue::{Job, JobSpec};
 use crate::store::calibrations::{Calibration, NewCalibration};
@@ -32,10 +32,15 @@ pub struct AngleRange {
 #[serde(deny_unknown_fields)]
 pub struct PredictionCreate {
     pub sample_id: i64,
-    /// "macf" (default).
+    /// "macf" (default) or "microfacet".
     #[serde(default)]
     #[schema(value_type = String)]
     pub method: Method,
+    /// Knobs of the microfacet route, each optional (the `gonio predict` flags with `_` for
+    /// `-`: kappa_s, kappa_a, r_max — numbers or "auto" —, n_alpha, n_shape, n_slant,
+    /// freq_cutoff, n_hz, fit_hz, nonneg, bandlimited, facet_distribution).
+    #[schema(value_type = Option<Object>)]
+    pub microfacet: Option<microfacet::Params>,
     /// Camera angle; default from `[sweep] theta_v_deg`.
     pub theta_v_deg: Option<f64>,
     /// Explicit θl list …
@@ -144,6 +149,15 @@ pub async fn predictions_create(
             )
         }
     };
+    if let Some(p) = &b.microfacet {
+        if b.method != Method::Microfacet {
+            return Err(ApiError::bad(
+                "microfacet parameters apply to \"method\": \"microfacet\" only",
+            ));
+        }
+        p.validate(wavelength_um)
+            .map_err(|e| ApiError::bad(format!("microfacet: {e}")))?;
+    }
     let azimuths_deg = b.azimuths_deg.unwrap_or_else(|| vec![0.0]);
     if azimuths_deg.is_empty() || azimuths_deg.iter().any(|a| !a.is_finite()) {
         return Err(ApiError::bad(
@@ -177,6 +191,7 @@ pub async fn predictions_create(
         index: [index.re, index.im],
         material: material_name,
         azimuths_deg,
+        microfacet: b.microfacet,
     };
     let method = serde_json::to_value(params.method)
         .ok()

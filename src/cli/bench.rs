@@ -5,6 +5,9 @@
 //! evaluation), runs the NumPy peer (`--python`, `--peer`) on the same files and compares the
 //! curves, and times the raw FFTs alone (same count and size, same two-core pattern) to show
 //! how close the pipeline comes to raw FFT throughput. Build with `--release`.
+//! `gonio bench microfacet` ([`microfacet`]) times the microfacet route's fit per stage.
+
+pub mod microfacet;
 
 use super::predict::{InputSpec, load, parse_sweep};
 use crate::afm::{self, Channel};
@@ -28,6 +31,9 @@ pub struct BenchArgs {
 pub enum BenchWhat {
     /// `gonio predict` against the NumPy peer and against raw FFT throughput.
     Predict(PredictBench),
+    /// Wall time of the microfacet fit per stage (16 × 16 × 2 dictionary, 8 hz, 512 bins,
+    /// two profile directions by default).
+    Microfacet(microfacet::MicrofacetBench),
 }
 
 #[derive(Debug, Args)]
@@ -64,6 +70,7 @@ pub struct PredictBench {
 pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
     match args.what {
         BenchWhat::Predict(b) => bench_predict(b),
+        BenchWhat::Microfacet(b) => microfacet::run(b),
     }
 }
 
@@ -128,6 +135,7 @@ fn run_gonio(paths: &[PathBuf], theta_l_deg: &[f64], repeat: usize) -> anyhow::R
         wavelength: WAVELENGTH,
         index: INDEX,
         azimuths: vec![0.0],
+        microfacet: Default::default(),
     };
     let mut best: Option<GonioRun> = None;
     for _ in 0..repeat.max(1) {

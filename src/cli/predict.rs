@@ -1,4 +1,5 @@
-//! `gonio predict`: in-plane reflectance Φ(θl) from AFM files (MACF route).
+//! `gonio predict`: in-plane reflectance Φ(θl) from AFM files (MACF or microfacet route;
+//! [`MicrofacetArgs`] holds the latter's flags).
 //!
 //! Flow: parse `FILE[@AZIMUTH_DEG[:BATCH]]` inputs → open each file (`afm::open`), take its
 //! height channel as a [`ProfileSet`] → remove one tilt per batch (`afm::batch::remove_tilt`;
@@ -6,6 +7,7 @@
 //! CSV on stdout or `--out`, JSON report on `--report`. Progress and warnings on stderr.
 
 use crate::afm::{self, ChannelSelector};
+use crate::physics::microfacet::{self, Choice, FitHz};
 use crate::physics::{self, Method, PredictRequest, ProfileSet, material};
 use anyhow::{Context, bail};
 use clap::{Args, ValueEnum};
@@ -19,6 +21,8 @@ use std::process::ExitCode;
 pub enum MethodArg {
     /// Modulated autocorrelation, circumferential interpolation (thesis ch. 8).
     Macf,
+    /// Shaped microfacets fitted by dictionary least squares (thesis ch. 6–7).
+    Microfacet,
 }
 
 #[derive(Debug, Args)]
@@ -57,9 +61,111 @@ pub struct PredictArgs {
     /// Height channel by name or 0-based index (default: the topography channel).
     #[arg(long)]
     pub channel: Option<String>,
+    #[command(flatten)]
+    pub microfacet: Box<MicrofacetArgs>,
     /// AFM files, each optionally FILE@AZIMUTH_DEG or FILE@AZIMUTH_DEG:BATCH.
     #[arg(required = true, value_name = "FILE[@AZIMUTH_DEG[:BATCH]]")]
     pub files: Vec<String>,
+}
+
+/// Knobs of `--method microfacet` (thesis §7.1–7.3, §8.5.2); unset ones take the thesis
+/// defaults of [`microfacet::Params`].
+#[derive(Debug, Default, Args)]
+#[command(next_help_heading = "Microfacet route (--method microfacet)")]
+pub struct MicrofacetArgs {
+    /// Smoothness weight κs (Eq. 7.5), or `auto` (stabilising window of the peak, §7.3.2)
+    /// [default: 5000].
+    #[arg(long, value_name = "NUMBER|auto")]
+    pub kappa_s: Option<Choice>,
+    /// Anisotropy weight κa (Eq. 7.6) [default: 0].
+    #[arg(long)]
+    pub kappa_a: Option<f64>,
+    /// Largest facet radius r_max, um, or `auto` (half the longest straight segment of the
+    /// profiles, §7.3.3) [default: 3].
+    #[arg(long, value_name = "UM|auto")]
+    pub r_max: Option<Choice>,
+    /// Azimuthal hats N_α (1: isotropic) [default: 2].
+    #[arg(long)]
+    pub n_alpha: Option<usize>,
+    /// Disk radii N_Ω [default: 16].
+    #[arg(long)]
+    pub n_shape: Option<usize>,
+    /// Slant angles N_θ [default: 16].
+    #[arg(long)]
+    pub n_slant: Option<usize>,
+    /// Frequency bins per direction: |n| < N at ω_n = 2πn/W [default: 256].
+    #[arg(long)]
+    pub freq_cutoff: Option<usize>,
+    /// hz values fitted jointly [default: 8].
+    #[arg(long)]
+    pub n_hz: Option<usize>,
+    /// Where the fitted hz lie: `span` (over the hz the angles need) or `unit` (i/n_hz, the
+    /// thesis) [default: span].
+    #[arg(long, value_enum)]
+    pub fit_hz: Option<FitHzArg>,
+    /// Non-negative coefficients (Lawson–Hanson).
+    #[arg(long)]
+    pub nonneg: bool,
+    /// Fit the MACF-bandlimited projections (§8.5.2); works with --kappa-s 0.
+    #[arg(long)]
+    pub bandlimited: bool,
+    /// Put the fitted facet distribution (weights by radius, slant, azimuth) in --report.
+    #[arg(long)]
+    pub facet_distribution: bool,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum FitHzArg {
+    Span,
+    Unit,
+}
+
+impl MicrofacetArgs {
+    /// Flags the user gave, by name (to refuse them with another method).
+    pub fn given(&self) -> Vec<&'static str> {
+        let mut v = Vec::new();
+        let mut flag = |set: bool, name| {
+            if set {
+                v.push(name)
+            }
+        };
+        flag(self.kappa_s.is_some(), "--kappa-s");
+        flag(self.kappa_a.is_some(), "--kappa-a");
+        flag(self.r_max.is_some(), "--r-max");
+        flag(self.n_alpha.is_some(), "--n-alpha");
+        flag(self.n_shape.is_some(), "--n-shape");
+        flag(self.n_slant.is_some(), "--n-slant");
+        flag(self.freq_cutoff.is_some(), "--freq-cutoff");
+        flag(self.n_hz.is_some(), "--n-hz");
+        flag(self.fit_hz.is_some(), "--fit-hz");
+        flag(self.nonneg, "--nonneg");
+        flag(self.bandlimited, "--bandlimited");
+        flag(self.facet_distribution, "--facet-distribution");
+        v
+    }
+
+    /// The route's parameters: the defaults with every given flag applied.
+    pub fn params(&self) -> microfacet::Params {
+        let d = microfacet::Params::default();
+        microfacet::Params {
+            kappa_s: self.kappa_s.unwrap_or(d.kappa_s),
+            kappa_a: self.kappa_a.unwrap_or(d.kappa_a),
+            r_max: self.r_max.unwrap_or(d.r_max),
+            n_alpha: self.n_alpha.unwrap_or(d.n_alpha),
+            n_shape: self.n_shape.unwrap_or(d.n_shape),
+            n_slant: self.n_slant.unwrap_or(d.n_slant),
+            freq_cutoff: self.freq_cutoff.unwrap_or(d.freq_cutoff),
+            n_hz: self.n_hz.unwrap_or(d.n_hz),
+            fit_hz: match self.fit_hz {
+                Some(FitHzArg::Span) => FitHz::Span,
+                Some(FitHzArg::Unit) => FitHz::Unit,
+                None => d.fit_hz,
+            },
+            nonneg: self.nonneg,
+            bandlimited: self.bandlimited,
+            facet_distribution: self.facet_distribution,
+        }
+    }
 }
 
 /// One input as the user wrote it.
@@ -254,19 +360,30 @@ pub fn run(args: PredictArgs) -> anyhow::Result<ExitCode> {
         })
         .collect::<anyhow::Result<_>>()?;
     let channel = args.channel.as_deref().map(selector);
+    let method = match args.method {
+        MethodArg::Macf => Method::Macf,
+        MethodArg::Microfacet => Method::Microfacet,
+    };
+    let given = args.microfacet.given();
+    if method != Method::Microfacet && !given.is_empty() {
+        bail!(
+            "{} appl{} to --method microfacet only",
+            given.join(", "),
+            if given.len() == 1 { "ies" } else { "y" }
+        );
+    }
 
     let t0 = std::time::Instant::now();
     let (sets, batches) = load(&inputs, channel.as_ref())?;
     let read_and_tilt = t0.elapsed().as_secs_f64();
     let req = PredictRequest {
-        method: match args.method {
-            MethodArg::Macf => Method::Macf,
-        },
+        method,
         theta_v: args.theta_v.to_radians(),
         theta_l: theta_l_deg.iter().map(|d| d.to_radians()).collect(),
         wavelength: args.wavelength,
         index,
         azimuths,
+        microfacet: args.microfacet.params(),
     };
     eprintln!(
         "predicting {} angle(s) × {} azimuth(s) from {} line(s), index {}",

@@ -4,7 +4,7 @@
 
 use super::worker::Runner;
 use super::{Control, ControlRx, Job, JobOutcome, JobSpec};
-use crate::physics::{self, Method, PredictRequest, Prediction};
+use crate::physics::{self, Method, PredictRequest, Prediction, microfacet};
 use crate::store::predictions::{PredictedCurve, PredictedCurves};
 use crate::store::{Store, StoreError};
 use num_complex::Complex64;
@@ -23,6 +23,10 @@ pub struct PredictionParams {
     /// Where the index came from, when looked up by material name.
     pub material: Option<String>,
     pub azimuths_deg: Vec<f64>,
+    /// Knobs of the microfacet route (absent: its defaults; stored predictions of other
+    /// methods never have them).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub microfacet: Option<microfacet::Params>,
 }
 
 impl PredictionParams {
@@ -34,6 +38,7 @@ impl PredictionParams {
             wavelength: self.wavelength_um,
             index: Complex64::new(self.index[0], self.index[1]),
             azimuths: self.azimuths_deg.iter().map(|a| a.to_radians()).collect(),
+            microfacet: self.microfacet.clone().unwrap_or_default(),
         }
     }
 }
