@@ -5,5 +5,6 @@ mod afm;
 mod camera;
 mod microfacet;
 mod motor;
+mod peer;
 mod physics;
 mod server;
