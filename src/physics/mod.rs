@@ -11,6 +11,7 @@
 
 pub mod fresnel;
 pub mod geometry;
+pub mod heightfield;
 pub mod macf;
 pub mod material;
 pub mod microfacet;
@@ -20,6 +21,7 @@ pub mod profile;
 pub mod synth;
 pub mod truth;
 
+pub use heightfield::{Heightfield, HeightfieldError};
 pub use predict::{
     AzimuthCurve, HZ_MIN, Method, PhysicsError, PredictRequest, Prediction, PredictionReport,
     predict,
