@@ -33,6 +33,13 @@ pub struct PhysicsOptions {
     #[serde(default)]
     #[schema(value_type = String, example = "macf")]
     pub method: Method,
+    /// Discretisation knobs, as `gonio predict`'s flags: `lines`, `dx` ("auto", "native" or
+    /// um), `hz` (bound or "per-hz"), `padding`, `bandlimit` ("auto", "3um", "x1.5"),
+    /// `precision` ("auto", "f64", "f32"), `tolerance_pct`, `exact`, `error_blocks`. Absent
+    /// in rows stored before they existed: the defaults.
+    #[serde(default)]
+    #[schema(value_type = Object)]
+    pub accuracy: crate::physics::Accuracy,
     /// Knobs of the microfacet route (`"method": "microfacet"` only), each optional: the
     /// `gonio predict` flags with `_` for `-` (kappa_s and r_max take a number or "auto",
     /// kappa_a, n_alpha, n_shape, n_slant, freq_cutoff, n_hz, fit_hz "span"|"unit", nonneg,
@@ -56,6 +63,7 @@ impl PhysicsOptions {
     /// Puts these options into a physics request.
     pub fn apply(&self, req: &mut PredictRequest) {
         req.method = self.method;
+        req.accuracy = self.accuracy.clone();
         if let Some(p) = &self.microfacet {
             req.microfacet = p.clone();
         }

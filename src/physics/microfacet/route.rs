@@ -92,6 +92,7 @@ pub(crate) fn predict(
         macf_s: report.timings.total_s - report.timings.inputs_s,
         evaluate_s: t_evaluate,
         total_s: t_start.elapsed().as_secs_f64(),
+        ..StageTimings::default()
     };
     let report = PredictionReport {
         method: req.method,
@@ -110,6 +111,8 @@ pub(crate) fn predict(
         microfacet: Some(report),
         warnings,
         timings,
+        // The MACF route's discretisation settings and error estimate do not apply here.
+        ..PredictionReport::default()
     };
     Ok(Prediction {
         theta_l: geometry.angles.iter().map(|g| g.theta_l).collect(),

@@ -1,6 +1,7 @@
 //! What a prediction is asked for ([`PredictRequest`], [`Method`]), its validation, and why one
 //! cannot be made ([`PhysicsError`]). Angles in rad, wavelength in um.
 
+use super::accuracy::Accuracy;
 use crate::physics::ProfileError;
 use crate::physics::material::MaterialError;
 use crate::physics::microfacet::{self, MicrofacetError};
@@ -38,6 +39,8 @@ pub struct PredictRequest {
     pub index: Complex64,
     /// Sample azimuths φ of the plane of incidence, rad; one curve each.
     pub azimuths: Vec<f64>,
+    /// Discretisation knobs (default: automatic; [`Accuracy::exact`]: every shortcut off).
+    pub accuracy: Accuracy,
     /// Knobs of the microfacet route (ignored by the others).
     pub microfacet: microfacet::Params,
 }
@@ -125,5 +128,5 @@ pub(crate) fn validate(req: &PredictRequest) -> Result<(), PhysicsError> {
     if req.method == Method::Microfacet {
         req.microfacet.validate(req.wavelength)?;
     }
-    Ok(())
+    req.accuracy.validate()
 }
