@@ -6,6 +6,8 @@
 //! FFTs alone (same count and size, same two-core pattern) to show how close the pipeline comes
 //! to raw FFT throughput. Build with `--release`.
 //!
+//! `gonio bench load` ([`load`]) measures the API's responsiveness while predictions compute.
+//!
 //! The peer is the repo's own reference, `tests/peer/numpy_macf.py` (found through the crate's
 //! directory at build time), unless `--peer` names another script speaking the same contract:
 //! `PEER --theta-v DEG --theta-l=FROM:TO:STEP --wavelength UM --index N+Kj --out CSV FILE.gsf…`,
@@ -18,6 +20,8 @@ pub mod microfacet;
 
 pub mod accuracy;
 mod accuracy_plot;
+pub mod client;
+pub mod load;
 
 use super::predict::{InputSpec, load, parse_sweep};
 use crate::afm::{self, Channel};
@@ -46,6 +50,9 @@ pub enum BenchWhat {
     /// Wall time of the microfacet fit per stage (16 × 16 × 2 dictionary, 8 hz, 512 bins,
     /// two profile directions by default).
     Microfacet(microfacet::MicrofacetBench),
+    /// Status-request latency and throughput idle and while predictions run (the real daemon
+    /// as a child process), and the predictions' own time.
+    Load(load::LoadBench),
 }
 
 #[derive(Debug, Args)]
@@ -87,6 +94,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
         BenchWhat::Predict(b) => bench_predict(b),
         BenchWhat::Accuracy(b) => accuracy::run(b),
         BenchWhat::Microfacet(b) => microfacet::run(b),
+        BenchWhat::Load(b) => load::run(b),
     }
 }
 
