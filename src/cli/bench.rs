@@ -13,6 +13,10 @@
 //! `PEER --theta-v DEG --theta-l=FROM:TO:STEP --wavelength UM --index N+Kj --out CSV FILE.gsf…`,
 //! writing `theta_l_deg,intensity` rows. The interpreter is `--python`, else `GONIO_PYTHON`,
 //! else `python3`; it needs numpy and scipy.
+//!
+//! `gonio bench microfacet` ([`microfacet`]) times the microfacet route's fit per stage.
+
+pub mod microfacet;
 
 pub mod accuracy;
 mod accuracy_plot;
@@ -43,6 +47,9 @@ pub enum BenchWhat {
     Predict(PredictBench),
     /// Error against run time: the accuracy knobs on synthetic surfaces with known truth.
     Accuracy(accuracy::AccuracyBench),
+    /// Wall time of the microfacet fit per stage (16 × 16 × 2 dictionary, 8 hz, 512 bins,
+    /// two profile directions by default).
+    Microfacet(microfacet::MicrofacetBench),
     /// Status-request latency and throughput idle and while predictions run (the real daemon
     /// as a child process), and the predictions' own time.
     Load(load::LoadBench),
@@ -86,6 +93,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
     match args.what {
         BenchWhat::Predict(b) => bench_predict(b),
         BenchWhat::Accuracy(b) => accuracy::run(b),
+        BenchWhat::Microfacet(b) => microfacet::run(b),
         BenchWhat::Load(b) => load::run(b),
     }
 }
@@ -162,6 +170,7 @@ fn run_gonio(
         index: INDEX,
         azimuths: vec![0.0],
         accuracy,
+        microfacet: Default::default(),
     };
     let mut best: Option<GonioRun> = None;
     for _ in 0..repeat.max(1) {

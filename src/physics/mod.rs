@@ -14,6 +14,7 @@ pub mod geometry;
 pub mod heightfield;
 pub mod macf;
 pub mod material;
+pub mod microfacet;
 pub mod mpsd;
 pub mod predict;
 pub mod profile;

@@ -139,6 +139,7 @@ impl PredictionParams {
             index: Complex64::new(self.index[0], self.index[1]),
             azimuths: self.azimuths_deg.iter().map(|a| a.to_radians()).collect(),
             accuracy: Default::default(),
+            microfacet: Default::default(),
         };
         self.physics.apply(&mut req);
         req

@@ -10,7 +10,7 @@ use super::compute::PredictionParams;
 use super::lifecycle::NewPrediction;
 use super::plot::{PlotFormat, PlotSpec, Series, render};
 use super::{Page, Paged, Result, Service, ServiceError};
-use crate::physics::{Method, PredictRequest, material};
+use crate::physics::{Method, PredictRequest, material, microfacet};
 use crate::queue::Job;
 use crate::store::calibrations::{Calibration, NewCalibration};
 use crate::store::predictions::{CsvKind, PredictionRow, PredictionState};
@@ -40,6 +40,13 @@ pub struct PhysicsOptions {
     #[serde(default)]
     #[schema(value_type = Object)]
     pub accuracy: crate::physics::Accuracy,
+    /// Knobs of the microfacet route (`"method": "microfacet"` only), each optional: the
+    /// `gonio predict` flags with `_` for `-` (kappa_s and r_max take a number or "auto",
+    /// kappa_a, n_alpha, n_shape, n_slant, freq_cutoff, n_hz, fit_hz "span"|"unit", nonneg,
+    /// bandlimited, facet_distribution).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<Object>)]
+    pub microfacet: Option<microfacet::Params>,
 }
 
 impl PhysicsOptions {
@@ -48,14 +55,18 @@ impl PhysicsOptions {
     pub fn method_names() -> Vec<&'static str> {
         let name = |m: Method| match m {
             Method::Macf => "macf",
+            Method::Microfacet => "microfacet",
         };
-        vec![name(Method::Macf)]
+        vec![name(Method::Macf), name(Method::Microfacet)]
     }
 
     /// Puts these options into a physics request.
     pub fn apply(&self, req: &mut PredictRequest) {
         req.method = self.method;
         req.accuracy = self.accuracy.clone();
+        if let Some(p) = &self.microfacet {
+            req.microfacet = p.clone();
+        }
     }
 }
 
@@ -215,6 +226,16 @@ impl Service {
                 )
             }
         };
+        if let Some(p) = &b.physics.microfacet {
+            if b.physics.method != Method::Microfacet {
+                return Err(ServiceError::invalid(
+                    "physics.microfacet",
+                    "applies to \"method\": \"microfacet\" only",
+                ));
+            }
+            p.validate(wavelength_um)
+                .map_err(|e| ServiceError::invalid("physics.microfacet", e.to_string()))?;
+        }
         let azimuths_deg = b.azimuths_deg.unwrap_or_else(|| vec![0.0]);
         if azimuths_deg.is_empty()
             || azimuths_deg.len() > MAX_AZIMUTHS

@@ -4,6 +4,7 @@
 mod afm;
 mod camera;
 mod faults;
+mod microfacet;
 mod motor;
 mod peer;
 mod physics;

@@ -29,6 +29,7 @@ fn request(theta_l: Vec<f64>, index: Complex64) -> PredictRequest {
         index,
         azimuths: vec![0.0],
         accuracy: Default::default(),
+        microfacet: Default::default(),
     }
 }
 

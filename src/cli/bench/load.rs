@@ -254,6 +254,7 @@ fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode
         index: Complex64::new(0.8126, 6.0481),
         azimuths: vec![0.0],
         accuracy: Default::default(),
+        microfacet: Default::default(),
     };
     let mut global = Vec::new();
     for _ in 0..b.repeat.max(1) {

@@ -87,6 +87,7 @@ pub fn predict_observed(
     }
     match req.method {
         Method::Macf => predict_macf_observed(sets, req, progress),
+        Method::Microfacet => crate::physics::microfacet::route::predict(sets, req),
     }
 }
 
@@ -472,6 +473,7 @@ fn run_macf(
         settings: Some(settings),
         error,
         left_out,
+        microfacet: None,
         warnings,
         timings: StageTimings {
             geometry_s: t_geometry,
@@ -640,6 +642,7 @@ mod tests {
             index: Complex64::new(0.8126, 6.0481),
             azimuths: vec![0.0],
             accuracy: Accuracy::default(),
+            microfacet: Default::default(),
         }
     }
 

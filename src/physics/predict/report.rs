@@ -6,6 +6,7 @@ use super::accuracy::{ErrorEstimate, LeftOut, Settings};
 use super::request::Method;
 use super::sampling::MpsdSampling;
 use crate::physics::ProfileSet;
+use crate::physics::microfacet::MicrofacetReport;
 use crate::physics::mpsd::PhaseSampling;
 use serde::Serialize;
 
@@ -56,6 +57,9 @@ pub struct PredictionReport {
     pub error: ErrorEstimate,
     /// Each shortcut taken or term left out, with its estimated error and the time it saved.
     pub left_out: Vec<LeftOut>,
+    /// What the microfacet route chose and measured (that route only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub microfacet: Option<MicrofacetReport>,
     pub warnings: Vec<String>,
     pub timings: StageTimings,
 }
