@@ -12,6 +12,7 @@
 pub mod fresnel;
 pub mod geometry;
 pub mod heightfield;
+pub mod kirchhoff2d;
 pub mod macf;
 pub mod material;
 pub mod mpsd;
