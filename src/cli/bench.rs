@@ -12,6 +12,8 @@
 //! writing `theta_l_deg,intensity` rows. The interpreter is `--python`, else `GONIO_PYTHON`,
 //! else `python3`; it needs numpy and scipy.
 
+mod kirchhoff2d;
+
 use super::predict::{InputSpec, load, parse_sweep};
 use crate::afm::{self, Channel};
 use crate::physics::mpsd::{Plans, fft_len_for};
@@ -34,6 +36,8 @@ pub struct BenchArgs {
 pub enum BenchWhat {
     /// `gonio predict` against the NumPy peer and against raw FFT throughput.
     Predict(PredictBench),
+    /// `gonio kirchhoff2d` time per hz and peak memory on a synthetic map, and the bare FFTs.
+    Kirchhoff2d(kirchhoff2d::Kirchhoff2dBench),
 }
 
 #[derive(Debug, Args)]
@@ -73,6 +77,7 @@ pub struct PredictBench {
 pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
     match args.what {
         BenchWhat::Predict(b) => bench_predict(b),
+        BenchWhat::Kirchhoff2d(b) => kirchhoff2d::run(b),
     }
 }
 

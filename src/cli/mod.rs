@@ -6,6 +6,7 @@ pub mod bench;
 pub mod formats;
 pub mod hdr;
 pub mod inspect;
+pub mod kirchhoff2d;
 pub mod motor;
 pub mod predict;
 pub mod serve;
@@ -46,6 +47,8 @@ pub enum Command {
     Serve(serve::ServeArgs),
     /// Benchmarks whose numbers go into BENCHMARKS.md.
     Bench(bench::BenchArgs),
+    /// In-plane reflectance straight from 2D height maps (Stam's formula, thesis Eq. 3.28).
+    Kirchhoff2d(kirchhoff2d::Kirchhoff2dArgs),
     /// Synthetic height maps (random surfaces, flake paint) and simulated AFM scans, as .gsf.
     Synth(synth::SynthArgs),
 }
@@ -62,6 +65,7 @@ pub fn run(cli: Cli) -> ExitCode {
         Command::Serve(a) => serve::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Synth(a) => synth::run(a),
+        Command::Kirchhoff2d(a) => kirchhoff2d::run(a),
     };
     result.unwrap_or_else(|e| {
         eprintln!("error: {e:#}");
