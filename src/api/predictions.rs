@@ -88,6 +88,9 @@ pub struct CurveBody {
     pub intensity: Vec<f64>,
     pub diffuse: Vec<f64>,
     pub coherent: Vec<f64>,
+    /// Jackknife standard error of `intensity` (absent when it could not be estimated).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub intensity_std: Option<Vec<f64>>,
 }
 
 impl From<PredictedCurves> for CurvesBody {
@@ -102,6 +105,7 @@ impl From<PredictedCurves> for CurvesBody {
                     intensity: c.intensity,
                     diffuse: c.diffuse,
                     coherent: c.coherent,
+                    intensity_std: c.intensity_std,
                 })
                 .collect(),
         }

@@ -140,6 +140,7 @@ pub fn run(args: Kirchhoff2dArgs) -> anyhow::Result<ExitCode> {
         wavelength: args.wavelength,
         index,
         azimuths,
+        accuracy: Default::default(),
     };
     let opt = Kirchhoff2dOptions {
         window_um: args.window,
