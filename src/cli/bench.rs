@@ -6,6 +6,8 @@
 //! FFTs alone (same count and size, same two-core pattern) to show how close the pipeline comes
 //! to raw FFT throughput. Build with `--release`.
 //!
+//! `gonio bench load` ([`load`]) measures the API's responsiveness while predictions compute.
+//!
 //! The peer is the repo's own reference, `tests/peer/numpy_macf.py` (found through the crate's
 //! directory at build time), unless `--peer` names another script speaking the same contract:
 //! `PEER --theta-v DEG --theta-l=FROM:TO:STEP --wavelength UM --index N+Kj --out CSV FILE.gsf…`,
@@ -15,6 +17,8 @@
 pub mod accuracy;
 mod accuracy_plot;
 mod kirchhoff2d;
+pub mod client;
+pub mod load;
 
 use super::predict::{InputSpec, load, parse_sweep};
 use crate::afm::{self, Channel};
@@ -42,6 +46,9 @@ pub enum BenchWhat {
     Accuracy(accuracy::AccuracyBench),
     /// `gonio kirchhoff2d` time per hz and peak memory on a synthetic map, and the bare FFTs.
     Kirchhoff2d(kirchhoff2d::Kirchhoff2dBench),
+    /// Status-request latency and throughput idle and while predictions run (the real daemon
+    /// as a child process), and the predictions' own time.
+    Load(load::LoadBench),
 }
 
 #[derive(Debug, Args)]
@@ -83,6 +90,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
         BenchWhat::Predict(b) => bench_predict(b),
         BenchWhat::Accuracy(b) => accuracy::run(b),
         BenchWhat::Kirchhoff2d(b) => kirchhoff2d::run(b),
+        BenchWhat::Load(b) => load::run(b),
     }
 }
 

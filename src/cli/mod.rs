@@ -2,12 +2,14 @@
 //! returning the process exit code. `src/main.rs` only parses and dispatches. This is the one
 //! library module that uses `anyhow`: it is the binary's edge.
 
+pub mod backup;
 pub mod bench;
 pub mod formats;
 pub mod hdr;
 pub mod inspect;
 pub mod kirchhoff2d;
 pub mod motor;
+pub mod notify;
 pub mod predict;
 pub mod serve;
 pub mod synth;
@@ -49,6 +51,8 @@ pub enum Command {
     Bench(bench::BenchArgs),
     /// In-plane reflectance straight from 2D height maps (Stam's formula, thesis Eq. 3.28).
     Kirchhoff2d(kirchhoff2d::Kirchhoff2dArgs),
+    /// Write a consistent copy of the database (safe while the service runs).
+    Backup(backup::BackupArgs),
     /// Synthetic height maps (random surfaces, flake paint) and simulated AFM scans, as .gsf.
     Synth(synth::SynthArgs),
 }
@@ -64,6 +68,7 @@ pub fn run(cli: Cli) -> ExitCode {
         Command::Hdr(a) => hdr::run(a),
         Command::Serve(a) => serve::run(a),
         Command::Bench(a) => bench::run(a),
+        Command::Backup(a) => backup::run(a),
         Command::Synth(a) => synth::run(a),
         Command::Kirchhoff2d(a) => kirchhoff2d::run(a),
     };
