@@ -20,6 +20,7 @@ pub mod microfacet;
 
 pub mod accuracy;
 mod accuracy_plot;
+mod kirchhoff2d;
 pub mod client;
 pub mod load;
 
@@ -50,6 +51,8 @@ pub enum BenchWhat {
     /// Wall time of the microfacet fit per stage (16 × 16 × 2 dictionary, 8 hz, 512 bins,
     /// two profile directions by default).
     Microfacet(microfacet::MicrofacetBench),
+    /// `gonio kirchhoff2d` time per hz and peak memory on a synthetic map, and the bare FFTs.
+    Kirchhoff2d(kirchhoff2d::Kirchhoff2dBench),
     /// Status-request latency and throughput idle and while predictions run (the real daemon
     /// as a child process), and the predictions' own time.
     Load(load::LoadBench),
@@ -94,6 +97,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
         BenchWhat::Predict(b) => bench_predict(b),
         BenchWhat::Accuracy(b) => accuracy::run(b),
         BenchWhat::Microfacet(b) => microfacet::run(b),
+        BenchWhat::Kirchhoff2d(b) => kirchhoff2d::run(b),
         BenchWhat::Load(b) => load::run(b),
     }
 }
