@@ -20,8 +20,8 @@ pub mod microfacet;
 
 pub mod accuracy;
 mod accuracy_plot;
-mod kirchhoff2d;
 pub mod client;
+mod kirchhoff2d;
 pub mod load;
 
 use super::predict::{InputSpec, load, parse_sweep};

@@ -141,6 +141,7 @@ pub fn run(args: Kirchhoff2dArgs) -> anyhow::Result<ExitCode> {
         index,
         azimuths,
         accuracy: Default::default(),
+        microfacet: Default::default(),
     };
     let opt = Kirchhoff2dOptions {
         window_um: args.window,

@@ -864,6 +864,7 @@ mod tests {
             index: C::new(0.8126, 6.0481),
             azimuths: azimuths_deg.iter().map(|d| d.to_radians()).collect(),
             accuracy: Default::default(),
+            microfacet: Default::default(),
         }
     }
 

@@ -61,6 +61,7 @@ pub fn run(b: Kirchhoff2dBench) -> anyhow::Result<ExitCode> {
         index: Complex64::new(0.8126, 6.0481),
         azimuths: vec![0.0],
         accuracy: Default::default(),
+        microfacet: Default::default(),
     };
     let opt = Kirchhoff2dOptions {
         window_um: Some(b.window.unwrap_or(b.length)),
