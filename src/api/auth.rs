@@ -118,7 +118,11 @@ impl Keys {
         }
         let fails = self.fails.lock().unwrap_or_else(|p| p.into_inner());
         let (since, n) = fails.get(&ip)?;
-        let left = FAIL_WINDOW.checked_sub(now.duration_since(*since))?;
+        // The window is half-open: at its end nothing is left and the address is free again
+        // (record_failure starts a new window from that instant).
+        let left = FAIL_WINDOW
+            .checked_sub(now.duration_since(*since))
+            .filter(|d| !d.is_zero())?;
         (*n >= self.fail_limit).then(|| left.as_secs().max(1))
     }
 
