@@ -3,6 +3,7 @@
 
 mod afm;
 mod camera;
+mod contract;
 mod faults;
 mod microfacet;
 mod motor;

@@ -327,6 +327,13 @@ async fn sample_upload_sweep_predict_plot_and_calibrate_over_http() {
     assert!(nrmse < 0.05, "NRMSE {nrmse} ({cal})");
     assert!(peak_err.abs() < 0.05, "peak ratio error {peak_err} ({cal})");
     assert_eq!(cal["points"], angles.len());
+    let got = api
+        .get_json(&format!("/api/v1/calibrations/{}", cal["id"]))
+        .await;
+    assert_eq!(
+        got["g"], cal["g"],
+        "the stored calibration reads back: {got}"
+    );
     let cmp = api
         .get_json(&format!("/api/v1/predictions/{pid}/compare"))
         .await;
