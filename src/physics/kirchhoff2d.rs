@@ -116,18 +116,9 @@ pub enum Kirchhoff2dError {
     },
 }
 
-/// One curve: Φ(θl) at one sample azimuth, um² (G = 1).
-#[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct Kirchhoff2dCurve {
-    /// Sample azimuth φ, rad.
-    pub azimuth: f64,
-    /// diffuse + coherent.
-    pub intensity: Vec<f64>,
-    pub diffuse: Vec<f64>,
-    pub coherent: Vec<f64>,
-    /// Standard error of `intensity` from the spread across windows (`None` with one window).
-    pub intensity_std: Option<Vec<f64>>,
-}
+/// One azimuth's curve: the same type as the 1D routes' (`intensity_std` from the spread across
+/// windows, `None` with one window).
+pub type Kirchhoff2dCurve = super::predict::AzimuthCurve;
 
 /// Result of [`kirchhoff2d`].
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -551,62 +542,13 @@ impl Kirchhoff2dPrediction {
         components: bool,
         azimuth_labels_deg: &[String],
     ) -> std::io::Result<()> {
-        let labels: Vec<String> = if azimuth_labels_deg.len() == self.curves.len() {
-            azimuth_labels_deg.to_vec()
-        } else {
-            self.curves
-                .iter()
-                .map(|c| format_number(c.azimuth.to_degrees()))
-                .collect()
-        };
-        let single = self.curves.len() == 1;
-        let with_std = !self.curves.is_empty()
-            && self.curves.iter().all(|c| {
-                c.intensity_std
-                    .as_ref()
-                    .is_some_and(|s| s.len() == c.intensity.len())
-            });
-        let mut header = String::from("theta_l_deg");
-        for label in &labels {
-            let suffix = if single {
-                String::new()
-            } else {
-                format!("_az{label}")
-            };
-            header.push_str(&format!(",intensity{suffix}"));
-            if with_std {
-                header.push_str(&format!(",intensity{suffix}_std"));
-            }
-            if components {
-                header.push_str(&format!(",diffuse{suffix},coherent{suffix}"));
-            }
-        }
-        writeln!(w, "{header}")?;
-        for (i, t) in self.theta_l.iter().enumerate() {
-            let mut row = format_number(t.to_degrees());
-            for c in &self.curves {
-                row.push_str(&format!(",{:.8e}", c.intensity[i]));
-                if let (true, Some(std)) = (with_std, &c.intensity_std) {
-                    row.push_str(&format!(",{:.8e}", std[i]));
-                }
-                if components {
-                    row.push_str(&format!(",{:.8e},{:.8e}", c.diffuse[i], c.coherent[i]));
-                }
-            }
-            writeln!(w, "{row}")?;
-        }
-        Ok(())
-    }
-}
-
-/// Up to 6 decimals, trailing zeros dropped (the angle format of the CSV contract).
-fn format_number(v: f64) -> String {
-    let s = format!("{v:.6}");
-    let s = s.trim_end_matches('0').trim_end_matches('.');
-    if s == "-0" {
-        "0".to_string()
-    } else {
-        s.to_string()
+        super::predict::report::write_curves_csv(
+            w,
+            &self.theta_l,
+            &self.curves,
+            components,
+            azimuth_labels_deg,
+        )
     }
 }
 

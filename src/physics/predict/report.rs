@@ -128,52 +128,70 @@ impl Prediction {
         components: bool,
         azimuth_labels_deg: &[String],
     ) -> std::io::Result<()> {
-        let labels: Vec<String> = if azimuth_labels_deg.len() == self.curves.len() {
-            azimuth_labels_deg.to_vec()
+        write_curves_csv(
+            w,
+            &self.theta_l,
+            &self.curves,
+            components,
+            azimuth_labels_deg,
+        )
+    }
+}
+
+/// The CSV of the `gonio predict` contract for any route's curves (MACF, microfacet and
+/// `kirchhoff2d` write the same columns); see [`Prediction::write_csv`].
+pub(crate) fn write_curves_csv(
+    w: &mut impl std::io::Write,
+    theta_l: &[f64],
+    curves: &[AzimuthCurve],
+    components: bool,
+    azimuth_labels_deg: &[String],
+) -> std::io::Result<()> {
+    let labels: Vec<String> = if azimuth_labels_deg.len() == curves.len() {
+        azimuth_labels_deg.to_vec()
+    } else {
+        curves
+            .iter()
+            .map(|c| format_number(c.azimuth.to_degrees()))
+            .collect()
+    };
+    let single = curves.len() == 1;
+    let with_std = !curves.is_empty()
+        && curves.iter().all(|c| {
+            c.intensity_std
+                .as_ref()
+                .is_some_and(|s| s.len() == c.intensity.len())
+        });
+    let mut header = String::from("theta_l_deg");
+    for label in &labels {
+        let suffix = if single {
+            String::new()
         } else {
-            self.curves
-                .iter()
-                .map(|c| format_number(c.azimuth.to_degrees()))
-                .collect()
+            format!("_az{label}")
         };
-        let single = self.curves.len() == 1;
-        let with_std = !self.curves.is_empty()
-            && self.curves.iter().all(|c| {
-                c.intensity_std
-                    .as_ref()
-                    .is_some_and(|s| s.len() == c.intensity.len())
-            });
-        let mut header = String::from("theta_l_deg");
-        for label in &labels {
-            let suffix = if single {
-                String::new()
-            } else {
-                format!("_az{label}")
-            };
-            header.push_str(&format!(",intensity{suffix}"));
-            if with_std {
-                header.push_str(&format!(",intensity{suffix}_std"));
+        header.push_str(&format!(",intensity{suffix}"));
+        if with_std {
+            header.push_str(&format!(",intensity{suffix}_std"));
+        }
+        if components {
+            header.push_str(&format!(",diffuse{suffix},coherent{suffix}"));
+        }
+    }
+    writeln!(w, "{header}")?;
+    for (i, t) in theta_l.iter().enumerate() {
+        let mut row = format_number(t.to_degrees());
+        for c in curves {
+            row.push_str(&format!(",{:.8e}", c.intensity[i]));
+            if let (true, Some(std)) = (with_std, &c.intensity_std) {
+                row.push_str(&format!(",{:.8e}", std[i]));
             }
             if components {
-                header.push_str(&format!(",diffuse{suffix},coherent{suffix}"));
+                row.push_str(&format!(",{:.8e},{:.8e}", c.diffuse[i], c.coherent[i]));
             }
         }
-        writeln!(w, "{header}")?;
-        for (i, t) in self.theta_l.iter().enumerate() {
-            let mut row = format_number(t.to_degrees());
-            for c in &self.curves {
-                row.push_str(&format!(",{:.8e}", c.intensity[i]));
-                if let (true, Some(std)) = (with_std, &c.intensity_std) {
-                    row.push_str(&format!(",{:.8e}", std[i]));
-                }
-                if components {
-                    row.push_str(&format!(",{:.8e},{:.8e}", c.diffuse[i], c.coherent[i]));
-                }
-            }
-            writeln!(w, "{row}")?;
-        }
-        Ok(())
+        writeln!(w, "{row}")?;
     }
+    Ok(())
 }
 
 /// Up to 6 decimals, trailing zeros dropped: `-59.5`, `10`, `24.6`.
