@@ -52,14 +52,22 @@ fn write_surface(
     gonio::afm::gsf::save(path, &channel).unwrap();
 }
 
-/// `theta_l_deg,intensity` rows of a CSV.
+/// `(theta_l_deg, intensity)` rows of a CSV, found by header name: gonio adds columns (such as
+/// `intensity_std`) that the reference does not print, and the comparison is about these two.
 fn rows(csv: &str) -> Vec<(f64, f64)> {
     let mut lines = csv.lines();
-    assert_eq!(lines.next(), Some("theta_l_deg,intensity"), "{csv}");
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let col = |name: &str| {
+        header
+            .iter()
+            .position(|h| *h == name)
+            .unwrap_or_else(|| panic!("no {name} column in {csv}"))
+    };
+    let (a, b) = (col("theta_l_deg"), col("intensity"));
     lines
         .map(|l| {
-            let (a, b) = l.split_once(',').unwrap();
-            (a.parse().unwrap(), b.parse().unwrap())
+            let f: Vec<&str> = l.split(',').collect();
+            (f[a].parse().unwrap(), f[b].parse().unwrap())
         })
         .collect()
 }
@@ -99,6 +107,9 @@ fn both(python: &str, inputs: &[String], theta_l: &str) -> Curves {
     let gonio = run(Command::new(env!("CARGO_BIN_EXE_gonio"))
         .args([
             "predict",
+            // The reference does the full computation; gonio's defaults may take shortcuts
+            // whose error they estimate, so the implementation comparison is with --exact.
+            "--exact",
             "--theta-v",
             &THETA_V_DEG.to_string(),
             &format!("--theta-l={theta_l}"),
