@@ -6,8 +6,8 @@ use super::extract::{Json, PageQuery, Path, Query};
 use super::{ApiError, ApiResult, AppState, ErrorBody, created};
 use crate::service::samples::{AfmUpload, UploadFile};
 use crate::store::afm::{AfmBatch, AfmFile};
-use axum::extract::multipart::MultipartRejection;
-use axum::extract::{Multipart, State};
+use axum::body::Body;
+use axum::extract::{FromRequest, Multipart, Request, State};
 use axum::response::Response;
 use serde::Serialize;
 use utoipa::ToSchema;
@@ -110,9 +110,30 @@ pub struct AfmUploadForm {
 pub async fn afm_upload(
     State(s): State<AppState>,
     Path(sample_id): Path<i64>,
-    mp: Result<Multipart, MultipartRejection>,
+    req: Request,
 ) -> ApiResult<Response> {
-    let mut mp = mp?;
+    // The whole body (within api.max_upload_mib) is read before any of it is judged. Answering
+    // an error while the client is still sending makes the server close a socket that holds
+    // unread data; the kernel then resets the connection and the client can lose the answer
+    // (seen under load as an incomplete message instead of the 400 or 422 it should read).
+    let limit = (s.service.config().api.max_upload_mib as usize).saturating_mul(1024 * 1024);
+    let (parts, body) = req.into_parts();
+    let bytes = axum::body::to_bytes(body, limit).await.map_err(|e| {
+        let e = e.into_inner();
+        if e.downcast_ref::<http_body_util::LengthLimitError>()
+            .is_some()
+        {
+            ApiError::TooLarge(format!(
+                "upload too large: over the limit of {} MiB (api.max_upload_mib)",
+                s.service.config().api.max_upload_mib
+            ))
+        } else {
+            ApiError::bad(format!("upload body could not be read: {e}"))
+        }
+    })?;
+    // Same parts (headers, and the route's body limit for the multipart reader), read body.
+    let req = Request::from_parts(parts, Body::from(bytes));
+    let mut mp = Multipart::from_request(req, &()).await?;
     let mut up = AfmUpload::default();
     while let Some(field) = mp.next_field().await? {
         let field_name = field.name().unwrap_or("").to_string();

@@ -10,7 +10,7 @@
 //! failed-attempt limit answers 429, a generated key is written to its 0600 file and never
 //! printed); the systemd notify protocol against a fake socket (READY, WATCHDOG, STOPPING);
 //! `gonio backup` while the daemon runs, restored into a second daemon that must answer the
-//! same. Every wait is bounded; the whole module runs in about a minute on two cores.
+//! same; a refused upload is answered only after its whole body is read (raw TCP). Every wait is bounded; the whole module runs in about a minute on two cores.
 
 use reqwest::StatusCode;
 use reqwest::multipart::{Form, Part};
@@ -796,5 +796,83 @@ async fn backup_while_running_restores_to_a_daemon_that_answers_the_same() {
     assert!(
         c.len() <= l.len() && l.starts_with(&c),
         "copy {c:?} vs live {l:?}"
+    );
+}
+
+/// A refusal is answered only after the whole upload has been read: were it answered while the
+/// client still sends, the server would close a socket holding unread data, the kernel would
+/// reset the connection and the client could lose the answer (seen under load as an incomplete
+/// message). Raw TCP, so the test sees when the answer comes: a part with a malformed header
+/// goes first, then nothing for a while (no answer may arrive yet), then the rest of the
+/// declared body, then the 400 with its reason.
+#[test]
+fn a_refused_upload_is_answered_after_its_whole_body_is_read() {
+    use std::io::Write;
+    let dir = tempfile::tempdir().unwrap();
+    let d = spawn(&dir.path().join("data"), "127.0.0.1:0", &[]);
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let sample: Value = rt.block_on(async {
+        client()
+            .post(format!("http://{}/api/v1/samples", d.addr))
+            .bearer_auth(KEY)
+            .json(&json!({"name": "raw", "material": "Al"}))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap()
+    });
+    let sample = sample["id"].as_i64().unwrap();
+    // A part header without a blank line before its data is malformed at once; the padding
+    // after it is what a client would still be sending.
+    let head = b"--XyZ\r\nContent-Disposition: form-data; name=\"file\"; filename=\"a.gsf\"\r\nBroken header line without colon\r\n\r\n".to_vec();
+    let pad = vec![b'z'; 512 * 1024];
+    let tail = b"\r\n--XyZ--\r\n".to_vec();
+    let len = head.len() + pad.len() + tail.len();
+    let mut s = std::net::TcpStream::connect(&d.addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_millis(700)))
+        .unwrap();
+    write!(
+        s,
+        "POST /api/v1/samples/{sample}/afm HTTP/1.1\r\nHost: {}\r\nAuthorization: Bearer {KEY}\r\n\
+         Content-Type: multipart/form-data; boundary=XyZ\r\nContent-Length: {len}\r\n\r\n",
+        d.addr
+    )
+    .unwrap();
+    s.write_all(&head).unwrap();
+    s.write_all(&pad[..1024]).unwrap();
+    let mut early = [0u8; 64];
+    match s.read(&mut early) {
+        Err(e)
+            if matches!(
+                e.kind(),
+                std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+            ) => {}
+        other => panic!(
+            "the server answered before the body was complete: {other:?} {:?}",
+            String::from_utf8_lossy(&early)
+        ),
+    }
+    s.write_all(&pad[1024..]).unwrap();
+    s.write_all(&tail).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+    let mut answer = Vec::new();
+    let mut buf = [0u8; 4096];
+    while !String::from_utf8_lossy(&answer).contains("}}") {
+        match s.read(&mut buf) {
+            Ok(0) => break,
+            Ok(n) => answer.extend_from_slice(&buf[..n]),
+            Err(e) => panic!(
+                "reading the answer: {e}; so far {:?}",
+                String::from_utf8_lossy(&answer)
+            ),
+        }
+    }
+    let answer = String::from_utf8_lossy(&answer);
+    assert!(answer.starts_with("HTTP/1.1 400"), "{answer}");
+    assert!(
+        answer.contains("multipart"),
+        "the reason names the multipart body: {answer}"
     );
 }
