@@ -10,7 +10,8 @@
 //! failed-attempt limit answers 429, a generated key is written to its 0600 file and never
 //! printed); the systemd notify protocol against a fake socket (READY, WATCHDOG, STOPPING);
 //! `gonio backup` while the daemon runs, restored into a second daemon that must answer the
-//! same; a refused upload is answered only after its whole body is read (raw TCP). Every wait is bounded; the whole module runs in about a minute on two cores.
+//! same; a refused upload is answered only after its whole body is read (raw TCP). Every wait
+//! is bounded; the whole module runs in about a minute on two cores.
 
 use reqwest::StatusCode;
 use reqwest::multipart::{Form, Part};
