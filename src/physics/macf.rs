@@ -5,11 +5,32 @@
 //! `r(d) = Σ A(d) / Σ N (L − d)` (= IFFT(p)/dx/Λ(d) for one set, so r(0) = 1 exactly) by
 //! [`pooled_macf`]; [`Plateau::estimate`] finds the coherent level `c = |E[m]|²` from the tail;
 //! [`bandlimit`] finds the first lag where `|r − c|` increases (§8.4.2); [`DiffuseSlice`] keeps
-//! `r − c` up to there. [`Macf2d`] assembles the slices into the 2D diffuse MACF by
-//! circumferential linear interpolation (Eq. 8.18–8.19), or revolves `Re r` when a single
-//! azimuth was measured (isotropic surface). Lags in samples inside, um at the interfaces.
+//! `r − c` up to there. [`Macf2d`] assembles the slices into the 2D diffuse MACF, revolving
+//! `Re r` when a single azimuth was measured (isotropic surface), otherwise by one of two
+//! circumferential schemes ([`Interpolation`]):
+//!
+//! - *linear* (thesis Eq. 8.18–8.19): values linear in angle between neighbouring rays. Inexact
+//!   for anisotropic surfaces: between a short and a long slice it averages values at equal
+//!   radius, which widens the short side and can go negative.
+//! - *elliptic*: interpolates, across angle, the radius at which each level of the MACF
+//!   magnitude is reached. Writing `ρ_λ(θ)` for the radius where `|r|/|r(0)|` first drops to
+//!   λ along direction θ, elliptical level sets (any surface that is a linear stretch of an
+//!   isotropic one, e.g. the anisotropic Gaussian) have `1/ρ_λ(θ)² = a cos²θ + 2b cosθ sinθ +
+//!   c sin²θ`, fixed by the slices of three directions (trigonometric Lagrange interpolation in
+//!   2θ); from two directions, the least anisotropic such form through both (for perpendicular
+//!   directions: the ellipse with its axes along them); from four or more, the forms through
+//!   the neighbouring triples on either side, blended linearly in angle (exact for ellipses,
+//!   still interpolating otherwise). Where the data admit no positive form (directions nearly
+//!   parallel with very different slices) the level radius is linear in angle instead. The
+//!   complex value at a level is the angle-linear blend of the two neighbouring rays' values
+//!   at that same level, so every measured slice is reproduced and real slices stay real.
+//!   It needs slice magnitudes that do not increase with lag, which the default bandlimit
+//!   guarantees; otherwise the linear scheme runs.
+//!
+//! Lags in samples inside, um at the interfaces; angles in rad.
 
 use num_complex::Complex64;
+use serde::{Deserialize, Serialize};
 use std::f64::consts::{PI, TAU};
 
 /// Pools raw autocorrelation sums of several sets sharing a sample spacing into the unbiased
@@ -165,6 +186,407 @@ impl DiffuseSlice {
     }
 }
 
+/// How the 2D MACF is interpolated between measured profile directions (module docs).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Interpolation {
+    /// Values linear in angle between neighbouring rays (thesis Eq. 8.18–8.19).
+    Linear,
+    /// Level radii interpolated as quadratic forms: exact for elliptical anisotropy.
+    Elliptic,
+    /// Elliptic when the slices admit it, linear otherwise; the choice is reported.
+    #[default]
+    Auto,
+}
+
+/// The scheme a [`Macf2d`] actually uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Scheme {
+    /// One measured direction: `Re r` revolved.
+    Isotropic,
+    Linear,
+    Elliptic,
+}
+
+impl Scheme {
+    pub fn name(self) -> &'static str {
+        match self {
+            Scheme::Isotropic => "isotropic",
+            Scheme::Linear => "linear",
+            Scheme::Elliptic => "elliptic",
+        }
+    }
+}
+
+/// Angles of the radius table over [0, π) besides the measured directions themselves: the
+/// level radii are smooth in angle, and linear interpolation between 256 angles errs by
+/// ~(π/256)²/8 · (ε² − 1) relative to the radius for an ε:1 ellipse (3e-4 at 4:1).
+const TABLE_ANGLES: usize = 256;
+/// Most magnitude levels kept: the union of every slice's sample magnitudes, thinned evenly
+/// beyond this (each slice is reproduced exactly while its samples are all levels).
+const MAX_LEVELS: usize = 2048;
+/// Share of (angle, level) cells whose quadratic form may fail to be positive before `auto`
+/// concludes that the slices contradict elliptical level sets.
+const AUTO_MAX_NON_POSITIVE: f64 = 0.01;
+/// A level radius from the quadratic form beyond this multiple of the widest measured one is
+/// not trusted (the radius is linear in angle there instead).
+const MAX_FORM_REACH: f64 = 8.0;
+/// Levels below this fraction of r(0) are left out of the diagnostics.
+const DIAGNOSTIC_LEVEL: f64 = 0.01;
+
+/// The level-set representation of the elliptic scheme.
+#[derive(Clone, Debug)]
+struct LevelSets {
+    /// Number of levels L: normalised magnitudes λ_0 = 1 > λ_1 > … > λ_{L−1} = 0.
+    levels: usize,
+    /// Table angles in [0, π), increasing; the row for angle i holds `radius(θ_i, λ_j)`.
+    angles: Vec<f64>,
+    /// `[i * L + j]`: radius (um) at which level j is reached along θ_i, non-decreasing in j.
+    radii: Vec<f32>,
+    /// `[k * L + j]`: slice k's complex value at its own level-j radius.
+    values: Vec<Complex64>,
+    /// (angle, level) cells where no admissible quadratic form existed (not positive, or
+    /// reaching beyond [`MAX_FORM_REACH`]; radius linear in angle there).
+    non_positive: usize,
+    /// Largest relative amount by which a level radius fell below the previous level's and was
+    /// raised to it (level sets must nest).
+    nesting: f64,
+    /// Levels at or above [`DIAGNOSTIC_LEVEL`] (the ones `non_positive` and `nesting` watch).
+    significant_levels: usize,
+}
+
+/// Trigonometric Lagrange weights of three directions at θ: the quadratic form through their
+/// values, `w_a = sin(θ − β_b) sin(θ − β_c) / (sin(β_a − β_b) sin(β_a − β_c))` (π-periodic).
+fn triple_weights(betas: [f64; 3], theta: f64) -> [f64; 3] {
+    let w = |a: usize, b: usize, c: usize| {
+        (theta - betas[b]).sin() * (theta - betas[c]).sin()
+            / ((betas[a] - betas[b]).sin() * (betas[a] - betas[c]).sin())
+    };
+    [w(0, 1, 2), w(1, 0, 2), w(2, 0, 1)]
+}
+
+/// Weights `w_k` with `1/ρ(θ)² = Σ w_k / ρ_k²` for directions `betas` (sorted, in [0, π),
+/// distinct) at θ in [0, π): see the module docs for 2, 3 and ≥ 4 directions.
+fn form_weights(betas: &[f64], theta: f64) -> Vec<(usize, f64)> {
+    let k = betas.len();
+    if k == 2 {
+        let delta = betas[1] - betas[0];
+        let d = ((2.0 * (theta - betas[0])).cos() - (2.0 * (theta - betas[1])).cos())
+            / (4.0 * delta.sin().powi(2));
+        return vec![(0, 0.5 + d), (1, 0.5 - d)];
+    }
+    // Interval [β_lo, β_hi) holding θ, wrapping past π.
+    let lo = match betas.iter().rposition(|&b| b <= theta) {
+        Some(i) => i,
+        None => k - 1,
+    };
+    let hi = (lo + 1) % k;
+    let unwrap = |i: usize, reference: f64| {
+        let mut b = betas[i];
+        while b < reference - 1e-12 {
+            b += PI;
+        }
+        b
+    };
+    let b_lo = if betas[lo] <= theta {
+        betas[lo]
+    } else {
+        betas[lo] - PI
+    };
+    let b_hi = unwrap(hi, b_lo + 1e-12);
+    let t = ((theta - b_lo) / (b_hi - b_lo)).clamp(0.0, 1.0);
+    let left = [(lo + k - 1) % k, lo, hi];
+    let right = [lo, hi, (hi + 1) % k];
+    let mut out: Vec<(usize, f64)> = Vec::with_capacity(4);
+    let mut add = |i: usize, w: f64| match out.iter_mut().find(|e| e.0 == i) {
+        Some(e) => e.1 += w,
+        None => out.push((i, w)),
+    };
+    for (triple, share) in [(left, 1.0 - t), (right, t)] {
+        if share == 0.0 {
+            continue;
+        }
+        let w = triple_weights(triple.map(|i| betas[i]), theta);
+        for (i, wi) in triple.iter().zip(w) {
+            add(*i, share * wi);
+        }
+    }
+    out
+}
+
+/// Non-increasing magnitudes of a slice relative to lag 0 (`None` if they increase anywhere
+/// by more than rounding, or lag 0 is zero).
+fn normalised_magnitudes(slice: &DiffuseSlice) -> Option<Vec<f64>> {
+    let m0 = slice.values[0].norm();
+    if !(m0 > 1e-12) {
+        return None;
+    }
+    let mut out = Vec::with_capacity(slice.values.len());
+    let mut prev = f64::INFINITY;
+    for v in &slice.values {
+        let m = v.norm() / m0;
+        if m > prev + 1e-9 {
+            return None;
+        }
+        prev = prev.min(m);
+        out.push(prev.min(1.0));
+    }
+    Some(out)
+}
+
+/// Exponent p of `1 − μ(d) ∝ d^p` over the first lag, from the first two lags (p = 2 for a
+/// differentiable surface, 1 at an exponential ACF's cusp), clamped to [1, 2].
+fn origin_exponent(mu: &[f64]) -> f64 {
+    if mu.len() < 3 {
+        return 1.0;
+    }
+    let (d1, d2) = (1.0 - mu[1], 1.0 - mu[2]);
+    if d1 > 0.0 && d2 > d1 {
+        (d2 / d1).log2().clamp(1.0, 2.0)
+    } else {
+        1.0
+    }
+}
+
+/// Where the non-increasing magnitude `mu` (`mu[0] = 1`, last 0, spacing `dx`) first reaches
+/// `level`: (radius in um, sample index m, fraction f of the way from sample m − 1 to m in
+/// level). Between samples the radius is linear in level, except over the first lag, where it
+/// follows `1 − μ ∝ d^p` (`p` from [`origin_exponent`]): there a straight line would make the
+/// level radii of a smooth surface scale like the square of the quadratic form, not like it.
+/// `*cursor` starts the search (levels come in decreasing order).
+fn level_position(
+    mu: &[f64],
+    dx: f64,
+    p: f64,
+    level: f64,
+    cursor: &mut usize,
+) -> (f64, usize, f64) {
+    let mut m = (*cursor).max(1);
+    while m < mu.len() - 1 && mu[m] > level {
+        m += 1;
+    }
+    *cursor = m;
+    let (a, b) = (mu[m - 1], mu[m]);
+    let f = if a > b {
+        ((a - level) / (a - b)).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    let radius = if m == 1 {
+        dx * f.powf(1.0 / p)
+    } else {
+        dx * ((m - 1) as f64 + f)
+    };
+    (radius, m, f)
+}
+
+impl LevelSets {
+    /// Builds the level sets of `slices` (distinct azimuths in [0, π), at least two), or says
+    /// why the elliptic scheme cannot represent them.
+    fn build(slices: &[DiffuseSlice]) -> Result<LevelSets, String> {
+        let mut mus = Vec::with_capacity(slices.len());
+        for s in slices {
+            match normalised_magnitudes(s) {
+                Some(mu) => mus.push(mu),
+                None => {
+                    return Err(format!(
+                        "the MACF magnitude along {:.1}° is zero at lag 0 or increases with lag, so its level sets are undefined",
+                        s.azimuth.to_degrees()
+                    ));
+                }
+            }
+        }
+        let mut levels: Vec<f64> = mus.iter().flatten().copied().collect();
+        levels.push(1.0);
+        levels.push(0.0);
+        levels.sort_by(|a, b| b.total_cmp(a));
+        levels.dedup_by(|a, b| (*a - *b).abs() <= 1e-12);
+        if levels.len() > MAX_LEVELS {
+            // Keep levels at least 1/MAX_LEVELS apart (and 0): a slice sample between kept
+            // levels is then reproduced within that fraction of r(0), wherever it lies.
+            let step = 1.0 / MAX_LEVELS as f64;
+            let mut kept = vec![1.0];
+            for &v in &levels[1..] {
+                if kept[kept.len() - 1] - v >= step {
+                    kept.push(v);
+                }
+            }
+            if kept[kept.len() - 1] > 0.0 {
+                kept.push(0.0);
+            }
+            levels = kept;
+        }
+        let l = levels.len();
+
+        // Per slice: the radius of every level and the slice's value there.
+        let mut slice_radii = vec![0.0; slices.len() * l];
+        let mut values = vec![Complex64::new(0.0, 0.0); slices.len() * l];
+        for (k, (s, mu)) in slices.iter().zip(&mus).enumerate() {
+            let p = origin_exponent(mu);
+            let mut cursor = 1;
+            values[k * l] = s.values[0];
+            for (j, &level) in levels.iter().enumerate().skip(1) {
+                let (r, m, f) = level_position(mu, s.dx, p, level, &mut cursor);
+                slice_radii[k * l + j] = r;
+                // The value where the level is reached: linear in level between the samples
+                // (for a real slice exactly λ·r(0); complex values blend the same way).
+                values[k * l + j] = s.values[m - 1] * (1.0 - f) + s.values[m] * f;
+            }
+        }
+        // Largest level radius any slice has, per level: a quadratic form reaching far beyond
+        // it is extrapolating wildly (with exact elliptic slices it stays within ~√(0.75 +
+        // ε²/4) of it for an ε:1 ellipse and directions 60° apart).
+        let widest: Vec<f64> = (0..l)
+            .map(|j| {
+                (0..slices.len())
+                    .map(|k| slice_radii[k * l + j])
+                    .fold(0.0, f64::max)
+            })
+            .collect();
+
+        // Sorted directions (the slices are at distinct azimuths, in any order).
+        let mut order: Vec<usize> = (0..slices.len()).collect();
+        order.sort_by(|&a, &b| slices[a].azimuth.total_cmp(&slices[b].azimuth));
+        let betas: Vec<f64> = order.iter().map(|&i| slices[i].azimuth).collect();
+        let mut angles: Vec<f64> = (0..TABLE_ANGLES)
+            .map(|i| i as f64 * PI / TABLE_ANGLES as f64)
+            .chain(betas.iter().copied())
+            .collect();
+        angles.sort_by(f64::total_cmp);
+        angles.dedup_by(|a, b| (*a - *b).abs() <= 1e-12);
+
+        let mut radii = vec![0.0_f32; angles.len() * l];
+        let (mut non_positive, mut nesting) = (0usize, 0.0_f64);
+        for (i, &theta) in angles.iter().enumerate() {
+            let weights: Vec<(usize, f64)> = form_weights(&betas, theta)
+                .into_iter()
+                .map(|(k, w)| (order[k], w))
+                .collect();
+            // Fallback: level radius linear in angle between the bracketing directions.
+            let (fa, fb, fw) = {
+                let lo = betas
+                    .iter()
+                    .rposition(|&b| b <= theta)
+                    .unwrap_or(betas.len() - 1);
+                let hi = (lo + 1) % betas.len();
+                let b_lo = if betas[lo] <= theta {
+                    betas[lo]
+                } else {
+                    betas[lo] - PI
+                };
+                let mut b_hi = betas[hi];
+                if b_hi <= b_lo {
+                    b_hi += PI;
+                }
+                (order[lo], order[hi], (theta - b_lo) / (b_hi - b_lo))
+            };
+            let row = &mut radii[i * l..(i + 1) * l];
+            let mut prev = 0.0_f64;
+            for j in 1..l {
+                let q: f64 = weights
+                    .iter()
+                    .map(|&(k, w)| w / slice_radii[k * l + j].powi(2))
+                    .sum();
+                // Diagnostics count only levels that carry weight (≥ 1 % of r(0)): far out in
+                // the tails the slices end at bandlimits that no ellipse need respect.
+                let significant = levels[j] >= DIAGNOSTIC_LEVEL;
+                let form = if q > 0.0 && q.is_finite() {
+                    1.0 / q.sqrt()
+                } else {
+                    f64::INFINITY
+                };
+                let mut r = if form <= MAX_FORM_REACH * widest[j] {
+                    form
+                } else {
+                    if significant {
+                        non_positive += 1;
+                    }
+                    (1.0 - fw) * slice_radii[fa * l + j] + fw * slice_radii[fb * l + j]
+                };
+                if r < prev {
+                    if significant {
+                        nesting = nesting.max((prev - r) / prev);
+                    }
+                    r = prev;
+                }
+                row[j] = r as f32;
+                prev = r;
+            }
+        }
+        Ok(LevelSets {
+            levels: l,
+            angles,
+            radii,
+            values,
+            non_positive,
+            nesting,
+            significant_levels: levels[1..]
+                .iter()
+                .filter(|&&v| v >= DIAGNOSTIC_LEVEL)
+                .count(),
+        })
+    }
+
+    /// Largest support radius over all angles, um.
+    fn support(&self) -> f64 {
+        let l = self.levels;
+        (0..self.angles.len())
+            .map(|i| self.radii[i * l + l - 1] as f64)
+            .fold(0.0, f64::max)
+    }
+
+    /// (angle, level) cells the diagnostics look at.
+    fn cells(&self) -> usize {
+        self.angles.len() * self.significant_levels
+    }
+
+    /// Level position (index j, fraction t towards j + 1) of radius `rho` along direction
+    /// θ ∈ [0, π), or `None` outside the support.
+    #[inline]
+    fn locate(&self, rho: f64, theta: f64) -> Option<(usize, f64)> {
+        let l = self.levels;
+        let n = self.angles.len();
+        let hi = self.angles.partition_point(|&a| a <= theta);
+        let (i0, i1, f) = if hi == n {
+            let span = PI - self.angles[n - 1] + self.angles[0];
+            (n - 1, 0, (theta - self.angles[n - 1]) / span)
+        } else if hi == 0 {
+            (0, 0, 0.0)
+        } else {
+            let (a, b) = (self.angles[hi - 1], self.angles[hi]);
+            (hi - 1, hi, (theta - a) / (b - a))
+        };
+        let (row0, row1) = (
+            &self.radii[i0 * l..(i0 + 1) * l],
+            &self.radii[i1 * l..(i1 + 1) * l],
+        );
+        let r = |j: usize| row0[j] as f64 + f * (row1[j] as f64 - row0[j] as f64);
+        if rho >= r(l - 1) {
+            return None;
+        }
+        let (mut lo, mut hi) = (0, l - 1);
+        while hi - lo > 1 {
+            let mid = (lo + hi) / 2;
+            if r(mid) <= rho {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        let (r0, r1) = (r(lo), r(hi));
+        let t = if r1 > r0 { (rho - r0) / (r1 - r0) } else { 0.0 };
+        Some((lo, t))
+    }
+
+    /// Slice k's value at level position (j, t).
+    #[inline]
+    fn value(&self, k: usize, j: usize, t: f64) -> Complex64 {
+        let base = k * self.levels;
+        self.values[base + j] * (1.0 - t) + self.values[base + j + 1] * t
+    }
+}
+
 /// 2D diffuse MACF assembled from radial slices.
 #[derive(Clone, Debug)]
 pub struct Macf2d {
@@ -172,6 +594,10 @@ pub struct Macf2d {
     /// (angle in [0, 2π), slice index, conjugate?) sorted by angle; empty when isotropic.
     rays: Vec<(f64, usize, bool)>,
     radius: f64,
+    /// Present when the elliptic scheme runs.
+    levels: Option<LevelSets>,
+    scheme: Scheme,
+    reason: String,
 }
 
 impl Macf2d {
@@ -182,20 +608,111 @@ impl Macf2d {
     /// # Panics
     /// If `slices` is empty.
     pub fn new(slices: Vec<DiffuseSlice>) -> Self {
+        Self::with_interpolation(slices, Interpolation::Linear)
+    }
+
+    /// As [`Macf2d::new`] with the circumferential scheme chosen by `interpolation` (module
+    /// docs); [`Macf2d::scheme`] and [`Macf2d::reason`] say which one runs and why.
+    ///
+    /// # Panics
+    /// If `slices` is empty.
+    pub fn with_interpolation(slices: Vec<DiffuseSlice>, interpolation: Interpolation) -> Self {
         assert!(!slices.is_empty(), "no MACF slices");
-        let radius = slices.iter().map(DiffuseSlice::radius).fold(0.0, f64::max);
+        let mut radius = slices.iter().map(DiffuseSlice::radius).fold(0.0, f64::max);
         let mut rays = Vec::new();
-        if slices.len() > 1 {
-            for (i, s) in slices.iter().enumerate() {
-                rays.push((s.azimuth.rem_euclid(TAU), i, false));
-                rays.push(((s.azimuth + PI).rem_euclid(TAU), i, true));
+        if slices.len() == 1 {
+            return Macf2d {
+                slices,
+                rays,
+                radius,
+                levels: None,
+                scheme: Scheme::Isotropic,
+                reason:
+                    "one profile direction: the surface is taken as isotropic and Re r revolved"
+                        .into(),
+            };
+        }
+        for (i, s) in slices.iter().enumerate() {
+            rays.push((s.azimuth.rem_euclid(TAU), i, false));
+            rays.push(((s.azimuth + PI).rem_euclid(TAU), i, true));
+        }
+        rays.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let k = slices.len();
+        let fit = match k {
+            2 => {
+                let gap = (slices[0].azimuth - slices[1].azimuth).rem_euclid(PI);
+                let gap = gap.min(PI - gap).to_degrees();
+                if (gap - 90.0).abs() < 1e-6 {
+                    "2 perpendicular directions: ellipses with their axes along them".to_string()
+                } else {
+                    format!(
+                        "2 directions {gap:.1}° apart: the least anisotropic ellipse through both"
+                    )
+                }
             }
-            rays.sort_by(|a, b| a.0.total_cmp(&b.0));
+            3 => "3 directions fix each level's ellipse".to_string(),
+            _ => format!("{k} directions: ellipses through neighbouring triples, blended in angle"),
+        };
+        let (levels, scheme, reason) = match interpolation {
+            Interpolation::Linear => (
+                None,
+                Scheme::Linear,
+                "linear in angle between neighbouring rays (requested; thesis Eq. 8.18)".into(),
+            ),
+            Interpolation::Elliptic | Interpolation::Auto => match LevelSets::build(&slices) {
+                Err(why) => (
+                    None,
+                    Scheme::Linear,
+                    format!("linear in angle (thesis Eq. 8.18): elliptic impossible, {why}"),
+                ),
+                Ok(ls) => {
+                    let share = ls.non_positive as f64 / ls.cells().max(1) as f64;
+                    let mut notes = String::new();
+                    if ls.non_positive > 0 {
+                        notes.push_str(&format!(
+                            "; no admissible quadratic form in {:.2} % of (angle, level) cells, level radius linear in angle there",
+                            100.0 * share
+                        ));
+                    }
+                    if ls.nesting > 1e-6 {
+                        notes.push_str(&format!(
+                            "; level sets crossed by up to {:.2} % of their radius and were nested",
+                            100.0 * ls.nesting
+                        ));
+                    }
+                    if interpolation == Interpolation::Auto && share > AUTO_MAX_NON_POSITIVE {
+                        (
+                            None,
+                            Scheme::Linear,
+                            format!(
+                                "linear in angle (thesis Eq. 8.18): the slices contradict elliptical level sets{notes}"
+                            ),
+                        )
+                    } else {
+                        let how = if interpolation == Interpolation::Auto {
+                            "auto"
+                        } else {
+                            "requested"
+                        };
+                        (
+                            Some(ls),
+                            Scheme::Elliptic,
+                            format!("elliptic ({how}): {fit}{notes}"),
+                        )
+                    }
+                }
+            },
+        };
+        if let Some(ls) = &levels {
+            radius = ls.support();
         }
         Macf2d {
             slices,
             rays,
             radius,
+            levels,
+            scheme,
+            reason,
         }
     }
 
@@ -207,6 +724,16 @@ impl Macf2d {
     /// Whether the surface is treated as isotropic (one measured azimuth).
     pub fn is_isotropic(&self) -> bool {
         self.rays.is_empty()
+    }
+
+    /// The circumferential scheme in use.
+    pub fn scheme(&self) -> Scheme {
+        self.scheme
+    }
+
+    /// Why that scheme runs (with any fallbacks it needed), for reports.
+    pub fn reason(&self) -> &str {
+        &self.reason
     }
 
     /// Smallest lag spacing of the slices, um.
@@ -241,11 +768,26 @@ impl Macf2d {
             off += TAU;
         }
         let w = off / span;
-        let ray = |(_, i, conj): (f64, usize, bool)| {
-            let v = self.slices[i].eval(rho);
-            if conj { v.conj() } else { v }
-        };
-        ray(a) * (1.0 - w) + ray(b) * w
+        match &self.levels {
+            None => {
+                let ray = |(_, i, conj): (f64, usize, bool)| {
+                    let v = self.slices[i].eval(rho);
+                    if conj { v.conj() } else { v }
+                };
+                ray(a) * (1.0 - w) + ray(b) * w
+            }
+            Some(ls) => {
+                let theta = if alpha >= PI { alpha - PI } else { alpha };
+                let Some((j, t)) = ls.locate(rho, theta) else {
+                    return Complex64::new(0.0, 0.0);
+                };
+                let ray = |(_, i, conj): (f64, usize, bool)| {
+                    let v = ls.value(i, j, t);
+                    if conj { v.conj() } else { v }
+                };
+                ray(a) * (1.0 - w) + ray(b) * w
+            }
+        }
     }
 }
 
@@ -331,5 +873,212 @@ mod tests {
         assert!((m.eval(d, d) - Complex64::new(0.6, 0.1)).norm() < 1e-12);
         assert!((m.eval(-0.5, 0.0) - Complex64::new(0.4, -0.2)).norm() < 1e-12);
         assert!((m.eval(-d, -d) - Complex64::new(0.6, -0.1)).norm() < 1e-12);
+    }
+
+    /// Exact radial slices of the diffuse MACF `e^{−g}(e^{gρ} − 1)` of an anisotropic Gaussian
+    /// surface, height ACF `σ² exp(−x'²/Tx² − y'²/Ty²)` in axes rotated by ψ: along β the ACF
+    /// is Gaussian with `1/T_β² = cos²(β − ψ)/Tx² + sin²(β − ψ)/Ty²`.
+    fn gaussian_slices(
+        g: f64,
+        (tx, ty, psi): (f64, f64, f64),
+        betas_deg: &[f64],
+        dx: f64,
+    ) -> Vec<DiffuseSlice> {
+        let reach = 6.0 * tx.max(ty);
+        betas_deg
+            .iter()
+            .map(|b| {
+                let beta = b.to_radians();
+                let inv_t2 =
+                    (beta - psi).cos().powi(2) / (tx * tx) + (beta - psi).sin().powi(2) / (ty * ty);
+                let n = (reach / dx) as usize;
+                let r: Vec<Complex64> = (0..n)
+                    .map(|i| {
+                        let d = i as f64 * dx;
+                        c((-g).exp() * (g * (-d * d * inv_t2).exp()).exp_m1())
+                    })
+                    .collect();
+                DiffuseSlice::new(beta, dx, &r, 0.0, n)
+            })
+            .collect()
+    }
+
+    fn gaussian_truth(g: f64, (tx, ty, psi): (f64, f64, f64), x: f64, y: f64) -> f64 {
+        let (s, co) = psi.sin_cos();
+        let (xr, yr) = (x * co + y * s, -x * s + y * co);
+        (-g).exp() * (g * (-(xr * xr) / (tx * tx) - (yr * yr) / (ty * ty)).exp()).exp_m1()
+    }
+
+    /// Largest |MACF − truth| over a polar grid out to `reach`, relative to the value at 0.
+    fn worst_error(m: &Macf2d, g: f64, shape: (f64, f64, f64), reach: f64) -> f64 {
+        let peak = gaussian_truth(g, shape, 0.0, 0.0);
+        let mut worst: f64 = 0.0;
+        for ia in 0..180 {
+            let a = (ia as f64 + 0.37) * TAU / 180.0;
+            for ir in 0..200 {
+                let r = ir as f64 * reach / 200.0;
+                let (x, y) = (r * a.cos(), r * a.sin());
+                let got = m.eval(x, y);
+                worst = worst.max((got - gaussian_truth(g, shape, x, y)).norm() / peak);
+            }
+        }
+        worst
+    }
+
+    #[test]
+    fn elliptic_scheme_reproduces_anisotropic_gaussian_macfs_and_linear_does_not() {
+        let deg = |d: f64| d.to_radians();
+        // (g, (Tx, Ty, rotation ψ), measured directions): 2:1 and 4:1, rotated ellipses,
+        // 2 perpendicular directions along the axes, 3 even, 4 even and 4 uneven.
+        let cases: [(f64, (f64, f64, f64), &[f64]); 6] = [
+            (3.0, (4.0, 2.0, 0.0), &[0.0, 90.0]),
+            (3.0, (4.0, 2.0, deg(30.0)), &[0.0, 60.0, 120.0]),
+            (20.0, (2.0, 1.0, deg(-25.0)), &[10.0, 70.0, 130.0]),
+            (3.0, (4.0, 1.0, deg(20.0)), &[0.0, 45.0, 90.0, 135.0]),
+            (8.0, (4.0, 1.0, deg(35.0)), &[10.0, 50.0, 100.0, 160.0]),
+            (0.5, (1.0, 4.0, deg(90.0)), &[0.0, 90.0]),
+        ];
+        for (g, shape, betas) in cases {
+            let slices = gaussian_slices(g, shape, betas, 0.01);
+            let reach = 3.0 * shape.0.max(shape.1);
+            let ell = Macf2d::with_interpolation(slices.clone(), Interpolation::Auto);
+            assert_eq!(ell.scheme(), Scheme::Elliptic, "{}", ell.reason());
+            let lin = Macf2d::with_interpolation(slices, Interpolation::Linear);
+            let (e_ell, e_lin) = (
+                worst_error(&ell, g, shape, reach),
+                worst_error(&lin, g, shape, reach),
+            );
+            eprintln!(
+                "g {g} shape {shape:?} directions {betas:?}: worst error elliptic {e_ell:.2e}, linear {e_lin:.2e} ({})",
+                ell.reason()
+            );
+            assert!(e_ell < 2e-3, "elliptic {e_ell}");
+            assert!(e_lin > 0.05, "linear {e_lin}");
+        }
+    }
+
+    #[test]
+    fn the_schemes_integrate_to_the_known_volumes() {
+        // ∫ R d²x is P̄(0). Small g: R ≈ g ρ, ∫ = g π Tx Ty exactly for the ellipse (elliptic),
+        // while values linear in angle between Tx and Ty slices (axes measured) integrate to
+        // g π (Tx² + Ty²)/2: 5π/4π = 25 % too much for 2:1 (the in-plane peak error).
+        let g = 1e-6;
+        let shape = (2.0, 1.0, 0.0);
+        let slices = gaussian_slices(g, shape, &[0.0, 90.0], 0.005);
+        let volume = |m: &Macf2d| {
+            let (h, n) = (0.01, 1400);
+            let mut sum = 0.0;
+            for i in -n..=n {
+                for j in -n / 2..=n / 2 {
+                    sum += m.eval(i as f64 * h, j as f64 * h).re;
+                }
+            }
+            sum * h * h
+        };
+        let exact = g * PI * 2.0;
+        let ell = volume(&Macf2d::with_interpolation(
+            slices.clone(),
+            Interpolation::Elliptic,
+        ));
+        let lin = volume(&Macf2d::with_interpolation(slices, Interpolation::Linear));
+        assert!((ell / exact - 1.0).abs() < 2e-3, "elliptic {}", ell / exact);
+        assert!((lin / exact - 1.25).abs() < 3e-3, "linear {}", lin / exact);
+    }
+
+    #[test]
+    fn elliptic_keeps_measured_slices_and_hermitian_symmetry() {
+        // Complex slices (a tilted-facet surface has Im r ≠ 0): along every measured β the
+        // elliptic MACF is the slice, along β + π its conjugate.
+        let make = |beta_deg: f64, scale: f64, phase: f64| {
+            let r: Vec<Complex64> = (0..200)
+                .map(|i| {
+                    let d = i as f64 * 0.02;
+                    Complex64::from_polar((-(d / scale).powi(2)).exp(), phase * d)
+                })
+                .collect();
+            DiffuseSlice::new(beta_deg.to_radians(), 0.02, &r, 0.0, 200)
+        };
+        let slices = vec![
+            make(0.0, 1.0, 0.3),
+            make(50.0, 1.6, -0.2),
+            make(120.0, 1.2, 0.1),
+        ];
+        let m = Macf2d::with_interpolation(slices.clone(), Interpolation::Elliptic);
+        assert_eq!(m.scheme(), Scheme::Elliptic);
+        for s in &slices {
+            let (sb, cb) = s.azimuth.sin_cos();
+            for i in 0..150 {
+                let rho = i as f64 * 0.0237;
+                let want = s.eval(rho);
+                let got = m.eval(rho * cb, rho * sb);
+                assert!(
+                    (got - want).norm() < 1e-6,
+                    "{}° at {rho}: {got} vs {want}",
+                    s.azimuth.to_degrees()
+                );
+                let back = m.eval(-rho * cb, -rho * sb);
+                assert!((back - want.conj()).norm() < 1e-6);
+            }
+        }
+        // Everywhere: R(−d) = conj R(d).
+        for (x, y) in [(0.3, 0.7), (-1.1, 0.4), (0.05, -2.0)] {
+            assert!((m.eval(-x, -y) - m.eval(x, y).conj()).norm() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn auto_says_when_elliptic_cannot_run() {
+        let flat = |beta_deg: f64, values: &[f64]| {
+            let r: Vec<Complex64> = values.iter().map(|&v| c(v)).collect();
+            DiffuseSlice::new(beta_deg.to_radians(), 0.1, &r, 0.0, r.len())
+        };
+        // A magnitude that rises again has no level sets: linear, with the reason.
+        let m = Macf2d::with_interpolation(
+            vec![
+                flat(0.0, &[1.0, 0.5, 0.7, 0.2]),
+                flat(90.0, &[1.0, 0.6, 0.3, 0.1]),
+            ],
+            Interpolation::Auto,
+        );
+        assert_eq!(m.scheme(), Scheme::Linear);
+        assert!(m.reason().contains("increases"), "{}", m.reason());
+        // Two directions 5° apart whose slices differ 3:1 in scale: no positive quadratic form
+        // passes through both over most angles.
+        let gauss = |beta: f64, t: f64| {
+            let r: Vec<f64> = (0..100)
+                .map(|i| (-(i as f64 * 0.1 / t).powi(2)).exp())
+                .collect();
+            flat(beta, &r)
+        };
+        let slices = vec![gauss(0.0, 1.0), gauss(5.0, 3.0)];
+        let m = Macf2d::with_interpolation(slices.clone(), Interpolation::Auto);
+        assert_eq!(m.scheme(), Scheme::Linear, "{}", m.reason());
+        assert!(m.reason().contains("contradict"), "{}", m.reason());
+        // Asked for explicitly, elliptic runs with the level radius linear in angle there.
+        let m = Macf2d::with_interpolation(slices, Interpolation::Elliptic);
+        assert_eq!(m.scheme(), Scheme::Elliptic);
+        assert!(
+            m.reason().contains("linear in angle there"),
+            "{}",
+            m.reason()
+        );
+        assert!(m.eval(0.2, 3.0).re.is_finite());
+        // One direction: isotropic whatever was asked.
+        let m = Macf2d::with_interpolation(vec![gauss(0.0, 1.0)], Interpolation::Elliptic);
+        assert_eq!(m.scheme(), Scheme::Isotropic);
+    }
+
+    #[test]
+    fn two_directions_of_an_isotropic_surface_stay_isotropic() {
+        // The least anisotropic ellipse through two equal slices is the circle, at any angle
+        // between the directions.
+        let g = 2.0;
+        for betas in [[0.0, 90.0], [20.0, 65.0], [0.0, 30.0]] {
+            let slices = gaussian_slices(g, (1.5, 1.5, 0.0), &betas, 0.01);
+            let m = Macf2d::with_interpolation(slices, Interpolation::Auto);
+            assert_eq!(m.scheme(), Scheme::Elliptic);
+            let e = worst_error(&m, g, (1.5, 1.5, 0.0), 5.0);
+            assert!(e < 1e-3, "{betas:?}: {e}");
+        }
     }
 }
