@@ -16,12 +16,19 @@
 //!   magnitude is reached. Writing `ρ_λ(θ)` for the radius where `|r|/|r(0)|` first drops to
 //!   λ along direction θ, elliptical level sets (any surface that is a linear stretch of an
 //!   isotropic one, e.g. the anisotropic Gaussian) have `1/ρ_λ(θ)² = a cos²θ + 2b cosθ sinθ +
-//!   c sin²θ`, fixed by the slices of three directions (trigonometric Lagrange interpolation in
-//!   2θ); from two directions, the least anisotropic such form through both (for perpendicular
-//!   directions: the ellipse with its axes along them); from four or more, the forms through
-//!   the neighbouring triples on either side, blended linearly in angle (exact for ellipses,
-//!   still interpolating otherwise). Where the data admit no positive form (directions nearly
-//!   parallel with very different slices) the level radius is linear in angle instead. The
+//!   c sin²θ` with one shape for every level λ. From two directions, each level's least
+//!   anisotropic such form through both (for perpendicular directions: the ellipse with its
+//!   axes along them). From three or more, one ellipse for all levels, fitted to the slices'
+//!   level-averaged `ln(1/ρ²)` (through the three, or least squares for more), and at θ the
+//!   level radii of the two bracketing slices carried to θ along it and blended linearly in
+//!   angle: exact for ellipses, still interpolating the slices otherwise, and free of the
+//!   noise amplification that per-level forms through three noisy radii have along a long
+//!   axis between directions. Where the data admit no positive form (directions nearly
+//!   parallel with very different slices) the level radius is linear in angle instead (two
+//!   directions; with more, the linear scheme runs and the reason says why). For
+//!   two directions, levels below the one where the first slice reaches its bandlimit (set
+//!   where noise began, not by the surface) keep the angular shape of that last informed
+//!   level, scaled by the neighbouring slices' own growth in radius. The
 //!   complex value at a level is the angle-linear blend of the two neighbouring rays' values
 //!   at that same level, so every measured slice is reproduced and real slices stay real.
 //!   It needs slice magnitudes that do not increase with lag, which the default bandlimit
@@ -254,65 +261,17 @@ struct LevelSets {
     nesting: f64,
     /// Levels at or above [`DIAGNOSTIC_LEVEL`] (the ones `non_positive` and `nesting` watch).
     significant_levels: usize,
+    /// With three or more directions: the common ellipse, described for the report.
+    shape: Option<String>,
 }
 
-/// Trigonometric Lagrange weights of three directions at θ: the quadratic form through their
-/// values, `w_a = sin(θ − β_b) sin(θ − β_c) / (sin(β_a − β_b) sin(β_a − β_c))` (π-periodic).
-fn triple_weights(betas: [f64; 3], theta: f64) -> [f64; 3] {
-    let w = |a: usize, b: usize, c: usize| {
-        (theta - betas[b]).sin() * (theta - betas[c]).sin()
-            / ((betas[a] - betas[b]).sin() * (betas[a] - betas[c]).sin())
-    };
-    [w(0, 1, 2), w(1, 0, 2), w(2, 0, 1)]
-}
-
-/// Weights `w_k` with `1/ρ(θ)² = Σ w_k / ρ_k²` for directions `betas` (sorted, in [0, π),
-/// distinct) at θ in [0, π): see the module docs for 2, 3 and ≥ 4 directions.
-fn form_weights(betas: &[f64], theta: f64) -> Vec<(usize, f64)> {
-    let k = betas.len();
-    if k == 2 {
-        let delta = betas[1] - betas[0];
-        let d = ((2.0 * (theta - betas[0])).cos() - (2.0 * (theta - betas[1])).cos())
-            / (4.0 * delta.sin().powi(2));
-        return vec![(0, 0.5 + d), (1, 0.5 - d)];
-    }
-    // Interval [β_lo, β_hi) holding θ, wrapping past π.
-    let lo = match betas.iter().rposition(|&b| b <= theta) {
-        Some(i) => i,
-        None => k - 1,
-    };
-    let hi = (lo + 1) % k;
-    let unwrap = |i: usize, reference: f64| {
-        let mut b = betas[i];
-        while b < reference - 1e-12 {
-            b += PI;
-        }
-        b
-    };
-    let b_lo = if betas[lo] <= theta {
-        betas[lo]
-    } else {
-        betas[lo] - PI
-    };
-    let b_hi = unwrap(hi, b_lo + 1e-12);
-    let t = ((theta - b_lo) / (b_hi - b_lo)).clamp(0.0, 1.0);
-    let left = [(lo + k - 1) % k, lo, hi];
-    let right = [lo, hi, (hi + 1) % k];
-    let mut out: Vec<(usize, f64)> = Vec::with_capacity(4);
-    let mut add = |i: usize, w: f64| match out.iter_mut().find(|e| e.0 == i) {
-        Some(e) => e.1 += w,
-        None => out.push((i, w)),
-    };
-    for (triple, share) in [(left, 1.0 - t), (right, t)] {
-        if share == 0.0 {
-            continue;
-        }
-        let w = triple_weights(triple.map(|i| betas[i]), theta);
-        for (i, wi) in triple.iter().zip(w) {
-            add(*i, share * wi);
-        }
-    }
-    out
+/// Weights `w_k` with `1/ρ(θ)² = Σ w_k / ρ_k²` for two directions `betas` (sorted, in [0, π),
+/// distinct) at θ: the least anisotropic quadratic form through both (module docs).
+fn form_weights(betas: &[f64], theta: f64) -> [(usize, f64); 2] {
+    let delta = betas[1] - betas[0];
+    let d = ((2.0 * (theta - betas[0])).cos() - (2.0 * (theta - betas[1])).cos())
+        / (4.0 * delta.sin().powi(2));
+    [(0, 0.5 + d), (1, 0.5 - d)]
 }
 
 /// Non-increasing magnitudes of a slice relative to lag 0 (`None` if they increase anywhere
@@ -379,6 +338,177 @@ fn level_position(
         dx * ((m - 1) as f64 + f)
     };
     (radius, m, f)
+}
+
+/// Bracketing slices of θ ∈ [0, π) among the sorted directions `betas` (wrapping past π):
+/// (slice index below, slice index above, fraction of the way between them in angle).
+fn bracket(betas: &[f64], order: &[usize], theta: f64) -> (usize, usize, f64) {
+    let lo = betas
+        .iter()
+        .rposition(|&b| b <= theta)
+        .unwrap_or(betas.len() - 1);
+    let hi = (lo + 1) % betas.len();
+    let b_lo = if betas[lo] <= theta {
+        betas[lo]
+    } else {
+        betas[lo] - PI
+    };
+    let mut b_hi = betas[hi];
+    if b_hi <= b_lo {
+        b_hi += PI;
+    }
+    (order[lo], order[hi], (theta - b_lo) / (b_hi - b_lo))
+}
+
+/// Levels whose radii define the common ellipse: those every slice resolves well (not the
+/// first lag's, not the noisy tail's).
+const SHAPE_LEVELS: (f64, f64) = (0.1, 0.9);
+
+/// The ellipse common to all levels, `Q(θ) = A + B cos 2θ + C sin 2θ` ∝ `1/ρ_λ(θ)²` (um⁻²
+/// up to a level-dependent factor), fitted to the slices' level-averaged shape.
+struct Shape {
+    a: f64,
+    b: f64,
+    c: f64,
+    directions: usize,
+    /// RMS of `Q̂_k / Q(β_k) − 1` over the slices (0 for three: the fit interpolates).
+    residual: f64,
+}
+
+impl Shape {
+    fn q(&self, theta: f64) -> f64 {
+        let (s, c) = (2.0 * theta).sin_cos();
+        self.a + self.b * c + self.c * s
+    }
+
+    /// Axis ratio and long-axis direction (degrees in [0, 180)), for the report.
+    fn describe(&self) -> String {
+        let amp = self.b.hypot(self.c);
+        let ratio = ((self.a + amp) / (self.a - amp)).sqrt();
+        // Q is largest (radius shortest) at θ0; the long axis is 90° from it.
+        let long = (0.5 * self.c.atan2(self.b) + std::f64::consts::FRAC_PI_2).rem_euclid(PI);
+        let fit = if self.directions == 3 {
+            "3 directions fix one ellipse for all levels".to_string()
+        } else {
+            format!(
+                "{} directions: least-squares ellipse for all levels (shape residual {:.1} %)",
+                self.directions,
+                100.0 * self.residual
+            )
+        };
+        format!(
+            "{fit}, axes {ratio:.2}:1 with the long one at {:.1}°; level radii carried along it from the bracketing slices",
+            long.to_degrees()
+        )
+    }
+}
+
+/// For elliptical level sets `ρ_kλ = h(λ)/√Q(β_k)` with one Q for every level λ, so the
+/// level-averaged `ln(1/ρ_kλ²)` of slice k is `ln Q(β_k)` plus a constant. The average runs
+/// over the [`SHAPE_LEVELS`] (weighted by their spacing, i.e. an integral over λ), which makes
+/// the shape insensitive to the noise of any one level; fitting each level's ellipse through
+/// three noisy radii instead amplifies that noise several times along a long axis between
+/// directions. Three directions: Q through the three `Q̂_k`; four or more: least squares.
+fn common_shape(
+    slices: &[DiffuseSlice],
+    order: &[usize],
+    levels: &[f64],
+    slice_radii: &[f64],
+    j_tail: usize,
+) -> Result<Shape, String> {
+    let l = levels.len();
+    let in_range = |j: usize| (SHAPE_LEVELS.0..=SHAPE_LEVELS.1).contains(&levels[j]);
+    let mut chosen: Vec<usize> = (1..=j_tail).filter(|&j| in_range(j)).collect();
+    if chosen.is_empty() {
+        chosen = (1..=j_tail).collect();
+    }
+    let mut q_hat = Vec::with_capacity(order.len());
+    for &k in order {
+        let (mut sum, mut wsum) = (0.0, 0.0);
+        for &j in &chosen {
+            let r = slice_radii[k * l + j];
+            let w = 0.5 * (levels[j - 1] - levels[(j + 1).min(l - 1)]);
+            if r > 0.0 && w > 0.0 {
+                sum += w * (-2.0 * r.ln());
+                wsum += w;
+            }
+        }
+        if !(wsum > 0.0) {
+            return Err(format!(
+                "the MACF along {:.1}° resolves none of its levels",
+                slices[k].azimuth.to_degrees()
+            ));
+        }
+        q_hat.push((slices[k].azimuth, (sum / wsum).exp()));
+    }
+    // Least squares for (A, B, C) by the normal equations (exact through three directions).
+    let mut m = [[0.0_f64; 4]; 3];
+    for &(beta, q) in &q_hat {
+        let (s, c) = (2.0 * beta).sin_cos();
+        let row = [1.0, c, s];
+        for i in 0..3 {
+            for j in 0..3 {
+                m[i][j] += row[i] * row[j];
+            }
+            m[i][3] += row[i] * q;
+        }
+    }
+    let solved = solve3(m).ok_or_else(|| {
+        "the profile directions do not fix an ellipse (nearly parallel)".to_string()
+    })?;
+    let shape = Shape {
+        a: solved[0],
+        b: solved[1],
+        c: solved[2],
+        directions: order.len(),
+        residual: 0.0,
+    };
+    let amp = shape.b.hypot(shape.c);
+    let (q_min, q_max) = (shape.a - amp, shape.a + amp);
+    if !(q_min > 0.0) || q_max / q_min > MAX_FORM_REACH * MAX_FORM_REACH {
+        return Err(format!(
+            "no ellipse fits the slices' shapes (its axis ratio would be {})",
+            if q_min > 0.0 {
+                format!("{:.1}:1", (q_max / q_min).sqrt())
+            } else {
+                "unbounded".to_string()
+            }
+        ));
+    }
+    let residual = (q_hat
+        .iter()
+        .map(|&(beta, q)| (q / shape.q(beta) - 1.0).powi(2))
+        .sum::<f64>()
+        / q_hat.len() as f64)
+        .sqrt();
+    Ok(Shape { residual, ..shape })
+}
+
+/// Gaussian elimination with partial pivoting of a 3×3 system `[A | b]`; `None` if singular.
+fn solve3(mut m: [[f64; 4]; 3]) -> Option<[f64; 3]> {
+    let scale = m
+        .iter()
+        .flat_map(|r| r[..3].iter())
+        .fold(0.0_f64, |a, v| a.max(v.abs()));
+    for col in 0..3 {
+        let pivot = (col..3).max_by(|&a, &b| m[a][col].abs().total_cmp(&m[b][col].abs()))?;
+        if !(m[pivot][col].abs() > 1e-9 * scale) {
+            return None;
+        }
+        m.swap(col, pivot);
+        for r in col + 1..3 {
+            let f = m[r][col] / m[col][col];
+            for c in col..4 {
+                m[r][c] -= f * m[col][c];
+            }
+        }
+    }
+    let mut x = [0.0; 3];
+    for r in (0..3).rev() {
+        let s: f64 = (r + 1..3).map(|c| m[r][c] * x[c]).sum();
+        x[r] = (m[r][3] - s) / m[r][r];
+    }
+    Some(x)
 }
 
 impl LevelSets {
@@ -456,34 +586,65 @@ impl LevelSets {
         angles.sort_by(f64::total_cmp);
         angles.dedup_by(|a, b| (*a - *b).abs() <= 1e-12);
 
+        // Below the level where the first slice reaches its last sample before the bandlimit
+        // taper, that slice says nothing about the surface (its bandlimit lies where noise
+        // began): the forms stop there, at j_tail, and further out each angle scales its
+        // j_tail radius by the slices' own tail growth ρ_k(λ)/ρ_k(λ_tail), linear in angle.
+        let tail_level = mus
+            .iter()
+            .map(|mu| mu[mu.len().saturating_sub(2)])
+            .fold(0.0, f64::max);
+        let j_tail = levels
+            .iter()
+            .rposition(|&v| v >= tail_level)
+            .unwrap_or(0)
+            .max(1)
+            .min(l - 1);
         let mut radii = vec![0.0_f32; angles.len() * l];
         let (mut non_positive, mut nesting) = (0usize, 0.0_f64);
-        for (i, &theta) in angles.iter().enumerate() {
+        let mut shape = None;
+        if betas.len() >= 3 {
+            // One ellipse for all levels (see `common_shape`): the level radii of the two
+            // bracketing slices, each carried to θ along it, blended linearly in angle.
+            let fit = common_shape(slices, &order, &levels, &slice_radii, j_tail)?;
+            for (i, &theta) in angles.iter().enumerate() {
+                let (fa, fb, fw) = bracket(&betas, &order, theta);
+                let q = fit.q(theta);
+                let (ca, cb) = (
+                    (1.0 - fw) * (fit.q(slices[fa].azimuth) / q).sqrt(),
+                    fw * (fit.q(slices[fb].azimuth) / q).sqrt(),
+                );
+                let row = &mut radii[i * l..(i + 1) * l];
+                for j in 1..l {
+                    row[j] = (ca * slice_radii[fa * l + j] + cb * slice_radii[fb * l + j]) as f32;
+                }
+            }
+            shape = Some(fit.describe());
+        }
+        // Two directions: each level's own least anisotropic form.
+        let per_level = if shape.is_none() { angles.len() } else { 0 };
+        for (i, &theta) in angles.iter().enumerate().take(per_level) {
             let weights: Vec<(usize, f64)> = form_weights(&betas, theta)
                 .into_iter()
                 .map(|(k, w)| (order[k], w))
                 .collect();
             // Fallback: level radius linear in angle between the bracketing directions.
-            let (fa, fb, fw) = {
-                let lo = betas
-                    .iter()
-                    .rposition(|&b| b <= theta)
-                    .unwrap_or(betas.len() - 1);
-                let hi = (lo + 1) % betas.len();
-                let b_lo = if betas[lo] <= theta {
-                    betas[lo]
-                } else {
-                    betas[lo] - PI
-                };
-                let mut b_hi = betas[hi];
-                if b_hi <= b_lo {
-                    b_hi += PI;
-                }
-                (order[lo], order[hi], (theta - b_lo) / (b_hi - b_lo))
-            };
+            let (fa, fb, fw) = bracket(&betas, &order, theta);
             let row = &mut radii[i * l..(i + 1) * l];
             let mut prev = 0.0_f64;
             for j in 1..l {
+                let (ra, rb) = (slice_radii[fa * l + j], slice_radii[fb * l + j]);
+                if j > j_tail {
+                    let (ta, tb) = (slice_radii[fa * l + j_tail], slice_radii[fb * l + j_tail]);
+                    let r = if ta > 0.0 && tb > 0.0 {
+                        prev.max(row[j_tail] as f64 * ((1.0 - fw) * ra / ta + fw * rb / tb))
+                    } else {
+                        prev.max((1.0 - fw) * ra + fw * rb)
+                    };
+                    row[j] = r as f32;
+                    prev = r;
+                    continue;
+                }
                 let q: f64 = weights
                     .iter()
                     .map(|&(k, w)| w / slice_radii[k * l + j].powi(2))
@@ -502,7 +663,7 @@ impl LevelSets {
                     if significant {
                         non_positive += 1;
                     }
-                    (1.0 - fw) * slice_radii[fa * l + j] + fw * slice_radii[fb * l + j]
+                    (1.0 - fw) * ra + fw * rb
                 };
                 if r < prev {
                     if significant {
@@ -521,10 +682,11 @@ impl LevelSets {
             values,
             non_positive,
             nesting,
-            significant_levels: levels[1..]
+            significant_levels: levels[1..=j_tail]
                 .iter()
                 .filter(|&&v| v >= DIAGNOSTIC_LEVEL)
                 .count(),
+            shape,
         })
     }
 
@@ -650,8 +812,7 @@ impl Macf2d {
                     )
                 }
             }
-            3 => "3 directions fix each level's ellipse".to_string(),
-            _ => format!("{k} directions: ellipses through neighbouring triples, blended in angle"),
+            _ => format!("{k} directions"),
         };
         let (levels, scheme, reason) = match interpolation {
             Interpolation::Linear => (
@@ -694,6 +855,7 @@ impl Macf2d {
                         } else {
                             "requested"
                         };
+                        let fit = ls.shape.clone().unwrap_or(fit);
                         (
                             Some(ls),
                             Scheme::Elliptic,
@@ -734,6 +896,11 @@ impl Macf2d {
     /// Why that scheme runs (with any fallbacks it needed), for reports.
     pub fn reason(&self) -> &str {
         &self.reason
+    }
+
+    /// The measured slices, in the order given.
+    pub fn slices(&self) -> &[DiffuseSlice] {
+        &self.slices
     }
 
     /// Smallest lag spacing of the slices, um.
