@@ -3,8 +3,8 @@
 
 use super::plot::{PlotFormat, PlotSpec, Series, render};
 use super::{ApiError, ApiResult, AppState};
-use crate::physics::Method;
 use crate::physics::material;
+use crate::physics::{Interpolation, Method};
 use crate::queue::compute::PredictionParams;
 use crate::queue::{Job, JobSpec};
 use crate::store::calibrations::{Calibration, NewCalibration};
@@ -25,6 +25,18 @@ pub struct AngleRange {
     pub from: f64,
     pub to: f64,
     pub step: f64,
+}
+
+/// How anisotropic surfaces are handled (`gonio predict --interpolation`), in one object so the
+/// request shape can move as a whole: `"surface": {"interpolation": "elliptic"}`.
+#[derive(Debug, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SurfaceOptions {
+    /// "auto" (default), "elliptic" or "linear": the MACF interpolation between profile
+    /// directions; the prediction's report says which ran and why.
+    #[serde(default)]
+    #[schema(value_type = String)]
+    pub interpolation: Interpolation,
 }
 
 /// The parameters of `gonio predict`, in degrees and um.
@@ -52,6 +64,9 @@ pub struct PredictionCreate {
     pub azimuths_deg: Option<Vec<f64>>,
     /// AFM batches to use (default: all of the sample's).
     pub batch_ids: Option<Vec<i64>>,
+    /// Anisotropy handling (default: automatic interpolation).
+    #[serde(default)]
+    pub surface: SurfaceOptions,
     #[serde(default)]
     pub priority: i64,
 }
@@ -177,6 +192,7 @@ pub async fn predictions_create(
         index: [index.re, index.im],
         material: material_name,
         azimuths_deg,
+        interpolation: b.surface.interpolation,
     };
     let method = serde_json::to_value(params.method)
         .ok()

@@ -128,6 +128,7 @@ fn run_gonio(paths: &[PathBuf], theta_l_deg: &[f64], repeat: usize) -> anyhow::R
         wavelength: WAVELENGTH,
         index: INDEX,
         azimuths: vec![0.0],
+        interpolation: physics::Interpolation::Auto,
     };
     let mut best: Option<GonioRun> = None;
     for _ in 0..repeat.max(1) {

@@ -21,6 +21,27 @@ pub enum MethodArg {
     Macf,
 }
 
+/// `--interpolation`: how the 2D MACF is interpolated between profile directions.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum InterpolationArg {
+    /// Values linear in angle between neighbouring directions (thesis Eq. 8.18).
+    Linear,
+    /// Level radii as quadratic forms: exact for elliptical anisotropy.
+    Elliptic,
+    /// Elliptic when the MACF slices admit it, else linear (reported with the reason).
+    Auto,
+}
+
+impl From<InterpolationArg> for physics::Interpolation {
+    fn from(a: InterpolationArg) -> Self {
+        match a {
+            InterpolationArg::Linear => physics::Interpolation::Linear,
+            InterpolationArg::Elliptic => physics::Interpolation::Elliptic,
+            InterpolationArg::Auto => physics::Interpolation::Auto,
+        }
+    }
+}
+
 #[derive(Debug, Args)]
 pub struct PredictArgs {
     /// Prediction method.
@@ -45,6 +66,9 @@ pub struct PredictArgs {
     /// Sample azimuth of the plane of incidence, degrees; repeat for several curves.
     #[arg(long = "azimuth", allow_hyphen_values = true)]
     pub azimuths: Vec<String>,
+    /// MACF interpolation between profile directions (the report says which ran and why).
+    #[arg(long, value_enum, default_value = "auto")]
+    pub interpolation: InterpolationArg,
     /// Add diffuse and coherent columns (intensity = diffuse + coherent).
     #[arg(long)]
     pub components: bool,
@@ -135,7 +159,7 @@ pub fn parse_sweep(text: &str) -> anyhow::Result<Vec<f64>> {
     }
 }
 
-fn selector(text: &str) -> ChannelSelector {
+pub(crate) fn selector(text: &str) -> ChannelSelector {
     match text.trim().parse::<usize>() {
         Ok(i) => ChannelSelector::Index(i),
         Err(_) => ChannelSelector::Name(text.trim().to_string()),
@@ -267,6 +291,7 @@ pub fn run(args: PredictArgs) -> anyhow::Result<ExitCode> {
         wavelength: args.wavelength,
         index,
         azimuths,
+        interpolation: args.interpolation.into(),
     };
     eprintln!(
         "predicting {} angle(s) × {} azimuth(s) from {} line(s), index {}",
@@ -276,6 +301,8 @@ pub fn run(args: PredictArgs) -> anyhow::Result<ExitCode> {
         index
     );
     let prediction = physics::predict(&sets, &req)?;
+    let interp = &prediction.report.interpolation;
+    eprintln!("interpolation: {} ({})", interp.used, interp.reason);
     for w in &prediction.report.warnings {
         eprintln!("warning: {w}");
     }

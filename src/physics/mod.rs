@@ -19,6 +19,7 @@ pub mod profile;
 pub mod synth;
 pub mod truth;
 
+pub use macf::Interpolation;
 pub use predict::{
     AzimuthCurve, HZ_MIN, Method, PhysicsError, PredictRequest, Prediction, PredictionReport,
     predict,

@@ -4,7 +4,7 @@
 
 use super::worker::Runner;
 use super::{Control, ControlRx, Job, JobOutcome, JobSpec};
-use crate::physics::{self, Method, PredictRequest, Prediction};
+use crate::physics::{self, Interpolation, Method, PredictRequest, Prediction};
 use crate::store::predictions::{PredictedCurve, PredictedCurves};
 use crate::store::{Store, StoreError};
 use num_complex::Complex64;
@@ -23,6 +23,9 @@ pub struct PredictionParams {
     /// Where the index came from, when looked up by material name.
     pub material: Option<String>,
     pub azimuths_deg: Vec<f64>,
+    /// Circumferential MACF interpolation (absent in rows stored before it existed: auto).
+    #[serde(default)]
+    pub interpolation: Interpolation,
 }
 
 impl PredictionParams {
@@ -34,6 +37,7 @@ impl PredictionParams {
             wavelength: self.wavelength_um,
             index: Complex64::new(self.index[0], self.index[1]),
             azimuths: self.azimuths_deg.iter().map(|a| a.to_radians()).collect(),
+            interpolation: self.interpolation,
         }
     }
 }

@@ -2,6 +2,7 @@
 //! files live in `tests/data/afm` (see its README for their origin and licence).
 
 mod afm;
+mod aniso;
 mod camera;
 mod motor;
 mod physics;

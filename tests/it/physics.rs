@@ -28,6 +28,7 @@ fn request(theta_l: Vec<f64>, index: Complex64) -> PredictRequest {
         wavelength: 0.5,
         index,
         azimuths: vec![0.0],
+        interpolation: gonio::physics::Interpolation::Auto,
     }
 }
 

@@ -29,6 +29,7 @@
 //! stage) in [`report`]. CPU-heavy and synchronous: call from a worker thread.
 
 pub(crate) mod angles;
+pub(crate) mod anisotropy;
 pub(crate) mod assemble;
 pub(crate) mod evaluate;
 pub(crate) mod report;
@@ -36,6 +37,7 @@ pub(crate) mod request;
 pub(crate) mod sampling;
 pub(crate) mod slices;
 
+pub use anisotropy::InterpolationReport;
 pub use report::{
     AzimuthCurve, HzReport, Prediction, PredictionReport, ProfilesUsed, SliceReport, StageTimings,
 };
@@ -83,8 +85,10 @@ pub(crate) fn predict_macf(
 
     // 3. MACF slices per (hz, group).
     let t0 = Instant::now();
-    let macf = slices::macf_slices(sets, &groups, &geometry, &spectra)?;
+    let macf = slices::macf_slices(sets, &groups, &geometry, &spectra, req.interpolation)?;
     slices::phase_warnings(&macf.hz_reports, &mut warnings);
+    anisotropy::direction_warnings(&groups, &req.azimuths, &macf, &mut warnings);
+    let interpolation = anisotropy::interpolation_report(req.interpolation, &groups, &macf.macfs);
     let t_macf = t0.elapsed().as_secs_f64();
 
     // 4. Evaluate per (hz, φ): projection, then its Fourier transform at each u of that hz;
@@ -101,6 +105,7 @@ pub(crate) fn predict_macf(
         index: [req.index.re, req.index.im],
         window_um: window,
         isotropic: groups.len() == 1,
+        interpolation,
         profiles: sets.iter().map(ProfilesUsed::from).collect(),
         hz: macf.hz_reports,
         mpsd_sampling: spectra.sampling,
@@ -137,6 +142,7 @@ mod tests {
             wavelength: 0.5,
             index: Complex64::new(0.8126, 6.0481),
             azimuths: vec![0.0],
+            interpolation: crate::physics::macf::Interpolation::Auto,
         }
     }
 

@@ -41,6 +41,8 @@ pub struct PredictionReport {
     pub window_um: f64,
     /// True when a single profile azimuth was measured and the MACF was revolved.
     pub isotropic: bool,
+    /// The circumferential scheme that joined the MACF slices, and why.
+    pub interpolation: super::InterpolationReport,
     pub profiles: Vec<ProfilesUsed>,
     /// One entry per distinct hz, in increasing hz.
     pub hz: Vec<HzReport>,
@@ -148,7 +150,7 @@ impl Prediction {
 }
 
 /// Up to 6 decimals, trailing zeros dropped: `-59.5`, `10`, `24.6`.
-pub(super) fn format_number(v: f64) -> String {
+pub(crate) fn format_number(v: f64) -> String {
     let s = format!("{:.6}", v);
     let s = s.trim_end_matches('0').trim_end_matches('.');
     if s == "-0" {

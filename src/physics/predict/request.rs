@@ -2,6 +2,7 @@
 //! cannot be made ([`PhysicsError`]). Angles in rad, wavelength in um.
 
 use crate::physics::ProfileError;
+use crate::physics::macf::Interpolation;
 use crate::physics::material::MaterialError;
 use num_complex::Complex64;
 use serde::{Deserialize, Serialize};
@@ -35,6 +36,8 @@ pub struct PredictRequest {
     pub index: Complex64,
     /// Sample azimuths φ of the plane of incidence, rad; one curve each.
     pub azimuths: Vec<f64>,
+    /// How the 2D MACF is interpolated between measured profile directions.
+    pub interpolation: Interpolation,
 }
 
 /// Why a prediction cannot be made.

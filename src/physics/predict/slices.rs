@@ -8,7 +8,7 @@ use super::report::{HzReport, SliceReport, format_number};
 use super::request::PhysicsError;
 use super::sampling::Spectra;
 use crate::physics::ProfileSet;
-use crate::physics::macf::{DiffuseSlice, Macf2d, Plateau, bandlimit, pooled_macf};
+use crate::physics::macf::{DiffuseSlice, Interpolation, Macf2d, Plateau, bandlimit, pooled_macf};
 use crate::physics::mpsd::PhaseSampling;
 use num_complex::Complex64;
 use std::f64::consts::{PI, TAU};
@@ -26,24 +26,31 @@ pub(crate) struct Group {
     pub lines: usize,
 }
 
+/// The profile direction of a scan azimuth: (β in [0, π), reversed: the azimuth is β + π).
+/// Azimuths within [`AZIMUTH_TOLERANCE`] of 0 or π from either side are direction 0, so
+/// 359.99999°, 0°, 179.99999° and 180° all land in one group with the right sense.
+pub(crate) fn profile_direction(azimuth: f64) -> (f64, bool) {
+    let a = azimuth.rem_euclid(TAU);
+    let (mut beta, mut reversed) = if a >= PI { (a - PI, true) } else { (a, false) };
+    if PI - beta <= AZIMUTH_TOLERANCE {
+        beta = 0.0;
+        reversed = !reversed;
+    }
+    if beta <= AZIMUTH_TOLERANCE {
+        beta = 0.0;
+    }
+    (beta, reversed)
+}
+
 pub(crate) fn group_by_azimuth(sets: &[ProfileSet]) -> Result<Vec<Group>, PhysicsError> {
     let mut groups: Vec<Group> = Vec::new();
     for (i, s) in sets.iter().enumerate() {
-        let a = s.azimuth.rem_euclid(TAU);
-        let (beta, reversed) = if a >= PI - AZIMUTH_TOLERANCE {
-            (a - PI, true)
-        } else {
-            (a, false)
+        let (beta, reversed) = profile_direction(s.azimuth);
+        let same = |g: &Group| {
+            let d = (g.beta - beta).abs();
+            d.min(PI - d) < AZIMUTH_TOLERANCE
         };
-        let beta = if beta.abs() < AZIMUTH_TOLERANCE {
-            0.0
-        } else {
-            beta.max(0.0)
-        };
-        match groups
-            .iter_mut()
-            .find(|g| (g.beta - beta).abs() < AZIMUTH_TOLERANCE)
-        {
+        match groups.iter_mut().find(|g| same(g)) {
             Some(g) => {
                 if ((s.dx() - g.dx) / g.dx).abs() > 1e-9 {
                     let first = &sets[g.members[0].0];
@@ -91,13 +98,15 @@ pub(crate) struct MacfSlices {
     pub hz_reports: Vec<HzReport>,
 }
 
-/// Stage 3: the diffuse MACF and coherent fraction per hz from the stage-2 spectra. Fails
-/// with [`PhysicsError::WindowTooShort`] when a slice still decays at half the scan length.
+/// Stage 3: the diffuse MACF and coherent fraction per hz from the stage-2 spectra, the
+/// slices joined by `interpolation` ([`Macf2d::with_interpolation`]). Fails with
+/// [`PhysicsError::WindowTooShort`] when a slice still decays at half the scan length.
 pub(crate) fn macf_slices(
     sets: &[ProfileSet],
     groups: &[Group],
     geometry: &Geometry,
     spectra: &Spectra,
+    interpolation: Interpolation,
 ) -> Result<MacfSlices, PhysicsError> {
     let mut macfs = Vec::with_capacity(geometry.hz_values.len());
     let mut hz_reports = Vec::with_capacity(geometry.hz_values.len());
@@ -168,7 +177,7 @@ pub(crate) fn macf_slices(
         let total_lines: usize = groups.iter().map(|g| g.lines).sum();
         let c = c_weighted / total_lines as f64;
         coherent.push(c);
-        macfs.push(Macf2d::new(slices));
+        macfs.push(Macf2d::with_interpolation(slices, interpolation));
         hz_reports.push(HzReport {
             hz,
             theta_l_deg: geometry.theta_l_deg(hz),
@@ -192,7 +201,7 @@ fn pad_to(r: &[Complex64], len: usize) -> Vec<Complex64> {
 }
 
 /// One summary warning for undersampled phases (PHYSICS.md §3: meaningless as |2k hz Δz| → π).
-pub(super) fn phase_warnings(hz: &[HzReport], warnings: &mut Vec<String>) {
+pub(crate) fn phase_warnings(hz: &[HzReport], warnings: &mut Vec<String>) {
     let bad: Vec<(&HzReport, &SliceReport)> = hz
         .iter()
         .flat_map(|h| h.slices.iter().map(move |s| (h, s)))
