@@ -3,6 +3,7 @@
 //! library module that uses `anyhow`: it is the binary's edge.
 
 pub mod bench;
+pub mod brdf;
 pub mod hdr;
 pub mod inspect;
 pub mod motor;
@@ -30,6 +31,8 @@ pub struct Cli {
 pub enum Command {
     /// Predict in-plane reflectance from AFM profile files (MACF route).
     Predict(predict::PredictArgs),
+    /// The full BRDF for any light and view directions, per wavelength or RGB, as CSV and .npy.
+    Brdf(brdf::BrdfArgs),
     /// Show the detected format and the channels of an AFM file.
     Inspect(inspect::InspectArgs),
     /// Bench commands for the TDC001 rotation stage: identify, home, move, status, stop.
@@ -48,6 +51,7 @@ pub enum Command {
 pub fn run(cli: Cli) -> ExitCode {
     let result = match cli.command {
         Command::Predict(a) => predict::run(a),
+        Command::Brdf(a) => brdf::run(a),
         Command::Inspect(a) => inspect::run(a),
         Command::Motor(a) => motor::run(a),
         Command::EmulateMotor(a) => motor::run_emulator(a),

@@ -9,6 +9,7 @@
 //! [`PredictionReport`]. [`material`] holds optical constants; [`truth`] and [`synth`] are the
 //! independent references and synthetic surfaces the tests and simulators use.
 
+pub mod brdf;
 pub mod fresnel;
 pub mod geometry;
 pub mod macf;

@@ -66,7 +66,8 @@ pub(crate) fn evaluate(
 }
 
 /// `prj_φ(Λ_W R)(s)` on the grid `s_i = i δ`, i ≥ 0 (Hermitian: `prj(−s) = conj prj(s)`).
-struct Projection {
+/// Also the slice of the 2D MPSD along any direction for [`crate::physics::brdf`].
+pub(crate) struct Projection {
     delta: f64,
     values: Vec<Complex64>,
 }
@@ -78,7 +79,7 @@ const FINE_SUBSTEPS: usize = 4;
 const FINE_RADIUS: usize = 8;
 
 impl Projection {
-    fn new(macf: &Macf2d, phi: f64, window: f64) -> Projection {
+    pub(crate) fn new(macf: &Macf2d, phi: f64, window: f64) -> Projection {
         let delta = macf.min_dx();
         let radius = macf.radius();
         let n_s = (radius / delta).ceil() as usize + 1;
@@ -110,7 +111,7 @@ impl Projection {
 
     /// `P̄(u ê_φ) = ∫ prj(s) e^{−ius} ds` (Eq. 8.21) by the trapezoid rule, um²; real because
     /// the MACF is Hermitian.
-    fn transform(&self, u: f64) -> f64 {
+    pub(crate) fn transform(&self, u: f64) -> f64 {
         let mut sum = 0.5 * self.values[0].re;
         for (i, v) in self.values.iter().enumerate().skip(1) {
             let (s, c) = (u * i as f64 * self.delta).sin_cos();

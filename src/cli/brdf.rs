@@ -1,0 +1,454 @@
+//! `gonio brdf`: the full BRDF f(l, v) in sr⁻¹ from AFM files (MACF route), for any light and
+//! view directions, per wavelength or RGB channel.
+//!
+//! Flow: parse the direction grid (`--theta-l --phi-l --theta-v --phi-v`, each FROM:TO:STEP, a
+//! comma list or one value; their Cartesian product) or a `--directions` CSV, and the channels
+//! → refuse a table beyond [`brdf::MAX_VALUES`] before reading anything → read the inputs as
+//! `gonio predict` does (`FILE[@AZIMUTH_DEG[:BATCH]]`, one tilt per batch) →
+//! [`brdf::brdf`] → CSV on stdout or `--out`, the renderer table on `--npy`, JSON report on
+//! `--report`.
+//!
+//! The renderer table is a NumPy `.npy` array of float64, shape `[θl, φl, θv, φv, channel]`
+//! for a grid (`[pair, channel]` for a directions file), axes as in the report. Not MERL's
+//! binary: MERL tabulates isotropic BRDFs only (θh, θd, φd), and the point of this command
+//! is the anisotropic surface; a regular grid over both directions holds any BRDF, `.npy` is
+//! one documented header plus raw little-endian doubles that NumPy, and any renderer plugin
+//! with a dozen lines of loader, read exactly.
+
+use super::predict::{InputSpec, InterpolationArg, load, parse_input, selector};
+use crate::physics::brdf::{self, BrdfRequest, Channel, FresnelAngle, Pair};
+use crate::physics::material;
+use anyhow::{Context, bail, ensure};
+use clap::{Args, ValueEnum};
+use num_complex::Complex64;
+use serde::Serialize;
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// `--fresnel`: where the Fresnel reflectance is evaluated.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum FresnelArg {
+    /// At the local incidence angle on the facet h/|h| (reciprocal in l and v).
+    Half,
+    /// At the angle of l to the mean normal, as `gonio predict` (thesis Eq. 4.6).
+    MeanNormal,
+}
+
+#[derive(Debug, Args)]
+pub struct BrdfArgs {
+    /// Light polar angle(s) θl from the normal, degrees: FROM:TO:STEP, a comma list or one value.
+    #[arg(long, default_value = "30", allow_hyphen_values = true)]
+    pub theta_l: String,
+    /// Light azimuth(s) φl from the sample's x axis (the fast-scan direction of 0° files), degrees.
+    #[arg(long, default_value = "0", allow_hyphen_values = true)]
+    pub phi_l: String,
+    /// View polar angle(s) θv, degrees.
+    #[arg(long, default_value = "0:80:5", allow_hyphen_values = true)]
+    pub theta_v: String,
+    /// View azimuth(s) φv, degrees.
+    #[arg(long, default_value = "0:350:10", allow_hyphen_values = true)]
+    pub phi_v: String,
+    /// Instead of the grid: a CSV file of `theta_l_deg,phi_l_deg,theta_v_deg,phi_v_deg` rows
+    /// (a header line is allowed).
+    #[arg(long)]
+    pub directions: Option<PathBuf>,
+    /// Wavelength(s) in um, comma-separated: one channel each.
+    #[arg(long, default_value = "0.5", conflicts_with = "rgb")]
+    pub wavelength: String,
+    /// Three channels r, g, b at 612, 549 and 465 nm (dominant wavelengths of the sRGB primaries).
+    #[arg(long)]
+    pub rgb: bool,
+    /// Complex refractive index n+κi for every channel (default: aluminium per wavelength).
+    #[arg(long, conflicts_with = "material", allow_hyphen_values = true)]
+    pub index: Option<String>,
+    /// Material by name (al, ag, au, cu, cr, ni, ti; 0.35–1.0 um), its index per wavelength.
+    #[arg(long)]
+    pub material: Option<String>,
+    /// MACF interpolation between profile directions (the report says which ran and why).
+    #[arg(long, value_enum, default_value = "auto")]
+    pub interpolation: InterpolationArg,
+    /// Fresnel angle: half (reciprocal, default) or mean-normal (as `gonio predict`).
+    #[arg(long, value_enum, default_value = "half")]
+    pub fresnel: FresnelArg,
+    /// Add diffuse and coherent columns per channel.
+    #[arg(long)]
+    pub components: bool,
+    /// CSV output file (default: stdout).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Renderer table: the BRDF as a float64 .npy array (see the command's docs for its axes).
+    #[arg(long)]
+    pub npy: Option<PathBuf>,
+    /// JSON report file: grid axes, channels, interpolation, MACFs and projections, timings.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Height channel by name or 0-based index (default: the topography channel).
+    #[arg(long)]
+    pub channel: Option<String>,
+    /// AFM files, each optionally FILE@AZIMUTH_DEG or FILE@AZIMUTH_DEG:BATCH.
+    #[arg(required = true, value_name = "FILE[@AZIMUTH_DEG[:BATCH]]")]
+    pub files: Vec<String>,
+}
+
+/// Angles in degrees from `FROM:TO:STEP` (inclusive), `A,B,C` or one value; `flag` names the
+/// option in errors. At most `limit` values.
+pub fn parse_angles(flag: &str, text: &str, limit: usize) -> anyhow::Result<Vec<f64>> {
+    let num = |s: &str| -> anyhow::Result<f64> {
+        let v: f64 = s
+            .trim()
+            .parse()
+            .with_context(|| format!("{flag} {text:?}: {s:?} is not a number of degrees"))?;
+        ensure!(v.is_finite(), "{flag} {text:?}: {s} is not finite");
+        Ok(v)
+    };
+    if text.contains(',') {
+        let v: Vec<f64> = text.split(',').map(num).collect::<anyhow::Result<_>>()?;
+        ensure!(
+            v.len() <= limit,
+            "{flag}: {} values, at most {limit}",
+            v.len()
+        );
+        return Ok(v);
+    }
+    let parts: Vec<&str> = text.split(':').collect();
+    match parts.as_slice() {
+        [one] => Ok(vec![num(one)?]),
+        [from, to, step] => {
+            let (from, to, step) = (num(from)?, num(to)?, num(step)?);
+            if step == 0.0 || (to - from) * step < 0.0 {
+                bail!("{flag} {text:?}: step {step} does not lead from {from} to {to}");
+            }
+            let n = ((to - from) / step + 1e-9).floor() + 1.0;
+            ensure!(
+                n <= limit as f64,
+                "{flag} {text:?}: {n} values, at most {limit}"
+            );
+            Ok((0..n as usize).map(|i| from + i as f64 * step).collect())
+        }
+        _ => bail!("{flag} {text:?}: expected FROM:TO:STEP, a comma list or one angle in degrees"),
+    }
+}
+
+/// Rows `theta_l_deg,phi_l_deg,theta_v_deg,phi_v_deg` (degrees) of a directions file; a first
+/// line that does not parse as numbers is a header.
+pub fn parse_directions(name: &str, text: &str) -> anyhow::Result<Vec<[f64; 4]>> {
+    let mut rows = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+        let parsed: Result<Vec<f64>, _> = fields.iter().map(|f| f.parse::<f64>()).collect();
+        match parsed {
+            Err(_) if i == 0 => continue,
+            Err(_) => bail!("{name}, line {}: {line:?} is not four numbers", i + 1),
+            Ok(v) => {
+                ensure!(
+                    v.len() == 4,
+                    "{name}, line {}: {} fields, expected theta_l_deg,phi_l_deg,theta_v_deg,phi_v_deg",
+                    i + 1,
+                    v.len()
+                );
+                ensure!(
+                    v.iter().all(|x| x.is_finite()),
+                    "{name}, line {}: non-finite angle",
+                    i + 1
+                );
+                ensure!(
+                    rows.len() < brdf::MAX_VALUES,
+                    "{name}: more than {} directions",
+                    brdf::MAX_VALUES
+                );
+                rows.push([v[0], v[1], v[2], v[3]]);
+            }
+        }
+    }
+    ensure!(!rows.is_empty(), "{name}: no directions");
+    Ok(rows)
+}
+
+/// The grid as the report states it (degrees), or the directions file.
+#[derive(Debug, Serialize)]
+struct Layout {
+    /// Shape of the `.npy` array; the last axis is the channel.
+    npy_shape: Vec<usize>,
+    npy_axes: Vec<&'static str>,
+    theta_l_deg: Option<Vec<f64>>,
+    phi_l_deg: Option<Vec<f64>>,
+    theta_v_deg: Option<Vec<f64>>,
+    phi_v_deg: Option<Vec<f64>>,
+    directions_file: Option<String>,
+}
+
+#[derive(Debug, Serialize)]
+struct CliReport<'a> {
+    files: Vec<String>,
+    batches: Vec<super::predict::BatchReport>,
+    read_and_tilt_s: f64,
+    layout: Layout,
+    #[serde(flatten)]
+    brdf: &'a brdf::BrdfReport,
+}
+
+fn channels(args: &BrdfArgs) -> anyhow::Result<Vec<Channel>> {
+    let waves: Vec<(String, f64)> = if args.rgb {
+        ["r", "g", "b"]
+            .into_iter()
+            .zip(material::RGB_WAVELENGTHS_UM)
+            .map(|(l, w)| (l.to_string(), w))
+            .collect()
+    } else {
+        args.wavelength
+            .split(',')
+            .map(|s| {
+                let w: f64 = s
+                    .trim()
+                    .parse()
+                    .with_context(|| format!("--wavelength {s:?} is not a number of um"))?;
+                ensure!(
+                    w.is_finite() && w > 0.0,
+                    "--wavelength {s:?} must be a positive number of um"
+                );
+                Ok((format!("{}um", s.trim()), w))
+            })
+            .collect::<anyhow::Result<_>>()?
+    };
+    let fixed = args
+        .index
+        .as_deref()
+        .map(material::parse_index)
+        .transpose()?;
+    let mat = match (&args.material, fixed) {
+        (_, Some(_)) => None,
+        (Some(name), None) => Some(material::lookup(name).with_context(|| {
+            let known: Vec<&str> = material::all().iter().map(|m| m.name).collect();
+            format!(
+                "--material {name:?} is not known (known: {}); give --index n+κi",
+                known.join(", ")
+            )
+        })?),
+        (None, None) => Some(material::lookup("al").expect("aluminium is built in")),
+    };
+    waves
+        .into_iter()
+        .map(|(label, wavelength)| {
+            let index: Complex64 = match (fixed, mat) {
+                (Some(m), _) => m,
+                (None, Some(m)) => m.index_at(wavelength)?,
+                (None, None) => unreachable!("an index or a material is always chosen"),
+            };
+            Ok(Channel {
+                label,
+                wavelength,
+                index,
+            })
+        })
+        .collect()
+}
+
+pub fn run(args: BrdfArgs) -> anyhow::Result<ExitCode> {
+    let inputs: Vec<InputSpec> = args
+        .files
+        .iter()
+        .map(|f| parse_input(f))
+        .collect::<anyhow::Result<_>>()?;
+    let channels = channels(&args)?;
+    // The directions, and the table size checked before anything is read.
+    let limit = brdf::MAX_VALUES;
+    let (rows, layout): (Vec<[f64; 4]>, Layout) = match &args.directions {
+        Some(path) => {
+            let name = path.display().to_string();
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {name}"))?;
+            let rows = parse_directions(&name, &text)?;
+            let layout = Layout {
+                npy_shape: vec![rows.len(), channels.len()],
+                npy_axes: vec!["pair", "channel"],
+                theta_l_deg: None,
+                phi_l_deg: None,
+                theta_v_deg: None,
+                phi_v_deg: None,
+                directions_file: Some(name),
+            };
+            (rows, layout)
+        }
+        None => {
+            let tl = parse_angles("--theta-l", &args.theta_l, limit)?;
+            let pl = parse_angles("--phi-l", &args.phi_l, limit)?;
+            let tv = parse_angles("--theta-v", &args.theta_v, limit)?;
+            let pv = parse_angles("--phi-v", &args.phi_v, limit)?;
+            let pairs = [tl.len(), pl.len(), tv.len(), pv.len()]
+                .iter()
+                .try_fold(1usize, |a, &b| a.checked_mul(b))
+                .unwrap_or(usize::MAX);
+            let values = pairs.saturating_mul(channels.len());
+            ensure!(
+                values <= limit,
+                "BRDF grid too large: {} × {} × {} × {} directions × {} channel(s) = {values} values, at most {limit}; use coarser steps or fewer channels",
+                tl.len(),
+                pl.len(),
+                tv.len(),
+                pv.len(),
+                channels.len()
+            );
+            let mut rows = Vec::with_capacity(pairs);
+            for &a in &tl {
+                for &b in &pl {
+                    for &c in &tv {
+                        for &d in &pv {
+                            rows.push([a, b, c, d]);
+                        }
+                    }
+                }
+            }
+            let layout = Layout {
+                npy_shape: vec![tl.len(), pl.len(), tv.len(), pv.len(), channels.len()],
+                npy_axes: vec!["theta_l", "phi_l", "theta_v", "phi_v", "channel"],
+                theta_l_deg: Some(tl),
+                phi_l_deg: Some(pl),
+                theta_v_deg: Some(tv),
+                phi_v_deg: Some(pv),
+                directions_file: None,
+            };
+            (rows, layout)
+        }
+    };
+    let req = BrdfRequest {
+        pairs: rows
+            .iter()
+            .map(|r| Pair {
+                theta_l: r[0].to_radians(),
+                phi_l: r[1].to_radians(),
+                theta_v: r[2].to_radians(),
+                phi_v: r[3].to_radians(),
+            })
+            .collect(),
+        channels,
+        interpolation: args.interpolation.into(),
+        fresnel: match args.fresnel {
+            FresnelArg::Half => FresnelAngle::Half,
+            FresnelArg::MeanNormal => FresnelAngle::MeanNormal,
+        },
+    };
+    // Every angle and channel checked before the files are read.
+    brdf::validate_request(&req)?;
+
+    let channel = args.channel.as_deref().map(selector);
+    let t0 = std::time::Instant::now();
+    let (sets, batches) = load(&inputs, channel.as_ref())?;
+    let read_and_tilt = t0.elapsed().as_secs_f64();
+    eprintln!(
+        "evaluating the BRDF at {} direction pair(s) × {} channel(s) from {} line(s)",
+        req.pairs.len(),
+        req.channels.len(),
+        sets.iter().map(|s| s.len()).sum::<usize>()
+    );
+    let result = brdf::brdf(&sets, &req)?;
+    let r = &result.report;
+    eprintln!(
+        "interpolation: {} ({})",
+        r.interpolation.used, r.interpolation.reason
+    );
+    for w in &r.warnings {
+        eprintln!("warning: {w}");
+    }
+    eprintln!(
+        "done in {:.2} s: {} MACF(s), {} projection(s) (reading and tilt {:.2} s)",
+        r.timings.total_s, r.q_values, r.projections, read_and_tilt
+    );
+
+    match &args.out {
+        Some(path) => {
+            let file = std::fs::File::create(path)
+                .with_context(|| format!("creating {}", path.display()))?;
+            let mut w = std::io::BufWriter::new(file);
+            result
+                .write_csv(&mut w, &req, args.components)
+                .and_then(|_| w.flush())
+                .with_context(|| format!("writing {}", path.display()))?;
+        }
+        None => {
+            let stdout = std::io::stdout();
+            let mut w = stdout.lock();
+            result
+                .write_csv(&mut w, &req, args.components)
+                .and_then(|_| w.flush())
+                .context("writing CSV to stdout")?;
+        }
+    }
+    if let Some(path) = &args.npy {
+        let file =
+            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        let mut w = std::io::BufWriter::new(file);
+        let shape = &layout.npy_shape[..layout.npy_shape.len() - 1];
+        result
+            .write_npy(&mut w, shape)
+            .and_then(|_| w.flush())
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    if let Some(path) = &args.report {
+        let report = CliReport {
+            files: inputs
+                .iter()
+                .map(|i| i.path.display().to_string())
+                .collect(),
+            batches,
+            read_and_tilt_s: read_and_tilt,
+            layout,
+            brdf: r,
+        };
+        let json = serde_json::to_string_pretty(&report).context("encoding the report")?;
+        std::fs::write(path, json + "\n").with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn angles_are_ranges_lists_or_one_value() {
+        assert_eq!(parse_angles("--phi-v", "0:350:10", 1000).unwrap().len(), 36);
+        assert_eq!(
+            parse_angles("--phi-v", "10, 20,45", 1000).unwrap(),
+            vec![10.0, 20.0, 45.0]
+        );
+        assert_eq!(parse_angles("--theta-l", "-30", 1000).unwrap(), vec![-30.0]);
+        let e = parse_angles("--theta-v", "0:80", 1000)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("--theta-v") && e.contains("FROM:TO:STEP"), "{e}");
+        assert!(parse_angles("--phi-l", "0:10:-1", 1000).is_err());
+        assert!(
+            parse_angles("--phi-l", "0:1e9:1e-3", 1000)
+                .unwrap_err()
+                .to_string()
+                .contains("at most")
+        );
+        assert!(parse_angles("--phi-l", "nan", 1000).is_err());
+    }
+
+    #[test]
+    fn direction_files_name_the_bad_line() {
+        let rows = parse_directions(
+            "d.csv",
+            "theta_l_deg,phi_l_deg,theta_v_deg,phi_v_deg\n10,0,20,180\n# c\n30,5,40,90\n",
+        )
+        .unwrap();
+        assert_eq!(
+            rows,
+            vec![[10.0, 0.0, 20.0, 180.0], [30.0, 5.0, 40.0, 90.0]]
+        );
+        let e = parse_directions("d.csv", "10,0,20,180\n10,0,x,1\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("d.csv, line 2"), "{e}");
+        let e = parse_directions("d.csv", "10,0,20\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("3 fields"), "{e}");
+        assert!(parse_directions("d.csv", "a,b,c,d\n").is_err());
+    }
+}
