@@ -4,6 +4,7 @@
 
 pub mod bench;
 pub mod brdf;
+pub mod formats;
 pub mod hdr;
 pub mod inspect;
 pub mod motor;
@@ -35,6 +36,8 @@ pub enum Command {
     Brdf(brdf::BrdfArgs),
     /// Show the detected format and the channels of an AFM file.
     Inspect(inspect::InspectArgs),
+    /// List the AFM and profilometer file formats gonio reads.
+    Formats(formats::FormatsArgs),
     /// Bench commands for the TDC001 rotation stage: identify, home, move, status, stop.
     Motor(motor::MotorArgs),
     /// Run the TDC001 emulator on a pseudo-terminal and print its path.
@@ -53,6 +56,7 @@ pub fn run(cli: Cli) -> ExitCode {
         Command::Predict(a) => predict::run(a),
         Command::Brdf(a) => brdf::run(a),
         Command::Inspect(a) => inspect::run(a),
+        Command::Formats(a) => formats::run(a),
         Command::Motor(a) => motor::run(a),
         Command::EmulateMotor(a) => motor::run_emulator(a),
         Command::Hdr(a) => hdr::run(a),

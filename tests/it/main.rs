@@ -5,5 +5,6 @@ mod afm;
 mod aniso;
 mod camera;
 mod motor;
+mod peer;
 mod physics;
 mod server;

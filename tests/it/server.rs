@@ -218,7 +218,7 @@ async fn sample_upload_sweep_predict_plot_and_calibrate_over_http() {
     let points = api
         .get_json(&format!("/api/v1/sweeps/{sweep}/points"))
         .await;
-    let points = points.as_array().unwrap();
+    let points = points["items"].as_array().unwrap();
     assert_eq!(points.len(), angles.len());
     for (p, a) in points.iter().zip(&angles) {
         assert!(
@@ -401,7 +401,7 @@ async fn sample_upload_sweep_predict_plot_and_calibrate_over_http() {
         .await;
     assert_eq!(
         r.status(),
-        StatusCode::BAD_REQUEST,
+        StatusCode::UNPROCESSABLE_ENTITY,
         "outside the soft limits"
     );
     timeout(Duration::from_secs(90), srv.shutdown())
@@ -498,7 +498,7 @@ async fn mutations_need_a_key_and_reads_are_open_by_default() {
         .unwrap();
     assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
     assert_eq!(
-        api.get_json("/api/v1/samples").await,
+        api.get_json("/api/v1/samples").await["items"],
         json!([]),
         "nothing was created"
     );
@@ -547,7 +547,7 @@ async fn a_bad_file_rejects_the_whole_upload_and_stores_nothing() {
         ],
     )
     .await;
-    assert_eq!(r.status(), StatusCode::BAD_REQUEST);
+    assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
     let e: Value = r.json().await.unwrap();
     let msg = e["error"]["message"].as_str().unwrap();
     assert!(
@@ -560,29 +560,79 @@ async fn a_bad_file_rejects_the_whole_upload_and_stores_nothing() {
         vec![("good.gsf", synthetic_gsf(1)), ("cut.x3p", truncated)],
     )
     .await;
-    assert_eq!(r.status(), StatusCode::BAD_REQUEST);
+    assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
     let e: Value = r.json().await.unwrap();
     assert!(
         e["error"]["message"].as_str().unwrap().contains("cut.x3p"),
         "{e}"
     );
     let r = upload(&api, sample, vec![]).await;
-    assert_eq!(r.status(), StatusCode::BAD_REQUEST);
+    assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
     assert_eq!(
-        api.get_json(&format!("/api/v1/samples/{sample}/afm")).await,
+        api.get_json(&format!("/api/v1/samples/{sample}/afm")).await["items"],
         json!([])
     );
     assert!(
         !dir.path().join("afm").exists() || walk_files(&dir.path().join("afm")) == 0,
         "no raw file kept"
     );
-    // Too large: over the configured limit (64 MiB) is refused with 413.
-    let big = vec![b'1'; 65 * 1024 * 1024];
-    let r = upload(&api, sample, vec![("big.txt", big)]).await;
-    assert_eq!(r.status(), StatusCode::PAYLOAD_TOO_LARGE);
+    // Too large: over the configured limit (64 MiB) is refused with 413. The server answers as
+    // soon as it has read past the limit and may close before the client has sent the rest,
+    // so the body goes out from its own task (its write error ignored) while the response is
+    // read: what a real client that reads early responses sees.
+    let status = timeout(Duration::from_secs(120), oversized_upload(srv.addr, sample))
+        .await
+        .expect("the 413 arrives in time");
+    assert_eq!(status, 413);
     timeout(Duration::from_secs(30), srv.shutdown())
         .await
         .unwrap();
+}
+
+/// Sends a multipart upload of 65 MiB to a server whose limit is 64 MiB over a raw socket and
+/// returns the status code of the response.
+async fn oversized_upload(addr: std::net::SocketAddr, sample: i64) -> u16 {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let stream = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let (mut rd, mut wr) = stream.into_split();
+    let boundary = "gonio-test-boundary";
+    let head = format!(
+        "--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"big.txt\"\r\n\r\n"
+    );
+    let tail = format!("\r\n--{boundary}--\r\n");
+    let payload = 65 * 1024 * 1024;
+    let len = head.len() + payload + tail.len();
+    let request = format!(
+        "POST /api/v1/samples/{sample}/afm HTTP/1.1\r\nHost: {addr}\r\nX-Api-Key: {KEY}\r\n\
+         Content-Type: multipart/form-data; boundary={boundary}\r\nContent-Length: {len}\r\n\
+         Connection: close\r\n\r\n{head}"
+    );
+    let writer = tokio::spawn(async move {
+        let chunk = vec![b'1'; 1024 * 1024];
+        if wr.write_all(request.as_bytes()).await.is_err() {
+            return;
+        }
+        for _ in 0..65 {
+            if wr.write_all(&chunk).await.is_err() {
+                return;
+            }
+        }
+        let _ = wr.write_all(tail.as_bytes()).await;
+    });
+    let mut got = Vec::new();
+    let mut buf = [0u8; 4096];
+    while !got.windows(4).any(|w| w == b"\r\n\r\n") {
+        match rd.read(&mut buf).await {
+            Ok(0) | Err(_) => break,
+            Ok(n) => got.extend_from_slice(&buf[..n]),
+        }
+    }
+    writer.abort();
+    let text = String::from_utf8_lossy(&got);
+    text.split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or_else(|| panic!("no HTTP status line in {text:?}"))
 }
 
 fn walk_files(dir: &Path) -> usize {
@@ -619,18 +669,18 @@ async fn dry_run_expands_the_plan_and_limit_violations_refuse_the_sweep() {
     assert!(dry["violations"].as_array().unwrap().is_empty());
     assert!(dry["estimated_duration_s"].as_f64().unwrap() > steps.len() as f64 * 0.5);
     assert_eq!(
-        api.get_json("/api/v1/sweeps").await,
+        api.get_json("/api/v1/sweeps").await["items"],
         json!([]),
         "a dry run stores nothing"
     );
-    // Numbers that cannot describe a sweep are a 400 naming the field.
+    // Numbers that cannot describe a sweep are a 422 naming the field.
     let r = api
         .post(
             "/api/v1/sweeps",
             json!({"sample_id": sample, "plan": {"fine_step_deg": -1}}),
         )
         .await;
-    assert_eq!(r.status(), StatusCode::BAD_REQUEST);
+    assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
     let e: Value = r.json().await.unwrap();
     assert!(
         e["error"]["message"]
@@ -646,10 +696,7 @@ async fn dry_run_expands_the_plan_and_limit_violations_refuse_the_sweep() {
     // With a forbidden stage range configured, the dry run lists the violations and a real
     // submission is refused with 422 and the same list.
     let mut cfg = test_config(dir.path());
-    cfg.motor.driver.insert(
-        "forbidden_deg".into(),
-        toml::Value::try_from(vec![vec![-30.0, -28.0]]).unwrap(),
-    );
+    cfg.motor.driver.forbidden_deg = vec![(-30.0, -28.0)];
     let srv = timeout(Duration::from_secs(60), server::start(cfg))
         .await
         .unwrap()
@@ -675,7 +722,7 @@ async fn dry_run_expands_the_plan_and_limit_violations_refuse_the_sweep() {
     assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
     let e: Value = r.json().await.unwrap();
     assert_eq!(e["error"]["details"].as_array().unwrap().len(), 2);
-    assert_eq!(api.get_json("/api/v1/sweeps").await, json!([]));
+    assert_eq!(api.get_json("/api/v1/sweeps").await["items"], json!([]));
     timeout(Duration::from_secs(30), srv.shutdown())
         .await
         .unwrap();
@@ -755,7 +802,7 @@ async fn sigkill_mid_sweep_then_resume_loses_and_duplicates_no_point() {
     let before = api
         .get_json(&format!("/api/v1/sweeps/{sweep}/points"))
         .await;
-    let before = before.as_array().unwrap().clone();
+    let before = before["items"].as_array().unwrap().clone();
     let n0 = before.len();
     assert!(
         n0 >= 4 && n0 < angles.len(),
@@ -777,7 +824,7 @@ async fn sigkill_mid_sweep_then_resume_loses_and_duplicates_no_point() {
     let after = api
         .get_json(&format!("/api/v1/sweeps/{sweep}/points"))
         .await;
-    let after = after.as_array().unwrap();
+    let after = after["items"].as_array().unwrap();
     let steps: Vec<i64> = after
         .iter()
         .map(|p| p["step_index"].as_i64().unwrap())
@@ -867,4 +914,46 @@ async fn sigterm_checkpoints_the_running_sweep_and_exits() {
         last["message"].as_str().unwrap().contains("resumable"),
         "graceful, not recovered at start-up: {last}"
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn instrument_ports_lists_this_machine_and_is_documented() {
+    let dir = tempfile::tempdir().unwrap();
+    let (srv, api) = start(dir.path()).await;
+    let r = api.get("/api/v1/instrument/ports").await;
+    assert_eq!(r.status(), StatusCode::OK);
+    // The test machine may have no serial port: whatever is listed exists and is marked
+    // as a TDC001 exactly when its USB id is 0403:faf0.
+    let ports: Vec<Value> = r.json().await.unwrap();
+    for p in &ports {
+        assert!(Path::new(p["port"].as_str().unwrap()).exists(), "{p}");
+        assert_eq!(p["tdc001"], p["vid"] == "0403" && p["pid"] == "faf0", "{p}");
+    }
+    let docs = api.get_json("/api/openapi.json").await;
+    let ok = &docs["paths"]["/api/v1/instrument/ports"]["get"]["responses"]["200"];
+    let schema = &ok["content"]["application/json"]["schema"];
+    assert_eq!(schema["type"], "array", "{ok}");
+    assert_eq!(
+        schema["items"]["$ref"], "#/components/schemas/SerialPort",
+        "{ok}"
+    );
+    let props = &docs["components"]["schemas"]["SerialPort"]["properties"];
+    for field in [
+        "port",
+        "kind",
+        "vid",
+        "pid",
+        "serial_number",
+        "manufacturer",
+        "product",
+        "tdc001",
+    ] {
+        assert!(
+            props[field].is_object(),
+            "SerialPort.{field} missing: {props}"
+        );
+    }
+    timeout(Duration::from_secs(90), srv.shutdown())
+        .await
+        .unwrap();
 }
