@@ -278,7 +278,7 @@ fn form_weights(betas: &[f64], theta: f64) -> [(usize, f64); 2] {
 /// by more than rounding, or lag 0 is zero).
 fn normalised_magnitudes(slice: &DiffuseSlice) -> Option<Vec<f64>> {
     let m0 = slice.values[0].norm();
-    if !(m0 > 1e-12) {
+    if m0.is_nan() || m0 <= 1e-12 {
         return None;
     }
     let mut out = Vec::with_capacity(slice.values.len());
@@ -433,7 +433,7 @@ fn common_shape(
                 wsum += w;
             }
         }
-        if !(wsum > 0.0) {
+        if wsum <= 0.0 {
             return Err(format!(
                 "the MACF along {:.1}° resolves none of its levels",
                 slices[k].azimuth.to_degrees()
@@ -465,7 +465,7 @@ fn common_shape(
     };
     let amp = shape.b.hypot(shape.c);
     let (q_min, q_max) = (shape.a - amp, shape.a + amp);
-    if !(q_min > 0.0) || q_max / q_min > MAX_FORM_REACH * MAX_FORM_REACH {
+    if q_min.is_nan() || q_min <= 0.0 || q_max / q_min > MAX_FORM_REACH * MAX_FORM_REACH {
         return Err(format!(
             "no ellipse fits the slices' shapes (its axis ratio would be {})",
             if q_min > 0.0 {
@@ -492,14 +492,15 @@ fn solve3(mut m: [[f64; 4]; 3]) -> Option<[f64; 3]> {
         .fold(0.0_f64, |a, v| a.max(v.abs()));
     for col in 0..3 {
         let pivot = (col..3).max_by(|&a, &b| m[a][col].abs().total_cmp(&m[b][col].abs()))?;
-        if !(m[pivot][col].abs() > 1e-9 * scale) {
+        if m[pivot][col].is_nan() || m[pivot][col].abs() <= 1e-9 * scale {
             return None;
         }
         m.swap(col, pivot);
         for r in col + 1..3 {
             let f = m[r][col] / m[col][col];
-            for c in col..4 {
-                m[r][c] -= f * m[col][c];
+            let pivot_row = m[col];
+            for (x, p) in m[r][col..].iter_mut().zip(&pivot_row[col..]) {
+                *x -= f * p;
             }
         }
     }
@@ -1097,7 +1098,8 @@ mod tests {
         let deg = |d: f64| d.to_radians();
         // (g, (Tx, Ty, rotation ψ), measured directions): 2:1 and 4:1, rotated ellipses,
         // 2 perpendicular directions along the axes, 3 even, 4 even and 4 uneven.
-        let cases: [(f64, (f64, f64, f64), &[f64]); 6] = [
+        type Case<'a> = (f64, (f64, f64, f64), &'a [f64]);
+        let cases: [Case; 6] = [
             (3.0, (4.0, 2.0, 0.0), &[0.0, 90.0]),
             (3.0, (4.0, 2.0, deg(30.0)), &[0.0, 60.0, 120.0]),
             (20.0, (2.0, 1.0, deg(-25.0)), &[10.0, 70.0, 130.0]),
