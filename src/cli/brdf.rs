@@ -336,7 +336,10 @@ pub fn run(args: BrdfArgs) -> anyhow::Result<ExitCode> {
 
     let channel = args.channel.as_deref().map(selector);
     let t0 = std::time::Instant::now();
-    let (sets, batches) = load(&inputs, channel.as_ref())?;
+    let progress = crate::cli::predict::TermProgress::new();
+    let loaded = load(&inputs, channel.as_ref(), &progress);
+    progress.clear();
+    let (sets, batches) = loaded?;
     let read_and_tilt = t0.elapsed().as_secs_f64();
     eprintln!(
         "evaluating the BRDF at {} direction pair(s) × {} channel(s) from {} line(s)",

@@ -29,13 +29,14 @@ use super::ProfileSet;
 use super::fresnel;
 use super::geometry::{HalfVector, direction, dot};
 use super::macf::Interpolation;
+use super::predict::accuracy::{Bandlimit, DEFAULT_HZ_TOLERANCE};
 use super::predict::angles::Geometry;
 use super::predict::anisotropy::{InterpolationReport, interpolation_report};
 use super::predict::evaluate::Projection;
 use super::predict::report::format_number;
-use super::predict::sampling::{MpsdSampling, set_spectra};
-use super::predict::slices::{self, group_by_azimuth};
-use super::predict::{HZ_MIN, PhysicsError};
+use super::predict::sampling::{MpsdSampling, SamplingOptions, block_layout, set_spectra};
+use super::predict::slices::{self, CutRule, Pooled, group_by_azimuth};
+use super::predict::{HZ_MIN, NoProgress, PhysicsError};
 use super::truth::sinc;
 use num_complex::Complex64;
 use rayon::prelude::*;
@@ -384,6 +385,14 @@ fn brdf_with(
             by_q[qi].push(i);
         }
     }
+    // One block per set (no jackknife here), f64 transforms padded twice as in a prediction's
+    // defaults; hz interpolated under the prediction's default bound unless told not to.
+    let blocks = block_layout(sets, 1);
+    let opts = SamplingOptions {
+        hz_tolerance: allow_interpolation.then_some(DEFAULT_HZ_TOLERANCE),
+        padding: 2.0,
+        f32: false,
+    };
     let mut samplings = Vec::new();
     let mut interpolation = None;
     let (mut macf_s, mut evaluate_s) = (0.0, 0.0);
@@ -393,27 +402,37 @@ fn brdf_with(
         let end = (start + chunk).min(q_all.len());
         let t0 = Instant::now();
         let hz_eff: Vec<f64> = q_all[start..end].iter().map(|q| q / (2.0 * k0)).collect();
-        let spectra = set_spectra(sets, k0, &hz_eff, allow_interpolation);
+        let spectra = set_spectra(sets, k0, &hz_eff, &blocks, &opts, &NoProgress);
         let geometry = Geometry {
             angles: Vec::new(),
             hz_values: hz_eff.clone(),
         };
-        let macf = slices::macf_slices(sets, &groups, &geometry, &spectra, req.interpolation)
-            .map_err(|e| match e {
-                PhysicsError::WindowTooShort {
-                    azimuth_deg,
-                    hz,
-                    half_window_um,
-                    ..
-                } => BrdfError::WindowTooShort {
-                    azimuth_deg,
-                    // Back from hz_eff to a channel's own hz: name the first channel.
-                    hz,
-                    wavelength: req.channels[0].wavelength,
-                    half_window_um,
-                },
-                other => BrdfError::Physics(other),
-            })?;
+        let r = Pooled::new(&groups, hz_eff.len(), &spectra).macfs(sets, &groups, &spectra, None);
+        let macf = slices::macf_slices(
+            sets,
+            &groups,
+            &geometry,
+            &r,
+            &spectra,
+            CutRule::Auto(Bandlimit::Auto),
+            1,
+            req.interpolation,
+        )
+        .map_err(|e| match e {
+            PhysicsError::WindowTooShort {
+                azimuth_deg,
+                hz,
+                half_window_um,
+                ..
+            } => BrdfError::WindowTooShort {
+                azimuth_deg,
+                // Back from hz_eff to a channel's own hz: name the first channel.
+                hz,
+                wavelength: req.channels[0].wavelength,
+                half_window_um,
+            },
+            other => BrdfError::Physics(other),
+        })?;
         if interpolation.is_none() {
             let mut phase_and_notes = Vec::new();
             slices::phase_warnings(&macf.hz_reports, &mut phase_and_notes);
@@ -585,7 +604,7 @@ impl Brdf {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::physics::predict::{Method, PredictRequest, predict_macf};
+    use crate::physics::predict::{Accuracy, HzSampling, Method, PredictRequest, predict_macf};
     use crate::physics::{synth, truth};
 
     const AL: Complex64 = Complex64::new(0.8126, 6.0481);
@@ -688,8 +707,13 @@ mod tests {
             index: AL,
             azimuths: vec![phi],
             interpolation: Interpolation::Auto,
+            // Per-hz transforms in f64 on the native grid, as brdf_with(.., false) computes.
+            accuracy: Accuracy {
+                hz: HzSampling::PerHz,
+                ..Accuracy::exact()
+            },
         };
-        let p = predict_macf(&sets, &pred, false).unwrap();
+        let p = predict_macf(&sets, &pred).unwrap();
         let pairs: Vec<Pair> = theta_l
             .iter()
             .map(|&t| Pair {

@@ -38,6 +38,13 @@ pub struct PhysicsOptions {
     #[serde(default)]
     #[schema(value_type = String, example = "auto")]
     pub interpolation: Interpolation,
+    /// Discretisation knobs, as `gonio predict`'s flags: `lines`, `dx` ("auto", "native" or
+    /// um), `hz` (bound or "per-hz"), `padding`, `bandlimit` ("auto", "3um", "x1.5"),
+    /// `precision` ("auto", "f64", "f32"), `tolerance_pct`, `exact`, `error_blocks`. Absent
+    /// in rows stored before they existed: the defaults.
+    #[serde(default)]
+    #[schema(value_type = Object)]
+    pub accuracy: crate::physics::Accuracy,
 }
 
 impl PhysicsOptions {
@@ -54,6 +61,7 @@ impl PhysicsOptions {
     pub fn apply(&self, req: &mut PredictRequest) {
         req.method = self.method;
         req.interpolation = self.interpolation;
+        req.accuracy = self.accuracy.clone();
     }
 }
 

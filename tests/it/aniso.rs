@@ -95,6 +95,7 @@ fn request(azimuths_deg: &[f64], interpolation: Interpolation) -> PredictRequest
         index: AL,
         azimuths: azimuths_deg.iter().map(|d| d.to_radians()).collect(),
         interpolation,
+        accuracy: Default::default(),
     }
 }
 

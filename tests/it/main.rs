@@ -4,6 +4,7 @@
 mod afm;
 mod aniso;
 mod camera;
+mod faults;
 mod motor;
 mod peer;
 mod physics;

@@ -1,6 +1,7 @@
 //! What a prediction is asked for ([`PredictRequest`], [`Method`]), its validation, and why one
 //! cannot be made ([`PhysicsError`]). Angles in rad, wavelength in um.
 
+use super::accuracy::Accuracy;
 use crate::physics::ProfileError;
 use crate::physics::macf::Interpolation;
 use crate::physics::material::MaterialError;
@@ -38,6 +39,8 @@ pub struct PredictRequest {
     pub azimuths: Vec<f64>,
     /// How the 2D MACF is interpolated between measured profile directions.
     pub interpolation: Interpolation,
+    /// Discretisation knobs (default: automatic; [`Accuracy::exact`]: every shortcut off).
+    pub accuracy: Accuracy,
 }
 
 /// Why a prediction cannot be made.
@@ -118,5 +121,5 @@ pub(crate) fn validate(req: &PredictRequest) -> Result<(), PhysicsError> {
     if let Some(a) = req.azimuths.iter().find(|a| !a.is_finite()) {
         return bad("azimuths", format!("contains {a}"));
     }
-    Ok(())
+    req.accuracy.validate()
 }
