@@ -40,11 +40,12 @@ pub enum Format {
     DektakOpdx,
     SensofarPlu,
     Jpk,
+    WykoOpd,
 }
 
 impl Format {
     /// Every format, in the order detection tries them.
-    pub const ALL: [Format; 18] = [
+    pub const ALL: [Format; 19] = [
         Format::GwyddionSimpleField,
         Format::GwyddionNative,
         Format::X3p,
@@ -56,6 +57,7 @@ impl Format {
         Format::DigitalSurf,
         Format::Bcr,
         Format::DektakOpdx,
+        Format::WykoOpd,
         Format::SensofarPlu,
         Format::Jpk,
         Format::IgorBinaryWave,
@@ -107,13 +109,13 @@ impl Format {
                     "Bruker/DI NanoScope",
                     &["spm", "000", "di", "001"],
                     "first line `\\*File list` (or `\\*EC File list`, `?*File list`)",
-                    "SurfaceTopography 1.27.1 on di-1.di (7.2), di-2.di (5.31), di-3.di (9.1), di-4.di (5.12), di-5.di (10.0); 4.x by unit test",
+                    "SurfaceTopography 1.27.1 on di-1.di (7.2), di-2.di (5.31), di-3.di (9.1), di-4.di (5.12), di-5.di (10.0) and AFMReader's sample_0.spm (PeakForce QNM); 4.x by unit test",
                 ),
                 Format::IgorBinaryWave => (
                     "Igor binary wave (Asylum Research)",
                     &["ibw"],
                     "version 5 in the first two bytes and a consistent wave header",
-                    "SurfaceTopography 1.27.1 on spot_1-1000nm.ibw",
+                    "SurfaceTopography 1.27.1 on spot_1-1000nm.ibw and AFMReader's sample_0.ibw",
                 ),
                 Format::NanosurfNid => (
                     "Nanosurf NID",
@@ -131,7 +133,7 @@ impl Format {
                     "Gwyddion native",
                     &["gwy"],
                     "magic `GWYP`",
-                    "unit tests on files built to the format description",
+                    "SurfaceTopography 1.27.1 on AFMReader's sample_0.gwy; unit tests on files built to the format description",
                 ),
                 Format::X3p => (
                     "ISO 25178-72 X3P",
@@ -143,7 +145,7 @@ impl Format {
                     "WSxM",
                     &["top", "stp", "f.top", "b.top", "ch1", "cur"],
                     "first lines `WSxM file copyright …` and `SxM Image file`",
-                    "SurfaceTopography 1.27.1 on top-1.top, stp-1.stp and AFMReader's sample_0.top",
+                    "SurfaceTopography 1.27.1 on top-1.top, stp-1.stp and AFMReader's sample_0.top, sample_0.stp, sample_1_um_scale.top, sample_1_um_scale.stp",
                 ),
                 Format::NumPy => (
                     "NumPy array",
@@ -192,6 +194,12 @@ impl Format {
                     &["jpk"],
                     "TIFF whose first directory has JPK tags 0x8000 and 0x8042",
                     "SurfaceTopography 1.27.1 on AFMReader's sample_0.jpk",
+                ),
+                Format::WykoOpd => (
+                    "Wyko / Bruker Vision OPD",
+                    &["opd"],
+                    "block `Directory` after the two-byte prelude",
+                    "SurfaceTopography 1.27.1 on opd-1.opd (116 missing points)",
                 ),
             };
         FormatInfo {

@@ -114,11 +114,30 @@ fn shapes(doc: &mut Value) {
     // The methods the physics knows (the service lists them; the field is a string enum).
     schemas["PhysicsOptions"]["properties"]["method"]["enum"] =
         json!(crate::service::predictions::PhysicsOptions::method_names());
+    // The MACF interpolation schemes (a string enum, too).
+    schemas["PhysicsOptions"]["properties"]["interpolation"]["enum"] =
+        json!(crate::service::predictions::PhysicsOptions::interpolation_names());
     // A blocked range is exactly two angles.
     schemas["PlanBody"]["properties"]["blocked_deg"]["items"] =
         json!({"type": "array", "items": {"type": "number"}, "minItems": 2, "maxItems": 2});
     // The upload takes these parts and no others (the handler refuses unknown fields).
     schemas["AfmUploadForm"]["additionalProperties"] = json!(false);
+    // The material spellings the prediction handler takes.
+    // (null, too: the field is optional and null leaves it out.)
+    let mut names: Vec<Value> = super::predictions::material_names()
+        .into_iter()
+        .map(Value::from)
+        .collect();
+    names.push(Value::Null);
+    schemas["PredictionCreate"]["properties"]["material"]["enum"] = Value::Array(names);
+    // Angle items: a prediction's inside the open (-90, 90), a plan's in [-90, 90]; exposures
+    // positive.
+    schemas["PredictionCreate"]["properties"]["theta_l_deg"]["items"] =
+        json!({"type": "number", "exclusiveMinimum": -90.0, "exclusiveMaximum": 90.0});
+    schemas["PlanBody"]["properties"]["theta_l_deg"]["items"] =
+        json!({"type": "number", "minimum": -90.0, "maximum": 90.0});
+    schemas["BracketBody"]["properties"]["initial"]["items"] =
+        json!({"type": "number", "exclusiveMinimum": 0.0});
 }
 
 fn reorder_needs_a_field(doc: &mut Value) {
@@ -197,6 +216,25 @@ mod tests {
                     .collect();
                 assert!(names.contains(p), "{to} has no parameter {p}");
             }
+        }
+    }
+
+    /// The schema's string enums are exactly what the request deserialiser takes: each listed
+    /// name is accepted, and a name outside the list is refused.
+    #[test]
+    fn physics_enums_are_the_names_the_request_accepts() {
+        use crate::service::predictions::PhysicsOptions;
+        let doc = document(&Config::default());
+        let props = &doc["components"]["schemas"]["PhysicsOptions"]["properties"];
+        for field in ["method", "interpolation"] {
+            let names = props[field]["enum"].as_array().unwrap();
+            assert!(!names.is_empty(), "{field} has no enum");
+            for n in names {
+                let o: PhysicsOptions = serde_json::from_value(json!({ field: n }))
+                    .unwrap_or_else(|e| panic!("{field} = {n} refused: {e}"));
+                assert_eq!(serde_json::to_value(&o).unwrap()[field], *n);
+            }
+            assert!(serde_json::from_value::<PhysicsOptions>(json!({ field: "cubic" })).is_err());
         }
     }
 

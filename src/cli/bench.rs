@@ -13,10 +13,15 @@
 //! `PEER --theta-v DEG --theta-l=FROM:TO:STEP --wavelength UM --index N+Kj --out CSV FILE.gsf…`,
 //! writing `theta_l_deg,intensity` rows. The interpreter is `--python`, else `GONIO_PYTHON`,
 //! else `python3`; it needs numpy and scipy.
+//!
+//! `gonio bench microfacet` ([`microfacet`]) times the microfacet route's fit per stage.
+
+pub mod microfacet;
 
 pub mod accuracy;
 mod accuracy_plot;
 pub mod client;
+mod kirchhoff2d;
 pub mod load;
 
 use super::predict::{InputSpec, load, parse_sweep};
@@ -43,6 +48,11 @@ pub enum BenchWhat {
     Predict(PredictBench),
     /// Error against run time: the accuracy knobs on synthetic surfaces with known truth.
     Accuracy(accuracy::AccuracyBench),
+    /// Wall time of the microfacet fit per stage (16 × 16 × 2 dictionary, 8 hz, 512 bins,
+    /// two profile directions by default).
+    Microfacet(microfacet::MicrofacetBench),
+    /// `gonio kirchhoff2d` time per hz and peak memory on a synthetic map, and the bare FFTs.
+    Kirchhoff2d(kirchhoff2d::Kirchhoff2dBench),
     /// Status-request latency and throughput idle and while predictions run (the real daemon
     /// as a child process), and the predictions' own time.
     Load(load::LoadBench),
@@ -86,6 +96,8 @@ pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
     match args.what {
         BenchWhat::Predict(b) => bench_predict(b),
         BenchWhat::Accuracy(b) => accuracy::run(b),
+        BenchWhat::Microfacet(b) => microfacet::run(b),
+        BenchWhat::Kirchhoff2d(b) => kirchhoff2d::run(b),
         BenchWhat::Load(b) => load::run(b),
     }
 }
@@ -163,6 +175,7 @@ fn run_gonio(
         azimuths: vec![0.0],
         interpolation: physics::Interpolation::Auto,
         accuracy,
+        microfacet: Default::default(),
     };
     let mut best: Option<GonioRun> = None;
     for _ in 0..repeat.max(1) {

@@ -712,6 +712,7 @@ mod tests {
                 hz: HzSampling::PerHz,
                 ..Accuracy::exact()
             },
+            microfacet: Default::default(),
         };
         let p = predict_macf(&sets, &pred).unwrap();
         let pairs: Vec<Pair> = theta_l

@@ -140,6 +140,7 @@ impl PredictionParams {
             azimuths: self.azimuths_deg.iter().map(|a| a.to_radians()).collect(),
             interpolation: Default::default(),
             accuracy: Default::default(),
+            microfacet: Default::default(),
         };
         self.physics.apply(&mut req);
         req

@@ -96,6 +96,7 @@ fn request(azimuths_deg: &[f64], interpolation: Interpolation) -> PredictRequest
         azimuths: azimuths_deg.iter().map(|d| d.to_radians()).collect(),
         interpolation,
         accuracy: Default::default(),
+        microfacet: Default::default(),
     }
 }
 

@@ -4,7 +4,9 @@
 mod afm;
 mod aniso;
 mod camera;
+mod contract;
 mod faults;
+mod microfacet;
 mod motor;
 mod peer;
 mod physics;

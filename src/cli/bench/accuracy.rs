@@ -335,6 +335,7 @@ pub fn run(b: AccuracyBench) -> anyhow::Result<ExitCode> {
                 azimuths: vec![0.0],
                 interpolation: crate::physics::Interpolation::Auto,
                 accuracy: (knob.accuracy)(dx, lines),
+                microfacet: Default::default(),
             };
             let rss = reset_peak_rss();
             let t0 = Instant::now();

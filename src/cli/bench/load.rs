@@ -255,6 +255,7 @@ fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode
         azimuths: vec![0.0],
         interpolation: crate::physics::Interpolation::Auto,
         accuracy: Default::default(),
+        microfacet: Default::default(),
     };
     let mut global = Vec::new();
     for _ in 0..b.repeat.max(1) {

@@ -7,6 +7,7 @@
 
 use super::angles::Geometry;
 use super::assemble::{PBar, PBarTable};
+use super::cusp::Correction;
 use super::slices::MacfSlices;
 use crate::physics::geometry::on_sample;
 use crate::physics::macf::Macf2d;
@@ -28,9 +29,14 @@ pub(crate) fn evaluate(
     let jobs: Vec<(usize, usize)> = (0..geometry.hz_values.len())
         .flat_map(|h| (0..azimuths.len()).map(move |a| (h, a)))
         .collect();
-    let projections: Vec<Projection> = jobs
+    let projections: Vec<(Projection, Option<Correction>)> = jobs
         .par_iter()
-        .map(|&(hi, ai)| Projection::new(&slices.macfs[hi], azimuths[ai], window))
+        .map(|&(hi, ai)| {
+            (
+                Projection::new(&slices.macfs[hi], azimuths[ai], window),
+                Correction::new(&slices.cusps[hi], azimuths[ai], window),
+            )
+        })
         .collect();
     let mut table = PBarTable::new(geometry.angles.len(), azimuths.len());
     let mut clamped = 0usize;
@@ -39,7 +45,8 @@ pub(crate) fn evaluate(
         let hi = geometry.hz_index(g.half.hz);
         let u = g.frequency(k);
         for (ai, &azimuth) in azimuths.iter().enumerate() {
-            let mut p_diffuse = projections[hi * azimuths.len() + ai].transform(u);
+            let (projection, cusp) = &projections[hi * azimuths.len() + ai];
+            let mut p_diffuse = projection.transform(u) + cusp.as_ref().map_or(0.0, |c| c.at(u));
             if p_diffuse < 0.0 {
                 clamped += 1;
                 most_negative = most_negative.min(p_diffuse);

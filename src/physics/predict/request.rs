@@ -5,6 +5,7 @@ use super::accuracy::Accuracy;
 use crate::physics::ProfileError;
 use crate::physics::macf::Interpolation;
 use crate::physics::material::MaterialError;
+use crate::physics::microfacet::{self, MicrofacetError};
 use num_complex::Complex64;
 use serde::{Deserialize, Serialize};
 use std::f64::consts::FRAC_PI_2;
@@ -14,6 +15,10 @@ use thiserror::Error;
 /// itself (grazing light and view) make the number meaningless.
 pub const HZ_MIN: f64 = 0.05;
 
+/// Largest |n + iκ| accepted: far beyond any material (metals in the far infrared reach ~100),
+/// far below where `m²` in the Fresnel coefficients overflows (|m| ~ 1e154).
+pub const MAX_INDEX: f64 = 1e4;
+
 /// Prediction method.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -21,6 +26,8 @@ pub enum Method {
     /// Modulated autocorrelation with circumferential interpolation (thesis ch. 8).
     #[default]
     Macf,
+    /// Shaped microfacets fitted by dictionary least squares (thesis ch. 6–7).
+    Microfacet,
 }
 
 /// What to predict. Angles in rad, wavelength in um.
@@ -41,6 +48,8 @@ pub struct PredictRequest {
     pub interpolation: Interpolation,
     /// Discretisation knobs (default: automatic; [`Accuracy::exact`]: every shortcut off).
     pub accuracy: Accuracy,
+    /// Knobs of the microfacet route (ignored by the others).
+    pub microfacet: microfacet::Params,
 }
 
 /// Why a prediction cannot be made.
@@ -75,6 +84,8 @@ pub enum PhysicsError {
     Profile(#[from] ProfileError),
     #[error(transparent)]
     Material(#[from] MaterialError),
+    #[error(transparent)]
+    Microfacet(#[from] MicrofacetError),
 }
 
 /// Checks the request's numbers before any work: every route relies on them being finite and
@@ -106,6 +117,15 @@ pub(crate) fn validate(req: &PredictRequest) -> Result<(), PhysicsError> {
             format!("must be n + iκ with n > 0, κ ≥ 0, got {}", req.index),
         );
     }
+    if req.index.norm() > MAX_INDEX {
+        return bad(
+            "index",
+            format!(
+                "|n + iκ| = {:.3e} is beyond {MAX_INDEX:e}: no material comes near (metals in the far infrared reach ~100), and the Fresnel formula would overflow",
+                req.index.norm()
+            ),
+        );
+    }
     if req.theta_l.is_empty() {
         return bad("theta_l", "is empty".into());
     }
@@ -120,6 +140,9 @@ pub(crate) fn validate(req: &PredictRequest) -> Result<(), PhysicsError> {
     }
     if let Some(a) = req.azimuths.iter().find(|a| !a.is_finite()) {
         return bad("azimuths", format!("contains {a}"));
+    }
+    if req.method == Method::Microfacet {
+        req.microfacet.validate(req.wavelength)?;
     }
     req.accuracy.validate()
 }
