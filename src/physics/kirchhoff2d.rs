@@ -805,6 +805,7 @@ mod tests {
             wavelength: 0.5,
             index: C::new(0.8126, 6.0481),
             azimuths: azimuths_deg.iter().map(|d| d.to_radians()).collect(),
+            interpolation: Default::default(),
             accuracy: Default::default(),
             microfacet: Default::default(),
         }

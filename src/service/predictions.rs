@@ -10,7 +10,7 @@ use super::compute::PredictionParams;
 use super::lifecycle::NewPrediction;
 use super::plot::{PlotFormat, PlotSpec, Series, render};
 use super::{Page, Paged, Result, Service, ServiceError};
-use crate::physics::{Method, PredictRequest, material, microfacet};
+use crate::physics::{Interpolation, Method, PredictRequest, material, microfacet};
 use crate::queue::Job;
 use crate::store::calibrations::{Calibration, NewCalibration};
 use crate::store::predictions::{CsvKind, PredictionRow, PredictionState};
@@ -33,6 +33,11 @@ pub struct PhysicsOptions {
     #[serde(default)]
     #[schema(value_type = String, example = "macf")]
     pub method: Method,
+    /// MACF interpolation between profile directions: "auto" (default), "elliptic" or
+    /// "linear"; the prediction's report says which ran and why.
+    #[serde(default)]
+    #[schema(value_type = String, example = "auto")]
+    pub interpolation: Interpolation,
     /// Discretisation knobs, as `gonio predict`'s flags: `lines`, `dx` ("auto", "native" or
     /// um), `hz` (bound or "per-hz"), `padding`, `bandlimit` ("auto", "3um", "x1.5"),
     /// `precision` ("auto", "f64", "f32"), `tolerance_pct`, `exact`, `error_blocks`. Absent
@@ -60,9 +65,25 @@ impl PhysicsOptions {
         vec![name(Method::Macf), name(Method::Microfacet)]
     }
 
+    /// The names [`Interpolation`] accepts, for the API schema (checked by the exhaustive
+    /// match below, as [`Self::method_names`]).
+    pub fn interpolation_names() -> Vec<&'static str> {
+        let name = |i: Interpolation| match i {
+            Interpolation::Linear => "linear",
+            Interpolation::Elliptic => "elliptic",
+            Interpolation::Auto => "auto",
+        };
+        vec![
+            name(Interpolation::Auto),
+            name(Interpolation::Elliptic),
+            name(Interpolation::Linear),
+        ]
+    }
+
     /// Puts these options into a physics request.
     pub fn apply(&self, req: &mut PredictRequest) {
         req.method = self.method;
+        req.interpolation = self.interpolation;
         req.accuracy = self.accuracy.clone();
         if let Some(p) = &self.microfacet {
             req.microfacet = p.clone();

@@ -10,7 +10,7 @@ use super::report::{HzReport, SliceReport, format_number};
 use super::request::PhysicsError;
 use super::sampling::Spectra;
 use crate::physics::ProfileSet;
-use crate::physics::macf::{DiffuseSlice, Macf2d, Plateau, bandlimit};
+use crate::physics::macf::{DiffuseSlice, Interpolation, Macf2d, Plateau, bandlimit};
 use crate::physics::mpsd::PhaseSampling;
 use num_complex::Complex64;
 use std::f64::consts::{PI, TAU};
@@ -28,24 +28,31 @@ pub(crate) struct Group {
     pub lines: usize,
 }
 
+/// The profile direction of a scan azimuth: (β in [0, π), reversed: the azimuth is β + π).
+/// Azimuths within [`AZIMUTH_TOLERANCE`] of 0 or π from either side are direction 0, so
+/// 359.99999°, 0°, 179.99999° and 180° all land in one group with the right sense.
+pub(crate) fn profile_direction(azimuth: f64) -> (f64, bool) {
+    let a = azimuth.rem_euclid(TAU);
+    let (mut beta, mut reversed) = if a >= PI { (a - PI, true) } else { (a, false) };
+    if PI - beta <= AZIMUTH_TOLERANCE {
+        beta = 0.0;
+        reversed = !reversed;
+    }
+    if beta <= AZIMUTH_TOLERANCE {
+        beta = 0.0;
+    }
+    (beta, reversed)
+}
+
 pub(crate) fn group_by_azimuth(sets: &[ProfileSet]) -> Result<Vec<Group>, PhysicsError> {
     let mut groups: Vec<Group> = Vec::new();
     for (i, s) in sets.iter().enumerate() {
-        let a = s.azimuth.rem_euclid(TAU);
-        let (beta, reversed) = if a >= PI - AZIMUTH_TOLERANCE {
-            (a - PI, true)
-        } else {
-            (a, false)
+        let (beta, reversed) = profile_direction(s.azimuth);
+        let same = |g: &Group| {
+            let d = (g.beta - beta).abs();
+            d.min(PI - d) < AZIMUTH_TOLERANCE
         };
-        let beta = if beta.abs() < AZIMUTH_TOLERANCE {
-            0.0
-        } else {
-            beta.max(0.0)
-        };
-        match groups
-            .iter_mut()
-            .find(|g| (g.beta - beta).abs() < AZIMUTH_TOLERANCE)
-        {
+        match groups.iter_mut().find(|g| same(g)) {
             Some(g) => {
                 if ((s.dx() - g.dx) / g.dx).abs() > 1e-9 {
                     let first = &sets[g.members[0].0];
@@ -221,7 +228,11 @@ pub(crate) enum CutRule<'a> {
 /// Stage 3: the diffuse MACF and coherent fraction per hz from the pooled MACFs
 /// `r[hz][group]` ([`Pooled::macfs`]), keeping every `lag_stride`-th lag (2: the coarser grid
 /// of a Richardson estimate). Fails with [`PhysicsError::WindowTooShort`] when a slice still
-/// decays at half the scan length.
+/// decays at half the scan length. The slices of each hz are joined by `interpolation`
+/// ([`Macf2d::with_interpolation`]).
+// Each argument is an independent input of the stage (the estimates vary rule, stride and
+// MACFs separately); a struct would only rename them.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn macf_slices(
     sets: &[ProfileSet],
     groups: &[Group],
@@ -230,6 +241,7 @@ pub(crate) fn macf_slices(
     spectra: &Spectra,
     rule: CutRule<'_>,
     lag_stride: usize,
+    interpolation: Interpolation,
 ) -> Result<MacfSlices, PhysicsError> {
     let n_hz = geometry.hz_values.len();
     // One measured direction: the slice is revolved as Re r (Macf2d), and so is its cusp.
@@ -351,7 +363,7 @@ pub(crate) fn macf_slices(
         cuts.push(hz_cuts);
         plateaus.push(hz_plateaus);
         cusps.push(hz_cusps);
-        macfs.push(Macf2d::new(slices));
+        macfs.push(Macf2d::with_interpolation(slices, interpolation));
         hz_reports.push(HzReport {
             hz,
             theta_l_deg: geometry.theta_l_deg(hz),
@@ -378,7 +390,7 @@ fn pad_to(r: &[Complex64], len: usize) -> Vec<Complex64> {
 }
 
 /// One summary warning for undersampled phases (PHYSICS.md §3: meaningless as |2k hz Δz| → π).
-pub(super) fn phase_warnings(hz: &[HzReport], warnings: &mut Vec<String>) {
+pub(crate) fn phase_warnings(hz: &[HzReport], warnings: &mut Vec<String>) {
     let bad: Vec<(&HzReport, &SliceReport)> = hz
         .iter()
         .flat_map(|h| h.slices.iter().map(move |s| (h, s)))
