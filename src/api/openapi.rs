@@ -117,6 +117,10 @@ fn shapes(doc: &mut Value) {
     // The MACF interpolation schemes (a string enum, too).
     schemas["PhysicsOptions"]["properties"]["interpolation"]["enum"] =
         json!(crate::service::predictions::PhysicsOptions::interpolation_names());
+    // The knob objects, field by field (their serde forms are hand-written, so the derive
+    // cannot see them; the test below checks the names against the structs).
+    schemas["PhysicsOptions"]["properties"]["accuracy"] = accuracy_schema();
+    schemas["PhysicsOptions"]["properties"]["microfacet"] = microfacet_schema();
     // A blocked range is exactly two angles.
     schemas["PlanBody"]["properties"]["blocked_deg"]["items"] =
         json!({"type": "array", "items": {"type": "number"}, "minItems": 2, "maxItems": 2});
@@ -138,6 +142,80 @@ fn shapes(doc: &mut Value) {
         json!({"type": "number", "minimum": -90.0, "maximum": 90.0});
     schemas["BracketBody"]["properties"]["initial"]["items"] =
         json!({"type": "number", "exclusiveMinimum": 0.0});
+}
+
+/// A positive plain decimal below 10⁹ (no sign, exponent or spaces), as
+/// `physics::Accuracy`'s JSON string forms take it.
+const POSITIVE_DECIMAL: &str =
+    r"(0*[1-9][0-9]{0,8}(\.[0-9]{0,12})?|0*\.[0-9]{0,12}[1-9][0-9]{0,6})";
+/// A plain decimal in (0, 100].
+const FACTOR_DECIMAL: &str =
+    r"(0*[1-9][0-9]?(\.[0-9]{0,12})?|0*\.[0-9]{0,12}[1-9][0-9]{0,6}|0*100(\.0{0,12})?)";
+
+/// `physics.accuracy`: the ranges `Accuracy::validate` enforces (a request outside them is a
+/// 422 naming the field).
+fn accuracy_schema() -> Value {
+    use crate::physics::predict::accuracy::DEFAULT_ERROR_BLOCKS;
+    json!({
+        "type": "object",
+        "additionalProperties": false,
+        "description": "Discretisation knobs, as `gonio predict`'s flags; every one optional, \
+            each default automatic. `exact: true` turns every shortcut off.",
+        "properties": {
+            "lines": {"type": ["integer", "null"], "minimum": 1, "maximum": 4_294_967_295u64,
+                "description": "lines used in total (an evenly spaced subset); null: all"},
+            "dx": {"anyOf": [
+                {"type": "string", "enum": ["auto", "native", "exact"]},
+                {"type": "number", "exclusiveMinimum": 0}],
+                "description": "resampling along the lines: auto, native, or a spacing in um"},
+            "hz": {"anyOf": [
+                {"type": "string", "enum": ["per-hz", "direct"]},
+                {"type": "number", "minimum": 0, "exclusiveMaximum": 1}],
+                "description": "hz sampling: a bound on the interpolation error, or per-hz (0 too)"},
+            "padding": {"type": "number", "minimum": 2, "maximum": 64,
+                "description": "FFT length at least padding × points"},
+            "bandlimit": {"anyOf": [
+                {"type": "string", "pattern": format!("^(auto|{POSITIVE_DECIMAL}um|x{FACTOR_DECIMAL})$")},
+                {"type": "number", "exclusiveMinimum": 0}],
+                "description": "auto, a length (\"3.5um\" or a number in um) or a factor on the automatic one (\"x1.5\")"},
+            "precision": {"type": "string", "enum": ["auto", "f64", "f32"]},
+            "tolerance_pct": {"type": ["number", "null"], "exclusiveMinimum": 0, "maximum": 100,
+                "description": "cheapest settings whose estimated NRMSE stays below this percentage"},
+            "exact": {"type": "boolean"},
+            "error_blocks": {"type": "integer", "anyOf": [{"enum": [0]}, {"minimum": 2, "maximum": 1024}],
+                "description": format!("jackknife blocks (0: no error estimate; default {DEFAULT_ERROR_BLOCKS})")}
+        }
+    })
+}
+
+/// `physics.microfacet`: per-field ranges of `microfacet::Params::validate`; what depends on
+/// other fields (r_max against the wavelength, the dictionary size) is a documented 409.
+fn microfacet_schema() -> Value {
+    use crate::physics::microfacet::params::{
+        MAX_ALPHA, MAX_FREQ_CUTOFF, MAX_HZ, MAX_SHAPES, MAX_SLANTS,
+    };
+    let count = |lo: usize, hi: usize| json!({"type": "integer", "minimum": lo, "maximum": hi});
+    json!({
+        "type": ["object", "null"],
+        "additionalProperties": false,
+        "description": "Knobs of the microfacet route (`\"method\": \"microfacet\"` only), each \
+            optional: the `gonio predict` flags with `_` for `-`.",
+        "properties": {
+            "kappa_s": {"anyOf": [{"type": "number", "minimum": 0}, {"type": "string", "enum": ["auto"]}]},
+            "kappa_a": {"type": "number", "minimum": 0},
+            "r_max": {"anyOf": [{"type": "number", "exclusiveMinimum": 0}, {"type": "string", "enum": ["auto"]}],
+                "description": "largest facet radius, um (at least the wavelength)"},
+            "n_alpha": count(1, MAX_ALPHA),
+            "n_shape": count(1, MAX_SHAPES),
+            "n_slant": count(1, MAX_SLANTS),
+            "freq_cutoff": count(4, MAX_FREQ_CUTOFF),
+            "n_hz": count(1, MAX_HZ),
+            "fit_hz": {"type": "string", "enum": ["span", "unit"]},
+            "nonneg": {"type": "boolean"},
+            "bandlimited": {"type": "boolean"},
+            "facet_distribution": {"type": "boolean"}
+        }
+    })
 }
 
 fn reorder_needs_a_field(doc: &mut Value) {
@@ -190,6 +268,58 @@ pub fn document(cfg: &Config) -> Value {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The hand-written knob schemas name exactly the fields the structs (de)serialise, and
+    /// every default validates against them.
+    #[test]
+    fn knob_schemas_name_the_struct_fields() {
+        let keys = |v: Value| -> Vec<String> {
+            let mut k: Vec<String> = v.as_object().unwrap().keys().cloned().collect();
+            k.sort();
+            k
+        };
+        let acc = serde_json::to_value(crate::physics::Accuracy::default()).unwrap();
+        assert_eq!(keys(accuracy_schema()["properties"].clone()), keys(acc));
+        let mf = serde_json::to_value(crate::physics::microfacet::Params::default()).unwrap();
+        assert_eq!(keys(microfacet_schema()["properties"].clone()), keys(mf));
+        let doc = document(&Config::default());
+        let p = &doc["components"]["schemas"]["PhysicsOptions"]["properties"];
+        assert_eq!(p["accuracy"]["additionalProperties"], json!(false));
+        assert_eq!(p["microfacet"]["additionalProperties"], json!(false));
+    }
+
+    /// The bandlimit pattern takes what the JSON parse takes and validation passes.
+    #[test]
+    fn bandlimit_pattern_agrees_with_the_parse() {
+        let pattern = accuracy_schema()["properties"]["bandlimit"]["anyOf"][0]["pattern"]
+            .as_str()
+            .unwrap()
+            .to_string();
+        let re = regex::Regex::new(&pattern).unwrap();
+        for (text, ok) in [
+            ("auto", true),
+            ("3.5um", true),
+            (".5um", true),
+            ("0.001um", true),
+            ("x1.5", true),
+            ("x100", true),
+            ("x0.5", true),
+            ("0um", false),
+            ("x0", false),
+            ("x100.5", false),
+            ("x150", false),
+            ("3e2um", false),
+            ("-1um", false),
+            (" auto", false),
+        ] {
+            assert_eq!(re.is_match(text), ok, "{text}");
+            let parsed =
+                serde_json::from_value::<crate::physics::Accuracy>(json!({ "bandlimit": text }))
+                    .ok()
+                    .filter(|a| a.validate().is_ok());
+            assert_eq!(parsed.is_some(), ok, "{text}");
+        }
+    }
 
     #[test]
     fn every_link_joins_two_operations_and_names_existing_parameters() {

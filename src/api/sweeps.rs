@@ -23,10 +23,10 @@ pub struct BracketBody {
     #[schema(min_items = 1, max_items = 20, inline)]
     pub initial: Option<Vec<f64>>,
     /// Shortest exposure, s (below the longest, the configured one if not given).
-    #[schema(exclusive_minimum = 0.0)]
+    #[schema(exclusive_minimum = 0.0, maximum = 3600.0)]
     pub shutter_min_s: Option<f64>,
-    /// Longest exposure, s.
-    #[schema(exclusive_minimum = 0.0)]
+    /// Longest exposure, s (at most an hour).
+    #[schema(exclusive_minimum = 0.0, maximum = 3600.0)]
     pub shutter_max_s: Option<f64>,
     #[schema(exclusive_minimum = 0.0, maximum = 1.0)]
     pub target_peak_fraction: Option<f64>,

@@ -10,7 +10,8 @@ use super::compute::PredictionParams;
 use super::lifecycle::NewPrediction;
 use super::plot::{PlotFormat, PlotSpec, Series, render};
 use super::{Page, Paged, Result, Service, ServiceError};
-use crate::physics::{Interpolation, Method, PredictRequest, material, microfacet};
+use crate::physics::microfacet::MicrofacetError;
+use crate::physics::{Interpolation, Method, PhysicsError, PredictRequest, material, microfacet};
 use crate::queue::Job;
 use crate::store::calibrations::{Calibration, NewCalibration};
 use crate::store::predictions::{CsvKind, PredictionRow, PredictionState};
@@ -249,14 +250,27 @@ impl Service {
         };
         if let Some(p) = &b.physics.microfacet {
             if b.physics.method != Method::Microfacet {
-                return Err(ServiceError::invalid(
-                    "physics.microfacet",
-                    "applies to \"method\": \"microfacet\" only",
+                // Valid alone, not with this method: the documented 409.
+                return Err(ServiceError::Conflict(
+                    "physics.microfacet: applies to \"method\": \"microfacet\" only".into(),
                 ));
             }
-            p.validate(wavelength_um)
-                .map_err(|e| ServiceError::invalid("physics.microfacet", e.to_string()))?;
+            p.validate(wavelength_um).map_err(|e| match e {
+                // Fields valid one by one but not together: the documented 409.
+                MicrofacetError::Incompatible { .. } => {
+                    ServiceError::Conflict(format!("physics.microfacet: {e}"))
+                }
+                e => ServiceError::invalid("physics.microfacet", e.to_string()),
+            })?;
         }
+        // Checked here, not only when the job runs: a bad knob is the request's fault and is
+        // refused before anything is queued.
+        b.physics.accuracy.validate().map_err(|e| match e {
+            PhysicsError::BadRequest { field, why } => {
+                ServiceError::invalid(format!("physics.{field}"), why)
+            }
+            e => ServiceError::invalid("physics.accuracy", e.to_string()),
+        })?;
         let azimuths_deg = b.azimuths_deg.unwrap_or_else(|| vec![0.0]);
         if azimuths_deg.is_empty()
             || azimuths_deg.len() > MAX_AZIMUTHS

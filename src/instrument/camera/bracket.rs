@@ -113,6 +113,10 @@ impl Default for BracketPolicy {
     }
 }
 
+/// Longest single exposure a bracket may ask for, s: an hour, far beyond a DSLR's 30 s timed
+/// range, and small enough that every duration estimate built from it stays finite.
+pub const MAX_EXPOSURE_S: f64 = 3600.0;
+
 impl BracketPolicy {
     /// Checks ranges; the error says which field and why.
     pub fn validate(&self) -> Result<(), String> {
@@ -120,6 +124,12 @@ impl BracketPolicy {
             return Err(format!(
                 "initial exposures {:?} must be positive seconds",
                 self.initial
+            ));
+        }
+        if !(self.shutter_max_s <= MAX_EXPOSURE_S) {
+            return Err(format!(
+                "shutter_max_s {} s is above the longest exposure taken, {MAX_EXPOSURE_S} s",
+                self.shutter_max_s
             ));
         }
         if !(self.shutter_min_s > 0.0

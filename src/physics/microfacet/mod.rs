@@ -45,6 +45,9 @@ use thiserror::Error;
 pub enum MicrofacetError {
     #[error("microfacet parameter {field} {why}")]
     BadParameter { field: &'static str, why: String },
+    /// Each value is valid alone, but not with the others (or with the wavelength).
+    #[error("microfacet parameter {field} {why}")]
+    Incompatible { field: &'static str, why: String },
     #[error(
         "profiles along the same azimuth {azimuth_deg}° must share the sample spacing: {first} has dx = {first_dx} um, {other} has dx = {other_dx} um"
     )]

@@ -45,7 +45,12 @@ impl<'de> Deserialize<'de> for Choice {
         }
         match Repr::deserialize(d)? {
             Repr::Number(v) => Ok(Choice::Value(v)),
-            Repr::Text(t) => t.parse().map_err(serde::de::Error::custom),
+            // JSON: a number, or exactly "auto" (the API schema's enum; the CLI parse is
+            // more forgiving).
+            Repr::Text(t) if t == "auto" => Ok(Choice::Auto),
+            Repr::Text(t) => Err(serde::de::Error::custom(format!(
+                "{t:?}: expected a number or \"auto\""
+            ))),
         }
     }
 }
@@ -137,8 +142,15 @@ impl Params {
             return bad("kappa_a", format!("must be ≥ 0, got {}", self.kappa_a));
         }
         if let Choice::Value(r) = self.r_max {
-            if !(r.is_finite() && r >= wavelength) {
-                return bad(
+            if !(r.is_finite() && r > 0.0) {
+                return bad("r_max", format!("must be a positive length in um, got {r}"));
+            }
+            // Valid alone, but not with this wavelength: the request's fields disagree.
+            let incompatible = |field: &'static str, why: String| {
+                Err(MicrofacetError::Incompatible { field, why })
+            };
+            if r < wavelength {
+                return incompatible(
                     "r_max",
                     format!(
                         "must be at least the wavelength {wavelength} um (the smallest facet radius, Eq. 7.2), got {r} um"
@@ -146,7 +158,7 @@ impl Params {
                 );
             }
             if self.n_shape > 1 && r <= wavelength * 1.01 {
-                return bad(
+                return incompatible(
                     "r_max",
                     format!(
                         "{r} um leaves no room for {} radii between λ = {wavelength} um and r_max; raise it or use n_shape 1",
@@ -172,12 +184,13 @@ impl Params {
         count("n_hz", self.n_hz, 1, MAX_HZ)?;
         let elements = self.n_shape * (1 + (self.n_slant - 1) * self.n_alpha);
         if elements > MAX_ELEMENTS {
-            return bad(
-                "n_shape",
-                format!(
+            // Each count is in range; their product is not.
+            return Err(MicrofacetError::Incompatible {
+                field: "n_shape",
+                why: format!(
                     "n_shape × (1 + (n_slant − 1) × n_alpha) = {elements} dictionary elements; at most {MAX_ELEMENTS}"
                 ),
-            );
+            });
         }
         Ok(())
     }

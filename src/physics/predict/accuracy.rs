@@ -474,7 +474,15 @@ impl<'de> Deserialize<'de> for Resample {
     fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
         match KeywordOrNumber::deserialize(d)? {
             KeywordOrNumber::Number(v) => Ok(Resample::Um(v)),
-            KeywordOrNumber::Text(t) => t.parse().map_err(serde::de::Error::custom),
+            // JSON spells a spacing as a number; strings are the keywords, exactly (the API
+            // schema says so, and a lenient parse would accept what the schema refuses).
+            KeywordOrNumber::Text(t) => match t.as_str() {
+                "auto" => Ok(Resample::Auto),
+                "native" | "exact" => Ok(Resample::Native),
+                _ => Err(serde::de::Error::custom(format!(
+                    "{t:?}: expected \"auto\", \"native\" or a spacing in um as a number"
+                ))),
+            },
         }
     }
 }
@@ -493,7 +501,12 @@ impl<'de> Deserialize<'de> for HzSampling {
         match KeywordOrNumber::deserialize(d)? {
             KeywordOrNumber::Number(0.0) => Ok(HzSampling::PerHz),
             KeywordOrNumber::Number(v) => Ok(HzSampling::Tolerance(v)),
-            KeywordOrNumber::Text(t) => t.parse().map_err(serde::de::Error::custom),
+            KeywordOrNumber::Text(t) => match t.as_str() {
+                "per-hz" | "direct" => Ok(HzSampling::PerHz),
+                _ => Err(serde::de::Error::custom(format!(
+                    "{t:?}: expected \"per-hz\" or a tolerance in (0, 1) as a number"
+                ))),
+            },
         }
     }
 }
@@ -508,14 +521,66 @@ impl<'de> Deserialize<'de> for Bandlimit {
     fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
         match KeywordOrNumber::deserialize(d)? {
             KeywordOrNumber::Number(v) => Ok(Bandlimit::Um(v)),
-            KeywordOrNumber::Text(t) => t.parse().map_err(serde::de::Error::custom),
+            KeywordOrNumber::Text(t) => bandlimit_json(&t).map_err(serde::de::Error::custom),
         }
     }
+}
+
+/// The JSON string form of a bandlimit, exactly: `auto`, `<decimal>um` or `x<decimal>` with a
+/// plain decimal (digits and at most one point; no sign, exponent or spaces), as the API
+/// schema's pattern states; the CLI's parse ([`Bandlimit::from_str`]) is more forgiving.
+fn bandlimit_json(t: &str) -> Result<Bandlimit, String> {
+    let decimal = |v: &str| {
+        let digits = v.chars().filter(char::is_ascii_digit).count();
+        let points = v.chars().filter(|&c| c == '.').count();
+        (digits > 0 && digits + points == v.len() && points <= 1)
+            .then(|| v.parse::<f64>().ok())
+            .flatten()
+    };
+    if t == "auto" {
+        return Ok(Bandlimit::Auto);
+    }
+    if let Some(v) = t.strip_suffix("um").and_then(decimal) {
+        return Ok(Bandlimit::Um(v));
+    }
+    if let Some(v) = t.strip_prefix('x').and_then(decimal) {
+        return Ok(Bandlimit::Factor(v));
+    }
+    Err(format!(
+        "{t:?}: expected \"auto\", a length like \"3.5um\", a factor like \"x1.5\", or a length in um as a number"
+    ))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn json_strings_are_the_documented_forms_exactly() {
+        let a = |j: &str| serde_json::from_str::<Accuracy>(j);
+        assert_eq!(a(r#"{"dx": "native"}"#).unwrap().dx, Resample::Native);
+        assert_eq!(a(r#"{"dx": 0.25}"#).unwrap().dx, Resample::Um(0.25));
+        assert!(
+            a(r#"{"dx": "0.25"}"#).is_err(),
+            "a spacing is a number in JSON"
+        );
+        assert!(a(r#"{"dx": " auto"}"#).is_err());
+        assert_eq!(a(r#"{"hz": "per-hz"}"#).unwrap().hz, HzSampling::PerHz);
+        assert!(a(r#"{"hz": "1e-6"}"#).is_err());
+        assert_eq!(
+            a(r#"{"bandlimit": ".5um"}"#).unwrap().bandlimit,
+            Bandlimit::Um(0.5)
+        );
+        assert_eq!(
+            a(r#"{"bandlimit": "x2."}"#).unwrap().bandlimit,
+            Bandlimit::Factor(2.0)
+        );
+        for bad in [
+            "3e2um", "x 2", "-1um", "x+2", "um", "x", "3.5 um", "1.2.3um", "AUTO",
+        ] {
+            assert!(a(&format!(r#"{{"bandlimit": "{bad}"}}"#)).is_err(), "{bad}");
+        }
+    }
 
     #[test]
     fn knobs_round_trip_through_json_and_text() {
