@@ -9,6 +9,7 @@
 //! hands the instrument settings to `sweep::rig`, which knows nothing of this file.
 
 use crate::instrument::motor::MotorConfig;
+use crate::store::{DbOptions, DbUrl};
 use crate::sweep::plan::SweepPlan;
 use crate::sweep::rig::RigSettings;
 pub use crate::sweep::rig::{CameraBackendKind, SimSurface as SimConfig};
@@ -52,6 +53,10 @@ pub enum ConfigError {
 pub struct Config {
     pub listen: SocketAddr,
     pub data_dir: PathBuf,
+    /// `sqlite://<file>` (empty: the file in `data_dir`) or `postgres://…` ([`crate::store::DbUrl`]).
+    pub database_url: String,
+    /// `[database]`: pool limits, start-up retries and TLS of the PostgreSQL connection.
+    pub database: DbOptions,
     pub api: ApiConfig,
     pub workers: WorkersConfig,
     pub motor: MotorSection,
@@ -86,6 +91,10 @@ pub struct WorkersConfig {
     pub compute_nice: i32,
     pub max_attempts: u32,
     pub retry_backoff_s: f64,
+    /// How long a claimed compute job stays its worker's without a heartbeat, s.
+    pub lease_s: f64,
+    /// How often a worker renews its leases and reports itself, s.
+    pub heartbeat_s: f64,
 }
 
 /// `[motor]`: the port, and the driver's own settings ([`MotorConfig`], unknown keys refused).
@@ -200,8 +209,55 @@ impl Config {
                 message,
             })
         };
-        if self.workers.compute == 0 {
-            return bad("workers.compute", "must be at least 1".into());
+        let url = match DbUrl::parse(&self.database_url) {
+            Ok(u) => u,
+            Err(e) => return bad("database_url", e.to_string()),
+        };
+        if self.workers.compute == 0 && !matches!(url, DbUrl::Postgres(_)) {
+            return bad(
+                "workers.compute",
+                "must be at least 1 with a SQLite database (0 leaves predictions to `gonio worker` processes, which need database_url = \"postgres://…\")".into(),
+            );
+        }
+        if !(self.workers.heartbeat_s.is_finite() && self.workers.heartbeat_s > 0.0) {
+            return bad(
+                "workers.heartbeat_s",
+                format!(
+                    "{} is not a positive number of seconds",
+                    self.workers.heartbeat_s
+                ),
+            );
+        }
+        if !(self.workers.lease_s.is_finite()
+            && self.workers.lease_s >= 2.0 * self.workers.heartbeat_s)
+        {
+            return bad(
+                "workers.lease_s",
+                format!(
+                    "{} s must be at least two heartbeats ({} s), so one late heartbeat does not lose the job",
+                    self.workers.lease_s,
+                    2.0 * self.workers.heartbeat_s
+                ),
+            );
+        }
+        if self.database.max_connections == 0 {
+            return bad("database.max_connections", "must be at least 1".into());
+        }
+        if self.database.connect_attempts == 0 {
+            return bad("database.connect_attempts", "must be at least 1".into());
+        }
+        if !(self.database.acquire_timeout_s.is_finite() && self.database.acquire_timeout_s > 0.0) {
+            return bad(
+                "database.acquire_timeout_s",
+                "must be a positive number of seconds".into(),
+            );
+        }
+        if !(self.database.connect_backoff_s.is_finite() && self.database.connect_backoff_s >= 0.0)
+        {
+            return bad(
+                "database.connect_backoff_s",
+                "must be zero or a positive number of seconds".into(),
+            );
         }
         if !(0..=19).contains(&self.workers.compute_nice) {
             return bad(

@@ -32,20 +32,23 @@ pub struct BackupArgs {
 }
 
 pub fn run(args: BackupArgs) -> anyhow::Result<ExitCode> {
-    let data_dir = match &args.data_dir {
-        Some(d) => d.clone(),
-        None => {
-            let (cfg, _) = crate::config::Config::load(args.config.as_deref(), std::env::vars())?;
-            cfg.data_dir
-        }
+    let (cfg, _) = crate::config::Config::load(args.config.as_deref(), std::env::vars())?;
+    let db = match crate::store::DbUrl::parse(&cfg.database_url)? {
+        crate::store::DbUrl::Postgres(url) => anyhow::bail!(
+            "database_url names a PostgreSQL server ({}); back it up with the server's own tools (pg_dump), not gonio backup",
+            crate::store::redact(&url)
+        ),
+        crate::store::DbUrl::Sqlite(file) => file,
     };
+    let data_dir = args.data_dir.clone().unwrap_or(cfg.data_dir);
+    let db = db.unwrap_or_else(|| data_dir.join(DB_FILE));
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
-    let tables = rt.block_on(backup(&data_dir.join(DB_FILE), &args.dest, args.force))?;
+    let tables = rt.block_on(backup(&db, &args.dest, args.force))?;
     println!(
         "backup of {} written to {} ({})",
-        data_dir.join(DB_FILE).display(),
+        db.display(),
         args.dest.display(),
         tables
             .iter()

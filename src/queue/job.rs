@@ -4,9 +4,9 @@
 
 use super::QueueError;
 use super::state::{ExitStatus, JobState};
+use crate::store::db::Row;
 use crate::store::{StoreError, from_json};
 use serde::{Deserialize, Serialize};
-use sqlx::Row;
 
 /// Which worker runs a job.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -109,7 +109,7 @@ pub enum JobOutcome {
     Interrupted,
 }
 
-pub(super) fn row_to_job(r: &sqlx::sqlite::SqliteRow) -> Result<Job, QueueError> {
+pub(super) fn row_to_job(r: &Row) -> Result<Job, QueueError> {
     let state: String = r.get("state");
     let lane: String = r.get("lane");
     let exit: Option<String> = r.get("exit_status");
@@ -148,7 +148,7 @@ pub(super) fn row_to_job(r: &sqlx::sqlite::SqliteRow) -> Result<Job, QueueError>
     })
 }
 
-pub(super) fn row_to_history(r: &sqlx::sqlite::SqliteRow) -> HistoryEntry {
+pub(super) fn row_to_history(r: &Row) -> HistoryEntry {
     HistoryEntry {
         from_state: r
             .get::<Option<&str>, _>("from_state")

@@ -14,8 +14,9 @@ use super::job::{
 use super::state::{self, JobState};
 use super::transition::{Change, history};
 use super::{Queue, QueueError};
+use crate::store::Backend;
+use crate::store::db;
 use crate::store::{StoreError, Tx, now_ms, to_json};
-use sqlx::Row;
 use std::time::Duration;
 
 /// What [`Queue::finish`] decided.
@@ -62,7 +63,7 @@ impl Queue {
             JobSpec::Predict { prediction_id } => (None, Some(prediction_id)),
             JobSpec::Home | JobSpec::Move { .. } => (None, None),
         };
-        let id: i64 = sqlx::query_scalar(
+        let id: i64 = db::query(
             "INSERT INTO jobs (kind, lane, state, priority, position, payload, max_attempts, created_at,
                                sweep_id, prediction_id)
              VALUES (?, ?, 'queued', ?, (SELECT coalesce(max(position), 0) + 1 FROM jobs), ?, ?, ?, ?, ?)
@@ -76,7 +77,7 @@ impl Queue {
         .bind(now_ms())
         .bind(sweep_id)
         .bind(prediction_id)
-        .fetch_one(tx.conn())
+        .scalar(tx.conn())
         .await
         .map_err(StoreError::db("enqueue job"))?;
         history(tx.conn(), id, None, JobState::Queued, "enqueued").await?;
@@ -94,7 +95,7 @@ impl Queue {
     }
 
     pub async fn get(&self, id: i64) -> Result<Job, QueueError> {
-        let r = sqlx::query("SELECT * FROM jobs WHERE id = ?")
+        let r = db::query("SELECT * FROM jobs WHERE id = ?")
             .bind(id)
             .fetch_optional(self.store.pool())
             .await
@@ -105,7 +106,7 @@ impl Queue {
 
     /// The job as `tx` sees it.
     pub async fn get_in(&self, tx: &mut Tx, id: i64) -> Result<Job, QueueError> {
-        let r = sqlx::query("SELECT * FROM jobs WHERE id = ?")
+        let r = db::query("SELECT * FROM jobs WHERE id = ?")
             .bind(id)
             .fetch_optional(tx.conn())
             .await
@@ -117,7 +118,7 @@ impl Queue {
     /// Jobs in run order (running, then queued by priority and position, then the rest newest
     /// first), optionally of one state.
     pub async fn list(&self, state: Option<JobState>) -> Result<Vec<Job>, QueueError> {
-        let rows = sqlx::query(
+        let rows = db::query(
             "SELECT * FROM jobs WHERE (?1 IS NULL OR state = ?1)
              ORDER BY CASE state WHEN 'running' THEN 0 WHEN 'queued' THEN 1 ELSE 2 END,
                       priority DESC, position, id DESC",
@@ -131,13 +132,17 @@ impl Queue {
 
     /// One page of jobs, newest first (`before` is the id cursor).
     pub async fn page(&self, f: JobFilter) -> Result<Vec<Job>, QueueError> {
-        let rows = sqlx::query(
+        let rows = db::query(
             "SELECT * FROM jobs WHERE (?1 IS NULL OR state = ?1) AND (?2 IS NULL OR id < ?2)
              ORDER BY id DESC LIMIT ?3",
         )
         .bind(f.state.map(JobState::as_str))
         .bind(f.before)
-        .bind(if f.limit == 0 { -1 } else { i64::from(f.limit) })
+        .bind(if f.limit == 0 {
+            i64::MAX
+        } else {
+            i64::from(f.limit)
+        })
         .fetch_all(self.store.pool())
         .await
         .map_err(StoreError::db("list jobs"))?;
@@ -146,7 +151,7 @@ impl Queue {
 
     /// Jobs per (lane, state), for metrics.
     pub async fn counts(&self) -> Result<Vec<(Lane, JobState, i64)>, QueueError> {
-        let rows = sqlx::query("SELECT lane, state, count(*) AS n FROM jobs GROUP BY lane, state")
+        let rows = db::query("SELECT lane, state, count(*) AS n FROM jobs GROUP BY lane, state")
             .fetch_all(self.store.pool())
             .await
             .map_err(StoreError::db("count jobs"))?;
@@ -164,7 +169,7 @@ impl Queue {
     }
 
     pub async fn history(&self, id: i64) -> Result<Vec<HistoryEntry>, QueueError> {
-        let rows = sqlx::query("SELECT * FROM job_history WHERE job_id = ? ORDER BY id")
+        let rows = db::query("SELECT * FROM job_history WHERE job_id = ? ORDER BY id")
             .bind(id)
             .fetch_all(self.store.pool())
             .await
@@ -174,7 +179,7 @@ impl Queue {
 
     /// The latest job of a sweep (an index lookup on `jobs.sweep_id`).
     pub async fn job_for_sweep(&self, sweep_id: i64) -> Result<Option<Job>, QueueError> {
-        let r = sqlx::query("SELECT * FROM jobs WHERE sweep_id = ? ORDER BY id DESC LIMIT 1")
+        let r = db::query("SELECT * FROM jobs WHERE sweep_id = ? ORDER BY id DESC LIMIT 1")
             .bind(sweep_id)
             .fetch_optional(self.store.pool())
             .await
@@ -188,7 +193,7 @@ impl Queue {
         tx: &mut Tx,
         sweep_id: i64,
     ) -> Result<Option<Job>, QueueError> {
-        let r = sqlx::query("SELECT * FROM jobs WHERE sweep_id = ? ORDER BY id DESC LIMIT 1")
+        let r = db::query("SELECT * FROM jobs WHERE sweep_id = ? ORDER BY id DESC LIMIT 1")
             .bind(sweep_id)
             .fetch_optional(tx.conn())
             .await
@@ -198,7 +203,7 @@ impl Queue {
 
     /// The latest job of a prediction (an index lookup on `jobs.prediction_id`).
     pub async fn job_for_prediction(&self, prediction_id: i64) -> Result<Option<Job>, QueueError> {
-        let r = sqlx::query("SELECT * FROM jobs WHERE prediction_id = ? ORDER BY id DESC LIMIT 1")
+        let r = db::query("SELECT * FROM jobs WHERE prediction_id = ? ORDER BY id DESC LIMIT 1")
             .bind(prediction_id)
             .fetch_optional(self.store.pool())
             .await
@@ -210,20 +215,34 @@ impl Queue {
     /// control channel with [`Queue::open_control`].
     pub async fn claim(&self, tx: &mut Tx, lane: Lane) -> Result<Option<Job>, QueueError> {
         let now = now_ms();
-        // One statement picks and marks the job, so two compute workers cannot take the same.
-        let row = sqlx::query(
-            "UPDATE jobs SET state = 'running', attempts = attempts + 1, started_at = ?1, not_before = NULL,
-                    cancel_requested = 0
-             WHERE id = (SELECT id FROM jobs WHERE lane = ?2 AND state = 'queued'
-                           AND (not_before IS NULL OR not_before <= ?1)
-                         ORDER BY priority DESC, position LIMIT 1)
-             RETURNING *",
-        )
-        .bind(now)
-        .bind(lane.as_str())
-        .fetch_optional(tx.conn())
-        .await
-        .map_err(StoreError::db("claim job"))?;
+        // One statement picks and marks the job, so two workers cannot take the same. SQLite
+        // has one writer at a time (BEGIN IMMEDIATE), so the optimistic update is enough;
+        // PostgreSQL workers on other hosts claim concurrently, and SKIP LOCKED lets each take
+        // a different row instead of queueing behind (or failing on) the row another holds.
+        let sql = match tx.backend() {
+            Backend::Sqlite => {
+                "UPDATE jobs SET state = 'running', attempts = attempts + 1, started_at = ?1, not_before = NULL,
+                        cancel_requested = 0
+                 WHERE id = (SELECT id FROM jobs WHERE lane = ?2 AND state = 'queued'
+                               AND (not_before IS NULL OR not_before <= ?1)
+                             ORDER BY priority DESC, position LIMIT 1)
+                 RETURNING *"
+            }
+            Backend::Postgres => {
+                "UPDATE jobs SET state = 'running', attempts = attempts + 1, started_at = ?1, not_before = NULL,
+                        cancel_requested = 0
+                 WHERE id = (SELECT id FROM jobs WHERE lane = ?2 AND state = 'queued'
+                               AND (not_before IS NULL OR not_before <= ?1)
+                             ORDER BY priority DESC, position LIMIT 1 FOR UPDATE SKIP LOCKED)
+                 RETURNING *"
+            }
+        };
+        let row = db::query(sql)
+            .bind(now)
+            .bind(lane.as_str())
+            .fetch_optional(tx.conn())
+            .await
+            .map_err(StoreError::db("claim job"))?;
         let Some(row) = row else {
             return Ok(None);
         };
@@ -337,7 +356,7 @@ impl Queue {
                 Ok(Cancelled::Now { from: job.state })
             }
             JobState::Running => {
-                sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = ?")
+                db::query("UPDATE jobs SET cancel_requested = 1 WHERE id = ?")
                     .bind(job.id)
                     .execute(tx.conn())
                     .await
@@ -365,7 +384,7 @@ impl Queue {
         }
         self.transition(tx, job, Change::new(JobState::Queued, message))
             .await?;
-        sqlx::query("UPDATE jobs SET attempts = 0 WHERE id = ?")
+        db::query("UPDATE jobs SET attempts = 0 WHERE id = ?")
             .bind(job.id)
             .execute(tx.conn())
             .await
@@ -401,7 +420,7 @@ impl Queue {
         let mut priority = priority.unwrap_or(job.priority);
         let mut position = job.position;
         if let Some(other) = before {
-            let r = sqlx::query("SELECT priority, position, state FROM jobs WHERE id = ?")
+            let r = db::query("SELECT priority, position, state FROM jobs WHERE id = ?")
                 .bind(other)
                 .fetch_optional(tx.conn())
                 .await
@@ -416,13 +435,13 @@ impl Queue {
             priority = r.get("priority");
             position = r.get("position");
             // Make room: everything from `other` on moves one back.
-            sqlx::query("UPDATE jobs SET position = position + 1 WHERE position >= ?")
+            db::query("UPDATE jobs SET position = position + 1 WHERE position >= ?")
                 .bind(position)
                 .execute(tx.conn())
                 .await
                 .map_err(StoreError::db("reorder job"))?;
         }
-        sqlx::query("UPDATE jobs SET priority = ?, position = ? WHERE id = ?")
+        db::query("UPDATE jobs SET priority = ?, position = ? WHERE id = ?")
             .bind(priority)
             .bind(position)
             .bind(id)
@@ -442,7 +461,7 @@ impl Queue {
     }
 
     pub async fn set_progress(&self, id: i64, p: &Progress) -> Result<(), QueueError> {
-        sqlx::query("UPDATE jobs SET progress = ? WHERE id = ?")
+        db::query("UPDATE jobs SET progress = ? WHERE id = ?")
             .bind(to_json("job progress", p)?)
             .bind(id)
             .execute(self.store.pool())
@@ -454,7 +473,7 @@ impl Queue {
     /// Start-up, inside `tx`: jobs the previous process left running are marked interrupted;
     /// returns them as they were (state running).
     pub async fn recover(&self, tx: &mut Tx) -> Result<Vec<Job>, QueueError> {
-        let rows = sqlx::query("SELECT * FROM jobs WHERE state = 'running' ORDER BY id")
+        let rows = db::query("SELECT * FROM jobs WHERE state = 'running' ORDER BY id")
             .fetch_all(tx.conn())
             .await
             .map_err(StoreError::db("recover jobs"))?;
@@ -475,13 +494,7 @@ impl Queue {
 mod tests {
     use super::*;
     use crate::queue::ExitStatus;
-    use crate::store::Store;
-    use crate::store::testutil::temp_store;
-
-    async fn queue() -> (Queue, tempfile::TempDir) {
-        let (store, dir) = temp_store().await;
-        (Queue::new(store, 3, Duration::from_millis(0)), dir)
-    }
+    use crate::store::testutil::{TestDb, test_dbs};
 
     /// A sample named `name` with one pending prediction (the job's link column is a foreign
     /// key, so the prediction must exist); returns the prediction id.
@@ -567,7 +580,13 @@ mod tests {
 
     #[tokio::test]
     async fn claims_by_priority_then_fifo_and_respects_lanes() {
-        let (q, _d) = queue().await;
+        for t in test_dbs().await {
+            claims_by_priority_then_fifo_and_respects_lanes_on(&t).await;
+        }
+    }
+
+    async fn claims_by_priority_then_fifo_and_respects_lanes_on(t: &TestDb) {
+        let (q, _d) = (Queue::new(t.store.clone(), 3, Duration::ZERO), &t.dir);
         let a = predict_job(&q, 1, 0).await;
         let b = predict_job(&q, 2, 0).await;
         let c = predict_job(&q, 3, 5).await;
@@ -588,7 +607,13 @@ mod tests {
 
     #[tokio::test]
     async fn reorder_moves_a_job_in_front() {
-        let (q, _d) = queue().await;
+        for t in test_dbs().await {
+            reorder_moves_a_job_in_front_on(&t).await;
+        }
+    }
+
+    async fn reorder_moves_a_job_in_front_on(t: &TestDb) {
+        let (q, _d) = (Queue::new(t.store.clone(), 3, Duration::ZERO), &t.dir);
         let a = predict_job(&q, 1, 0).await;
         let b = predict_job(&q, 2, 0).await;
         let c = predict_job(&q, 3, 0).await;
@@ -612,7 +637,15 @@ mod tests {
 
     #[tokio::test]
     async fn transient_failures_retry_until_attempts_run_out_and_history_keeps_errors() {
-        let (q, _d) = queue().await;
+        for t in test_dbs().await {
+            transient_failures_retry_until_attempts_run_out_and_history_keeps_errors_on(&t).await;
+        }
+    }
+
+    async fn transient_failures_retry_until_attempts_run_out_and_history_keeps_errors_on(
+        t: &TestDb,
+    ) {
+        let (q, _d) = (Queue::new(t.store.clone(), 3, Duration::ZERO), &t.dir);
         let j = q.enqueue_now(JobSpec::Home, 0).await.unwrap();
         for attempt in 1..=3 {
             let (got, _) = q
@@ -653,7 +686,13 @@ mod tests {
 
     #[tokio::test]
     async fn backoff_delays_the_retry() {
-        let (store, _d) = temp_store().await;
+        for t in test_dbs().await {
+            backoff_delays_the_retry_on(&t).await;
+        }
+    }
+
+    async fn backoff_delays_the_retry_on(t: &TestDb) {
+        let (store, _d) = (t.store.clone(), &t.dir);
         let q = Queue::new(store, 3, Duration::from_secs(3600));
         let j = q.enqueue_now(JobSpec::Home, 0).await.unwrap();
         q.claim_now(Lane::Instrument).await.unwrap().unwrap();
@@ -677,7 +716,13 @@ mod tests {
 
     #[tokio::test]
     async fn cancel_queued_at_once_and_running_cooperatively() {
-        let (q, _d) = queue().await;
+        for t in test_dbs().await {
+            cancel_queued_at_once_and_running_cooperatively_on(&t).await;
+        }
+    }
+
+    async fn cancel_queued_at_once_and_running_cooperatively_on(t: &TestDb) {
+        let (q, _d) = (Queue::new(t.store.clone(), 3, Duration::ZERO), &t.dir);
         let a = q.enqueue_now(JobSpec::Home, 0).await.unwrap();
         let b = q
             .enqueue_now(JobSpec::Move { position_deg: 3.0 }, 0)
@@ -706,7 +751,13 @@ mod tests {
 
     #[tokio::test]
     async fn recovery_marks_running_jobs_interrupted_and_resume_requeues_them() {
-        let (store, dir) = temp_store().await;
+        for t in test_dbs().await {
+            recovery_marks_running_jobs_interrupted_and_resume_requeues_them_on(&t).await;
+        }
+    }
+
+    async fn recovery_marks_running_jobs_interrupted_and_resume_requeues_them_on(t: &TestDb) {
+        let store = t.store.clone();
         let q = Queue::new(store.clone(), 3, Duration::ZERO);
         let sample = store
             .sample_create(crate::store::samples::NewSample {
@@ -738,7 +789,7 @@ mod tests {
         q.claim_now(Lane::Instrument).await.unwrap().unwrap();
         // A new process on the same database.
         store.close().await;
-        let store2 = Store::open(dir.path()).await.unwrap();
+        let store2 = t.reopen().await;
         let q2 = Queue::new(store2, 3, Duration::ZERO);
         let rec = q2.recover_now().await.unwrap();
         assert_eq!(rec.len(), 1);

@@ -9,6 +9,7 @@
 use super::job::Job;
 use super::state::{self, ExitStatus, JobState};
 use super::{Queue, QueueError};
+use crate::store::db::{self, Conn};
 use crate::store::{StoreError, Tx, now_ms};
 
 /// One state change of a job, as [`Queue::transition`] writes it.
@@ -73,7 +74,7 @@ impl Queue {
             });
         }
         let now = now_ms();
-        let done = sqlx::query(
+        let done = db::query(
             "UPDATE jobs SET state = ?1, error = coalesce(?4, error), not_before = ?5, exit_status = ?6,
                     finished_at = CASE WHEN ?6 IS NULL THEN finished_at ELSE ?7 END
              WHERE id = ?2 AND state = ?3",
@@ -105,13 +106,13 @@ impl Queue {
 
 /// Appends one `job_history` row (`from` is None for the first, at enqueue).
 pub(super) async fn history(
-    tx: &mut sqlx::SqliteConnection,
+    tx: Conn<'_>,
     job: i64,
     from: Option<JobState>,
     to: JobState,
     message: &str,
 ) -> Result<(), StoreError> {
-    sqlx::query("INSERT INTO job_history (job_id, from_state, to_state, at, message) VALUES (?, ?, ?, ?, ?)")
+    db::query("INSERT INTO job_history (job_id, from_state, to_state, at, message) VALUES (?, ?, ?, ?, ?)")
         .bind(job)
         .bind(from.map(JobState::as_str))
         .bind(to.as_str())

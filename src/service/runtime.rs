@@ -45,7 +45,7 @@ pub struct Running {
 /// which share one [`ComputePool`] of `workers.compute_threads` low-priority threads.
 pub async fn start(config: Config) -> Result<Running, StartError> {
     let config = Arc::new(config);
-    let store = Store::open(&config.data_dir).await?;
+    let store = Store::connect(&config.database_url, &config.data_dir, &config.database).await?;
     let instruments = rig::open(&config.rig_settings()).await?;
     let service = Service::new(config.clone(), store, instruments);
     service.recover().await?;

@@ -5,8 +5,8 @@
 use super::files::safe_file_name;
 use super::{Result, Store, StoreError, from_json, now_ms, to_json};
 use crate::physics::ProfileSet;
+use crate::store::db;
 use serde::Serialize;
-use sqlx::Row;
 
 /// One file of a batch, as listed by the API (without heights).
 #[derive(Clone, Debug, Serialize, PartialEq)]
@@ -79,8 +79,8 @@ impl Store {
                 written.push(rel.clone());
                 paths.push(rel);
             }
-            let mut tx = self.pool().begin().await.map_err(StoreError::db("insert AFM batch"))?;
-            let batch_id: i64 = sqlx::query_scalar(
+            let mut tx = self.begin().await?;
+            let batch_id: i64 = db::query(
                 "INSERT INTO afm_batches (sample_id, name, azimuth_deg, channel, stats, created_at)
                  VALUES (?, ?, ?, ?, ?, ?) RETURNING id",
             )
@@ -90,11 +90,11 @@ impl Store {
             .bind(&b.channel)
             .bind(to_json("batch stats", &b.stats)?)
             .bind(now)
-            .fetch_one(&mut *tx)
+            .scalar(tx.conn())
             .await
             .map_err(StoreError::db("insert AFM batch"))?;
             for (f, rel) in b.files.iter().zip(&paths) {
-                sqlx::query(
+                db::query(
                     "INSERT INTO afm_profiles (batch_id, file_name, raw_path, format, channel, azimuth_deg,
                      dx_um, lines, points, heights) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 )
@@ -108,11 +108,11 @@ impl Store {
                 .bind(f.profiles.len() as i64)
                 .bind(f.profiles.points() as i64)
                 .bind(heights_blob(&f.profiles))
-                .execute(&mut *tx)
+                .execute(tx.conn())
                 .await
                 .map_err(StoreError::db("insert AFM profile"))?;
             }
-            tx.commit().await.map_err(StoreError::db("insert AFM batch"))?;
+            tx.commit().await?;
             Ok(batch_id)
         }
         .await;
@@ -128,7 +128,7 @@ impl Store {
     }
 
     pub async fn afm_batch_get(&self, id: i64) -> Result<AfmBatch> {
-        let r = sqlx::query("SELECT * FROM afm_batches WHERE id = ?")
+        let r = db::query("SELECT * FROM afm_batches WHERE id = ?")
             .bind(id)
             .fetch_optional(self.pool())
             .await
@@ -137,7 +137,7 @@ impl Store {
                 what: "AFM batch",
                 id,
             })?;
-        let files = sqlx::query(
+        let files = db::query(
             "SELECT id, file_name, raw_path, format, channel, azimuth_deg, dx_um, lines, points
              FROM afm_profiles WHERE batch_id = ? ORDER BY id",
         )
@@ -172,9 +172,9 @@ impl Store {
 
     /// Batch ids of a sample, oldest first.
     pub async fn afm_batch_ids(&self, sample_id: i64) -> Result<Vec<i64>> {
-        sqlx::query_scalar("SELECT id FROM afm_batches WHERE sample_id = ? ORDER BY id")
+        db::query("SELECT id FROM afm_batches WHERE sample_id = ? ORDER BY id")
             .bind(sample_id)
-            .fetch_all(self.pool())
+            .scalars(self.pool())
             .await
             .map_err(StoreError::db("list AFM batches"))
     }
@@ -186,14 +186,14 @@ impl Store {
         before: Option<i64>,
         limit: u32,
     ) -> Result<Vec<AfmBatch>> {
-        let ids: Vec<i64> = sqlx::query_scalar(
+        let ids: Vec<i64> = db::query(
             "SELECT id FROM afm_batches WHERE sample_id = ?1 AND (?2 IS NULL OR id < ?2)
              ORDER BY id DESC LIMIT ?3",
         )
         .bind(sample_id)
         .bind(before)
         .bind(i64::from(limit))
-        .fetch_all(self.pool())
+        .scalars(self.pool())
         .await
         .map_err(StoreError::db("list AFM batches"))?;
         let mut out = Vec::new();
@@ -207,17 +207,16 @@ impl Store {
     pub async fn afm_profile_sets(&self, batch_ids: &[i64]) -> Result<Vec<ProfileSet>> {
         let mut sets = Vec::new();
         for &bid in batch_ids {
-            let batch_name: String =
-                sqlx::query_scalar("SELECT name FROM afm_batches WHERE id = ?")
-                    .bind(bid)
-                    .fetch_optional(self.pool())
-                    .await
-                    .map_err(StoreError::db("load profiles"))?
-                    .ok_or(StoreError::NotFound {
-                        what: "AFM batch",
-                        id: bid,
-                    })?;
-            let rows = sqlx::query(
+            let batch_name: String = db::query("SELECT name FROM afm_batches WHERE id = ?")
+                .bind(bid)
+                .scalar_optional(self.pool())
+                .await
+                .map_err(StoreError::db("load profiles"))?
+                .ok_or(StoreError::NotFound {
+                    what: "AFM batch",
+                    id: bid,
+                })?;
+            let rows = db::query(
                 "SELECT file_name, azimuth_deg, dx_um, points, heights FROM afm_profiles WHERE batch_id = ? ORDER BY id",
             )
             .bind(bid)
@@ -258,11 +257,17 @@ impl Store {
 mod tests {
     use super::*;
     use crate::store::samples::NewSample;
-    use crate::store::testutil::temp_store;
+    use crate::store::testutil::{TestDb, test_dbs};
 
     #[tokio::test]
     async fn batch_round_trips_profiles_and_keeps_raw_bytes() {
-        let (store, dir) = temp_store().await;
+        for t in test_dbs().await {
+            batch_round_trips_profiles_and_keeps_raw_bytes_on(&t).await;
+        }
+    }
+
+    async fn batch_round_trips_profiles_and_keeps_raw_bytes_on(t: &TestDb) {
+        let (store, dir) = (t.store.clone(), &t.dir);
         let s = store
             .sample_create(NewSample {
                 name: "s".into(),

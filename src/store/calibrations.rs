@@ -2,8 +2,8 @@
 //! one material and setup from a reference sample's sweep and prediction.
 
 use super::{Result, Store, StoreError, now_ms};
+use crate::store::db::{self, Row};
 use serde::Serialize;
-use sqlx::Row;
 
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct Calibration {
@@ -31,7 +31,7 @@ pub struct NewCalibration {
     pub points: i64,
 }
 
-fn row_to_calibration(r: &sqlx::sqlite::SqliteRow) -> Calibration {
+fn row_to_calibration(r: &Row) -> Calibration {
     Calibration {
         id: r.get("id"),
         material: r.get("material"),
@@ -48,7 +48,7 @@ fn row_to_calibration(r: &sqlx::sqlite::SqliteRow) -> Calibration {
 
 impl Store {
     pub async fn calibration_create(&self, c: NewCalibration) -> Result<Calibration> {
-        let r = sqlx::query(
+        let r = db::query(
             "INSERT INTO calibrations (material, setup, g, reference_sweep, reference_pred, nrmse,
              peak_ratio_error, points, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING *",
         )
@@ -68,7 +68,7 @@ impl Store {
     }
 
     pub async fn calibration_get(&self, id: i64) -> Result<Calibration> {
-        sqlx::query("SELECT * FROM calibrations WHERE id = ?")
+        db::query("SELECT * FROM calibrations WHERE id = ?")
             .bind(id)
             .fetch_optional(self.pool())
             .await
@@ -86,7 +86,7 @@ impl Store {
         before: Option<i64>,
         limit: u32,
     ) -> Result<Vec<Calibration>> {
-        let rows = sqlx::query(
+        let rows = db::query(
             "SELECT * FROM calibrations WHERE (?1 IS NULL OR id < ?1) ORDER BY id DESC LIMIT ?2",
         )
         .bind(before)
@@ -103,7 +103,7 @@ impl Store {
         material: &str,
         setup: &str,
     ) -> Result<Option<Calibration>> {
-        let r = sqlx::query(
+        let r = db::query(
             "SELECT * FROM calibrations WHERE material = ? AND setup = ? ORDER BY id DESC LIMIT 1",
         )
         .bind(material)

@@ -16,19 +16,22 @@
 
 pub mod afm;
 pub mod calibrations;
+pub mod db;
 pub mod files;
 pub mod predictions;
 pub mod samples;
 pub mod sweep_state;
 pub mod sweeps;
 
-use sqlx::sqlite::{
-    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
-};
+use serde::{Deserialize, Serialize};
+use sqlx::postgres::{PgConnectOptions, PgPoolOptions, PgSslMode};
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 use std::path::{Path, PathBuf};
+use std::str::FromStr;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use thiserror::Error;
 
+pub use db::{Backend, Conn, Db};
 pub use files::DataDir;
 pub use sweep_state::SweepState;
 
@@ -69,6 +72,17 @@ pub enum StoreError {
         what: &'static str,
         source: serde_json::Error,
     },
+    #[error("database_url {url:?}: {message}")]
+    Url { url: String, message: String },
+    #[error(
+        "cannot reach the database at {url} after {attempts} attempt(s) over {waited_s:.1} s: {source}"
+    )]
+    Unreachable {
+        url: String,
+        attempts: u32,
+        waited_s: f64,
+        source: sqlx::Error,
+    },
 }
 
 impl StoreError {
@@ -80,15 +94,131 @@ impl StoreError {
             _ => StoreError::Db { op, source },
         }
     }
+
+    /// True when the error says the database could not be reached or went away (as opposed
+    /// to a statement it refused): worth retrying after a pause.
+    pub fn is_connection(&self) -> bool {
+        match self {
+            StoreError::Unreachable { .. } => true,
+            StoreError::Db { source, .. } => is_connection_error(source),
+            _ => false,
+        }
+    }
+}
+
+/// Errors of the connection rather than of the statement.
+pub fn is_connection_error(e: &sqlx::Error) -> bool {
+    matches!(
+        e,
+        sqlx::Error::Io(_)
+            | sqlx::Error::Tls(_)
+            | sqlx::Error::PoolTimedOut
+            | sqlx::Error::PoolClosed
+            | sqlx::Error::WorkerCrashed
+            | sqlx::Error::Protocol(_)
+    ) || matches!(e, sqlx::Error::Database(d) if d.code().is_some_and(|c| c.starts_with("08") || c.starts_with("57P")))
 }
 
 pub type Result<T, E = StoreError> = std::result::Result<T, E>;
 
+/// TLS for the PostgreSQL connection (libpq's `sslmode` names).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SslMode {
+    Disable,
+    Allow,
+    #[default]
+    Prefer,
+    Require,
+    VerifyCa,
+    VerifyFull,
+}
+
+/// Connection settings of the `[database]` section (the URL itself is `database_url`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DbOptions {
+    /// Connections per process (PostgreSQL; SQLite keeps its own four).
+    pub max_connections: u32,
+    /// Connections kept open while idle (PostgreSQL).
+    pub min_connections: u32,
+    /// How long a statement waits for a free connection, s.
+    pub acquire_timeout_s: f64,
+    /// Connection attempts at start-up before giving up (1 = no retry).
+    pub connect_attempts: u32,
+    /// First pause between connection attempts, s; doubled each time, at most 30 s.
+    pub connect_backoff_s: f64,
+    pub ssl_mode: SslMode,
+    /// PEM file of the CA that signed the server's certificate (verify-ca / verify-full).
+    pub ssl_root_cert: Option<PathBuf>,
+}
+
+impl Default for DbOptions {
+    fn default() -> Self {
+        DbOptions {
+            max_connections: 8,
+            min_connections: 0,
+            acquire_timeout_s: 30.0,
+            connect_attempts: 5,
+            connect_backoff_s: 1.0,
+            ssl_mode: SslMode::Prefer,
+            ssl_root_cert: None,
+        }
+    }
+}
+
+/// Where the database is, from `database_url`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum DbUrl {
+    /// `sqlite://<path>`; an empty path is `<data_dir>/gonio.sqlite`.
+    Sqlite(Option<PathBuf>),
+    /// `postgres://…` / `postgresql://…`, passed to the driver as given.
+    Postgres(String),
+}
+
+impl DbUrl {
+    pub fn parse(url: &str) -> Result<DbUrl> {
+        let url = url.trim();
+        if url.is_empty() {
+            return Ok(DbUrl::Sqlite(None));
+        }
+        if let Some(path) = url
+            .strip_prefix("sqlite://")
+            .or(url.strip_prefix("sqlite:"))
+        {
+            return Ok(DbUrl::Sqlite(
+                (!path.is_empty()).then(|| PathBuf::from(path)),
+            ));
+        }
+        if url.starts_with("postgres://") || url.starts_with("postgresql://") {
+            return Ok(DbUrl::Postgres(url.to_string()));
+        }
+        Err(StoreError::Url {
+            url: redact(url),
+            message: "expected sqlite://<file> (or empty for the data directory's file) or postgres://user@host/db".into(),
+        })
+    }
+}
+
+/// The URL without its password, for messages and logs.
+pub fn redact(url: &str) -> String {
+    match (url.find("://"), url.rfind('@')) {
+        (Some(s), Some(at)) if at > s => {
+            let cred = &url[s + 3..at];
+            match cred.find(':') {
+                Some(c) => format!("{}{}:***{}", &url[..s + 3], &cred[..c], &url[at..]),
+                None => url.to_string(),
+            }
+        }
+        _ => url.to_string(),
+    }
+}
+
 /// The database and the data directory it refers into.
 #[derive(Clone, Debug)]
 pub struct Store {
-    pool: SqlitePool,
-    measure: SqlitePool,
+    pool: Db,
+    measure: Db,
     data: DataDir,
 }
 
@@ -96,8 +226,37 @@ impl Store {
     /// Opens (creating if needed) `<data_dir>/gonio.sqlite`, applies migrations.
     pub async fn open(data_dir: &Path) -> Result<Store> {
         let data = DataDir::create(data_dir)?;
+        Self::open_sqlite(&data_dir.join(DB_FILE), data).await
+    }
+
+    /// Opens the database `url` names ([`DbUrl`]) with `opts`, applying migrations; files
+    /// live in `data_dir`. A PostgreSQL server that does not answer is retried
+    /// `opts.connect_attempts` times with doubling pauses, then reported as
+    /// [`StoreError::Unreachable`].
+    pub async fn connect(url: &str, data_dir: &Path, opts: &DbOptions) -> Result<Store> {
+        match DbUrl::parse(url)? {
+            DbUrl::Sqlite(None) => Self::open(data_dir).await,
+            DbUrl::Sqlite(Some(file)) => {
+                let data = DataDir::create(data_dir)?;
+                Self::open_sqlite(&file, data).await
+            }
+            DbUrl::Postgres(url) => {
+                let data = DataDir::create(data_dir)?;
+                let pool = connect_pg(&url, opts).await?;
+                migrate_pg(&pool).await?;
+                let db = Db::Postgres(pool);
+                Ok(Store {
+                    pool: db.clone(),
+                    measure: db,
+                    data,
+                })
+            }
+        }
+    }
+
+    async fn open_sqlite(file: &Path, data: DataDir) -> Result<Store> {
         let base = SqliteConnectOptions::new()
-            .filename(data_dir.join(DB_FILE))
+            .filename(file)
             .create_if_missing(true)
             // WAL: readers (the API) never block the writer (the executor) and vice versa.
             .journal_mode(SqliteJournalMode::Wal)
@@ -110,7 +269,7 @@ impl Store {
             .connect_with(base.clone().synchronous(SqliteSynchronous::Normal))
             .await
             .map_err(StoreError::db("open database"))?;
-        sqlx::migrate!("./migrations").run(&pool).await?;
+        sqlx::migrate!("./migrations/sqlite").run(&pool).await?;
         // Measurement rows: FULL fsyncs the WAL at every commit, so a captured point is on disk
         // before the executor commands the next move. A point lost after the stage moved on
         // could only be re-measured by going back, and a resumed sweep trusts what is stored.
@@ -120,42 +279,61 @@ impl Store {
             .await
             .map_err(StoreError::db("open measurement connection"))?;
         Ok(Store {
-            pool,
-            measure,
+            pool: Db::Sqlite(pool),
+            measure: Db::Sqlite(measure),
             data,
         })
     }
 
-    /// The general pool (the queue keeps its table here).
-    pub fn pool(&self) -> &SqlitePool {
+    pub fn backend(&self) -> Backend {
+        self.pool.backend()
+    }
+
+    /// The general pool as a statement target (the queue keeps its table here).
+    pub fn pool(&self) -> Conn<'_> {
+        self.pool.conn()
+    }
+
+    /// The pool itself.
+    pub fn db(&self) -> &Db {
         &self.pool
     }
 
-    /// The single `synchronous=FULL` connection for measurement rows.
-    pub(crate) fn measure_pool(&self) -> &SqlitePool {
-        &self.measure
+    /// The measurement connection: on SQLite the single `synchronous=FULL` connection; on
+    /// PostgreSQL the general pool (every commit is durable there with the default
+    /// `synchronous_commit = on`).
+    pub(crate) fn measure_pool(&self) -> Conn<'_> {
+        self.measure.conn()
     }
 
     pub fn data_dir(&self) -> &DataDir {
         &self.data
     }
 
-    /// Starts a write transaction (`BEGIN IMMEDIATE`: the write lock is taken at once, so a
-    /// transaction that reads a state and then changes it cannot fail half-way on a concurrent
-    /// writer; it waits for the busy timeout instead).
+    /// Starts a write transaction. SQLite: `BEGIN IMMEDIATE` (the write lock is taken at
+    /// once, so a transaction that reads a state and then changes it cannot fail half-way on a
+    /// concurrent writer; it waits for the busy timeout instead). PostgreSQL: a READ COMMITTED
+    /// transaction; the state writers update optimistically (`WHERE state = <as read>`) and
+    /// check the row count, so a concurrent change makes them fail cleanly, never overwrite.
     pub async fn begin(&self) -> Result<Tx> {
-        let tx = self
-            .pool
-            .begin_with("BEGIN IMMEDIATE")
-            .await
-            .map_err(StoreError::db("begin transaction"))?;
-        Ok(Tx(tx))
+        match &self.pool {
+            Db::Sqlite(p) => Ok(Tx::Sqlite(
+                p.begin_with("BEGIN IMMEDIATE")
+                    .await
+                    .map_err(StoreError::db("begin transaction"))?,
+            )),
+            Db::Postgres(p) => Ok(Tx::Postgres(
+                p.begin()
+                    .await
+                    .map_err(StoreError::db("begin transaction"))?,
+            )),
+        }
     }
 
     /// Checks that the database answers (for `/healthz`).
     pub async fn ping(&self) -> Result<()> {
-        sqlx::query("SELECT 1")
-            .execute(&self.pool)
+        db::query("SELECT 1")
+            .execute(self.pool())
             .await
             .map_err(StoreError::db("ping"))?;
         Ok(())
@@ -167,21 +345,107 @@ impl Store {
     }
 }
 
+/// Connects to PostgreSQL with bounded retries (see [`Store::connect`]).
+async fn connect_pg(url: &str, opts: &DbOptions) -> Result<sqlx::PgPool> {
+    let shown = redact(url);
+    let bad = |message: String| StoreError::Url {
+        url: shown.clone(),
+        message,
+    };
+    let mut conn = PgConnectOptions::from_str(url).map_err(|e| bad(e.to_string()))?;
+    // The URL's own sslmode wins; otherwise the configured one.
+    if !url.contains("sslmode=") {
+        conn = conn.ssl_mode(match opts.ssl_mode {
+            SslMode::Disable => PgSslMode::Disable,
+            SslMode::Allow => PgSslMode::Allow,
+            SslMode::Prefer => PgSslMode::Prefer,
+            SslMode::Require => PgSslMode::Require,
+            SslMode::VerifyCa => PgSslMode::VerifyCa,
+            SslMode::VerifyFull => PgSslMode::VerifyFull,
+        });
+    }
+    if let Some(ca) = &opts.ssl_root_cert {
+        if !ca.is_file() {
+            return Err(bad(format!(
+                "ssl_root_cert {} is not a readable file",
+                ca.display()
+            )));
+        }
+        conn = conn.ssl_root_cert(ca);
+    }
+    conn = conn.application_name("gonio");
+    let pool_opts = PgPoolOptions::new()
+        .max_connections(opts.max_connections.max(1))
+        .min_connections(opts.min_connections.min(opts.max_connections))
+        .acquire_timeout(Duration::from_secs_f64(opts.acquire_timeout_s.max(0.1)));
+    let attempts = opts.connect_attempts.max(1);
+    let started = std::time::Instant::now();
+    let mut pause = Duration::from_secs_f64(opts.connect_backoff_s.max(0.0));
+    let mut n = 0;
+    loop {
+        n += 1;
+        match pool_opts.clone().connect_with(conn.clone()).await {
+            Ok(pool) => return Ok(pool),
+            Err(source) if n < attempts && is_connection_error(&source) => {
+                tracing::warn!(url = %shown, attempt = n, of = attempts, error = %source,
+                    retry_in_s = pause.as_secs_f64(), "database not reachable; retrying");
+                tokio::time::sleep(pause).await;
+                pause = (pause * 2).min(Duration::from_secs(30));
+            }
+            Err(source) if is_connection_error(&source) => {
+                return Err(StoreError::Unreachable {
+                    url: shown,
+                    attempts: n,
+                    waited_s: started.elapsed().as_secs_f64(),
+                    source,
+                });
+            }
+            Err(source) => {
+                return Err(StoreError::Db {
+                    op: "connect to database",
+                    source,
+                });
+            }
+        }
+    }
+}
+
+/// Applies `migrations/postgres`. sqlx's migrator holds a PostgreSQL advisory lock while it
+/// runs, so processes that start together (serve and its workers) apply each migration once.
+async fn migrate_pg(pool: &sqlx::PgPool) -> Result<()> {
+    sqlx::migrate!("./migrations/postgres").run(pool).await?;
+    Ok(())
+}
+
 /// A write transaction on the general pool (see the module doc). Dropping it without
 /// [`Tx::commit`] rolls everything back.
-pub struct Tx(sqlx::Transaction<'static, sqlx::Sqlite>);
+pub enum Tx {
+    Sqlite(sqlx::Transaction<'static, sqlx::Sqlite>),
+    Postgres(sqlx::Transaction<'static, sqlx::Postgres>),
+}
 
 impl Tx {
     pub async fn commit(self) -> Result<()> {
-        self.0
-            .commit()
-            .await
-            .map_err(StoreError::db("commit transaction"))
+        match self {
+            Tx::Sqlite(t) => t.commit().await,
+            Tx::Postgres(t) => t.commit().await,
+        }
+        .map_err(StoreError::db("commit transaction"))
     }
 
     /// The connection, for the store's and the queue's statements.
-    pub(crate) fn conn(&mut self) -> &mut sqlx::SqliteConnection {
-        &mut self.0
+    pub(crate) fn conn(&mut self) -> Conn<'_> {
+        match self {
+            Tx::Sqlite(t) => Conn::Sqlite(t),
+            Tx::Postgres(t) => Conn::Postgres(t),
+        }
+    }
+
+    pub fn backend(&self) -> Backend {
+        match self {
+            Tx::Sqlite(_) => Backend::Sqlite,
+            Tx::Postgres(_) => Backend::Postgres,
+        }
     }
 }
 
@@ -212,6 +476,7 @@ pub(crate) fn to_json<T: serde::Serialize>(what: &'static str, v: &T) -> Result<
 mod tests {
     use super::*;
     use crate::queue::{JobSpec, JobState, Queue};
+    use sqlx::sqlite::SqlitePool;
 
     /// A database made by the first schema, with rows in it, upgrades in place: every row is
     /// kept and jobs get their sweep / prediction links from their payloads.
@@ -223,7 +488,7 @@ mod tests {
             .create_if_missing(true)
             .foreign_keys(true);
         let old = SqlitePool::connect_with(opts).await.unwrap();
-        sqlx::migrate!("./migrations")
+        sqlx::migrate!("./migrations/sqlite")
             .run_to(1, &old)
             .await
             .unwrap();
@@ -272,7 +537,7 @@ mod tests {
         );
         let links: (Option<i64>, Option<i64>) =
             sqlx::query_as("SELECT sweep_id, prediction_id FROM jobs WHERE id = 13")
-                .fetch_one(store.pool())
+                .fetch_one(store.db().as_sqlite().unwrap())
                 .await
                 .unwrap();
         assert_eq!(links, (None, None));
@@ -280,7 +545,7 @@ mod tests {
         let plan: Vec<(i64, i64, i64, String)> = sqlx::query_as(
             "EXPLAIN QUERY PLAN SELECT * FROM jobs WHERE sweep_id = 4 ORDER BY id DESC LIMIT 1",
         )
-        .fetch_all(store.pool())
+        .fetch_all(store.db().as_sqlite().unwrap())
         .await
         .unwrap();
         assert!(
@@ -294,10 +559,60 @@ mod tests {
 pub(crate) mod testutil {
     use super::*;
 
-    /// A store in a fresh temporary directory (kept alive by the returned guard).
-    pub async fn temp_store() -> (Store, tempfile::TempDir) {
+    /// The environment variable naming a PostgreSQL server for the tests (a throwaway one:
+    /// every test makes a schema of its own there and leaves it behind). `.ci/run` starts one.
+    pub const PG_ENV: &str = "GONIO_TEST_POSTGRES_URL";
+
+    /// A fresh, empty store of one backend, with what is needed to open it again.
+    pub struct TestDb {
+        pub store: Store,
+        pub dir: tempfile::TempDir,
+        pub url: String,
+    }
+
+    impl TestDb {
+        /// Opens the same database again, as a second process would.
+        pub async fn reopen(&self) -> Store {
+            Store::connect(&self.url, self.dir.path(), &DbOptions::default())
+                .await
+                .unwrap()
+        }
+    }
+
+    /// A fresh SQLite store, and a fresh PostgreSQL one when [`PG_ENV`] names a server (a
+    /// message on stderr says the PostgreSQL half is skipped when it does not).
+    pub async fn test_dbs() -> Vec<TestDb> {
         let dir = tempfile::tempdir().unwrap();
         let store = Store::open(dir.path()).await.unwrap();
-        (store, dir)
+        let mut out = vec![TestDb {
+            store,
+            dir,
+            url: String::new(),
+        }];
+        match std::env::var(PG_ENV) {
+            Ok(url) if !url.is_empty() => out.push(pg_test_db(&url).await),
+            _ => eprintln!("{PG_ENV} is unset: the PostgreSQL half of this test is skipped"),
+        }
+        out
+    }
+
+    /// A store in a new schema of the server at `url`.
+    pub async fn pg_test_db(url: &str) -> TestDb {
+        static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let n = SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let schema = format!("gonio_test_{}_{}_{n}", std::process::id(), now_ms());
+        let admin = sqlx::PgPool::connect(url).await.unwrap();
+        sqlx::query(sqlx::AssertSqlSafe(format!("CREATE SCHEMA {schema}")))
+            .execute(&admin)
+            .await
+            .unwrap();
+        admin.close().await;
+        let sep = if url.contains('?') { '&' } else { '?' };
+        let url = format!("{url}{sep}options=-c%20search_path%3D{schema}");
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::connect(&url, dir.path(), &DbOptions::default())
+            .await
+            .unwrap();
+        TestDb { store, dir, url }
     }
 }

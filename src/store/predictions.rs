@@ -2,8 +2,8 @@
 //! physics report and the CSV renderings.
 
 use super::{Result, Store, StoreError, Tx, from_json, now_ms, to_json};
+use crate::store::db::{self, Row};
 use serde::{Deserialize, Serialize};
-use sqlx::Row;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -96,7 +96,7 @@ fn pending_or_transition(rows: u64, id: i64, to: &'static str) -> Result<()> {
     Ok(())
 }
 
-fn row_to_prediction(r: &sqlx::sqlite::SqliteRow) -> Result<PredictionRow> {
+fn row_to_prediction(r: &Row) -> Result<PredictionRow> {
     let state: String = r.get("state");
     Ok(PredictionRow {
         id: r.get("id"),
@@ -130,7 +130,7 @@ impl Store {
         params: &serde_json::Value,
         batch_ids: &[i64],
     ) -> Result<i64> {
-        sqlx::query_scalar(
+        db::query(
             "INSERT INTO predictions (sample_id, method, params, batch_ids, state, created_at)
              VALUES (?, ?, ?, ?, 'pending', ?) RETURNING id",
         )
@@ -139,13 +139,13 @@ impl Store {
         .bind(to_json("prediction params", params)?)
         .bind(to_json("prediction batches", &batch_ids)?)
         .bind(now_ms())
-        .fetch_one(tx.conn())
+        .scalar(tx.conn())
         .await
         .map_err(StoreError::db("create prediction"))
     }
 
     pub async fn prediction_get(&self, id: i64) -> Result<PredictionRow> {
-        let r = sqlx::query("SELECT * FROM predictions WHERE id = ?")
+        let r = db::query("SELECT * FROM predictions WHERE id = ?")
             .bind(id)
             .fetch_optional(self.pool())
             .await
@@ -164,7 +164,7 @@ impl Store {
         before: Option<i64>,
         limit: u32,
     ) -> Result<Vec<PredictionRow>> {
-        let rows = sqlx::query(
+        let rows = db::query(
             "SELECT * FROM predictions WHERE (?1 IS NULL OR sample_id = ?1) AND (?2 IS NULL OR id < ?2)
              ORDER BY id DESC LIMIT ?3",
         )
@@ -187,7 +187,7 @@ impl Store {
         csv: &str,
         csv_components: &str,
     ) -> Result<()> {
-        let done = sqlx::query(
+        let done = db::query(
             "UPDATE predictions SET state = 'done', result = ?, report = ?, csv = ?, csv_components = ?,
              error = NULL, finished_at = ? WHERE id = ? AND state = 'pending'",
         )
@@ -205,7 +205,7 @@ impl Store {
 
     /// Marks a pending prediction failed (inside the transaction that ends its job).
     pub async fn prediction_fail(&self, tx: &mut Tx, id: i64, error: &str) -> Result<()> {
-        let done = sqlx::query(
+        let done = db::query(
             "UPDATE predictions SET state = 'failed', error = ?, finished_at = ?
              WHERE id = ? AND state = 'pending'",
         )
@@ -224,9 +224,9 @@ impl Store {
             CsvKind::Intensity => "SELECT csv FROM predictions WHERE id = ?",
             CsvKind::Components => "SELECT csv_components FROM predictions WHERE id = ?",
         };
-        let row: Option<Option<String>> = sqlx::query_scalar(sql)
+        let row: Option<Option<String>> = db::query(sql)
             .bind(id)
-            .fetch_optional(self.pool())
+            .scalar_optional(self.pool())
             .await
             .map_err(StoreError::db("get prediction CSV"))?;
         row.ok_or(StoreError::NotFound {

@@ -2,8 +2,8 @@
 //! predictions hang off.
 
 use super::{Result, Store, StoreError, now_ms};
+use crate::store::db::{self, Row};
 use serde::Serialize;
-use sqlx::Row;
 
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct Sample {
@@ -31,7 +31,7 @@ pub struct SampleUpdate {
     pub notes: Option<String>,
 }
 
-fn row_to_sample(r: &sqlx::sqlite::SqliteRow) -> Sample {
+fn row_to_sample(r: &Row) -> Sample {
     Sample {
         id: r.get("id"),
         name: r.get("name"),
@@ -45,7 +45,7 @@ fn row_to_sample(r: &sqlx::sqlite::SqliteRow) -> Sample {
 impl Store {
     pub async fn sample_create(&self, s: NewSample) -> Result<Sample> {
         let now = now_ms();
-        let row = sqlx::query(
+        let row = db::query(
             "INSERT INTO samples (name, material, notes, created_at, updated_at) VALUES (?, ?, ?, ?, ?) RETURNING *",
         )
         .bind(&s.name)
@@ -63,7 +63,7 @@ impl Store {
     }
 
     pub async fn sample_get(&self, id: i64) -> Result<Sample> {
-        sqlx::query("SELECT * FROM samples WHERE id = ?")
+        db::query("SELECT * FROM samples WHERE id = ?")
             .bind(id)
             .fetch_optional(self.pool())
             .await
@@ -74,7 +74,7 @@ impl Store {
 
     /// Samples newest first: at most `limit` with ids below `before`.
     pub async fn sample_list(&self, before: Option<i64>, limit: u32) -> Result<Vec<Sample>> {
-        let rows = sqlx::query(
+        let rows = db::query(
             "SELECT * FROM samples WHERE (?1 IS NULL OR id < ?1) ORDER BY id DESC LIMIT ?2",
         )
         .bind(before)
@@ -86,7 +86,7 @@ impl Store {
     }
 
     pub async fn sample_update(&self, id: i64, u: SampleUpdate) -> Result<Sample> {
-        let row = sqlx::query(
+        let row = db::query(
             "UPDATE samples SET name = coalesce(?, name), material = coalesce(?, material),
              notes = coalesce(?, notes), updated_at = ? WHERE id = ? RETURNING *",
         )
@@ -105,9 +105,9 @@ impl Store {
     /// Deletes a sample with its AFM batches and predictions; refused while sweeps refer to it
     /// (measurements are not thrown away by accident).
     pub async fn sample_delete(&self, id: i64) -> Result<()> {
-        let sweeps: i64 = sqlx::query_scalar("SELECT count(*) FROM sweeps WHERE sample_id = ?")
+        let sweeps: i64 = db::query("SELECT count(*) FROM sweeps WHERE sample_id = ?")
             .bind(id)
-            .fetch_one(self.pool())
+            .scalar(self.pool())
             .await
             .map_err(StoreError::db("delete sample"))?;
         if sweeps > 0 {
@@ -115,7 +115,7 @@ impl Store {
                 "sample {id} has {sweeps} sweep(s); measurements are kept, so it cannot be deleted"
             )));
         }
-        let done = sqlx::query("DELETE FROM samples WHERE id = ?")
+        let done = db::query("DELETE FROM samples WHERE id = ?")
             .bind(id)
             .execute(self.pool())
             .await
@@ -130,11 +130,17 @@ impl Store {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::store::testutil::temp_store;
+    use crate::store::testutil::{TestDb, test_dbs};
 
     #[tokio::test]
     async fn crud_round_trip_and_unique_names() {
-        let (store, _dir) = temp_store().await;
+        for t in test_dbs().await {
+            crud_round_trip_and_unique_names_on(&t).await;
+        }
+    }
+
+    async fn crud_round_trip_and_unique_names_on(t: &TestDb) {
+        let (store, _dir) = (t.store.clone(), &t.dir);
         let s = store
             .sample_create(NewSample {
                 name: "Al-1".into(),

@@ -5,8 +5,8 @@
 use super::sweep_state::{self, SweepState};
 use super::{Result, Store, StoreError, Tx, from_json, now_ms, to_json};
 use crate::instrument::camera::hdr::Roi;
+use crate::store::db::{self, Row};
 use serde::{Deserialize, Serialize};
-use sqlx::Row;
 
 /// A sweep to insert, already validated and expanded by the service.
 #[derive(Clone, Debug)]
@@ -55,7 +55,7 @@ pub struct SweepPoint {
     pub captured_at: i64,
 }
 
-fn row_to_sweep(r: &sqlx::sqlite::SqliteRow) -> Result<Sweep> {
+fn row_to_sweep(r: &Row) -> Result<Sweep> {
     let state: String = r.get("state");
     Ok(Sweep {
         id: r.get("id"),
@@ -77,7 +77,7 @@ fn row_to_sweep(r: &sqlx::sqlite::SqliteRow) -> Result<Sweep> {
 impl Store {
     /// Inserts a queued sweep inside `tx` (with its job, by the service); returns its id.
     pub async fn sweep_insert(&self, tx: &mut Tx, new: &NewSweep<'_>) -> Result<i64> {
-        sqlx::query_scalar(
+        db::query(
             "INSERT INTO sweeps (sample_id, plan, theta_v_deg, azimuths_deg, total_steps, state, created_at)
              VALUES (?, ?, ?, ?, ?, 'queued', ?) RETURNING id",
         )
@@ -87,7 +87,7 @@ impl Store {
         .bind(to_json("sweep azimuths", &new.azimuths_deg)?)
         .bind(new.total_steps as i64)
         .bind(now_ms())
-        .fetch_one(tx.conn())
+        .scalar(tx.conn())
         .await
         .map_err(|e| match StoreError::db("create sweep")(e) {
             StoreError::Db { source: sqlx::Error::Database(d), .. }
@@ -103,7 +103,7 @@ impl Store {
     }
 
     pub async fn sweep_get(&self, id: i64) -> Result<Sweep> {
-        let r = sqlx::query(SWEEP_BY_ID)
+        let r = db::query(SWEEP_BY_ID)
             .bind(id)
             .fetch_optional(self.pool())
             .await
@@ -120,7 +120,7 @@ impl Store {
         before: Option<i64>,
         limit: u32,
     ) -> Result<Vec<Sweep>> {
-        let rows = sqlx::query(SWEEP_LIST)
+        let rows = db::query(SWEEP_LIST)
             .bind(sample_id)
             .bind(before)
             .bind(i64::from(limit))
@@ -141,9 +141,9 @@ impl Store {
         to: SweepState,
         error: Option<&str>,
     ) -> Result<SweepState> {
-        let state: String = sqlx::query_scalar("SELECT state FROM sweeps WHERE id = ?")
+        let state: String = db::query("SELECT state FROM sweeps WHERE id = ?")
             .bind(id)
-            .fetch_optional(tx.conn())
+            .scalar_optional(tx.conn())
             .await
             .map_err(StoreError::db("read sweep state"))?
             .ok_or(StoreError::NotFound { what: "sweep", id })?;
@@ -158,7 +158,7 @@ impl Store {
             });
         }
         let now = now_ms();
-        sqlx::query(
+        db::query(
             "UPDATE sweeps SET state = ?1, last_error = coalesce(?2, last_error),
              started_at = CASE WHEN ?1 = 'running' THEN coalesce(started_at, ?3) ELSE started_at END,
              finished_at = CASE WHEN ?1 IN ('completed','aborted','failed') THEN ?3 ELSE NULL END
@@ -177,7 +177,7 @@ impl Store {
 
     /// Stores one point durably (FULL sync) before the executor moves on.
     pub async fn sweep_point_insert(&self, sweep_id: i64, p: &SweepPoint) -> Result<()> {
-        sqlx::query(
+        db::query(
             "INSERT INTO sweep_points (sweep_id, step_index, azimuth_deg, repeat_index, theta_l_deg, position_deg,
              exposures_s, flux, sigma, valid_pixels, roi, frame_paths, map_path, moved_at, captured_at, stored_at)
              VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
@@ -216,7 +216,7 @@ impl Store {
         after: Option<i64>,
         limit: u32,
     ) -> Result<Vec<SweepPoint>> {
-        let rows = sqlx::query(
+        let rows = db::query(
             "SELECT * FROM sweep_points WHERE sweep_id = ?1 AND (?2 IS NULL OR step_index > ?2)
              ORDER BY step_index LIMIT ?3",
         )
@@ -250,21 +250,19 @@ impl Store {
 
     /// Points stored over all sweeps (for metrics).
     pub async fn sweep_point_count(&self) -> Result<i64> {
-        sqlx::query_scalar("SELECT count(*) FROM sweep_points")
-            .fetch_one(self.pool())
+        db::query("SELECT count(*) FROM sweep_points")
+            .scalar(self.pool())
             .await
             .map_err(StoreError::db("count sweep points"))
     }
 
     /// Step indices already stored, ascending: what a resumed sweep skips.
     pub async fn sweep_stored_steps(&self, sweep_id: i64) -> Result<Vec<i64>> {
-        sqlx::query_scalar(
-            "SELECT step_index FROM sweep_points WHERE sweep_id = ? ORDER BY step_index",
-        )
-        .bind(sweep_id)
-        .fetch_all(self.measure_pool())
-        .await
-        .map_err(StoreError::db("list stored steps"))
+        db::query("SELECT step_index FROM sweep_points WHERE sweep_id = ? ORDER BY step_index")
+            .bind(sweep_id)
+            .scalars(self.measure_pool())
+            .await
+            .map_err(StoreError::db("list stored steps"))
     }
 }
 
@@ -281,7 +279,7 @@ const SWEEP_LIST: &str =
 mod tests {
     use super::*;
     use crate::store::samples::NewSample;
-    use crate::store::testutil::temp_store;
+    use crate::store::testutil::{TestDb, test_dbs};
 
     fn point(step: i64) -> SweepPoint {
         SweepPoint {
@@ -309,7 +307,13 @@ mod tests {
 
     #[tokio::test]
     async fn a_step_can_be_stored_only_once() {
-        let (store, _dir) = temp_store().await;
+        for t in test_dbs().await {
+            a_step_can_be_stored_only_once_on(&t).await;
+        }
+    }
+
+    async fn a_step_can_be_stored_only_once_on(t: &TestDb) {
+        let (store, _dir) = (t.store.clone(), &t.dir);
         let s = store
             .sample_create(NewSample {
                 name: "s".into(),
