@@ -9,6 +9,7 @@
 //! [`PredictionReport`]. [`material`] holds optical constants; [`truth`] and [`synth`] are the
 //! independent references and synthetic surfaces the tests and simulators use.
 
+pub mod brdf;
 pub mod fresnel;
 pub mod geometry;
 pub mod heightfield;
@@ -23,6 +24,7 @@ pub mod synth;
 pub mod truth;
 
 pub use heightfield::{Heightfield, HeightfieldError};
+pub use macf::Interpolation;
 pub use predict::{
     Accuracy, AzimuthCurve, Bandlimit, HZ_MIN, HzSampling, Method, PhysicsError, Precision,
     PredictRequest, Prediction, PredictionReport, Progress, Resample, predict, predict_observed,

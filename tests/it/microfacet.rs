@@ -28,6 +28,7 @@ fn request(params: Params) -> PredictRequest {
         wavelength: 0.5,
         index: AL,
         azimuths: vec![0.0],
+        interpolation: Default::default(),
         accuracy: Default::default(),
         microfacet: params,
     }

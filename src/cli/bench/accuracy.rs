@@ -333,6 +333,7 @@ pub fn run(b: AccuracyBench) -> anyhow::Result<ExitCode> {
                 wavelength: WAVELENGTH,
                 index: INDEX,
                 azimuths: vec![0.0],
+                interpolation: crate::physics::Interpolation::Auto,
                 accuracy: (knob.accuracy)(dx, lines),
                 microfacet: Default::default(),
             };

@@ -3,6 +3,7 @@
 
 use super::accuracy::Accuracy;
 use crate::physics::ProfileError;
+use crate::physics::macf::Interpolation;
 use crate::physics::material::MaterialError;
 use crate::physics::microfacet::{self, MicrofacetError};
 use num_complex::Complex64;
@@ -43,6 +44,8 @@ pub struct PredictRequest {
     pub index: Complex64,
     /// Sample azimuths φ of the plane of incidence, rad; one curve each.
     pub azimuths: Vec<f64>,
+    /// How the 2D MACF is interpolated between measured profile directions.
+    pub interpolation: Interpolation,
     /// Discretisation knobs (default: automatic; [`Accuracy::exact`]: every shortcut off).
     pub accuracy: Accuracy,
     /// Knobs of the microfacet route (ignored by the others).
