@@ -289,3 +289,60 @@ pub async fn job_reorder(
             .into(),
     ))
 }
+
+/// A process that runs jobs: `gonio serve` (the instrument lane and its local compute slots)
+/// or a `gonio worker` on any host.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct WorkerBody {
+    /// host:pid:start, as stamped on the jobs it claims.
+    pub id: String,
+    /// "serve" or "worker".
+    pub role: String,
+    pub host: String,
+    pub pid: i64,
+    /// gonio version it runs.
+    pub version: String,
+    /// Compute jobs it runs at once.
+    pub slots: i64,
+    /// The host's 1-minute load average at the last heartbeat.
+    pub load1: Option<f64>,
+    /// Unix ms.
+    pub started_at: i64,
+    /// Last heartbeat, Unix ms.
+    pub heartbeat_at: i64,
+    /// Set when it stopped cleanly, Unix ms.
+    pub stopped_at: Option<i64>,
+    /// Running jobs it holds under a live lease.
+    pub current_jobs: Vec<i64>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct WorkerList {
+    pub items: Vec<WorkerBody>,
+}
+
+#[utoipa::path(get, path = "/api/v1/workers", operation_id = "workers_list", tag = "jobs",
+    responses((status = 200, description = "processes heard from within the last hour, oldest first, with their current jobs", body = WorkerList),
+              (status = 401, description = "no or wrong API key", body = ErrorBody)))]
+pub async fn workers_list(State(s): State<AppState>) -> ApiResult<Json<WorkerList>> {
+    let items = s
+        .service
+        .workers_list()
+        .await?
+        .into_iter()
+        .map(|w| WorkerBody {
+            id: w.id,
+            role: w.role,
+            host: w.host,
+            pid: w.pid,
+            version: w.version,
+            slots: w.slots,
+            load1: w.load1,
+            started_at: w.started_at,
+            heartbeat_at: w.heartbeat_at,
+            stopped_at: w.stopped_at,
+            current_jobs: w.current_jobs,
+        })
+        .collect();
+    Ok(Json(WorkerList { items }))
+}

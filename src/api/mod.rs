@@ -13,7 +13,7 @@
 //! beside them and convert from the domain types. [`server`] serves the running service.
 //!
 //! Routes under `/api/v1`: samples, AFM uploads, sweeps, predictions, calibrations, jobs,
-//! instrument. Outside it: `/healthz`, `/metrics` (Prometheus text), `/api/docs`. Lists are
+//! workers, instrument. Outside it: `/healthz`, `/metrics` (Prometheus text), `/api/docs`. Lists are
 //! paginated (`limit`, `before`; the response carries `next_before`); creations answer 201
 //! (202 when queued) with a `Location` header.
 
@@ -77,7 +77,7 @@ pub(crate) fn created<T: Serialize>(location: String, body: T) -> Response {
         predictions::predictions_create, predictions::predictions_list, predictions::prediction_get,
         predictions::prediction_compare, predictions::prediction_plot,
         predictions::calibrations_create, predictions::calibrations_list, predictions::calibration_get,
-        jobs::jobs_list, jobs::job_get, jobs::job_cancel, jobs::job_reorder,
+        jobs::jobs_list, jobs::job_get, jobs::job_cancel, jobs::job_reorder, jobs::workers_list,
         instrument::instrument_status, instrument::instrument_home, instrument::instrument_move, instrument::instrument_stop,
         instrument::instrument_ports,
         metrics::healthz, metrics::metrics,
@@ -205,6 +205,7 @@ pub fn router(state: AppState) -> Router {
         .route("/jobs/{id}", guard(get(jobs::job_get)))
         .route("/jobs/{id}/cancel", guard(post(jobs::job_cancel)))
         .route("/jobs/{id}/reorder", guard(post(jobs::job_reorder)))
+        .route("/workers", guard(get(jobs::workers_list)))
         .route("/instrument", guard(get(instrument::instrument_status)))
         .route("/instrument/home", guard(post(instrument::instrument_home)))
         .route("/instrument/move", guard(post(instrument::instrument_move)))

@@ -23,6 +23,7 @@ mod accuracy_plot;
 pub mod client;
 mod kirchhoff2d;
 pub mod load;
+mod workers;
 
 use super::predict::{InputSpec, load, parse_sweep};
 use crate::afm::{self, Channel};
@@ -56,6 +57,9 @@ pub enum BenchWhat {
     /// Status-request latency and throughput idle and while predictions run (the real daemon
     /// as a child process), and the predictions' own time.
     Load(load::LoadBench),
+    /// Prediction throughput with 1 and 2 `gonio worker`s on PostgreSQL against the SQLite
+    /// single process, and claim latency under concurrent claimers (needs a PostgreSQL server).
+    Workers(workers::WorkersBench),
 }
 
 #[derive(Debug, Args)]
@@ -99,6 +103,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
         BenchWhat::Microfacet(b) => microfacet::run(b),
         BenchWhat::Kirchhoff2d(b) => kirchhoff2d::run(b),
         BenchWhat::Load(b) => load::run(b),
+        BenchWhat::Workers(b) => workers::run(b),
     }
 }
 

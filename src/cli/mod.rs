@@ -14,6 +14,7 @@ pub mod notify;
 pub mod predict;
 pub mod serve;
 pub mod synth;
+pub mod worker;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -50,6 +51,8 @@ pub enum Command {
     Hdr(hdr::HdrArgs),
     /// Run the service: job queue, instruments, HTTP API.
     Serve(serve::ServeArgs),
+    /// Run prediction jobs from a shared PostgreSQL queue (a compute host beside gonio serve).
+    Worker(worker::WorkerArgs),
     /// Benchmarks whose numbers go into BENCHMARKS.md.
     Bench(bench::BenchArgs),
     /// In-plane reflectance straight from 2D height maps (Stam's formula, thesis Eq. 3.28).
@@ -71,6 +74,7 @@ pub fn run(cli: Cli) -> ExitCode {
         Command::EmulateMotor(a) => motor::run_emulator(a),
         Command::Hdr(a) => hdr::run(a),
         Command::Serve(a) => serve::run(a),
+        Command::Worker(a) => worker::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Backup(a) => backup::run(a),
         Command::Synth(a) => synth::run(a),

@@ -84,6 +84,10 @@ pub struct Job {
     pub created_at: i64,
     pub started_at: Option<i64>,
     pub finished_at: Option<i64>,
+    /// The process that claimed it last ([`super::Queue::holder`]).
+    pub worker_id: Option<String>,
+    /// While running: until when its worker holds it, ms since the epoch.
+    pub leased_until: Option<i64>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -145,6 +149,8 @@ pub(super) fn row_to_job(r: &Row) -> Result<Job, QueueError> {
         created_at: r.get("created_at"),
         started_at: r.get("started_at"),
         finished_at: r.get("finished_at"),
+        worker_id: r.get("worker_id"),
+        leased_until: r.get("leased_until"),
     })
 }
 

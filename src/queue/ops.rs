@@ -222,7 +222,7 @@ impl Queue {
         let sql = match tx.backend() {
             Backend::Sqlite => {
                 "UPDATE jobs SET state = 'running', attempts = attempts + 1, started_at = ?1, not_before = NULL,
-                        cancel_requested = 0
+                        cancel_requested = 0, worker_id = ?3, leased_until = ?4
                  WHERE id = (SELECT id FROM jobs WHERE lane = ?2 AND state = 'queued'
                                AND (not_before IS NULL OR not_before <= ?1)
                              ORDER BY priority DESC, position LIMIT 1)
@@ -230,7 +230,7 @@ impl Queue {
             }
             Backend::Postgres => {
                 "UPDATE jobs SET state = 'running', attempts = attempts + 1, started_at = ?1, not_before = NULL,
-                        cancel_requested = 0
+                        cancel_requested = 0, worker_id = ?3, leased_until = ?4
                  WHERE id = (SELECT id FROM jobs WHERE lane = ?2 AND state = 'queued'
                                AND (not_before IS NULL OR not_before <= ?1)
                              ORDER BY priority DESC, position LIMIT 1 FOR UPDATE SKIP LOCKED)
@@ -240,6 +240,8 @@ impl Queue {
         let row = db::query(sql)
             .bind(now)
             .bind(lane.as_str())
+            .bind(&*self.holder)
+            .bind(now + self.lease_ms())
             .fetch_optional(tx.conn())
             .await
             .map_err(StoreError::db("claim job"))?;
@@ -315,6 +317,8 @@ impl Queue {
             Change {
                 error: error.as_deref(),
                 not_before,
+                // Only the worker that holds the job may end it (see `lease`).
+                holder: (job.state == JobState::Running).then_some(&*self.holder),
                 ..Change::new(to, &message)
             },
         )
@@ -473,10 +477,17 @@ impl Queue {
     /// Start-up, inside `tx`: jobs the previous process left running are marked interrupted;
     /// returns them as they were (state running).
     pub async fn recover(&self, tx: &mut Tx) -> Result<Vec<Job>, QueueError> {
-        let rows = db::query("SELECT * FROM jobs WHERE state = 'running' ORDER BY id")
-            .fetch_all(tx.conn())
-            .await
-            .map_err(StoreError::db("recover jobs"))?;
+        // SQLite has one process, so whatever ran is this one's. On PostgreSQL compute jobs may
+        // be running on other hosts' workers: only the instrument lane is this process's;
+        // a compute job it ran before it stopped is reaped once its lease runs out.
+        let rows = db::query(
+            "SELECT * FROM jobs WHERE state = 'running' AND (?1 = 'sqlite' OR lane = 'instrument')
+             ORDER BY id",
+        )
+        .bind(tx.backend().as_str())
+        .fetch_all(tx.conn())
+        .await
+        .map_err(StoreError::db("recover jobs"))?;
         let jobs = rows.iter().map(row_to_job).collect::<Result<Vec<_>, _>>()?;
         for job in &jobs {
             self.transition(
@@ -804,5 +815,100 @@ mod tests {
             q2.resume_now(j.id).await,
             Err(QueueError::Transition { .. })
         ));
+    }
+
+    #[tokio::test]
+    async fn a_worker_whose_lease_expired_cannot_end_the_job_another_worker_took() {
+        for t in test_dbs().await {
+            a_worker_whose_lease_expired_cannot_end_the_job_another_worker_took_on(&t).await;
+        }
+    }
+
+    async fn a_worker_whose_lease_expired_cannot_end_the_job_another_worker_took_on(t: &TestDb) {
+        // Two processes on one database: a with a lease that runs out at once, b the reaper
+        // and second claimer.
+        let a = Queue::new(t.store.clone(), 3, Duration::ZERO).with_lease(Duration::from_millis(1));
+        let b = Queue::new(t.store.clone(), 3, Duration::ZERO);
+        assert_ne!(a.holder(), b.holder());
+        let j = predict_job(&a, 1, 0).await;
+        let (got, _) = a.claim_now(Lane::Compute).await.unwrap().unwrap();
+        assert_eq!(got.worker_id.as_deref(), Some(a.holder()));
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        // b's reaper: the expired job goes back to the queue through the table.
+        let mut tx = t.store.begin().await.unwrap();
+        let expired = b.expired(&mut tx).await.unwrap();
+        assert_eq!(expired.iter().map(|j| j.id).collect::<Vec<_>>(), vec![j.id]);
+        b.transition(
+            &mut tx,
+            &expired[0],
+            Change::new(JobState::Queued, "lease expired"),
+        )
+        .await
+        .unwrap();
+        tx.commit().await.unwrap();
+        let (again, _) = b.claim_now(Lane::Compute).await.unwrap().unwrap();
+        assert_eq!((again.id, again.attempts), (j.id, 2));
+        assert_eq!(again.worker_id.as_deref(), Some(b.holder()));
+        let lease = again.leased_until.unwrap() - now_ms();
+        assert!(lease > 25_000 && lease <= 30_000, "lease {lease} ms");
+        // a comes back late: refused, and nothing changes.
+        let late = a.finish_now(j.id, JobOutcome::Succeeded).await.unwrap_err();
+        assert!(
+            matches!(&late, QueueError::LeaseLost { state: JobState::Running, holder, .. } if holder == b.holder()),
+            "{late}"
+        );
+        assert_eq!(a.renew_leases().await.unwrap(), 0, "a holds nothing");
+        assert_eq!(b.renew_leases().await.unwrap(), 1);
+        // Nothing is expired while b renews.
+        let mut tx = t.store.begin().await.unwrap();
+        assert!(a.expired(&mut tx).await.unwrap().is_empty());
+        drop(tx);
+        let done = b.finish_now(j.id, JobOutcome::Succeeded).await.unwrap();
+        assert_eq!(done.state, JobState::Succeeded);
+        assert_eq!(done.leased_until, None);
+        let states: Vec<JobState> = b
+            .history(j.id)
+            .await
+            .unwrap()
+            .iter()
+            .map(|h| h.to_state)
+            .collect();
+        use JobState::*;
+        assert_eq!(states, vec![Queued, Running, Queued, Running, Succeeded]);
+    }
+
+    #[tokio::test]
+    async fn workers_report_themselves_and_the_jobs_they_hold() {
+        for t in test_dbs().await {
+            workers_report_themselves_and_the_jobs_they_hold_on(&t).await;
+        }
+    }
+
+    async fn workers_report_themselves_and_the_jobs_they_hold_on(t: &TestDb) {
+        let a = Queue::new(t.store.clone(), 3, Duration::ZERO);
+        let b = Queue::new(t.store.clone(), 3, Duration::ZERO);
+        a.register(crate::queue::Role::Serve, 0).await.unwrap();
+        b.register(crate::queue::Role::Worker, 2).await.unwrap();
+        let j = predict_job(&a, 1, 0).await;
+        b.claim_now(Lane::Compute).await.unwrap().unwrap();
+        b.beat().await.unwrap();
+        let w = a.workers(60_000).await.unwrap();
+        assert_eq!(w.len(), 2, "{w:?}");
+        let (sa, sb) = (&w[0], &w[1]);
+        assert_eq!(
+            (sa.id.as_str(), sa.role.as_str(), sa.slots),
+            (a.holder(), "serve", 0)
+        );
+        assert_eq!(
+            (sb.id.as_str(), sb.role.as_str(), sb.slots),
+            (b.holder(), "worker", 2)
+        );
+        assert_eq!(sb.pid, i64::from(std::process::id()));
+        assert_eq!(sb.current_jobs, vec![j.id]);
+        assert!(sa.current_jobs.is_empty());
+        assert!(sb.heartbeat_at >= sb.started_at);
+        b.unregister().await.unwrap();
+        let w = a.workers(60_000).await.unwrap();
+        assert!(w[1].stopped_at.is_some());
     }
 }

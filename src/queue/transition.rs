@@ -25,6 +25,9 @@ pub struct Change<'a> {
     /// Stored on the row; `Some` also stamps `finished_at`, `None` clears it and leaves
     /// `finished_at` alone.
     pub exit_status: Option<ExitStatus>,
+    /// `Some(worker)`: the change applies only while that worker holds the job (a runner's
+    /// own outcome); a worker whose lease ran out gets [`QueueError::LeaseLost`].
+    pub holder: Option<&'a str>,
 }
 
 impl<'a> Change<'a> {
@@ -37,6 +40,7 @@ impl<'a> Change<'a> {
             error: None,
             not_before: None,
             exit_status: to.exit_status(),
+            holder: None,
         }
     }
 }
@@ -65,6 +69,7 @@ impl Queue {
             error,
             not_before,
             exit_status,
+            holder,
         } = change;
         if state::check(job.state, to).is_none() {
             return Err(QueueError::Transition {
@@ -76,8 +81,9 @@ impl Queue {
         let now = now_ms();
         let done = db::query(
             "UPDATE jobs SET state = ?1, error = coalesce(?4, error), not_before = ?5, exit_status = ?6,
-                    finished_at = CASE WHEN ?6 IS NULL THEN finished_at ELSE ?7 END
-             WHERE id = ?2 AND state = ?3",
+                    finished_at = CASE WHEN ?6 IS NULL THEN finished_at ELSE ?7 END,
+                    leased_until = CASE WHEN ?1 = 'running' THEN leased_until ELSE NULL END
+             WHERE id = ?2 AND state = ?3 AND (?8 IS NULL OR worker_id = ?8)",
         )
         .bind(to.as_str())
         .bind(job.id)
@@ -86,12 +92,23 @@ impl Queue {
         .bind(not_before)
         .bind(exit_status.map(exit_status_str))
         .bind(now)
+        .bind(holder)
         .execute(tx.conn())
         .await
         .map_err(StoreError::db("change job state"))?;
         if done.rows_affected() == 0 {
             // Someone else changed it first; report the state it is really in.
             let current = self.get_in(tx, job.id).await?;
+            if let Some(h) = holder
+                && (current.state != job.state || current.worker_id.as_deref() != Some(h))
+                && job.state == JobState::Running
+            {
+                return Err(QueueError::LeaseLost {
+                    id: job.id,
+                    state: current.state,
+                    holder: current.worker_id.unwrap_or_else(|| "nobody".into()),
+                });
+            }
             return Err(QueueError::Transition {
                 id: job.id,
                 state: current.state,

@@ -33,4 +33,10 @@ impl Service {
     ) -> Result<Job> {
         Ok(self.queue.reorder(id, priority, before).await?)
     }
+
+    /// The processes that run jobs on this database (this serve and every `gonio worker`)
+    /// heard from within the last hour, with the jobs each holds now.
+    pub async fn workers_list(&self) -> Result<Vec<crate::queue::WorkerInfo>> {
+        Ok(self.queue().workers(3_600_000).await?)
+    }
 }

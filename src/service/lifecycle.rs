@@ -459,6 +459,69 @@ impl Service {
     }
 }
 
+impl Service {
+    /// The reaper: running compute jobs whose lease ran out (their worker died, hung or lost
+    /// the database) go back to the queue through the table, or fail with their prediction
+    /// when no attempt is left; one transaction for all, then one event each. Returns how many.
+    pub(crate) async fn reap_expired(&self) -> Result<usize> {
+        let mut tx = self.store.begin().await?;
+        let jobs = self.queue.expired(&mut tx).await?;
+        let mut events = Vec::new();
+        for job in &jobs {
+            let holder = job.worker_id.as_deref().unwrap_or("an unknown worker");
+            if job.attempts < job.max_attempts {
+                let msg = format!(
+                    "lease of {holder} expired without a heartbeat (attempt {} of {}); queued again",
+                    job.attempts, job.max_attempts
+                );
+                self.queue
+                    .transition(&mut tx, job, Change::new(JobState::Queued, &msg))
+                    .await?;
+                events.push(job_event(
+                    job,
+                    Some(JobState::Running),
+                    JobState::Queued,
+                    &msg,
+                ));
+            } else {
+                let msg = format!(
+                    "lease of {holder} expired without a heartbeat on the last attempt ({} of {})",
+                    job.attempts, job.max_attempts
+                );
+                self.queue
+                    .transition(
+                        &mut tx,
+                        job,
+                        Change {
+                            error: Some(&msg),
+                            ..Change::new(JobState::Failed, &msg)
+                        },
+                    )
+                    .await?;
+                events.push(job_event(
+                    job,
+                    Some(JobState::Running),
+                    JobState::Failed,
+                    &msg,
+                ));
+                events.extend(
+                    self.follow(&mut tx, job, JobState::Failed, Some(&msg), None)
+                        .await?,
+                );
+            }
+        }
+        tx.commit().await?;
+        for job in &jobs {
+            tracing::warn!(job = job.id, worker = ?job.worker_id, "lease expired; job reaped");
+        }
+        if !jobs.is_empty() {
+            self.queue.wake_workers();
+        }
+        self.publish(events);
+        Ok(jobs.len())
+    }
+}
+
 /// Ids of the interrupted jobs of `lane`.
 async fn interrupted_jobs(s: &Service, lane: Lane) -> Result<Vec<i64>> {
     Ok(s.queue

@@ -104,9 +104,9 @@ impl From<QueueError> for ServiceError {
         match e {
             QueueError::Store(s) => s.into(),
             QueueError::NotFound { id } => ServiceError::NotFound { what: "job", id },
-            e @ (QueueError::Transition { .. } | QueueError::Invalid { .. }) => {
-                ServiceError::Conflict(e.to_string())
-            }
+            e @ (QueueError::Transition { .. }
+            | QueueError::Invalid { .. }
+            | QueueError::LeaseLost { .. }) => ServiceError::Conflict(e.to_string()),
         }
     }
 }
@@ -133,7 +133,8 @@ impl Service {
             store.clone(),
             config.workers.max_attempts,
             std::time::Duration::from_secs_f64(config.workers.retry_backoff_s),
-        );
+        )
+        .with_lease(std::time::Duration::from_secs_f64(config.workers.lease_s));
         let limits = Arc::new(config.motor.driver.limits());
         Service {
             config,

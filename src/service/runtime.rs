@@ -1,6 +1,9 @@
 //! The running service: opens the store, recovers the queue (through `lifecycle`, so sweeps
 //! left running are interrupted with their jobs), opens the instruments and starts the
 //! workers. [`start`] returns a [`Running`] service; `api::server` serves HTTP on top of it.
+//! [`start_worker`] is the same without instruments and recovery, for `gonio worker` on a
+//! shared PostgreSQL database. Both register the process in the `workers` table and run the
+//! heartbeat (leases renewed, expired ones reaped: [`workers::heartbeat`]).
 //!
 //! Graceful shutdown order ([`Running::stop`], then [`Service::close`] once nothing else uses
 //! the database): tell running jobs to reach a safe point (a sweep finishes its current point,
@@ -10,8 +13,9 @@
 use super::compute::ComputePool;
 use super::{Service, workers};
 use crate::config::Config;
-use crate::queue::{Control, Lane};
-use crate::store::{Store, StoreError};
+use crate::queue::{Control, Lane, QueueError, Role};
+use crate::store::{DbUrl, Store, StoreError};
+use crate::sweep::Instruments;
 use crate::sweep::rig::{self, RigError};
 use std::sync::Arc;
 use std::time::Duration;
@@ -32,6 +36,12 @@ pub enum StartError {
     Instruments(#[from] RigError),
     #[error("cannot start the compute pool: {0}")]
     ComputePool(#[from] rayon::ThreadPoolBuildError),
+    #[error("cannot register this process in the workers table: {0}")]
+    Register(#[from] QueueError),
+    #[error(
+        "gonio worker needs a database that other hosts share: database_url must be postgres://… (it is {0:?})"
+    )]
+    NotShared(String),
 }
 
 /// The service with its workers running.
@@ -39,6 +49,8 @@ pub struct Running {
     pub service: Service,
     shutdown: watch::Sender<bool>,
     workers: Vec<JoinHandle<()>>,
+    heartbeat: JoinHandle<Option<String>>,
+    role: Role,
 }
 
 /// Opens everything and starts one instrument worker and `workers.compute` compute workers,
@@ -70,14 +82,87 @@ pub async fn start(config: Config) -> Result<Running, StartError> {
             shutdown_rx.clone(),
         )));
     }
+    service
+        .queue()
+        .register(Role::Serve, config.workers.compute)
+        .await?;
+    let heartbeat = tokio::spawn(workers::heartbeat(service.clone(), shutdown_rx, None));
     Ok(Running {
         service,
         shutdown,
         workers,
+        heartbeat,
+        role: Role::Serve,
+    })
+}
+
+/// A compute worker (`gonio worker`): the shared PostgreSQL store, no instruments, no
+/// start-up recovery (that is the serve's, which owns the instrument lane),
+/// `workers.compute` compute loops and the heartbeat, which gives up after
+/// `database.connect_attempts` failed beats in a row ([`Running::database_lost`]).
+pub async fn start_worker(config: Config) -> Result<Running, StartError> {
+    if !matches!(DbUrl::parse(&config.database_url)?, DbUrl::Postgres(_)) {
+        return Err(StartError::NotShared(config.database_url.clone()));
+    }
+    let config = Arc::new(config);
+    let store = Store::connect(&config.database_url, &config.data_dir, &config.database).await?;
+    let service = Service::new(config.clone(), store, Instruments::absent());
+    let pool = ComputePool::new(config.workers.compute_threads, config.workers.compute_nice)?;
+    tracing::info!(
+        threads = pool.threads(),
+        slots = config.workers.compute,
+        worker = service.queue().holder(),
+        "compute worker"
+    );
+    service
+        .queue()
+        .register(Role::Worker, config.workers.compute)
+        .await?;
+    let (shutdown, shutdown_rx) = watch::channel(false);
+    let workers = (0..config.workers.compute)
+        .map(|_| {
+            tokio::spawn(workers::run_lane(
+                service.clone(),
+                Lane::Compute,
+                pool.clone(),
+                shutdown_rx.clone(),
+            ))
+        })
+        .collect();
+    let heartbeat = tokio::spawn(workers::heartbeat(
+        service.clone(),
+        shutdown_rx,
+        Some(config.database.connect_attempts),
+    ));
+    Ok(Running {
+        service,
+        shutdown,
+        workers,
+        heartbeat,
+        role: Role::Worker,
     })
 }
 
 impl Running {
+    /// This process's worker id.
+    pub fn id(&self) -> &str {
+        self.service.queue().holder()
+    }
+
+    /// Resolves with the reason when the heartbeat gave up on the database (workers only;
+    /// for `gonio serve` it never resolves: the API keeps answering and reports the
+    /// database in `/healthz`).
+    pub async fn database_lost(&mut self) -> String {
+        if self.heartbeat.is_finished() || self.role == Role::Worker {
+            match (&mut self.heartbeat).await {
+                Ok(Some(why)) => return why,
+                Ok(None) => {}
+                Err(e) => return format!("heartbeat task failed: {e}"),
+            }
+        }
+        std::future::pending().await
+    }
+
     /// A receiver that turns true when shutdown begins (for the HTTP server).
     pub fn stopping(&self) -> watch::Receiver<bool> {
         self.shutdown.subscribe()
@@ -100,7 +185,15 @@ impl Running {
                 "some jobs did not reach a safe point in time; they will be marked interrupted at the next start"
             );
         }
-        self.service.instruments().stop_motor().await;
+        if !self.heartbeat.is_finished() {
+            let _ = self.heartbeat.await;
+        }
+        if self.role == Role::Serve {
+            self.service.instruments().stop_motor().await;
+        }
+        if let Err(e) = self.service.queue().unregister().await {
+            tracing::warn!(error = %e, "could not mark this process stopped in the workers table");
+        }
         self.service
     }
 }

@@ -43,8 +43,25 @@ pub async fn run_lane(
                 let id = job.id;
                 let (outcome, result) =
                     run_job(&service, &executor, &pool, &job, &mut control).await;
-                if let Err(e) = service.finish(id, outcome, result).await {
-                    tracing::error!(job = id, error = %e, "could not record job outcome");
+                let interrupted = outcome == JobOutcome::Interrupted;
+                match service.finish(id, outcome, result).await {
+                    Ok(_) if interrupted && job.lane == Lane::Compute => {
+                        // A prediction is a pure computation: queue it again at once, so
+                        // another worker (or this process when it starts again) finishes it.
+                        if let Err(e) = service
+                            .job_resume(
+                                id,
+                                "re-queued: its worker stopped; predictions are safe to rerun",
+                            )
+                            .await
+                        {
+                            tracing::error!(job = id, error = %e, "could not queue an interrupted prediction again");
+                        }
+                    }
+                    Ok(_) => {}
+                    Err(e) => {
+                        tracing::error!(job = id, error = %e, "could not record job outcome");
+                    }
                 }
                 if matches!(job.spec, JobSpec::Home | JobSpec::Move { .. }) {
                     service.publish_instrument(job.spec.kind()).await;
@@ -64,6 +81,63 @@ pub async fn run_lane(
         }
     }
     tracing::info!(lane = lane.as_str(), "worker stopped");
+}
+
+/// This process's heartbeat, every `workers.heartbeat_s` until `shutdown`: renews the leases
+/// of the jobs it holds, stamps its `workers` row, and reaps leases other processes let run
+/// out. A database that does not answer is retried at the next beat; with `give_up` (a
+/// `gonio worker`) that many failed beats in a row end the loop with the reason, which the
+/// worker reports before it exits (its leases then run out and other workers take its jobs).
+pub async fn heartbeat(
+    service: Service,
+    mut shutdown: watch::Receiver<bool>,
+    give_up: Option<u32>,
+) -> Option<String> {
+    let every = Duration::from_secs_f64(service.config().workers.heartbeat_s);
+    let mut failures = 0u32;
+    loop {
+        let beat = async {
+            service.queue().renew_leases().await?;
+            service.queue().beat().await?;
+            service.reap_expired().await?;
+            Ok::<_, super::ServiceError>(())
+        };
+        match tokio::time::timeout(every.max(Duration::from_secs(1)) * 2, beat).await {
+            Ok(Ok(())) => {
+                if failures > 0 {
+                    tracing::info!(after = failures, "database answers again");
+                }
+                failures = 0;
+            }
+            Ok(Err(e)) => {
+                failures += 1;
+                tracing::warn!(error = %e, failures, "heartbeat failed");
+                if give_up.is_some_and(|n| failures >= n) {
+                    return Some(format!(
+                        "the database failed {failures} heartbeats in a row, {:.1} s apart: {e}",
+                        every.as_secs_f64()
+                    ));
+                }
+            }
+            Err(_) => {
+                failures += 1;
+                tracing::warn!(failures, "heartbeat timed out");
+                if give_up.is_some_and(|n| failures >= n) {
+                    return Some(format!(
+                        "the database did not answer {failures} heartbeats in a row, {:.1} s apart",
+                        every.as_secs_f64()
+                    ));
+                }
+            }
+        }
+        tokio::select! {
+            _ = tokio::time::sleep(every) => {}
+            _ = shutdown.changed() => {}
+        }
+        if *shutdown.borrow() {
+            return None;
+        }
+    }
 }
 
 async fn run_job(

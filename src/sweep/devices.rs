@@ -34,6 +34,11 @@ pub enum DeviceError {
     Bracket(String),
     #[error("{what} panicked: {detail}")]
     Panicked { what: &'static str, detail: String },
+    /// This process has no instruments (a `gonio worker` runs compute jobs only).
+    #[error(
+        "no instruments in this process: it is a compute worker; the instrument lane runs in gonio serve"
+    )]
+    Absent,
 }
 
 impl DeviceError {
@@ -179,6 +184,48 @@ impl Instruments {
             tracing::error!(error = %e, "stage stop failed");
             self.record_error(&format!("stop failed: {e}"));
         }
+    }
+}
+
+/// The devices of a process that has none (`gonio worker`): every call is refused with
+/// [`DeviceError::Absent`]. A worker never claims instrument jobs, so nothing reaches them.
+struct Absent;
+
+impl Stage for Absent {
+    fn move_to(&self, _deg: f64) -> BoxFut<'_, Result<StageReading, DeviceError>> {
+        Box::pin(async { Err(DeviceError::Absent) })
+    }
+    fn home(&self) -> BoxFut<'_, Result<StageReading, DeviceError>> {
+        Box::pin(async { Err(DeviceError::Absent) })
+    }
+    fn stop(&self) -> BoxFut<'_, Result<StageReading, DeviceError>> {
+        Box::pin(async { Err(DeviceError::Absent) })
+    }
+    fn status(&self) -> BoxFut<'_, Result<StageReading, DeviceError>> {
+        Box::pin(async { Err(DeviceError::Absent) })
+    }
+}
+
+impl Detector for Absent {
+    fn start(
+        &self,
+        _bracket: Option<&BracketOverrides>,
+        _roi: Option<Roi>,
+    ) -> Result<Box<dyn Acquirer>, DeviceError> {
+        Err(DeviceError::Absent)
+    }
+    fn capture_time_s(&self, _bracket: Option<&BracketOverrides>) -> Result<f64, DeviceError> {
+        Err(DeviceError::Absent)
+    }
+    fn describe(&self) -> BoxFut<'_, Result<serde_json::Value, DeviceError>> {
+        Box::pin(async { Err(DeviceError::Absent) })
+    }
+}
+
+impl Instruments {
+    /// No instruments (see [`DeviceError::Absent`]).
+    pub fn absent() -> Instruments {
+        Instruments::new(Arc::new(Absent), Arc::new(Absent), false)
     }
 }
 

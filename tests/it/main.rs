@@ -11,3 +11,4 @@ mod motor;
 mod peer;
 mod physics;
 mod server;
+mod workers;
