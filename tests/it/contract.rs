@@ -1201,6 +1201,17 @@ async fn every_documented_status_of_every_operation_is_what_the_router_answers()
         200,
     )
     .await;
+    let w = t
+        .row(
+            "workers_list",
+            M::GET,
+            "/api/v1/workers",
+            false,
+            Payload::None,
+            200,
+        )
+        .await;
+    assert!(w["items"].is_array(), "{w}");
     t.row(
         "instrument_ports",
         M::GET,
