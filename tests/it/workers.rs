@@ -157,6 +157,13 @@ async fn two_workers_finish_forty_predictions_once_each_though_one_is_killed_mid
         ("GONIO_WORKERS__HEARTBEAT_S", "0.5".to_string()),
         ("GONIO_WORKERS__COMPUTE_THREADS", "1".to_string()),
     ];
+    // Workers keep nothing in their data directory, but it must not be the current one.
+    let worker_dir = tempfile::tempdir().unwrap();
+    let mut env = env;
+    env.push((
+        "GONIO_DATA_DIR",
+        worker_dir.path().to_str().unwrap().to_string(),
+    ));
     let mut serve_env = env.clone();
     serve_env.push(("GONIO_WORKERS__COMPUTE", "0".to_string()));
     let data = dir.path().to_str().unwrap();
