@@ -19,6 +19,7 @@
 pub mod microfacet;
 
 pub mod accuracy;
+mod accuracy_aniso;
 mod accuracy_plot;
 pub mod client;
 mod kirchhoff2d;

@@ -5,7 +5,8 @@
 //! then `method,setting,estimated_error`), `DIR/accuracy.svg`/`.png` (error against wall time,
 //! log–log, Pareto front per case; [`super::accuracy_plot`]) and `DIR/summary.md` (the
 //! recommended default and why). Seeds are fixed. A case or a knob setting is one row of its
-//! table.
+//! table. The anisotropic cases ([`super::accuracy_aniso`]) add rows with the settings
+//! `linear` and `elliptic` (the circumferential interpolation) and their own summary section.
 
 use super::{INDEX, THETA_V_DEG, WAVELENGTH};
 use crate::cli::predict::parse_sweep;
@@ -248,7 +249,7 @@ pub struct Row {
 }
 
 /// Resets the kernel's peak-RSS mark of this process (Linux `clear_refs` 5); false elsewhere.
-fn reset_peak_rss() -> bool {
+pub(crate) fn reset_peak_rss() -> bool {
     std::fs::write("/proc/self/clear_refs", "5").is_ok()
 }
 
@@ -379,12 +380,17 @@ pub fn run(b: AccuracyBench) -> anyhow::Result<ExitCode> {
             rows.push(row);
         }
     }
+    // The anisotropic cases: linear against elliptic interpolation, several directions.
+    let (aniso_rows, aniso_runs) =
+        super::accuracy_aniso::run(b.quick, &theta_l_deg, lines, points, length)?;
+    rows.extend(aniso_rows);
     let csv = b.out.join("accuracy.csv");
     std::fs::write(&csv, to_csv(&rows)).with_context(|| format!("writing {}", csv.display()))?;
     super::accuracy_plot::write(&rows, &b.out)?;
     let summary = b.out.join("summary.md");
-    std::fs::write(&summary, summary_md(&rows, b.quick, lines, points, length))
-        .with_context(|| format!("writing {}", summary.display()))?;
+    let mut md = summary_md(&rows, b.quick, lines, points, length);
+    md.push_str(&super::accuracy_aniso::summary_md(&aniso_runs));
+    std::fs::write(&summary, md).with_context(|| format!("writing {}", summary.display()))?;
     eprintln!(
         "{} runs in {:.1} s; wrote {}, accuracy.svg, accuracy.png, summary.md",
         rows.len(),
