@@ -471,7 +471,11 @@ pub struct PlotQuery {
     /// svg (default) or png.
     #[param(inline)]
     pub format: Option<PlotFormatBody>,
+    /// The measured sweep drawn with the prediction (default: the sample's latest).
+    #[serde(default, deserialize_with = "super::extract::query_int")]
     pub sweep_id: Option<i64>,
+    /// The calibration that scales the prediction (default: the latest for that sweep).
+    #[serde(default, deserialize_with = "super::extract::query_int")]
     pub calibration_id: Option<i64>,
 }
 

@@ -707,6 +707,40 @@ async fn every_documented_status_of_every_operation_is_what_the_router_answers()
         422,
     )
     .await;
+    // Physics knobs: a bad one is refused before anything is queued and named by its path;
+    // knobs valid one by one but not together (or not with the method) are the 409.
+    for (physics, want, names) in [
+        (
+            json!({"accuracy": {"padding": 1.5}}),
+            422,
+            "physics.accuracy.padding",
+        ),
+        (json!({"accuracy": {"speed": 1}}), 422, "speed"),
+        (json!({"accuracy": {"dx": "0.1"}}), 422, "dx"),
+        (
+            json!({"method": "microfacet", "microfacet": {"n_shape": 64, "n_slant": 256, "n_alpha": 36}}),
+            409,
+            "dictionary elements",
+        ),
+        (
+            json!({"microfacet": {"n_hz": 4}}),
+            409,
+            "physics.microfacet",
+        ),
+    ] {
+        let e = t
+            .row(
+                "predictions_create",
+                M::POST,
+                "/api/v1/predictions",
+                true,
+                j(json!({"sample_id": s1, "physics": physics})),
+                want,
+            )
+            .await;
+        let msg = e["error"]["message"].as_str().unwrap_or_default();
+        assert!(msg.contains(names), "{physics}: {msg}");
+    }
     t.row(
         "predictions_create",
         M::POST,

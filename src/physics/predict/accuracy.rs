@@ -480,7 +480,7 @@ impl<'de> Deserialize<'de> for Resample {
                 "auto" => Ok(Resample::Auto),
                 "native" | "exact" => Ok(Resample::Native),
                 _ => Err(serde::de::Error::custom(format!(
-                    "{t:?}: expected \"auto\", \"native\" or a spacing in um as a number"
+                    "dx {t:?}: expected \"auto\", \"native\" or a spacing in um as a number"
                 ))),
             },
         }
@@ -504,7 +504,7 @@ impl<'de> Deserialize<'de> for HzSampling {
             KeywordOrNumber::Text(t) => match t.as_str() {
                 "per-hz" | "direct" => Ok(HzSampling::PerHz),
                 _ => Err(serde::de::Error::custom(format!(
-                    "{t:?}: expected \"per-hz\" or a tolerance in (0, 1) as a number"
+                    "hz {t:?}: expected \"per-hz\" or a tolerance in (0, 1) as a number"
                 ))),
             },
         }
@@ -547,7 +547,7 @@ fn bandlimit_json(t: &str) -> Result<Bandlimit, String> {
         return Ok(Bandlimit::Factor(v));
     }
     Err(format!(
-        "{t:?}: expected \"auto\", a length like \"3.5um\", a factor like \"x1.5\", or a length in um as a number"
+        "bandlimit {t:?}: expected \"auto\", a length like \"3.5um\", a factor like \"x1.5\", or a length in um as a number"
     ))
 }
 
