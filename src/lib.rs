@@ -8,13 +8,15 @@
 //! actor, emulators), [`store`] (SQLite: samples, AFM, sweeps and their state table,
 //! predictions, calibrations), [`queue`] (the job table and its state table), [`sweep`] (plans
 //! as data, the executor, the rig), [`config`] (the service configuration), [`service`] (every
-//! workflow; the one place job, sweep and prediction states change), [`api`] (HTTP).
+//! workflow; the one place job, sweep and prediction states change), [`dashboard`] (the
+//! browser page's embedded files), [`api`] (HTTP, serving the page at `/`).
 //! [`cli`] holds the command-line front end used by `src/main.rs`. See ARCHITECTURE.md.
 
 pub mod afm;
 pub mod api;
 pub mod cli;
 pub mod config;
+pub mod dashboard;
 pub mod instrument;
 pub mod physics;
 pub mod queue;

@@ -13,13 +13,16 @@
 //! beside them and convert from the domain types. [`server`] serves the running service.
 //!
 //! Routes under `/api/v1`: samples, AFM uploads, sweeps, predictions, calibrations, jobs,
-//! instrument. Outside it: `/healthz`, `/metrics` (Prometheus text), `/api/docs`. Lists are
+//! instrument, and the server-sent-events stream `/events` ([`events`]). Every GET under it
+//! carries an `ETag` and answers a matching `If-None-Match` with 304. Outside it: the
+//! dashboard at `/` ([`crate::dashboard`]), `/healthz`, `/metrics` (Prometheus text), `/api/docs`. Lists are
 //! paginated (`limit`, `before`; the response carries `next_before`); creations answer 201
 //! (202 when queued) with a `Location` header.
 
 pub mod afm;
 pub mod auth;
 pub mod error;
+pub mod events;
 pub mod extract;
 pub mod instrument;
 pub mod jobs;
@@ -80,6 +83,7 @@ pub(crate) fn created<T: Serialize>(location: String, body: T) -> Response {
         jobs::jobs_list, jobs::job_get, jobs::job_cancel, jobs::job_reorder,
         instrument::instrument_status, instrument::instrument_home, instrument::instrument_move, instrument::instrument_stop,
         instrument::instrument_ports,
+        events::events_stream,
         metrics::healthz, metrics::metrics,
     ),
     modifiers(&SecurityAddon),
@@ -213,6 +217,10 @@ pub fn router(state: AppState) -> Router {
             "/instrument/ports",
             guard(get(instrument::instrument_ports)),
         )
+        // Polling fallback of the event stream: every read above answers with an ETag and
+        // 304 to a matching If-None-Match (the stream itself is not buffered).
+        .layer(axum::middleware::from_fn(events::conditional_get))
+        .route("/events", guard(get(events::events_stream)))
         .method_not_allowed_fallback(method_not_allowed);
     let ops = Router::new()
         .route("/metrics", guard(get(metrics::metrics)))
@@ -222,6 +230,7 @@ pub fn router(state: AppState) -> Router {
     let mut app = Router::new()
         .nest("/api/v1", v1)
         .merge(ops)
+        .merge(crate::dashboard::routes().layer(axum::middleware::from_fn(events::conditional_get)))
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(MAX_JSON_BODY))
         .layer(axum::middleware::from_fn_with_state(

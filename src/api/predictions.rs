@@ -7,7 +7,7 @@
 use super::extract::{Json, PageQuery, Path, Query};
 use super::jobs::JobBody;
 use super::{ApiError, ApiResult, AppState, ErrorBody, created};
-use crate::service::plot::PlotFormat;
+use crate::service::plot::{PlotFormat, Scale};
 use crate::service::predictions::{
     AngleRange, Comparison, MAX_ANGLES, MAX_AZIMUTHS, PhysicsOptions, PredictionInput,
 };
@@ -352,12 +352,22 @@ pub enum PlotFormatBody {
     Png,
 }
 
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum PlotScaleBody {
+    Log,
+    Linear,
+}
+
 #[derive(Debug, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
 pub struct PlotQuery {
     /// svg (default) or png.
     #[param(inline)]
     pub format: Option<PlotFormatBody>,
+    /// y axis: log (default) or linear.
+    #[param(inline)]
+    pub scale: Option<PlotScaleBody>,
     pub sweep_id: Option<i64>,
     pub calibration_id: Option<i64>,
 }
@@ -380,7 +390,16 @@ pub async fn prediction_plot(
     };
     let bytes = s
         .service
-        .prediction_plot(id, format, q.sweep_id, q.calibration_id)
+        .prediction_plot(
+            id,
+            format,
+            match q.scale {
+                None | Some(PlotScaleBody::Log) => Scale::Log,
+                Some(PlotScaleBody::Linear) => Scale::Linear,
+            },
+            q.sweep_id,
+            q.calibration_id,
+        )
         .await?;
     let ct = match format {
         PlotFormat::Svg => "image/svg+xml",

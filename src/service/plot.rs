@@ -1,9 +1,18 @@
 //! Plots of predicted and measured flux versus θl, as SVG or PNG (plotters, with the bundled
-//! DejaVu Sans so output is the same on every machine). The y axis is logarithmic: in-plane
-//! reflectance spans decades between the specular peak and the wings.
+//! DejaVu Sans so output is the same on every machine).
+//!
+//! The y axis is logarithmic by default ([`Scale::Log`]: in-plane reflectance spans decades
+//! between the specular peak and the wings) or linear. A log axis is drawn as a linear axis of
+//! log10(y), so its ticks are exactly the ones [`log_ticks`] picks: whole decades (every
+//! second or third decade on a very tall range, so labels never crowd), with 2× and 5× added
+//! when the range is under two decades; labels are `10ⁿ` ([`tick_label`]). A linear axis takes
+//! 1-2-5 steps ([`linear_ticks`]). Both draw a light grid at the ticks (and at the 2…9
+//! multiples of a log axis); a series may carry an error band (measured points: Φ ± σ), shaded
+//! and named in the legend. The dashboard's in-page plots use the same tick rules.
 
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 use std::sync::Once;
 
 /// Licence: `fonts/LICENSE-DejaVu.txt` (Bitstream Vera licence, DejaVu changes public domain).
@@ -26,12 +35,16 @@ pub struct Series {
     pub values: Vec<f64>,
     /// Drawn as markers (measurements) instead of a line (predictions).
     pub points: bool,
+    /// Lower and upper edge of an error band at each angle (same length as `values`).
+    pub band: Option<(Vec<f64>, Vec<f64>)>,
 }
 
 pub struct PlotSpec {
     pub title: String,
+    /// Quantity and unit of the y axis, e.g. "Φ (counts/s)".
     pub y_label: String,
     pub series: Vec<Series>,
+    pub scale: Scale,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -40,7 +53,19 @@ pub enum PlotFormat {
     Png,
 }
 
+/// How the y axis maps values.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Scale {
+    #[default]
+    Log,
+    Linear,
+}
+
 const SIZE: (u32, u32) = (900, 600);
+/// At most this many labelled ticks on an axis.
+const MAX_TICKS: usize = 8;
+/// A log axis shows at most this many decades below the highest value (the far wings are noise).
+const MAX_DECADES: f64 = 10.0;
 
 #[derive(Debug, thiserror::Error)]
 #[error("plot: {0}")]
@@ -50,24 +75,186 @@ fn err<E: std::fmt::Display>(e: E) -> PlotError {
     PlotError(e.to_string())
 }
 
+/// Labelled ticks of a log axis over `[lo, hi]` (0 < lo ≤ hi): the powers of ten in range,
+/// every `n`-th decade when there are more than [`MAX_TICKS`]; under two decades, the 2× and
+/// 5× multiples too, so even a narrow axis has at least two labels. Ascending.
+pub fn log_ticks(lo: f64, hi: f64) -> Vec<f64> {
+    if !(lo > 0.0 && hi >= lo && hi.is_finite()) {
+        return Vec::new();
+    }
+    let eps = 1e-9;
+    let k0 = (lo.log10() - eps).ceil() as i32;
+    let k1 = (hi.log10() + eps).floor() as i32;
+    let decades = (k1 - k0 + 1).max(0) as usize;
+    let step = decades.div_ceil(MAX_TICKS).max(1);
+    let mut out: Vec<f64> = (k0..=k1)
+        .filter(|k| (k - k0) as usize % step == 0)
+        .map(|k| 10f64.powi(k))
+        .collect();
+    if k1 - k0 < 2 {
+        for k in (k0 - 1)..=k1 {
+            for m in [2.0, 5.0] {
+                let v = m * 10f64.powi(k);
+                if v >= lo * (1.0 - eps) && v <= hi * (1.0 + eps) {
+                    out.push(v);
+                }
+            }
+        }
+        out.sort_by(f64::total_cmp);
+    }
+    out
+}
+
+/// Minor grid lines of a log axis: 2…9 × 10ⁿ inside `[lo, hi]`, when the axis spans at most
+/// six decades (more would be a grey wash).
+pub fn log_minor(lo: f64, hi: f64) -> Vec<f64> {
+    if !(lo > 0.0 && hi > lo) || (hi / lo).log10() > 6.0 {
+        return Vec::new();
+    }
+    let k0 = lo.log10().floor() as i32;
+    let k1 = hi.log10().ceil() as i32;
+    (k0..=k1)
+        .flat_map(|k| (2..10).map(move |m| f64::from(m) * 10f64.powi(k)))
+        .filter(|v| *v >= lo && *v <= hi)
+        .collect()
+}
+
+/// About `n` ticks of a linear axis over `[lo, hi]` at the 1, 2 or 5 × 10ⁿ step nearest
+/// `(hi − lo) / n`, ascending.
+pub fn linear_ticks(lo: f64, hi: f64, n: usize) -> Vec<f64> {
+    let span = hi - lo;
+    if !(span > 0.0 && span.is_finite()) || n == 0 {
+        return if lo.is_finite() { vec![lo] } else { Vec::new() };
+    }
+    let raw = span / n as f64;
+    let mag = 10f64.powf(raw.log10().floor());
+    // The 1, 2, 5 or 10 × 10ⁿ step nearest the raw one (by ratio).
+    let step = [1.0, 2.0, 5.0, 10.0]
+        .iter()
+        .map(|m| m * mag)
+        .min_by(|a, b| (a / raw).ln().abs().total_cmp(&(b / raw).ln().abs()))
+        .unwrap_or(mag);
+    let first = (lo / step - 1e-9).ceil() as i64;
+    let last = (hi / step + 1e-9).floor() as i64;
+    (first..=last)
+        .map(|i| {
+            let v = i as f64 * step;
+            if v.abs() < step * 1e-9 { 0.0 } else { v }
+        })
+        .collect()
+}
+
+fn superscript(n: i32) -> String {
+    n.to_string()
+        .chars()
+        .map(|c| match c {
+            '-' => '⁻',
+            '0' => '⁰',
+            '1' => '¹',
+            '2' => '²',
+            '3' => '³',
+            '4' => '⁴',
+            '5' => '⁵',
+            '6' => '⁶',
+            '7' => '⁷',
+            '8' => '⁸',
+            _ => '⁹',
+        })
+        .collect()
+}
+
+/// Label of a tick value: `10ⁿ` or `m×10ⁿ` on a log axis; on a linear axis plain digits
+/// (at most four significant), and `m×10ⁿ` beyond 10⁵ or below 10⁻³.
+pub fn tick_label(v: f64, scale: Scale) -> String {
+    if v == 0.0 {
+        return "0".into();
+    }
+    // The exponent of v; the nudge keeps log10(1e-3) = -2.9999… from landing a decade low.
+    let k = (v.abs().log10() + 1e-12).floor() as i32;
+    let m = v / 10f64.powi(k);
+    let exp = |m: f64| {
+        let m = (m * 1000.0).round() / 1000.0;
+        if scale == Scale::Linear {
+            format!("{m}×10{}", superscript(k)).replace('-', "−")
+        } else if (m - 1.0).abs() < 1e-9 {
+            format!("10{}", superscript(k))
+        } else if (m + 1.0).abs() < 1e-9 {
+            format!("−10{}", superscript(k))
+        } else {
+            format!("{m}×10{}", superscript(k))
+        }
+    };
+    match scale {
+        Scale::Log => exp(m),
+        Scale::Linear if !(-3..5).contains(&k) => exp(m),
+        Scale::Linear => {
+            let digits = (3 - k).max(0) as usize;
+            let s = format!("{v:.digits$}");
+            let s = if s.contains('.') {
+                s.trim_end_matches('0').trim_end_matches('.').to_string()
+            } else {
+                s
+            };
+            s.replace('-', "−")
+        }
+    }
+}
+
+/// The y range shown: a log axis from the decade below the lowest positive value (at most
+/// [`MAX_DECADES`] below the highest) to the decade above the highest; a linear one from 0
+/// (or the lowest value, if negative) to 5 % above the highest.
+fn y_range(values: &[f64], scale: Scale) -> (f64, f64) {
+    match scale {
+        Scale::Log => {
+            let pos = values.iter().copied().filter(|v| *v > 0.0 && v.is_finite());
+            let hi = pos.clone().fold(f64::MIN_POSITIVE, f64::max);
+            let lo = pos.fold(hi, f64::min).max(hi * 10f64.powf(-MAX_DECADES));
+            let (mut lo, mut hi) = (
+                10f64.powf(lo.log10().floor()),
+                10f64.powf(hi.log10().ceil()),
+            );
+            if hi <= lo {
+                lo /= 10.0;
+                hi *= 10.0;
+            }
+            (lo, hi)
+        }
+        Scale::Linear => {
+            let fin = values.iter().copied().filter(|v| v.is_finite());
+            let hi = fin.clone().fold(f64::NEG_INFINITY, f64::max);
+            let lo = fin.fold(0.0, f64::min);
+            if hi > lo {
+                (lo, hi * 1.05)
+            } else {
+                (lo, lo + 1.0)
+            }
+        }
+    }
+}
+
 fn draw<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, spec: &PlotSpec) -> Result<(), PlotError>
 where
     DB::ErrorType: 'static,
 {
     root.fill(&WHITE).map_err(err)?;
-    let positive = || {
-        spec.series
-            .iter()
-            .flat_map(|s| s.values.iter().copied())
-            .filter(|v| *v > 0.0 && v.is_finite())
+    let scale = spec.scale;
+    let all: Vec<f64> = spec
+        .series
+        .iter()
+        .flat_map(|s| {
+            let band = s.band.iter().flat_map(|(lo, hi)| lo.iter().chain(hi));
+            s.values.iter().chain(band).copied()
+        })
+        .collect();
+    let (ylo, yhi) = y_range(&all, scale);
+    // A log axis is a linear axis of log10(y): ticks and data are mapped the same way.
+    let to_axis = move |v: f64| match scale {
+        Scale::Log => v.max(ylo).log10(),
+        Scale::Linear => v,
     };
-    let ymax = positive().fold(f64::MIN_POSITIVE, f64::max);
-    // Show at most eight decades below the peak: the far wings are noise.
-    let ymin = positive().fold(ymax, f64::min).max(ymax * 1e-8);
-    let (ylo, yhi) = if ymin < ymax {
-        (ymin / 1.5, ymax * 1.5)
-    } else {
-        (ymax / 10.0, ymax * 10.0)
+    let (major, minor) = match scale {
+        Scale::Log => (log_ticks(ylo, yhi), log_minor(ylo, yhi)),
+        Scale::Linear => (linear_ticks(ylo, yhi, MAX_TICKS - 2), Vec::new()),
     };
     let xs = || {
         spec.series
@@ -81,57 +268,168 @@ where
     } else {
         (-90.0, 90.0)
     };
+    let x_ticks = linear_ticks(xlo, xhi, MAX_TICKS + 2);
     let mut chart = ChartBuilder::on(&root)
         .caption(&spec.title, (FAMILY, 22))
         .margin(15)
-        .x_label_area_size(45)
-        .y_label_area_size(80)
-        .build_cartesian_2d(xlo..xhi, (ylo..yhi).log_scale())
+        .x_label_area_size(50)
+        .y_label_area_size(85)
+        .build_cartesian_2d(xlo..xhi, to_axis(ylo)..to_axis(yhi))
         .map_err(err)?;
+    let y_desc = match scale {
+        Scale::Log => format!("{} — log scale", spec.y_label),
+        Scale::Linear => spec.y_label.clone(),
+    };
+    // Axes and their descriptions from plotters; grid lines and tick labels are ours, at the
+    // ticks chosen above (plotters' own log labels crowd at the top of a tall range).
     chart
         .configure_mesh()
-        .x_desc("θl (degrees)")
-        .y_desc(spec.y_label.as_str())
-        .label_style((FAMILY, 14))
-        .y_label_formatter(&|v| format!("{v:.1e}"))
+        .disable_mesh()
+        .x_labels(0)
+        .y_labels(0)
+        .x_desc("θl, source angle (degrees)")
+        .y_desc(y_desc)
+        .axis_desc_style((FAMILY, 16))
         .draw()
         .map_err(err)?;
+    let light = RGBColor(236, 239, 242);
+    let bold = RGBColor(205, 210, 216);
+    let (ya, yb) = (to_axis(ylo), to_axis(yhi));
+    let lines = minor
+        .iter()
+        .map(|v| (vec![(xlo, to_axis(*v)), (xhi, to_axis(*v))], light))
+        .chain(
+            major
+                .iter()
+                .map(|v| (vec![(xlo, to_axis(*v)), (xhi, to_axis(*v))], bold)),
+        )
+        .chain(x_ticks.iter().map(|x| (vec![(*x, ya), (*x, yb)], bold)));
+    chart
+        .draw_series(lines.map(|(pts, c)| PathElement::new(pts, c.stroke_width(1))))
+        .map_err(err)?;
+    let tick_font = (FAMILY, 15).into_font().color(&BLACK);
+    for v in &major {
+        let (px, py) = chart.backend_coord(&(xlo, to_axis(*v)));
+        let style = tick_font.pos(Pos::new(HPos::Right, VPos::Center));
+        root.draw(&Text::new(tick_label(*v, scale), (px - 8, py), style))
+            .map_err(err)?;
+        root.draw(&PathElement::new(vec![(px - 5, py), (px, py)], BLACK))
+            .map_err(err)?;
+    }
+    for x in &x_ticks {
+        let (px, py) = chart.backend_coord(&(*x, ya));
+        let style = tick_font.pos(Pos::new(HPos::Center, VPos::Top));
+        root.draw(&Text::new(
+            tick_label(*x, Scale::Linear),
+            (px, py + 8),
+            style,
+        ))
+        .map_err(err)?;
+        root.draw(&PathElement::new(vec![(px, py), (px, py + 5)], BLACK))
+            .map_err(err)?;
+    }
     let colours = [
-        RGBColor(31, 119, 180),
-        RGBColor(214, 39, 40),
-        RGBColor(44, 160, 44),
-        RGBColor(148, 103, 189),
+        RGBColor(31, 95, 168),
+        RGBColor(184, 50, 42),
+        RGBColor(43, 122, 43),
+        RGBColor(106, 61, 154),
     ];
+    let shown = |v: f64| v.is_finite() && (scale == Scale::Linear || v > 0.0);
     for (i, s) in spec.series.iter().enumerate() {
         let colour = colours[i % colours.len()];
+        if let Some((lo, hi)) = &s.band {
+            let upper: Vec<(f64, f64)> = s
+                .theta_l_deg
+                .iter()
+                .zip(hi)
+                .filter(|(_, v)| shown(**v))
+                .map(|(x, y)| (*x, to_axis(*y)))
+                .collect();
+            let lower: Vec<(f64, f64)> = s
+                .theta_l_deg
+                .iter()
+                .zip(lo)
+                .rev()
+                .filter(|(_, v)| v.is_finite())
+                .map(|(x, y)| (*x, to_axis(*y)))
+                .collect();
+            if s.points {
+                // Error bars at each measured point.
+                for ((x, l), h) in s.theta_l_deg.iter().zip(lo).zip(hi) {
+                    if shown(*h) && l.is_finite() {
+                        chart
+                            .draw_series(std::iter::once(PathElement::new(
+                                vec![(*x, to_axis(*l)), (*x, to_axis(*h))],
+                                colour.mix(0.6).stroke_width(1),
+                            )))
+                            .map_err(err)?;
+                    }
+                }
+            } else if !upper.is_empty() {
+                chart
+                    .draw_series(std::iter::once(Polygon::new(
+                        upper.into_iter().chain(lower).collect::<Vec<_>>(),
+                        colour.mix(0.18).filled(),
+                    )))
+                    .map_err(err)?
+                    .label(format!("{} (error band)", s.label))
+                    .legend(move |(x, y)| {
+                        Rectangle::new([(x, y - 5), (x + 20, y + 5)], colour.mix(0.18).filled())
+                    });
+            }
+        }
         let data: Vec<(f64, f64)> = s
             .theta_l_deg
             .iter()
             .zip(&s.values)
-            .filter(|(_, v)| **v > 0.0 && v.is_finite())
-            .map(|(x, y)| (*x, *y))
+            .filter(|(_, v)| shown(**v))
+            .map(|(x, y)| (*x, to_axis(*y)))
             .collect();
+        // Shapes as well as colours tell the series apart (readable in grey).
         if s.points {
-            chart
-                .draw_series(data.iter().map(|&p| Circle::new(p, 3, colour.filled())))
-                .map_err(err)?
-                .label(s.label.as_str())
-                .legend(move |(x, y)| Circle::new((x + 10, y), 3, colour.filled()));
+            let label = match s.band {
+                Some(_) => format!("{} (bars: ±σ)", s.label),
+                None => s.label.clone(),
+            };
+            if i % 2 == 1 {
+                chart
+                    .draw_series(data.iter().map(|&p| Circle::new(p, 3, colour.filled())))
+                    .map_err(err)?
+                    .label(label)
+                    .legend(move |(x, y)| Circle::new((x + 10, y), 3, colour.filled()));
+            } else {
+                chart
+                    .draw_series(
+                        data.iter()
+                            .map(|&p| TriangleMarker::new(p, 4, colour.filled())),
+                    )
+                    .map_err(err)?
+                    .label(label)
+                    .legend(move |(x, y)| TriangleMarker::new((x + 10, y), 4, colour.filled()));
+            }
         } else {
-            chart
-                .draw_series(LineSeries::new(data, colour.stroke_width(2)))
-                .map_err(err)?
-                .label(s.label.as_str())
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
-                });
+            let style = colour.stroke_width(2);
+            if i == 0 {
+                chart
+                    .draw_series(LineSeries::new(data, style))
+                    .map_err(err)?
+                    .label(s.label.as_str())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
+            } else {
+                chart
+                    .draw_series(DashedLineSeries::new(data, 8, 5, style))
+                    .map_err(err)?
+                    .label(s.label.as_str())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 8, y)], style));
+            }
         }
     }
     chart
         .configure_series_labels()
         .label_font((FAMILY, 14))
-        .background_style(WHITE.mix(0.8))
+        .background_style(WHITE.mix(0.85))
         .border_style(BLACK)
+        .position(SeriesLabelPosition::UpperRight)
         .draw()
         .map_err(err)?;
     root.present().map_err(err)?;
@@ -182,14 +480,17 @@ mod tests {
                     theta_l_deg: vec![-40.0, -25.0, -10.0],
                     values: vec![1.0, 100.0, 1.0],
                     points: false,
+                    band: None,
                 },
                 Series {
                     label: "measured".into(),
                     theta_l_deg: vec![-40.0, -25.0],
                     values: vec![1.2, 90.0],
                     points: true,
+                    band: Some((vec![1.0, 80.0], vec![1.4, 100.0])),
                 },
             ],
+            scale: Scale::Log,
         }
     }
 
@@ -200,6 +501,112 @@ mod tests {
         assert!(svg.contains("predicted") && svg.contains("measured") && svg.contains("Al-1"));
         // two data markers plus one legend marker
         assert_eq!(svg.matches("<circle").count(), 3, "{}", &svg[..200]);
+        assert!(
+            svg.contains("(bars: ±σ)"),
+            "the error bars are named in the legend"
+        );
+    }
+
+    fn decades(v: &[f64]) -> Vec<i32> {
+        v.iter().map(|t| t.log10().round() as i32).collect()
+    }
+
+    #[test]
+    fn log_ticks_are_whole_decades_and_never_crowd() {
+        // The old PNG: ~1e3 … 1e12, labels crowded at the top and none below 1e8.
+        let t = log_ticks(1e3, 1e12);
+        assert_eq!(decades(&t), vec![3, 5, 7, 9, 11]);
+        for v in &t {
+            assert!(
+                (v / 10f64.powf(v.log10().round()) - 1.0).abs() < 1e-12,
+                "{v}"
+            );
+        }
+        // Eight decades or fewer: every decade.
+        assert_eq!(decades(&log_ticks(1e-2, 1e5)), (-2..=5).collect::<Vec<_>>());
+        // Ends that are not decades: only the decades inside.
+        assert_eq!(decades(&log_ticks(3e-4, 7e2)), (-3..=2).collect::<Vec<_>>());
+        // Under two decades: 2× and 5× join so there are several labels.
+        assert_eq!(log_ticks(1.0, 10.0), vec![1.0, 2.0, 5.0, 10.0]);
+        let narrow = log_ticks(3.0, 40.0);
+        assert_eq!(narrow.len(), 3, "{narrow:?}");
+        assert!((narrow[0] - 5.0).abs() < 1e-12 && (narrow[1] - 10.0).abs() < 1e-12);
+        assert!((narrow[2] - 20.0).abs() < 1e-12);
+        // Labels never crowd: at most MAX_TICKS over any range up to 300 decades.
+        for span in 1..300 {
+            let t = log_ticks(1e-150, 10f64.powi(span - 150));
+            assert!(
+                !t.is_empty() && t.len() <= MAX_TICKS,
+                "span {span}: {}",
+                t.len()
+            );
+        }
+        assert!(log_ticks(0.0, 1.0).is_empty() && log_ticks(2.0, 1.0).is_empty());
+    }
+
+    #[test]
+    fn minor_log_lines_are_the_two_to_nine_multiples() {
+        let m = log_minor(1.0, 100.0);
+        assert_eq!(m.len(), 16);
+        assert_eq!(m[0], 2.0);
+        assert_eq!(m[8], 20.0);
+        assert!(
+            log_minor(1.0, 1e9).is_empty(),
+            "no grey wash on a tall axis"
+        );
+    }
+
+    #[test]
+    fn linear_ticks_take_one_two_five_steps_inside_the_range() {
+        assert_eq!(
+            linear_ticks(0.0, 10.0, 5),
+            vec![0.0, 2.0, 4.0, 6.0, 8.0, 10.0]
+        );
+        assert_eq!(
+            linear_ticks(-90.0, 90.0, 8),
+            vec![-80.0, -60.0, -40.0, -20.0, 0.0, 20.0, 40.0, 60.0, 80.0]
+        );
+        let t = linear_ticks(0.013, 0.058, 4);
+        assert_eq!(t.len(), 4, "{t:?}");
+        assert!(
+            (t[0] - 0.02).abs() < 1e-12 && (t[3] - 0.05).abs() < 1e-12,
+            "{t:?}"
+        );
+        assert_eq!(linear_ticks(3.0, 3.0, 5), vec![3.0]);
+    }
+
+    #[test]
+    fn tick_labels_are_powers_of_ten_or_plain_numbers() {
+        assert_eq!(tick_label(1e8, Scale::Log), "10⁸");
+        assert_eq!(tick_label(1e-3, Scale::Log), "10⁻³");
+        assert_eq!(tick_label(1.0, Scale::Log), "10⁰");
+        assert_eq!(tick_label(5e-2, Scale::Log), "5×10⁻²");
+        assert_eq!(tick_label(0.0, Scale::Linear), "0");
+        assert_eq!(tick_label(-40.0, Scale::Linear), "−40");
+        assert_eq!(tick_label(2.5, Scale::Linear), "2.5");
+        assert_eq!(tick_label(12000.0, Scale::Linear), "12000");
+        assert_eq!(tick_label(0.05, Scale::Linear), "0.05");
+        assert_eq!(tick_label(2e6, Scale::Linear), "2×10⁶");
+    }
+
+    #[test]
+    fn log_svg_labels_every_chosen_decade_and_linear_svg_has_plain_ticks() {
+        let mut s = spec();
+        s.series[0].values = vec![1e3, 1e12, 1e3];
+        s.series[1].values = vec![1e4, 1e5];
+        s.series[1].band = None;
+        let svg = String::from_utf8(render(&s, PlotFormat::Svg).unwrap()).unwrap();
+        for k in ["10³", "10⁵", "10⁷", "10⁹", "10¹¹"] {
+            assert!(svg.contains(k), "{k} missing");
+        }
+        assert!(
+            !svg.contains("10⁴") && !svg.contains("10⁸"),
+            "only every second decade"
+        );
+        assert!(svg.contains("log scale"));
+        s.scale = Scale::Linear;
+        let svg = String::from_utf8(render(&s, PlotFormat::Svg).unwrap()).unwrap();
+        assert!(svg.contains("1×10¹²") && !svg.contains("log scale"));
     }
 
     #[test]

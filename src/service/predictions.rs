@@ -8,7 +8,7 @@
 
 use super::compute::PredictionParams;
 use super::lifecycle::NewPrediction;
-use super::plot::{PlotFormat, PlotSpec, Series, render};
+use super::plot::{PlotFormat, PlotSpec, Scale, Series, render};
 use super::{Page, Paged, Result, Service, ServiceError};
 use crate::physics::{Method, PredictRequest, material};
 use crate::queue::Job;
@@ -382,6 +382,7 @@ impl Service {
         &self,
         id: i64,
         format: PlotFormat,
+        y_scale: Scale,
         sweep_id: Option<i64>,
         calibration_id: Option<i64>,
     ) -> Result<Vec<u8>> {
@@ -409,6 +410,8 @@ impl Service {
                 theta_l_deg: curves.theta_l_deg.clone(),
                 values: c.intensity.iter().map(|v| v * scale).collect(),
                 points: false,
+                // The forward model gives no uncertainty of its own.
+                band: None,
             });
         }
         if let (Some(sw), true) = (sweep, in_counts) {
@@ -418,12 +421,16 @@ impl Service {
                 theta_l_deg: m.iter().map(|p| p.theta_l_deg).collect(),
                 values: m.iter().map(|p| p.flux).collect(),
                 points: true,
+                band: Some((
+                    m.iter().map(|p| p.flux - p.sigma).collect(),
+                    m.iter().map(|p| p.flux + p.sigma).collect(),
+                )),
             });
         }
         let y_label = if in_counts {
-            "counts/s".to_string()
+            "Φ (counts/s)".to_string()
         } else {
-            "flux Φ (um², G = 1)".to_string()
+            "flux Φ (µm², G = 1)".to_string()
         };
         let spec = PlotSpec {
             title: format!(
@@ -437,6 +444,7 @@ impl Service {
             ),
             y_label,
             series,
+            scale: y_scale,
         };
         tokio::task::spawn_blocking(move || render(&spec, format))
             .await

@@ -3,6 +3,7 @@
 
 mod afm;
 mod camera;
+mod dashboard;
 mod motor;
 mod peer;
 mod physics;
