@@ -11,6 +11,7 @@
 
 pub mod fresnel;
 pub mod geometry;
+pub mod heightfield;
 pub mod macf;
 pub mod material;
 pub mod mpsd;
@@ -19,8 +20,9 @@ pub mod profile;
 pub mod synth;
 pub mod truth;
 
+pub use heightfield::{Heightfield, HeightfieldError};
 pub use predict::{
-    AzimuthCurve, HZ_MIN, Method, PhysicsError, PredictRequest, Prediction, PredictionReport,
-    predict,
+    Accuracy, AzimuthCurve, Bandlimit, HZ_MIN, HzSampling, Method, PhysicsError, Precision,
+    PredictRequest, Prediction, PredictionReport, Progress, Resample, predict, predict_observed,
 };
 pub use profile::{ProfileError, ProfileSet};
