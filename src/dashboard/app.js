@@ -533,8 +533,8 @@ async function renderResult() {
   const full = p.result ? p : await get(`/predictions/${pid}`);
   const series = [];
   if (full.result) for (const c of full.result.curves) {
-    const band = full.report && full.report.band ? full.report.band : null;
-    series.push({ label: `predicted, azimuth ${c.azimuth_deg}°`, x: full.result.theta_l_deg, y: c.intensity, lo: band ? band.lo : undefined, hi: band ? band.hi : undefined, points: false });
+    const std = c.intensity_std;
+    series.push({ label: `predicted, azimuth ${c.azimuth_deg}°`, x: full.result.theta_l_deg, y: c.intensity, lo: std ? c.intensity.map((v, i) => v - std[i]) : undefined, hi: std ? c.intensity.map((v, i) => v + std[i]) : undefined, points: false });
   }
   let q = "";
   if (sid) {

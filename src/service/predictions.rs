@@ -418,8 +418,17 @@ impl Service {
                 theta_l_deg: curves.theta_l_deg.clone(),
                 values: c.intensity.iter().map(|v| v * scale).collect(),
                 points: false,
-                // The forward model gives no uncertainty of its own.
-                band: None,
+                // ± one standard error, when the prediction estimated one.
+                band: c.intensity_std.as_ref().map(|std| {
+                    let edge = |sign: f64| {
+                        c.intensity
+                            .iter()
+                            .zip(std)
+                            .map(|(v, e)| (v + sign * e) * scale)
+                            .collect()
+                    };
+                    (edge(-1.0), edge(1.0))
+                }),
             });
         }
         if let (Some(sw), true) = (sweep, in_counts) {
