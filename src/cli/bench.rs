@@ -6,6 +6,8 @@
 //! FFTs alone (same count and size, same two-core pattern) to show how close the pipeline comes
 //! to raw FFT throughput. Build with `--release`.
 //!
+//! `gonio bench load` ([`load`]) measures the API's responsiveness while predictions compute.
+//!
 //! The peer is the repo's own reference, `tests/peer/numpy_macf.py` (found through the crate's
 //! directory at build time), unless `--peer` names another script speaking the same contract:
 //! `PEER --theta-v DEG --theta-l=FROM:TO:STEP --wavelength UM --index N+Kj --out CSV FILE.gsf…`,
@@ -14,6 +16,8 @@
 
 pub mod accuracy;
 mod accuracy_plot;
+pub mod client;
+pub mod load;
 
 use super::predict::{InputSpec, load, parse_sweep};
 use crate::afm::{self, Channel};
@@ -39,6 +43,9 @@ pub enum BenchWhat {
     Predict(PredictBench),
     /// Error against run time: the accuracy knobs on synthetic surfaces with known truth.
     Accuracy(accuracy::AccuracyBench),
+    /// Status-request latency and throughput idle and while predictions run (the real daemon
+    /// as a child process), and the predictions' own time.
+    Load(load::LoadBench),
 }
 
 #[derive(Debug, Args)]
@@ -79,6 +86,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
     match args.what {
         BenchWhat::Predict(b) => bench_predict(b),
         BenchWhat::Accuracy(b) => accuracy::run(b),
+        BenchWhat::Load(b) => load::run(b),
     }
 }
 

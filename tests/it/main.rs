@@ -4,6 +4,7 @@
 mod afm;
 mod camera;
 mod dashboard;
+mod faults;
 mod motor;
 mod peer;
 mod physics;
