@@ -7,6 +7,7 @@ pub mod bench;
 pub mod formats;
 pub mod hdr;
 pub mod inspect;
+pub mod kirchhoff2d;
 pub mod motor;
 pub mod notify;
 pub mod predict;
@@ -48,6 +49,8 @@ pub enum Command {
     Serve(serve::ServeArgs),
     /// Benchmarks whose numbers go into BENCHMARKS.md.
     Bench(bench::BenchArgs),
+    /// In-plane reflectance straight from 2D height maps (Stam's formula, thesis Eq. 3.28).
+    Kirchhoff2d(kirchhoff2d::Kirchhoff2dArgs),
     /// Write a consistent copy of the database (safe while the service runs).
     Backup(backup::BackupArgs),
     /// Synthetic height maps (random surfaces, flake paint) and simulated AFM scans, as .gsf.
@@ -67,6 +70,7 @@ pub fn run(cli: Cli) -> ExitCode {
         Command::Bench(a) => bench::run(a),
         Command::Backup(a) => backup::run(a),
         Command::Synth(a) => synth::run(a),
+        Command::Kirchhoff2d(a) => kirchhoff2d::run(a),
     };
     result.unwrap_or_else(|e| {
         eprintln!("error: {e:#}");

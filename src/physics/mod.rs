@@ -12,8 +12,10 @@
 pub mod fresnel;
 pub mod geometry;
 pub mod heightfield;
+pub mod kirchhoff2d;
 pub mod macf;
 pub mod material;
+pub mod microfacet;
 pub mod mpsd;
 pub mod predict;
 pub mod profile;

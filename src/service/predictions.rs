@@ -10,7 +10,7 @@ use super::compute::PredictionParams;
 use super::lifecycle::NewPrediction;
 use super::plot::{PlotFormat, PlotSpec, Scale, Series, render};
 use super::{Page, Paged, Result, Service, ServiceError};
-use crate::physics::{Method, PredictRequest, material};
+use crate::physics::{Method, PredictRequest, material, microfacet};
 use crate::queue::Job;
 use crate::store::calibrations::{Calibration, NewCalibration};
 use crate::store::predictions::{CsvKind, PredictionRow, PredictionState};
@@ -40,6 +40,13 @@ pub struct PhysicsOptions {
     #[serde(default)]
     #[schema(value_type = Object)]
     pub accuracy: crate::physics::Accuracy,
+    /// Knobs of the microfacet route (`"method": "microfacet"` only), each optional: the
+    /// `gonio predict` flags with `_` for `-` (kappa_s and r_max take a number or "auto",
+    /// kappa_a, n_alpha, n_shape, n_slant, freq_cutoff, n_hz, fit_hz "span"|"unit", nonneg,
+    /// bandlimited, facet_distribution).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<Object>)]
+    pub microfacet: Option<microfacet::Params>,
 }
 
 impl PhysicsOptions {
@@ -48,14 +55,18 @@ impl PhysicsOptions {
     pub fn method_names() -> Vec<&'static str> {
         let name = |m: Method| match m {
             Method::Macf => "macf",
+            Method::Microfacet => "microfacet",
         };
-        vec![name(Method::Macf)]
+        vec![name(Method::Macf), name(Method::Microfacet)]
     }
 
     /// Puts these options into a physics request.
     pub fn apply(&self, req: &mut PredictRequest) {
         req.method = self.method;
         req.accuracy = self.accuracy.clone();
+        if let Some(p) = &self.microfacet {
+            req.microfacet = p.clone();
+        }
     }
 }
 
@@ -148,9 +159,8 @@ impl Service {
         }
         let theta_l_deg = match (&b.theta_l_deg, &b.theta_l) {
             (Some(_), Some(_)) => {
-                return Err(ServiceError::invalid(
-                    "theta_l",
-                    "give theta_l_deg or theta_l, not both",
+                return Err(ServiceError::Conflict(
+                    "theta_l: give theta_l_deg or theta_l, not both".into(),
                 ));
             }
             (Some(list), None) => list.clone(),
@@ -181,9 +191,8 @@ impl Service {
         }
         let (index, material_name) = match (&b.index, &b.material) {
             (Some(_), Some(_)) => {
-                return Err(ServiceError::invalid(
-                    "index",
-                    "give index or material, not both",
+                return Err(ServiceError::Conflict(
+                    "index: give index or material, not both".into(),
                 ));
             }
             (Some(text), None) => (
@@ -195,21 +204,38 @@ impl Service {
                 let name = m.clone().unwrap_or_else(|| sample.material.clone());
                 let mat = material::lookup(&name).ok_or_else(|| {
                     let known: Vec<&str> = material::all().iter().map(|m| m.name).collect();
-                    ServiceError::invalid(
-                        "material",
-                        format!(
-                            "unknown material {name:?}; known: {}; or give `index` as n+κi",
-                            known.join(", ")
-                        ),
-                    )
+                    let msg = format!(
+                        "unknown material {name:?}; known: {}; or give `index` as n+κi",
+                        known.join(", ")
+                    );
+                    // The request's own name is a bad value; the sample's (free text) is what is
+                    // stored, which the request is fine to meet with a `material` or `index`.
+                    match m {
+                        Some(_) => ServiceError::invalid("material", msg),
+                        None => ServiceError::Conflict(format!(
+                            "material: sample {}'s material: {msg}",
+                            sample.id
+                        )),
+                    }
                 })?;
                 (
+                    // The material and wavelength are each valid; together they may not be.
                     mat.index_at(wavelength_um)
-                        .map_err(|e| ServiceError::invalid("wavelength_um", e.to_string()))?,
+                        .map_err(|e| ServiceError::Conflict(format!("wavelength_um: {e}")))?,
                     Some(mat.name.to_string()),
                 )
             }
         };
+        if let Some(p) = &b.physics.microfacet {
+            if b.physics.method != Method::Microfacet {
+                return Err(ServiceError::invalid(
+                    "physics.microfacet",
+                    "applies to \"method\": \"microfacet\" only",
+                ));
+            }
+            p.validate(wavelength_um)
+                .map_err(|e| ServiceError::invalid("physics.microfacet", e.to_string()))?;
+        }
         let azimuths_deg = b.azimuths_deg.unwrap_or_else(|| vec![0.0]);
         if azimuths_deg.is_empty()
             || azimuths_deg.len() > MAX_AZIMUTHS

@@ -3,8 +3,10 @@
 
 mod afm;
 mod camera;
+mod contract;
 mod dashboard;
 mod faults;
+mod microfacet;
 mod motor;
 mod peer;
 mod physics;

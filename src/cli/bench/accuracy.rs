@@ -334,6 +334,7 @@ pub fn run(b: AccuracyBench) -> anyhow::Result<ExitCode> {
                 index: INDEX,
                 azimuths: vec![0.0],
                 accuracy: (knob.accuracy)(dx, lines),
+                microfacet: Default::default(),
             };
             let rss = reset_peak_rss();
             let t0 = Instant::now();
