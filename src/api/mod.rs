@@ -76,6 +76,7 @@ pub(crate) fn created<T: Serialize>(location: String, body: T) -> Response {
         samples::samples_create, samples::samples_list, samples::sample_get, samples::sample_update, samples::sample_delete,
         afm::afm_upload, afm::afm_list, afm::afm_get,
         sweeps::sweeps_create, sweeps::sweeps_list, sweeps::sweep_get, sweeps::sweep_points,
+        sweeps::sweep_point_map,
         sweeps::sweep_pause, sweeps::sweep_resume, sweeps::sweep_cancel, sweeps::sweep_abort,
         predictions::predictions_create, predictions::predictions_list, predictions::prediction_get,
         predictions::prediction_compare, predictions::prediction_plot,
@@ -180,6 +181,10 @@ pub fn router(state: AppState) -> Router {
         )
         .route("/sweeps/{id}", guard(get(sweeps::sweep_get)))
         .route("/sweeps/{id}/points", guard(get(sweeps::sweep_points)))
+        .route(
+            "/sweeps/{id}/points/{step}/map",
+            guard(get(sweeps::sweep_point_map)),
+        )
         .route("/sweeps/{id}/pause", guard(post(sweeps::sweep_pause)))
         .route("/sweeps/{id}/resume", guard(post(sweeps::sweep_resume)))
         .route("/sweeps/{id}/cancel", guard(post(sweeps::sweep_cancel)))

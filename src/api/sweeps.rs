@@ -584,6 +584,21 @@ pub async fn sweep_points(
     }))
 }
 
+#[utoipa::path(get, path = "/api/v1/sweeps/{id}/points/{step}/map", operation_id = "sweep_point_map", tag = "sweeps",
+    params(("id" = i64, Path), ("step" = i64, Path, description = "the point's step_index")),
+    responses((status = 200, description = "preview PNG of the point's intensity map (block means, square-root scaled, display only; saturated sites red, the ROI outlined in green); the exact map is the point's map_path (.npy)",
+                  content((String = "image/png"))),
+              (status = 400, description = "unreadable id or step", body = ErrorBody),
+              (status = 401, description = "no or wrong API key", body = ErrorBody),
+              (status = 404, description = "no such sweep or point, or the point was stored without an intensity map", body = ErrorBody)))]
+pub async fn sweep_point_map(
+    State(s): State<AppState>,
+    Path((id, step)): Path<(i64, i64)>,
+) -> ApiResult<Response> {
+    let png = s.service.sweep_point_map_png(id, step).await?;
+    Ok(([(header::CONTENT_TYPE, "image/png")], png).into_response())
+}
+
 #[utoipa::path(post, path = "/api/v1/sweeps/{id}/pause", operation_id = "sweep_pause", tag = "sweeps", params(("id" = i64, Path)),
     responses((status = 202, description = "the sweep pauses after the current point", body = SweepBody),
               (status = 400, description = "id is not an integer", body = ErrorBody),

@@ -33,14 +33,18 @@ function showKeyState() {
   $("#key-forget").hidden = !k;
 }
 
-let keyWaiter = null;
+// One question at a time: reads that fail together (the first load of a page whose reads
+// need the key) all wait for the same answer.
+let keyWaiter = null, keyAsked = null;
 function askKey(why) {
+  if (keyAsked) return keyAsked;
   $("#key-why").textContent = why;
   $("#key-input").value = "";
   const d = $("#key-dialog");
   if (!d.open) d.showModal();
   $("#key-input").focus();
-  return new Promise((resolve) => { keyWaiter = resolve; });
+  keyAsked = new Promise((resolve) => { keyWaiter = (v) => { keyAsked = null; resolve(v); }; });
+  return keyAsked;
 }
 
 function setupKeyDialog() {
@@ -84,7 +88,9 @@ async function failure(res) {
     if (body && body.error) { code = body.error.code || code; message = body.error.message || message; }
   } catch (_) { /* not JSON */ }
   if (res.status === 401) {
-    message = `401 Unauthorized: ${key() ? "the API key was refused" : "this needs the API key"} (${message})`;
+    // The server's text explains the header forms to a script author; the person at the
+    // page needs only to know which key to try.
+    message = `401 Unauthorized: ${key() ? "the API key you entered was refused" : "this needs the lab's API key"}`;
   } else {
     message = `${res.status}: ${message}`;
   }
@@ -129,8 +135,14 @@ async function change(method, path, body) {
   return res.status === 204 ? null : res.json();
 }
 
+/** Writes an outcome into `target`; a long error keeps its first 200 characters in view and
+ * the rest behind "details" (a refused upload lists every format it tried). */
 function say(target, text, ok = true) {
-  target.textContent = text;
+  if (!ok && text.length > 240) {
+    const cut = text.lastIndexOf(" ", 200);
+    target.replaceChildren(text.slice(0, cut > 100 ? cut : 200) + " …",
+      el("details", {}, el("summary", {}, "details"), el("span", { class: "full" }, text)));
+  } else target.textContent = text;
   target.classList.toggle("error", !ok);
   target.classList.toggle("ok", ok);
 }
@@ -158,7 +170,7 @@ const fmtDur = (s) => {
   return h ? `${h} h ${m} min` : m ? `${m} min ${r} s` : `${r} s`;
 };
 const fmtNum = (v, d = 3) => (v === null || v === undefined ? "—" : Number(v).toPrecision(d));
-const STATE_MARK = { succeeded: "✓", failed: "✗", cancelled: "⊘", interrupted: "⚠", queued: "…", running: "▶", completed: "✓", aborted: "⊘", paused: "⏸", done: "✓" };
+const STATE_MARK = { succeeded: "✓", failed: "✗", cancelled: "⊘", interrupted: "⚠", queued: "…", running: "▶", completed: "✓", aborted: "⊘", paused: "‖", done: "✓" };
 const stateText = (s) => `${STATE_MARK[s] || ""} ${s}`.trim();
 function what(job) {
   const s = job.spec;
@@ -238,9 +250,10 @@ function marker(g, shape, x, y, colour) {
 /**
  * series: [{label, x: [], y: [], lo?: [], hi?: [], points: bool}]; draws Φ(θl) into `host`.
  */
-function plot(host, series, { log = true, yLabel = "Φ (counts/s)", empty = "no data yet" } = {}) {
+function plot(host, series, { log = true, yLabel = "Φ (counts/s)", empty = "no data yet", xRange = null } = {}) {
   host.replaceChildren();
-  const W = 760, H = 340, L = 74, R = 16, T = 14, B = 48;
+  // A viewBox about as wide as the chart's box, so 14-unit labels stay ~13 px on screen.
+  const W = 640, H = 330, L = 78, R = 14, T = 12, B = 50;
   const svg = sv("svg", { viewBox: `0 0 ${W} ${H}`, role: "img", class: "plot" });
   const all = series.flatMap((s) => s.y.map((y, i) => [s.x[i], y]).concat((s.hi || []).map((y, i) => [s.x[i], y])));
   const ok = all.filter(([x, y]) => isFinite(x) && isFinite(y) && (!log || y > 0));
@@ -249,12 +262,20 @@ function plot(host, series, { log = true, yLabel = "Φ (counts/s)", empty = "no 
     return;
   }
   let [x0, x1] = [Math.min(...ok.map((p) => p[0])), Math.max(...ok.map((p) => p[0]))];
+  // A live sweep keeps its planned θl range, so the curve visibly fills in.
+  if (xRange && isFinite(xRange[0]) && isFinite(xRange[1])) { x0 = Math.min(x0, xRange[0]); x1 = Math.max(x1, xRange[1]); }
   if (x0 === x1) { x0 -= 1; x1 += 1; }
   let y0 = Math.min(...ok.map((p) => p[1])), y1 = Math.max(...ok.map((p) => p[1]));
   if (log) {
     y0 = Math.max(y0, y1 * 1e-8);
     if (y0 === y1) { y0 /= 10; y1 *= 10; }
-    y0 = Math.pow(10, Math.floor(Math.log10(y0))); y1 = Math.pow(10, Math.ceil(Math.log10(y1)));
+    if (Math.log10(y1 / y0) < 2) {
+      // Under two decades: a margin, not whole decades (the curve would be a flat line);
+      // logTicks then labels the 2× and 5× multiples too.
+      y0 /= 1.6; y1 *= 1.6;
+    } else {
+      y0 = Math.pow(10, Math.floor(Math.log10(y0))); y1 = Math.pow(10, Math.ceil(Math.log10(y1)));
+    }
   } else {
     y0 = Math.min(0, y0);
     y1 = y1 > y0 ? y1 * 1.05 : y0 + 1;
@@ -269,7 +290,7 @@ function plot(host, series, { log = true, yLabel = "Φ (counts/s)", empty = "no 
     grid.append(sv("line", { x1: L, x2: W - R, y1: py(t), y2: py(t) }));
     svg.append(sv("text", { x: L - 6, y: py(t) + 4, "text-anchor": "end", class: "tick" }, fmtTick(t, log)));
   }
-  for (const t of linearTicks(x0, x1, 8)) {
+  for (const t of linearTicks(x0, x1, 7)) {
     grid.append(sv("line", { x1: px(t), x2: px(t), y1: T, y2: H - B }));
     svg.append(sv("text", { x: px(t), y: H - B + 16, "text-anchor": "middle", class: "tick" }, fmtTick(t, false)));
   }
@@ -306,6 +327,9 @@ function plot(host, series, { log = true, yLabel = "Φ (counts/s)", empty = "no 
 
 const view = { jobs: [], sweepId: null, sweep: null, points: [], pointIds: new Set(), samples: [], sampleId: null, limits: null };
 
+/** Whether the job runs the sweep on screen and that sweep is paused (its ETA is stale). */
+const pausedSweep = (job) => job.spec.kind === "sweep" && view.sweep && view.sweep.id === job.spec.sweep_id && view.sweep.state === "paused";
+
 function progressBar(job) {
   const p = job.progress || { fraction: 0, step: 0, total_steps: 0, eta_s: null, message: "starting" };
   const pct = Math.round(p.fraction * 1000) / 10;
@@ -313,7 +337,7 @@ function progressBar(job) {
     el("div", { class: "fill", style: `width:${pct}%` }));
   return el("div", { class: "progress" }, bar,
     el("p", { class: "step" }, `${pct}% — step ${p.step} of ${p.total_steps}: ${p.message}`),
-    el("p", { class: "eta" }, `ETA ${fmtDur(p.eta_s)}`));
+    el("p", { class: "eta" }, pausedSweep(job) ? "ETA: paused, waiting for the operator" : `ETA ${fmtDur(p.eta_s)}`));
 }
 
 function renderQueue() {
@@ -328,9 +352,11 @@ function renderQueue() {
   const queued = view.jobs.filter((j) => j.state === "queued").sort((a, b) => a.position - b.position);
   $("#queued").replaceChildren(...(queued.length ? queued.map((j, i) => {
     const msg = $("#inst-msg");
-    const up = el("button", { type: "button", disabled: i === 0, "aria-label": `move job ${j.id} up`, onclick: () => act(msg, `move job ${j.id} up`, () => change("POST", `/jobs/${j.id}/reorder`, { before: queued[i - 1].id })) }, "↑ Up");
+    const up = el("button", { type: "button", class: "up", disabled: i === 0, "aria-label": `move job ${j.id} up`, onclick: () => act(msg, `move job ${j.id} up`, () => change("POST", `/jobs/${j.id}/reorder`, { before: queued[i - 1].id })) }, "↑ Up");
+    // Down: the next job goes before this one (the API's one reorder primitive).
+    const down = el("button", { type: "button", class: "down", disabled: i === queued.length - 1, "aria-label": `move job ${j.id} down`, onclick: () => act(msg, `move job ${j.id} down`, () => change("POST", `/jobs/${queued[i + 1].id}/reorder`, { before: j.id })) }, "↓ Down");
     const cancel = el("button", { type: "button", class: "cancel", "aria-label": `cancel job ${j.id}`, onclick: () => act(msg, `cancel job ${j.id}`, () => change("POST", `/jobs/${j.id}/cancel`)) }, "Cancel");
-    return el("tr", { id: `job-${j.id}` }, el("td", {}, `#${j.id}`), el("td", {}, what(j)), el("td", {}, String(j.priority)), el("td", {}, up, " ", cancel));
+    return el("tr", { id: `job-${j.id}` }, el("td", {}, `${i + 1}. #${j.id}`), el("td", {}, what(j)), el("td", {}, String(j.priority)), el("td", { class: "actions" }, up, " ", down, " ", cancel));
   }) : [el("tr", {}, el("td", { colspan: 4, class: "muted" }, "nothing queued"))]));
   const done = view.jobs.filter((j) => !["queued", "running"].includes(j.state)).slice(0, 15);
   $("#history").replaceChildren(...(done.length ? done.map((j) => el("tr", { id: `job-${j.id}`, class: `st-${j.state}` },
@@ -364,8 +390,22 @@ async function loadLimits() {
   } catch (_) { view.limits = null; }
 }
 
+/** The camera's identification and health as a sentence, e.g. "gonio simulated camera
+ * (port sim) — ✓ healthy: simulated, 3 frames taken", the sensor summary after it. */
+function cameraText(c) {
+  if (!c) return "not connected";
+  const info = c.info || {}, health = c.health || {};
+  const name = info.model ? `${info.model}${info.port ? ` (port ${info.port})` : ""}` : "camera";
+  const ok = health.ok === undefined ? "" : health.ok ? " — ✓ healthy" : " — ✗ NOT healthy";
+  const detail = health.detail ? `: ${health.detail}` : "";
+  const summary = info.summary ? `. Sensor: ${info.summary}` : "";
+  const known = new Set(["info", "health"]);
+  const rest = Object.entries(c).filter(([k]) => !known.has(k)).map(([k, v]) => `${k}: ${typeof v === "object" ? JSON.stringify(v) : v}`);
+  return `${name}${ok}${detail}${summary}${rest.length ? `; ${rest.join("; ")}` : ""}`;
+}
+
 function renderInstrument(s) {
-  const camera = s.camera ? Object.entries(s.camera).map(([k, v]) => `${k}: ${typeof v === "object" ? JSON.stringify(v) : v}`).join(", ") : "not connected";
+  const camera = cameraText(s.camera);
   const lim = view.limits ? `${view.limits.min}° to ${view.limits.max}°${view.limits.forbidden.length ? `; forbidden ${view.limits.forbidden.map(([a, b]) => `${a}–${b}°`).join(", ")}` : ""}` : "see /api/docs";
   const facts = [
     ["Stage angle", s.position_deg === null || s.position_deg === undefined ? "unknown" : `${s.position_deg.toFixed(3)}°`],
@@ -404,7 +444,7 @@ async function loadSweeps() {
   if (view.sweepId === null || (active && view.autoSweep)) {
     view.sweepId = active ? active.id : sweeps.length ? sweeps[0].id : null;
   }
-  pick.replaceChildren(...sweeps.map((s) => el("option", { value: s.id, selected: s.id === view.sweepId }, `#${s.id} sample ${s.sample_id} — ${s.state} (${s.points_stored}/${s.total_steps})`)));
+  pick.replaceChildren(...(sweeps.length ? sweeps.map((s) => el("option", { value: s.id, selected: s.id === view.sweepId }, `#${s.id} sample ${s.sample_id} — ${s.state} (${s.points_stored}/${s.total_steps})`)) : [el("option", { value: "" }, "none yet")]));
   const meas = $("#meas-pick");
   const cur = meas.value;
   meas.replaceChildren(el("option", { value: "" }, "none"), ...sweeps.filter((s) => s.sample_id === view.sampleId && s.points_stored > 0).map((s) => el("option", { value: s.id, selected: String(s.id) === cur }, `sweep #${s.id} (${s.state})`)));
@@ -414,12 +454,14 @@ async function loadSweeps() {
 async function loadSweep() {
   if (view.sweepId === null) {
     $("#sweep-state").textContent = "no sweep yet";
+    for (const b of ["#sweep-pause", "#sweep-resume", "#sweep-cancel"]) $(b).disabled = true;
     plot($("#sweep-chart"), [], { empty: "No sweep yet: queue one below." });
     return;
   }
+  // The detail is the sweep's fields with its job beside them (`job`).
   const d = await get(`/sweeps/${view.sweepId}`);
-  if (!view.sweep || view.sweep.id !== d.sweep.id) { view.points = []; view.pointIds = new Set(); }
-  view.sweep = d.sweep;
+  if (!view.sweep || view.sweep.id !== d.id) { view.points = []; view.pointIds = new Set(); mapShown = null; }
+  view.sweep = d;
   let after = view.points.length ? Math.max(...view.points.map((p) => p.step_index)) : null;
   for (;;) {
     const page = await get(`/sweeps/${view.sweepId}/points?limit=5000${after !== null ? `&after=${after}` : ""}`);
@@ -449,7 +491,7 @@ function renderSweep() {
     const why = s.last_error || "paused by the operator";
     const turn = /turn the sample to azimuth ([-\d.]+)°/.exec(why);
     op.replaceChildren(
-      el("strong", {}, turn ? `⚠ Operator action: turn the sample to ${turn[1]}°, then resume.` : `⏸ Paused: ${why}.`),
+      el("strong", {}, turn ? `⚠ Operator action: turn the sample to ${turn[1]}°, then resume.` : `‖ Paused: ${why}.`),
       " ",
       el("button", { type: "button", class: "primary", onclick: () => act($("#inst-msg"), "resume", () => change("POST", `/sweeps/${s.id}/resume`)) }, turn ? `I turned it to ${turn[1]}° — resume` : "Resume"));
     op.hidden = false;
@@ -461,9 +503,43 @@ function renderSweep() {
     byAz.get(key).push(p);
   }
   const series = [...byAz.entries()].map(([label, ps]) => ({ label: `measured, ${label}`, x: ps.map((p) => p.theta_l_deg), y: ps.map((p) => p.flux), lo: ps.map((p) => p.flux - p.sigma), hi: ps.map((p) => p.flux + p.sigma), points: true }));
-  plot($("#sweep-chart"), series, { log: scale("sweep-scale"), empty: "No points yet." });
+  plot($("#sweep-chart"), series, { log: scale("sweep-scale"), empty: "No points yet.", xRange: planRange(s.plan) });
   $("#sweep-chart").dataset.points = String(view.points.length);
+  showMap(s).catch(() => {});
+  renderQueue(); // the running job's ETA depends on whether this sweep is paused
   $("#sweep-info").textContent = `Sweep #${s.id}: ${view.points.length} of ${s.total_steps} points stored; θv ${s.theta_v_deg}°, azimuths ${s.azimuths_deg.join(", ")}°.${s.state === "failed" && s.last_error ? " Error: " + s.last_error : ""}`;
+}
+
+/** The latest point's intensity-map preview (fetched with the key, since an <img> cannot
+ * send one); fetched again only when a newer point has a map. */
+let mapShown = null;
+async function showMap(s) {
+  const fig = $("#sweep-map");
+  const withMap = view.points.filter((p) => p.map_path);
+  const p = withMap.length ? withMap.reduce((a, b) => (b.step_index > a.step_index ? b : a)) : null;
+  if (!p) { fig.hidden = true; mapShown = null; return; }
+  const tag = `${s.id}/${p.step_index}`;
+  if (mapShown === tag) return;
+  mapShown = tag;
+  const res = await fetch(`${API}/sweeps/${s.id}/points/${p.step_index}/map`, { headers: headers() });
+  if (!res.ok || mapShown !== tag) return;
+  const img = $("#sweep-map-img");
+  const old = img.src;
+  img.src = URL.createObjectURL(await res.blob());
+  if (old.startsWith("blob:")) URL.revokeObjectURL(old);
+  img.alt = `intensity map at θl = ${p.theta_l_deg}°, azimuth ${p.azimuth_deg}°`;
+  img.dataset.step = String(p.step_index);
+  $("#sweep-map-cap").textContent = `Latest intensity map: step ${p.step_index}, θl = ${p.theta_l_deg}°, azimuth ${p.azimuth_deg}°, ${p.exposures_s.length} exposure(s). Brightness is the square root of DN/s (display only); red blocks are saturated; the green box is the ROI (${p.roi.w}×${p.roi.h} px).`;
+  fig.hidden = false;
+}
+
+/** θl span of a stored plan (an explicit list, or from/to). */
+function planRange(plan) {
+  if (!plan) return null;
+  const list = plan.theta_l_deg;
+  if (Array.isArray(list) && list.length) return [Math.min(...list), Math.max(...list)];
+  const a = plan.theta_l_from_deg, b = plan.theta_l_to_deg;
+  return isFinite(a) && isFinite(b) ? [Math.min(a, b), Math.max(a, b)] : null;
 }
 
 const scale = (name) => document.querySelector(`input[name=${name}]:checked`).value === "log";
@@ -483,10 +559,11 @@ async function loadSamples() {
   view.samples = (await get("/samples?limit=200")).items;
   if (view.sampleId === null && view.samples.length) view.sampleId = view.samples[0].id;
   const opts = (sel) => view.samples.map((s) => el("option", { value: s.id, selected: s.id === sel }, `#${s.id} ${s.name} (${s.material})`));
-  $("#sample-pick").replaceChildren(...opts(view.sampleId));
+  const none = () => [el("option", { value: "" }, "none yet: create a sample")];
+  $("#sample-pick").replaceChildren(...(view.samples.length ? opts(view.sampleId) : none()));
   for (const s of document.querySelectorAll(".sample-select")) {
     const cur = Number(s.value) || view.sampleId;
-    s.replaceChildren(...opts(cur));
+    s.replaceChildren(...(view.samples.length ? opts(cur) : none()));
   }
   await loadResults();
 }
@@ -519,7 +596,7 @@ async function loadResults() {
   const pick = $("#pred-pick");
   const cur = Number(pick.value);
   const done = predictions.filter((p) => p.state === "done");
-  pick.replaceChildren(...done.map((p) => el("option", { value: p.id, selected: p.id === cur }, `#${p.id} (${p.method})`)));
+  pick.replaceChildren(...(done.length ? done.map((p) => el("option", { value: p.id, selected: p.id === cur }, `#${p.id} (${p.method})`)) : [el("option", { value: "" }, "none finished")]));
   await renderResult();
 }
 
@@ -552,10 +629,27 @@ async function renderResult() {
     }
   }
   plot($("#res-chart"), series, { log: scale("res-scale"), yLabel: sid ? "Φ (counts/s)" : "reflected intensity (relative)" });
+  const lin = scale("res-scale") ? "" : "&scale=linear";
   links.append(
-    el("a", { href: `${API}/predictions/${pid}?format=csv`, download: `prediction-${pid}.csv` }, "Download CSV"), " · ",
-    el("a", { href: `${API}/predictions/${pid}/plot?format=png${q}`, target: "_blank" }, "PNG plot"), " · ",
-    el("a", { href: `${API}/predictions/${pid}/plot?format=svg${q}`, target: "_blank" }, "SVG plot"));
+    el("a", { id: "csv-link", href: `${API}/predictions/${pid}?format=csv`, download: `prediction-${pid}.csv`, onclick: withKey }, "⤓ Download CSV"), " · ",
+    el("a", { href: `${API}/predictions/${pid}/plot?format=png${q}${lin}`, download: `prediction-${pid}.png`, onclick: withKey }, "⤓ PNG plot"), " · ",
+    el("a", { href: `${API}/predictions/${pid}/plot?format=svg${q}${lin}`, download: `prediction-${pid}.svg`, onclick: withKey }, "⤓ SVG plot"));
+}
+
+/** A download link: a plain download when reads are open; with a key kept, fetched with it
+ * (a link cannot send a header) and saved from a blob. */
+async function withKey(e) {
+  if (!key()) return;
+  e.preventDefault();
+  const a = e.currentTarget;
+  const res = await fetch(a.href, { headers: headers() });
+  if (!res.ok) return showAlert((await failure(res)).message);
+  const url = URL.createObjectURL(await res.blob());
+  const tmp = el("a", { href: url, download: a.getAttribute("download") });
+  document.body.append(tmp);
+  tmp.click();
+  tmp.remove();
+  setTimeout(() => URL.revokeObjectURL(url), 10000);
 }
 
 function setupResults() {
@@ -650,7 +744,12 @@ function setupForms() {
 
 // ---------------------------------------------------------------- live updates
 
-function report(e) { showAlert(`Could not load: ${e.message}`); }
+/** A failed read: shown in the alert bar, and kept (last 20) in `window.gonioErrors` so a
+ * failure that a later refresh clears from the bar can still be found. */
+function report(e) {
+  window.gonioErrors = (window.gonioErrors || []).concat(String(e && e.stack ? e.stack : e)).slice(-20);
+  showAlert(`Could not load: ${e.message}`);
+}
 
 let refreshTimer = null;
 function refreshSoon(ms = 250) {
@@ -741,9 +840,10 @@ async function start() {
   setupResults();
   setupForms();
   view.autoSweep = true;
+  window.addEventListener("unhandledrejection", (e) => report(e.reason));
   await loadLimits();
   await refreshAll().catch(report);
-  openStream();
+  restartStream();
   document.body.dataset.ready = "true";
 }
 

@@ -10,6 +10,8 @@
 //! multiples of a log axis); a series may carry an error band (measured points: Φ ± σ), shaded
 //! and named in the legend. The dashboard's in-page plots use the same tick rules.
 
+use super::{Result as ServiceResult, ServiceError};
+use crate::instrument::camera::hdr::{IntensityMap, Roi, Site};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
@@ -90,7 +92,7 @@ pub fn log_ticks(lo: f64, hi: f64) -> Vec<f64> {
     let decades = (k1 - k0 + 1).max(0) as usize;
     let step = decades.div_ceil(MAX_TICKS).max(1);
     let mut out: Vec<f64> = (k0..=k1)
-        .filter(|k| (k - k0) as usize % step == 0)
+        .filter(|k| ((k - k0) as usize).is_multiple_of(step))
         .map(|k| 10f64.powi(k))
         .collect();
     if k1 - k0 < 2 {
@@ -468,6 +470,133 @@ pub fn render(spec: &PlotSpec, format: PlotFormat) -> Result<Vec<u8>, PlotError>
     }
 }
 
+/// Longest side, in blocks, of an intensity-map preview.
+pub const MAP_PREVIEW_SIDE: usize = 256;
+
+/// Reads an intensity map as a sweep stores it ([`IntensityMap::write_npy`]: NumPy `.npy`
+/// version 1–3, little-endian float32 `<f4`, C order, shape (height, width), DN/s; NaN at
+/// non-green sites, +inf where every exposure saturated). Only that layout is accepted: the
+/// map is the project's own file, so anything else means a damaged or foreign file.
+pub fn map_from_npy(bytes: &[u8]) -> Result<IntensityMap, PlotError> {
+    let bad = |what: String| PlotError(format!("intensity map: {what}"));
+    if !bytes.starts_with(b"\x93NUMPY") || bytes.len() < 10 {
+        return Err(bad("no `\\x93NUMPY` magic at byte 0".into()));
+    }
+    let (len, start) = match bytes[6] {
+        1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
+        2 | 3 if bytes.len() >= 12 => (
+            u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+            12,
+        ),
+        v => return Err(bad(format!("format version {v} at byte 6"))),
+    };
+    let header = bytes
+        .get(start..start + len)
+        .ok_or_else(|| bad(format!("header of {len} bytes runs past the end")))?;
+    let header = String::from_utf8_lossy(header);
+    if !header.contains("'descr': '<f4'") {
+        return Err(bad(format!(
+            "dtype is not '<f4' (header {})",
+            header.trim()
+        )));
+    }
+    if !header.contains("'fortran_order': False") {
+        return Err(bad("not in C order".into()));
+    }
+    let shape = header
+        .split("'shape':")
+        .nth(1)
+        .and_then(|r| r.split(')').next())
+        .map(|r| r.trim().trim_start_matches('('))
+        .ok_or_else(|| bad("no 'shape' in the header".into()))?;
+    let dims: Vec<usize> = shape
+        .split(',')
+        .map(str::trim)
+        .filter(|d| !d.is_empty())
+        .map(|d| d.parse().map_err(|_| bad(format!("shape entry {d:?}"))))
+        .collect::<Result<_, _>>()?;
+    let [height, width] = dims[..] else {
+        return Err(bad(format!("shape ({shape}) is not two-dimensional")));
+    };
+    let data = &bytes[start + len..];
+    let n = height
+        .checked_mul(width)
+        .filter(|n| n.checked_mul(4) == Some(data.len()))
+        .ok_or_else(|| {
+            bad(format!(
+                "{} data bytes for shape ({height}, {width}) of float32",
+                data.len()
+            ))
+        })?;
+    let mut rate = Vec::with_capacity(n);
+    let mut site = Vec::with_capacity(n);
+    for c in data.chunks_exact(4) {
+        let v = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+        site.push(if v.is_nan() {
+            Site::NotGreen
+        } else if v.is_infinite() {
+            Site::Saturated
+        } else {
+            Site::Valid
+        });
+        rate.push(if v.is_finite() { v } else { f32::NAN });
+    }
+    Ok(IntensityMap {
+        width,
+        height,
+        rate,
+        variance: Vec::new(),
+        site,
+        exposures: Vec::new(),
+        range_dn: 0.0,
+    })
+}
+
+/// A preview PNG of a stored intensity map: block means, square-root scaled, saturated
+/// sites in red and the ROI outlined ([`IntensityMap::write_preview_png`], the same picture
+/// `gonio hdr` saves), longest side at most [`MAP_PREVIEW_SIDE`].
+pub fn map_preview_png(npy: &[u8], roi: Option<&Roi>) -> Result<Vec<u8>, PlotError> {
+    let map = map_from_npy(npy)?;
+    let mut out = Vec::new();
+    map.write_preview_png(&mut out, MAP_PREVIEW_SIDE, roi)
+        .map_err(err)?;
+    Ok(out)
+}
+
+impl super::Service {
+    /// The preview PNG of the intensity map stored with one point of a sweep (the dashboard's
+    /// live view of what the camera sees). Not found when the sweep, the point, or the point's
+    /// map (a point stored without one) does not exist.
+    pub async fn sweep_point_map_png(
+        &self,
+        sweep_id: i64,
+        step_index: i64,
+    ) -> ServiceResult<Vec<u8>> {
+        let (points, _) = self.sweep_points(sweep_id, Some(step_index - 1), 1).await?;
+        let p = points
+            .into_iter()
+            .find(|p| p.step_index == step_index)
+            .ok_or(ServiceError::NotFound {
+                what: "sweep point",
+                id: step_index,
+            })?;
+        let rel = p.map_path.ok_or(ServiceError::NotFound {
+            what: "intensity map of sweep point",
+            id: step_index,
+        })?;
+        let path = self.store.data_dir().path(&rel);
+        let roi = p.roi;
+        tokio::task::spawn_blocking(move || {
+            let bytes = std::fs::read(&path)
+                .map_err(|e| ServiceError::Internal(format!("{}: {e}", path.display())))?;
+            map_preview_png(&bytes, Some(&roi))
+                .map_err(|e| ServiceError::Internal(format!("{}: {e}", path.display())))
+        })
+        .await
+        .map_err(|e| ServiceError::Internal(format!("map preview worker: {e}")))?
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -617,5 +746,93 @@ mod tests {
         let dec = png::Decoder::new(std::io::Cursor::new(bytes));
         let reader = dec.read_info().unwrap();
         assert_eq!((reader.info().width, reader.info().height), SIZE);
+    }
+
+    /// A 40×30 map with every kind of site: valid values, NaN (not green), +inf (saturated).
+    fn sample_map() -> IntensityMap {
+        let (width, height) = (40, 30);
+        let mut rate = Vec::new();
+        let mut site = Vec::new();
+        for y in 0..height {
+            for x in 0..width {
+                let (r, s) = match (x, y) {
+                    (0, 0) => (f32::NAN, Site::NotGreen),
+                    (39, 29) => (f32::NAN, Site::Saturated),
+                    _ => ((x * y) as f32 * 0.5, Site::Valid),
+                };
+                rate.push(r);
+                site.push(s);
+            }
+        }
+        IntensityMap {
+            width,
+            height,
+            rate,
+            variance: Vec::new(),
+            site,
+            exposures: Vec::new(),
+            range_dn: 0.0,
+        }
+    }
+
+    #[test]
+    fn a_stored_intensity_map_reads_back_site_by_site() {
+        let m = sample_map();
+        let mut npy = Vec::new();
+        m.write_npy(&mut npy).unwrap();
+        let back = map_from_npy(&npy).unwrap();
+        assert_eq!((back.width, back.height), (40, 30));
+        assert_eq!(back.site, m.site);
+        for (a, b) in back.rate.iter().zip(&m.rate) {
+            assert!(a == b || (a.is_nan() && b.is_nan()), "{a} != {b}");
+        }
+    }
+
+    #[test]
+    fn a_map_preview_is_a_png_with_the_roi_outlined_and_saturation_marked() {
+        let mut npy = Vec::new();
+        sample_map().write_npy(&mut npy).unwrap();
+        let roi = Roi {
+            x: 10,
+            y: 10,
+            w: 10,
+            h: 10,
+        };
+        let png_bytes = map_preview_png(&npy, Some(&roi)).unwrap();
+        let mut reader = png::Decoder::new(std::io::Cursor::new(png_bytes))
+            .read_info()
+            .unwrap();
+        // 40 px wide, blocks of 2 (the smallest block): 20 × 15 blocks.
+        let (w, h) = (reader.info().width as usize, reader.info().height as usize);
+        assert_eq!((w, h), (20, 15));
+        let mut rgb = vec![0u8; reader.output_buffer_size().unwrap()];
+        reader.next_frame(&mut rgb).unwrap();
+        let px = |x: usize, y: usize| &rgb[(y * w + x) * 3..(y * w + x) * 3 + 3];
+        assert_eq!(px(5, 5), [0, 255, 0], "ROI corner outlined");
+        assert_eq!(px(19, 14), [255, 0, 0], "saturated block in red");
+        let inside = px(7, 7);
+        assert!(
+            inside[0] == inside[1] && inside[1] == inside[2],
+            "grey inside the ROI"
+        );
+        // The brightest block (bottom right but one, away from the saturated site) is near white.
+        assert!(px(18, 14)[0] > 240, "{:?}", px(18, 14));
+    }
+
+    #[test]
+    fn a_map_that_is_not_the_stored_layout_is_refused_with_the_reason() {
+        let mut npy = Vec::new();
+        sample_map().write_npy(&mut npy).unwrap();
+        let e = map_from_npy(&npy[..npy.len() - 3]).unwrap_err().to_string();
+        assert!(e.contains("data bytes for shape (30, 40)"), "{e}");
+        let mut f8 = npy.clone();
+        let at = f8.windows(3).position(|w| w == b"<f4").unwrap();
+        f8[at + 2] = b'8';
+        let e = map_from_npy(&f8).unwrap_err().to_string();
+        assert!(e.contains("'<f4'"), "{e}");
+        let e = map_from_npy(b"PK\x03\x04 not a map")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("magic"), "{e}");
     }
 }

@@ -21,6 +21,11 @@ use tower::ServiceExt;
 /// why they cannot be here.
 const PROVOKED_ELSEWHERE: &[(&str, &str, &str)] = &[
     (
+        "events_stream",
+        "200",
+        "a stream that does not end, which this table's whole-body reads cannot take: dashboard::the_event_stream_announces_a_home_over_http",
+    ),
+    (
         "calibration_get",
         "200",
         "needs a calibration of a finished sweep: sample_upload_sweep_predict_plot_and_calibrate_over_http",
@@ -1322,6 +1327,34 @@ async fn every_documented_status_of_every_operation_is_what_the_router_answers()
     )
     .await;
     t.wait(&w1p, 60, |v| v["state"] == "paused").await;
+    // The paused sweep has stored its first point, with the intensity map the camera made.
+    t.row(
+        "sweep_point_map",
+        M::GET,
+        &format!("{w1p}/points/0/map"),
+        false,
+        Payload::None,
+        200,
+    )
+    .await;
+    t.row(
+        "sweep_point_map",
+        M::GET,
+        &format!("{w1p}/points/x/map"),
+        false,
+        Payload::None,
+        400,
+    )
+    .await;
+    t.row(
+        "sweep_point_map",
+        M::GET,
+        &format!("{w1p}/points/999999/map"),
+        false,
+        Payload::None,
+        404,
+    )
+    .await;
     t.row(
         "sweep_pause",
         M::POST,

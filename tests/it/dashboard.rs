@@ -139,6 +139,7 @@ fn shots_dir() -> PathBuf {
 /// A page-size screenshot (the window grown to the page's height) at `width`.
 async fn shot(c: &Client, name: &str, width: u32) -> PathBuf {
     c.set_window_size(width, 900).await.unwrap();
+    c.execute("window.scrollTo(0, 0)", vec![]).await.unwrap();
     let h = c
         .execute("return document.documentElement.scrollHeight", vec![])
         .await
@@ -174,12 +175,12 @@ async fn until(c: &Client, secs: u64, what: &str, expr: &str) -> Value {
         if Instant::now() > deadline {
             let alert = c
                 .execute(
-                    "return document.querySelector('#alert').textContent",
+                    "return [document.querySelector('#alert').textContent, window.gonioErrors || []]",
                     vec![],
                 )
                 .await
                 .unwrap_or(Value::Null);
-            panic!("{what}: not true within {secs} s: {expr} (page alert: {alert})");
+            panic!("{what}: not true within {secs} s: {expr} (page alert, errors: {alert})");
         }
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
@@ -200,13 +201,22 @@ async fn fill(c: &Client, css: &str, value: &str) {
     e.send_keys(value).await.unwrap();
 }
 
+/// Clicks the element `css` names. The page re-renders lists on every event, so an element
+/// found a moment ago may have been replaced: then it is found again (bounded).
 async fn click(c: &Client, css: &str) {
-    c.find(Locator::Css(css))
-        .await
-        .unwrap()
-        .click()
-        .await
-        .unwrap();
+    let mut tries = 0;
+    loop {
+        let e = c.find(Locator::Css(css)).await.unwrap();
+        match e.click().await {
+            Ok(()) => return,
+            Err(err) if tries < 10 => {
+                tries += 1;
+                eprintln!("click {css}: {err}; finding it again");
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+            Err(err) => panic!("click {css}: {err}"),
+        }
+    }
 }
 
 /// Answers the key dialog when the page asks for the key.
@@ -286,6 +296,11 @@ async fn queue_a_sweep_watch_it_grow_cancel_a_job_and_see_a_bad_upload_refused()
         until(&c, 10, "the sample is created", "document.querySelector('#sample-form .msg').textContent.includes('done')").await;
         until(&c, 10, "the sample is offered", "[...document.querySelectorAll('#sweep-form select[name=sample] option')].some(o => o.textContent.includes('Al-dash'))").await;
 
+        // Keyboard: Enter on the focused STOP button stops the stage (one key, no queue).
+        let stop = c.find(Locator::Css("#inst-stop")).await.unwrap();
+        stop.send_keys("\u{E007}").await.unwrap();
+        until(&c, 10, "stop by keyboard", "document.querySelector('#inst-msg').textContent.includes('stop: done')").await;
+
         // A file that is no AFM scan: refused with the file named, nothing stored.
         let bad = tempfile::Builder::new().suffix(".gsf").tempfile().unwrap();
         std::fs::write(bad.path(), b"this is not an AFM scan\n").unwrap();
@@ -330,14 +345,29 @@ async fn queue_a_sweep_watch_it_grow_cancel_a_job_and_see_a_bad_upload_refused()
         assert!(p2 > p1);
         let markers = c.execute("return document.querySelectorAll('#sweep-chart svg g[data-series] circle').length", vec![]).await.unwrap();
         assert!(markers.as_u64().unwrap() >= p2 as u64, "one marker per point: {markers} < {p2}");
+        // The latest point's intensity map is shown (a decoded PNG), with what it is.
+        let map_w = until(&c, 20, "the intensity map shows", "(() => { const i = document.querySelector('#sweep-map-img'); return !document.querySelector('#sweep-map').hidden && i.complete && i.naturalWidth; })()").await;
+        assert!(map_w.as_u64().unwrap() >= 16, "a preview, not a placeholder: {map_w} px wide");
+        let cap = text(&c, "#sweep-map-cap").await;
+        assert!(cap.contains("θl =") && cap.contains("ROI") && cap.contains("saturated"), "{cap}");
 
-        // A second sweep waits in the queue; cancel it there.
+        // Two more sweeps wait in the queue; the second is moved up, then the first cancelled.
         click(&c, "#sweep-form button[type=submit]").await;
-        let queued = until(&c, 15, "the second sweep is queued", "(() => { const b = document.querySelector('#queued button.cancel'); return b && b.closest('tr').id; })()").await;
-        let row = queued.as_str().unwrap().to_string();
+        until(&c, 15, "the second sweep is queued", "document.querySelectorAll('#queued button.cancel').length === 1").await;
+        click(&c, "#sweep-form button[type=submit]").await;
+        let order = "[...document.querySelectorAll('#queued tr')].map(r => r.id).join(' ')";
+        let before = until(&c, 15, "the third sweep is queued", &format!("document.querySelectorAll('#queued button.cancel').length === 2 && {order}")).await;
+        let before: Vec<String> = before.as_str().unwrap().split(' ').map(String::from).collect();
+        click(&c, &format!("#{} button.up", before[1])).await;
+        let swapped = format!("{} {}", before[1], before[0]);
+        until(&c, 15, "the moved job is first", &format!("{order} === '{swapped}'")).await;
+        let row = before[1].clone();
         click(&c, &format!("#{row} button.cancel")).await;
         let hist = until(&c, 15, "the cancelled job is in the history", &format!("(() => {{ const r = document.querySelector('#history #{row}'); return r && r.textContent; }})()")).await;
         assert!(hist.as_str().unwrap().contains("cancelled"), "{hist}");
+        let left = before[0].clone();
+        click(&c, &format!("#{left} button.cancel")).await;
+        until(&c, 15, "the other queued job is cancelled", &format!("!!document.querySelector('#history #{left}')")).await;
         shot(&c, "laptop-after-cancel", LAPTOP.0).await;
 
         // The running sweep ends; its row in the history says so.
@@ -411,4 +441,196 @@ async fn document_hidden(c: &Client, css: &str) -> bool {
     .unwrap()
     .as_bool()
     .unwrap()
+}
+
+/// A small GSF of the simulated surface (σ 0.2 µm, T 2 µm, as `[sim]` measures it): 48 lines of
+/// 1024 points over 64 µm, so a drop through the page stays quick.
+fn small_gsf(seed: u64) -> Vec<u8> {
+    let (lines, points, length) = (48, 1024, 64.0);
+    let rows = gonio::physics::synth::gaussian_profiles(0.2, 2.0, lines, points, length, seed);
+    let ch = gonio::afm::Channel {
+        name: "Height".into(),
+        unit: "m".into(),
+        nx: points,
+        ny: lines,
+        size_x: length * 1e-6,
+        size_y: lines as f64 * length / points as f64 * 1e-6,
+        xy_unit: "m".into(),
+        data: rows.iter().flatten().map(|h| h * 1e-6).collect(),
+    };
+    let mut out = Vec::new();
+    gonio::afm::gsf::write(&mut out, &ch).unwrap();
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reads_behind_the_key_then_drop_two_scans_predict_calibrate_and_see_the_overlay() {
+    let Some((chromium, chromedriver)) = browser() else {
+        eprintln!("SKIPPED dashboard::results_flow: chromium and chromedriver are not installed");
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let profile = tempfile::tempdir().unwrap();
+    let mut cfg = test_config(dir.path());
+    // A LAN-facing daemon: reading needs the key too.
+    cfg.api.read_only_open = Some(false);
+    let srv = timeout(Duration::from_secs(60), server::start(cfg))
+        .await
+        .expect("server starts")
+        .unwrap();
+    let driver = start_driver(&chromedriver).await;
+    let c = open_browser(&driver, &chromium, profile.path()).await;
+    c.set_window_size(LAPTOP.0, LAPTOP.1).await.unwrap();
+    let started = Instant::now();
+    let cc = c.clone();
+    let base = format!("http://{}", srv.addr);
+    let outcome = tokio::spawn(async move {
+        let c = cc;
+        c.goto(&format!("{base}/")).await.unwrap();
+        // The first read is refused; the page says so and asks for the key.
+        until(&c, 20, "the read asks for the key", "document.querySelector('#key-dialog').open").await;
+        let why = text(&c, "#key-why").await;
+        assert!(why.contains("Reading needs the API key"), "{why}");
+        fill(&c, "#key-input", KEY).await;
+        click(&c, "#key-form button[type=submit]").await;
+        until(&c, 20, "the page starts", "document.body.dataset.ready === 'true'").await;
+        until(&c, 10, "the event stream is live with the key", "document.querySelector('#live').textContent.includes('live')").await;
+
+        fill(&c, "#sample-form input[name=name]", "Al-drop").await;
+        click(&c, "#sample-form button[type=submit]").await;
+        until(&c, 10, "the sample is offered", "[...document.querySelectorAll('#upload-form select[name=sample] option')].some(o => o.textContent.includes('Al-drop'))").await;
+
+        // Two scans dropped on the drop zone at once (a DataTransfer, as a drag from the desktop).
+        let files: Vec<Value> = (1..=2).map(|s| json!(small_gsf(s))).collect();
+        let listed = c.execute(
+            "const [files] = arguments; const dt = new DataTransfer();
+             files.forEach((bytes, i) => dt.items.add(new File([new Uint8Array(bytes)], `scan-${i + 1}.gsf`)));
+             const d = document.querySelector('#drop');
+             d.dispatchEvent(new DragEvent('dragover', { dataTransfer: dt, bubbles: true, cancelable: true }));
+             d.dispatchEvent(new DragEvent('drop', { dataTransfer: dt, bubbles: true, cancelable: true }));
+             return document.querySelector('#upload-list').textContent;",
+            vec![json!(files)],
+        ).await.unwrap();
+        let listed = listed.as_str().unwrap().to_string();
+        assert!(listed.contains("scan-1.gsf") && listed.contains("scan-2.gsf"), "{listed}");
+        fill(&c, "#upload-form input[name=batch]", "tilt-a").await;
+        click(&c, "#upload-form button[type=submit]").await;
+        let msg = until(&c, 60, "the batch is stored", "(() => { const m = document.querySelector('#upload-form .msg'); return m.textContent.includes('stored') && m.textContent; })()").await;
+        assert!(msg.as_str().unwrap().contains("“tilt-a”"), "{msg}");
+        let batches = until(&c, 10, "the batch is listed", "(() => { const b = document.querySelector('#batches'); return b.textContent.includes('tilt-a') && b.textContent; })()").await;
+        let batches = batches.as_str().unwrap().to_string();
+        assert!(batches.contains("2 file(s)") && batches.contains("Rejected lines") && batches.contains("RMS height"), "{batches}");
+        // RMS height of the batch against the surface it was made from (σ = 0.2 µm).
+        let rms: f64 = c.execute(
+            "const dd = [...document.querySelectorAll('#batches dt')].find(d => d.textContent === 'RMS height').nextElementSibling; return parseFloat(dd.textContent);",
+            vec![],
+        ).await.unwrap().as_f64().unwrap();
+        assert!((rms - 0.2).abs() < 0.05, "RMS height {rms} µm, made with 0.2 µm");
+
+        // A measured sweep and a prediction at the same angles, both from the forms.
+        fill(&c, "#sweep-form input[name=theta_l_from_deg]", "-36").await;
+        fill(&c, "#sweep-form input[name=theta_l_to_deg]", "-12").await;
+        fill(&c, "#sweep-form input[name=fine_step_deg]", "2").await;
+        fill(&c, "#sweep-form input[name=coarse_step_deg]", "2").await;
+        click(&c, "#sweep-form button[type=submit]").await;
+        until(&c, 10, "the sweep is queued", "document.querySelector('#sweep-form .msg').textContent.includes('queued as job')").await;
+        fill(&c, "#pred-form input[name=from]", "-36").await;
+        fill(&c, "#pred-form input[name=to]", "-12").await;
+        fill(&c, "#pred-form input[name=step]", "2").await;
+        click(&c, "#pred-form button[type=submit]").await;
+        until(&c, 10, "the prediction is queued", "document.querySelector('#pred-form .msg').textContent.includes('queued as job')").await;
+        until(&c, 180, "the prediction is done and offered", "[...document.querySelectorAll('#pred-pick option')].some(o => o.value)").await;
+        until(&c, 20, "the predicted curve is drawn", "document.querySelector('#res-chart .legend') && document.querySelector('#res-chart .legend').textContent.includes('predicted')").await;
+        until(&c, 120, "the sweep completes", "document.querySelector('#sweep-state').textContent.includes('completed')").await;
+        until(&c, 20, "the sweep is offered as measured", "[...document.querySelectorAll('#meas-pick option')].some(o => o.value)").await;
+        c.execute("const m = document.querySelector('#meas-pick'); m.value = [...m.options].find(o => o.value).value; m.dispatchEvent(new Event('change'));", vec![]).await.unwrap();
+        until(&c, 20, "the measured points are drawn", "document.querySelector('#res-chart .legend').textContent.includes('measured')").await;
+        // Calibrate with them: the overlay says how well they agree.
+        click(&c, "#cal-form button[type=submit]").await;
+        let info = until(&c, 30, "the overlay shows NRMSE and peak error", "(() => { const t = document.querySelector('#res-info').textContent; return t.includes('NRMSE') && t; })()").await;
+        let info = info.as_str().unwrap().to_string();
+        assert!(info.contains("peak error") && info.contains("calibration #"), "{info}");
+        let legend = text(&c, "#res-chart .legend").await;
+        assert!(legend.contains("predicted × G") && legend.contains("measured, sweep"), "{legend}");
+        shot(&c, "laptop-results-overlay", LAPTOP.0).await;
+        shot(&c, "tablet-results-overlay", TABLET.0).await;
+
+        // The CSV link is the API's CSV of that prediction.
+        let href = c.execute("return document.querySelector('#csv-link').href", vec![]).await.unwrap();
+        let csv = reqwest::Client::new()
+            .get(href.as_str().unwrap())
+            .bearer_auth(KEY)
+            .send()
+            .await
+            .unwrap();
+        assert!(csv.status().is_success());
+        let csv = csv.text().await.unwrap();
+        assert!(csv.lines().count() >= 13, "one row per angle: {csv}");
+        srv.shutdown().await;
+    })
+    .await;
+    let _ = c.close().await;
+    drop(driver);
+    println!(
+        "dashboard::results_flow: {:.1} s in the browser",
+        started.elapsed().as_secs_f64()
+    );
+    if let Err(e) = outcome {
+        std::panic::resume_unwind(e.into_panic());
+    }
+}
+
+/// The event stream over plain HTTP, as a lab script would read it: a home of the stage is
+/// announced as `job_state` messages (queued, running, succeeded) and an `instrument` message.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_event_stream_announces_a_home_over_http() {
+    let dir = tempfile::tempdir().unwrap();
+    let srv = timeout(
+        Duration::from_secs(60),
+        server::start(test_config(dir.path())),
+    )
+    .await
+    .expect("server starts")
+    .unwrap();
+    let base = format!("http://{}", srv.addr);
+    let http = reqwest::Client::new();
+    let mut stream = http
+        .get(format!("{base}/api/v1/events"))
+        .header("Accept", "text/event-stream")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(stream.status(), 200);
+    let ct = stream.headers()["content-type"]
+        .to_str()
+        .unwrap()
+        .to_string();
+    assert!(ct.starts_with("text/event-stream"), "{ct}");
+    let home = http
+        .post(format!("{base}/api/v1/instrument/home"))
+        .bearer_auth(KEY)
+        .send()
+        .await
+        .unwrap();
+    assert!(home.status().is_success(), "{}", home.status());
+    let mut text = String::new();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while !(text.contains("\"to\":\"succeeded\"") && text.contains("event: instrument")) {
+        let left = deadline.saturating_duration_since(Instant::now());
+        match timeout(left, stream.chunk()).await {
+            Ok(Ok(Some(b))) => text.push_str(&String::from_utf8_lossy(&b)),
+            other => panic!("the stream ended or stalled ({other:?}); so far:\n{text}"),
+        }
+    }
+    let states: Vec<&str> = text
+        .lines()
+        .filter(|l| l.starts_with("data:") && l.contains("\"type\":\"job_state\""))
+        .collect();
+    assert!(states.len() >= 2, "{text}");
+    for l in &states {
+        let v: Value = serde_json::from_str(l.trim_start_matches("data:").trim()).unwrap();
+        assert_eq!(v["kind"], "home", "{v}");
+    }
+    drop(stream);
+    srv.shutdown().await;
 }
