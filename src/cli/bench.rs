@@ -173,6 +173,7 @@ fn run_gonio(
         wavelength: WAVELENGTH,
         index: INDEX,
         azimuths: vec![0.0],
+        interpolation: physics::Interpolation::Auto,
         accuracy,
         microfacet: Default::default(),
     };

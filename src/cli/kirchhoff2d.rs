@@ -140,6 +140,7 @@ pub fn run(args: Kirchhoff2dArgs) -> anyhow::Result<ExitCode> {
         wavelength: args.wavelength,
         index,
         azimuths,
+        interpolation: Default::default(),
         accuracy: Default::default(),
         microfacet: Default::default(),
     };

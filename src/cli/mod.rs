@@ -4,6 +4,7 @@
 
 pub mod backup;
 pub mod bench;
+pub mod brdf;
 pub mod formats;
 pub mod hdr;
 pub mod inspect;
@@ -35,6 +36,8 @@ pub struct Cli {
 pub enum Command {
     /// Predict in-plane reflectance from AFM profile files (MACF route).
     Predict(predict::PredictArgs),
+    /// The full BRDF for any light and view directions, per wavelength or RGB, as CSV and .npy.
+    Brdf(brdf::BrdfArgs),
     /// Show the detected format and the channels of an AFM file.
     Inspect(inspect::InspectArgs),
     /// List the AFM and profilometer file formats gonio reads.
@@ -61,6 +64,7 @@ pub enum Command {
 pub fn run(cli: Cli) -> ExitCode {
     let result = match cli.command {
         Command::Predict(a) => predict::run(a),
+        Command::Brdf(a) => brdf::run(a),
         Command::Inspect(a) => inspect::run(a),
         Command::Formats(a) => formats::run(a),
         Command::Motor(a) => motor::run(a),

@@ -138,6 +138,7 @@ impl PredictionParams {
             wavelength: self.wavelength_um,
             index: Complex64::new(self.index[0], self.index[1]),
             azimuths: self.azimuths_deg.iter().map(|a| a.to_radians()).collect(),
+            interpolation: Default::default(),
             accuracy: Default::default(),
             microfacet: Default::default(),
         };

@@ -253,6 +253,7 @@ fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode
         wavelength: 0.5,
         index: Complex64::new(0.8126, 6.0481),
         azimuths: vec![0.0],
+        interpolation: crate::physics::Interpolation::Auto,
         accuracy: Default::default(),
         microfacet: Default::default(),
     };

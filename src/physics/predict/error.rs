@@ -29,6 +29,7 @@ use super::request::PhysicsError;
 use super::sampling::Spectra;
 use super::slices::{self, CutRule, Group, MacfSlices, Pooled};
 use crate::physics::ProfileSet;
+use crate::physics::macf::Interpolation;
 use num_complex::Complex64;
 
 /// What stages 3–5 need, shared by the main run and every estimate.
@@ -41,6 +42,8 @@ pub(crate) struct Stages<'a> {
     pub k: f64,
     pub window: f64,
     pub index: Complex64,
+    /// How the slices are joined between directions, as in the main run.
+    pub interpolation: Interpolation,
 }
 
 impl Stages<'_> {
@@ -60,6 +63,7 @@ impl Stages<'_> {
             self.spectra,
             rule,
             lag_stride,
+            self.interpolation,
         )?;
         let p_bar = evaluate::evaluate(
             self.geometry,

@@ -30,6 +30,7 @@
 
 pub mod accuracy;
 pub(crate) mod angles;
+pub(crate) mod anisotropy;
 pub(crate) mod assemble;
 pub(crate) mod cusp;
 pub(crate) mod error;
@@ -43,6 +44,7 @@ pub use accuracy::{
     Accuracy, Bandlimit, DiscretisationPart, ErrorEstimate, HzSampling, LeftOut, Precision,
     Resample, Settings,
 };
+pub use anisotropy::InterpolationReport;
 pub use report::{
     AzimuthCurve, HzReport, Prediction, PredictionReport, ProfilesUsed, SliceReport, StageTimings,
 };
@@ -376,10 +378,13 @@ fn run_macf(
         &spectra,
         CutRule::Auto(acc.bandlimit),
         1,
+        req.interpolation,
     )?;
     slices::phase_warnings(&macf.hz_reports, &mut warnings);
     slices::drift_warnings(&macf.hz_reports, &mut warnings);
     cusp::warning(&macf, &mut warnings);
+    anisotropy::direction_warnings(&groups, &req.azimuths, &macf, &mut warnings);
+    let interpolation = anisotropy::interpolation_report(req.interpolation, &groups, &macf.macfs);
     let t_macf = t0.elapsed().as_secs_f64();
 
     // 4. Evaluate per (hz, φ): projection, then its Fourier transform at each u of that hz;
@@ -400,6 +405,7 @@ fn run_macf(
         k,
         window,
         index: req.index,
+        interpolation: req.interpolation,
     };
     let f32_bound = if f32 {
         accuracy::f32_macf_error(fft_len)
@@ -467,6 +473,7 @@ fn run_macf(
         index: [req.index.re, req.index.im],
         window_um: window,
         isotropic: groups.len() == 1,
+        interpolation,
         profiles: sets.iter().map(ProfilesUsed::from).collect(),
         hz: macf.hz_reports,
         mpsd_sampling: spectra.sampling.clone(),
@@ -641,6 +648,7 @@ mod tests {
             wavelength: 0.5,
             index: Complex64::new(0.8126, 6.0481),
             azimuths: vec![0.0],
+            interpolation: crate::physics::macf::Interpolation::Auto,
             accuracy: Accuracy::default(),
             microfacet: Default::default(),
         }
