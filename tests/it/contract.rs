@@ -1327,7 +1327,27 @@ async fn every_documented_status_of_every_operation_is_what_the_router_answers()
     )
     .await;
     t.wait(&w1p, 60, |v| v["state"] == "paused").await;
-    // The paused sweep has stored its first point, with the intensity map the camera made.
+    t.row(
+        "sweep_pause",
+        M::POST,
+        &act(&w1p, "pause"),
+        true,
+        Payload::None,
+        409,
+    )
+    .await;
+    t.row(
+        "sweep_resume",
+        M::POST,
+        &act(&w1p, "resume"),
+        true,
+        Payload::None,
+        202,
+    )
+    .await;
+    // Once the resumed sweep has stored a point, its intensity map (the one the camera made).
+    t.wait(&w1p, 60, |v| v["points_stored"].as_i64().unwrap_or(0) >= 1)
+        .await;
     t.row(
         "sweep_point_map",
         M::GET,
@@ -1353,24 +1373,6 @@ async fn every_documented_status_of_every_operation_is_what_the_router_answers()
         false,
         Payload::None,
         404,
-    )
-    .await;
-    t.row(
-        "sweep_pause",
-        M::POST,
-        &act(&w1p, "pause"),
-        true,
-        Payload::None,
-        409,
-    )
-    .await;
-    t.row(
-        "sweep_resume",
-        M::POST,
-        &act(&w1p, "resume"),
-        true,
-        Payload::None,
-        202,
     )
     .await;
     t.row(
