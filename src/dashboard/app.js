@@ -52,6 +52,11 @@ function setupKeyDialog() {
     const v = $("#key-input").value.trim();
     if (v) sessionStorage.setItem(KEY_SLOT, v);
     showKeyState();
+    // A new key: the 401s of the old one are no longer news.
+    if (v) {
+      for (const m of document.querySelectorAll(".msg.error")) if (m.textContent.includes("401")) say(m, "");
+      if ($("#alert").textContent.includes("401")) showAlert("");
+    }
     if (keyWaiter) keyWaiter(v || null);
     keyWaiter = null;
     restartStream();

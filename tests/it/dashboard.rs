@@ -339,6 +339,14 @@ async fn queue_a_sweep_watch_it_grow_cancel_a_job_and_see_a_bad_upload_refused()
         assert!(step_text.contains("step") && step_text.contains("θl"), "{step_text}");
         assert!(text(&c, "#running .eta").await.starts_with("ETA"));
         shot(&c, "laptop-sweep-running", LAPTOP.0).await;
+        // Pause from the page: the sweep stops after its point and says why; resume goes on.
+        click(&c, "#sweep-pause").await;
+        until(&c, 30, "the sweep pauses", "document.querySelector('#sweep-state').textContent.includes('paused')").await;
+        let why = text(&c, "#operator").await;
+        assert!(why.contains("Paused"), "{why}");
+        assert!(text(&c, "#running .eta").await.contains("paused"));
+        click(&c, "#sweep-resume").await;
+        until(&c, 30, "the sweep runs again", "document.querySelector('#sweep-state').textContent.includes('running')").await;
         let later = until(&c, 60, "the bar advances", &format!("Number({bar} && {bar}.getAttribute('aria-valuenow')) > {first} && Number({bar}.getAttribute('aria-valuenow'))")).await;
         assert!(later.as_f64().unwrap() > first);
         let p2 = until(&c, 60, "the curve grows", &format!("{pts} > {p1} && {pts}")).await.as_f64().unwrap();
@@ -417,6 +425,10 @@ async fn the_operator_is_asked_to_turn_the_sample_and_a_wrong_key_shows_401() {
         let prompt = prompt.as_str().unwrap().to_string();
         assert!(prompt.contains("turn the sample to 90°, then resume"), "{prompt}");
         assert!(text(&c, "#sweep-state").await.contains("paused"));
+        let eta = text(&c, "#running .eta").await;
+        assert!(eta.contains("waiting for the operator"), "{eta}");
+        let stale = text(&c, "#inst-msg").await;
+        assert!(!stale.contains("401"), "the old key's 401 is cleared: {stale}");
         shot(&c, "tablet-operator-prompt", TABLET.0).await;
         shot(&c, "laptop-operator-prompt", LAPTOP.0).await;
         let before = c.execute("return Number(document.querySelector('#sweep-chart').dataset.points)", vec![]).await.unwrap().as_u64().unwrap();
