@@ -4,9 +4,9 @@
 
 use super::QueueError;
 use super::state::{ExitStatus, JobState};
+use crate::store::db::Row;
 use crate::store::{StoreError, from_json};
 use serde::{Deserialize, Serialize};
-use sqlx::Row;
 
 /// Which worker runs a job.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -84,6 +84,10 @@ pub struct Job {
     pub created_at: i64,
     pub started_at: Option<i64>,
     pub finished_at: Option<i64>,
+    /// The process that claimed it last ([`super::Queue::holder`]).
+    pub worker_id: Option<String>,
+    /// While running: until when its worker holds it, ms since the epoch.
+    pub leased_until: Option<i64>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -109,7 +113,7 @@ pub enum JobOutcome {
     Interrupted,
 }
 
-pub(super) fn row_to_job(r: &sqlx::sqlite::SqliteRow) -> Result<Job, QueueError> {
+pub(super) fn row_to_job(r: &Row) -> Result<Job, QueueError> {
     let state: String = r.get("state");
     let lane: String = r.get("lane");
     let exit: Option<String> = r.get("exit_status");
@@ -145,10 +149,12 @@ pub(super) fn row_to_job(r: &sqlx::sqlite::SqliteRow) -> Result<Job, QueueError>
         created_at: r.get("created_at"),
         started_at: r.get("started_at"),
         finished_at: r.get("finished_at"),
+        worker_id: r.get("worker_id"),
+        leased_until: r.get("leased_until"),
     })
 }
 
-pub(super) fn row_to_history(r: &sqlx::sqlite::SqliteRow) -> HistoryEntry {
+pub(super) fn row_to_history(r: &Row) -> HistoryEntry {
     HistoryEntry {
         from_state: r
             .get::<Option<&str>, _>("from_state")

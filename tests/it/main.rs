@@ -12,3 +12,4 @@ mod motor;
 mod peer;
 mod physics;
 mod server;
+mod workers;
