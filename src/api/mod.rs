@@ -13,13 +13,16 @@
 //! beside them and convert from the domain types. [`server`] serves the running service.
 //!
 //! Routes under `/api/v1`: samples, AFM uploads, sweeps, predictions, calibrations, jobs,
-//! workers, instrument. Outside it: `/healthz`, `/metrics` (Prometheus text), `/api/docs`. Lists are
+//! workers, instrument, and the server-sent-events stream `/events` ([`events`]). Every GET
+//! under it carries an `ETag` and answers a matching `If-None-Match` with 304. Outside it: the
+//! dashboard at `/` ([`crate::dashboard`]), `/healthz`, `/metrics` (Prometheus text), `/api/docs`. Lists are
 //! paginated (`limit`, `before`; the response carries `next_before`); creations answer 201
 //! (202 when queued) with a `Location` header.
 
 pub mod afm;
 pub mod auth;
 pub mod error;
+pub mod events;
 pub mod extract;
 pub mod instrument;
 pub mod jobs;
@@ -73,6 +76,7 @@ pub(crate) fn created<T: Serialize>(location: String, body: T) -> Response {
         samples::samples_create, samples::samples_list, samples::sample_get, samples::sample_update, samples::sample_delete,
         afm::afm_upload, afm::afm_list, afm::afm_get,
         sweeps::sweeps_create, sweeps::sweeps_list, sweeps::sweep_get, sweeps::sweep_points,
+        sweeps::sweep_point_map,
         sweeps::sweep_pause, sweeps::sweep_resume, sweeps::sweep_cancel, sweeps::sweep_abort,
         predictions::predictions_create, predictions::predictions_list, predictions::prediction_get,
         predictions::prediction_compare, predictions::prediction_plot,
@@ -80,6 +84,7 @@ pub(crate) fn created<T: Serialize>(location: String, body: T) -> Response {
         jobs::jobs_list, jobs::job_get, jobs::job_cancel, jobs::job_reorder, jobs::workers_list,
         instrument::instrument_status, instrument::instrument_home, instrument::instrument_move, instrument::instrument_stop,
         instrument::instrument_ports,
+        events::events_stream,
         metrics::healthz, metrics::metrics,
     ),
     modifiers(&SecurityAddon),
@@ -176,6 +181,10 @@ pub fn router(state: AppState) -> Router {
         )
         .route("/sweeps/{id}", guard(get(sweeps::sweep_get)))
         .route("/sweeps/{id}/points", guard(get(sweeps::sweep_points)))
+        .route(
+            "/sweeps/{id}/points/{step}/map",
+            guard(get(sweeps::sweep_point_map)),
+        )
         .route("/sweeps/{id}/pause", guard(post(sweeps::sweep_pause)))
         .route("/sweeps/{id}/resume", guard(post(sweeps::sweep_resume)))
         .route("/sweeps/{id}/cancel", guard(post(sweeps::sweep_cancel)))
@@ -214,6 +223,10 @@ pub fn router(state: AppState) -> Router {
             "/instrument/ports",
             guard(get(instrument::instrument_ports)),
         )
+        // Polling fallback of the event stream: every read above answers with an ETag and
+        // 304 to a matching If-None-Match (the stream itself is not buffered).
+        .layer(axum::middleware::from_fn(events::conditional_get))
+        .route("/events", guard(get(events::events_stream)))
         .method_not_allowed_fallback(method_not_allowed);
     let ops = Router::new()
         .route("/metrics", guard(get(metrics::metrics)))
@@ -223,6 +236,7 @@ pub fn router(state: AppState) -> Router {
     let mut app = Router::new()
         .nest("/api/v1", v1)
         .merge(ops)
+        .merge(crate::dashboard::routes().layer(axum::middleware::from_fn(events::conditional_get)))
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(MAX_JSON_BODY))
         .layer(axum::middleware::from_fn_with_state(

@@ -8,7 +8,7 @@
 
 use super::compute::PredictionParams;
 use super::lifecycle::NewPrediction;
-use super::plot::{PlotFormat, PlotSpec, Series, render};
+use super::plot::{PlotFormat, PlotSpec, Scale, Series, render};
 use super::{Page, Paged, Result, Service, ServiceError};
 use crate::physics::microfacet::MicrofacetError;
 use crate::physics::{Interpolation, Method, PhysicsError, PredictRequest, material, microfacet};
@@ -451,6 +451,7 @@ impl Service {
         &self,
         id: i64,
         format: PlotFormat,
+        y_scale: Scale,
         sweep_id: Option<i64>,
         calibration_id: Option<i64>,
     ) -> Result<Vec<u8>> {
@@ -478,6 +479,17 @@ impl Service {
                 theta_l_deg: curves.theta_l_deg.clone(),
                 values: c.intensity.iter().map(|v| v * scale).collect(),
                 points: false,
+                // ± one standard error, when the prediction estimated one.
+                band: c.intensity_std.as_ref().map(|std| {
+                    let edge = |sign: f64| {
+                        c.intensity
+                            .iter()
+                            .zip(std)
+                            .map(|(v, e)| (v + sign * e) * scale)
+                            .collect()
+                    };
+                    (edge(-1.0), edge(1.0))
+                }),
             });
         }
         if let (Some(sw), true) = (sweep, in_counts) {
@@ -487,12 +499,16 @@ impl Service {
                 theta_l_deg: m.iter().map(|p| p.theta_l_deg).collect(),
                 values: m.iter().map(|p| p.flux).collect(),
                 points: true,
+                band: Some((
+                    m.iter().map(|p| p.flux - p.sigma).collect(),
+                    m.iter().map(|p| p.flux + p.sigma).collect(),
+                )),
             });
         }
         let y_label = if in_counts {
-            "counts/s".to_string()
+            "Φ (counts/s)".to_string()
         } else {
-            "flux Φ (um², G = 1)".to_string()
+            "flux Φ (µm², G = 1)".to_string()
         };
         let spec = PlotSpec {
             title: format!(
@@ -506,6 +522,7 @@ impl Service {
             ),
             y_label,
             series,
+            scale: y_scale,
         };
         tokio::task::spawn_blocking(move || render(&spec, format))
             .await

@@ -5,6 +5,7 @@ mod afm;
 mod aniso;
 mod camera;
 mod contract;
+mod dashboard;
 mod faults;
 mod microfacet;
 mod motor;
