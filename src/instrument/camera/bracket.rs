@@ -126,7 +126,7 @@ impl BracketPolicy {
                 self.initial
             ));
         }
-        if !(self.shutter_max_s <= MAX_EXPOSURE_S) {
+        if self.shutter_max_s > MAX_EXPOSURE_S {
             return Err(format!(
                 "shutter_max_s {} s is above the longest exposure taken, {MAX_EXPOSURE_S} s",
                 self.shutter_max_s
