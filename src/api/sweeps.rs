@@ -600,64 +600,60 @@ pub async fn sweep_point_map(
 }
 
 #[utoipa::path(post, path = "/api/v1/sweeps/{id}/pause", operation_id = "sweep_pause", tag = "sweeps", params(("id" = i64, Path)),
-    responses((status = 202, description = "the sweep pauses after the current point", body = SweepBody),
+    responses((status = 202, description = "the sweep pauses after the current point", body = SweepBody,
+                  headers(("Location" = String, description = "URL of the sweep"))),
               (status = 400, description = "id is not an integer", body = ErrorBody),
               (status = 401, description = "no or wrong API key", body = ErrorBody),
               (status = 404, description = "no such sweep", body = ErrorBody),
               (status = 409, description = "not running", body = ErrorBody)))]
-pub async fn sweep_pause(
-    State(s): State<AppState>,
-    Path(id): Path<i64>,
-) -> ApiResult<(StatusCode, Json<SweepBody>)> {
-    Ok((
-        StatusCode::ACCEPTED,
-        Json(s.service.sweep_pause(id).await?.into()),
-    ))
+pub async fn sweep_pause(State(s): State<AppState>, Path(id): Path<i64>) -> ApiResult<Response> {
+    let body: SweepBody = s.service.sweep_pause(id).await?.into();
+    Ok(sweep_accepted(id, body))
 }
 
 #[utoipa::path(post, path = "/api/v1/sweeps/{id}/resume", operation_id = "sweep_resume", tag = "sweeps", params(("id" = i64, Path)),
-    responses((status = 202, description = "a paused sweep continues; an interrupted one is queued and resumes after its last stored point", body = SweepBody),
+    responses((status = 202, description = "a paused sweep continues; an interrupted one is queued and resumes after its last stored point", body = SweepBody,
+                  headers(("Location" = String, description = "URL of the sweep"))),
               (status = 400, description = "id is not an integer", body = ErrorBody),
               (status = 401, description = "no or wrong API key", body = ErrorBody),
               (status = 404, description = "no such sweep", body = ErrorBody),
               (status = 409, description = "neither paused nor interrupted", body = ErrorBody)))]
-pub async fn sweep_resume(
-    State(s): State<AppState>,
-    Path(id): Path<i64>,
-) -> ApiResult<(StatusCode, Json<SweepBody>)> {
-    Ok((
-        StatusCode::ACCEPTED,
-        Json(s.service.sweep_resume(id).await?.into()),
-    ))
+pub async fn sweep_resume(State(s): State<AppState>, Path(id): Path<i64>) -> ApiResult<Response> {
+    let body: SweepBody = s.service.sweep_resume(id).await?.into();
+    Ok(sweep_accepted(id, body))
 }
 
 #[utoipa::path(post, path = "/api/v1/sweeps/{id}/cancel", operation_id = "sweep_cancel", tag = "sweeps", params(("id" = i64, Path)),
-    responses((status = 202, description = "aborted (queued or interrupted) or stopping after the motor is stopped (running)", body = SweepBody),
+    responses((status = 202, description = "aborted (queued or interrupted) or stopping after the motor is stopped (running)", body = SweepBody,
+                  headers(("Location" = String, description = "URL of the sweep"))),
               (status = 400, description = "id is not an integer", body = ErrorBody),
               (status = 401, description = "no or wrong API key", body = ErrorBody),
               (status = 404, description = "no such sweep", body = ErrorBody),
               (status = 409, description = "already finished", body = ErrorBody)))]
-pub async fn sweep_cancel(
-    State(s): State<AppState>,
-    Path(id): Path<i64>,
-) -> ApiResult<(StatusCode, Json<SweepBody>)> {
-    Ok((
-        StatusCode::ACCEPTED,
-        Json(s.service.sweep_cancel(id).await?.into()),
-    ))
+pub async fn sweep_cancel(State(s): State<AppState>, Path(id): Path<i64>) -> ApiResult<Response> {
+    let body: SweepBody = s.service.sweep_cancel(id).await?.into();
+    Ok(sweep_accepted(id, body))
 }
 
 /// Deprecated: the old name of [`sweep_cancel`], kept for existing lab scripts.
 #[utoipa::path(post, path = "/api/v1/sweeps/{id}/abort", operation_id = "sweep_abort", tag = "sweeps", params(("id" = i64, Path)),
-    responses((status = 202, description = "as POST /api/v1/sweeps/{id}/cancel", body = SweepBody),
+    responses((status = 202, description = "as POST /api/v1/sweeps/{id}/cancel", body = SweepBody,
+                  headers(("Location" = String, description = "URL of the sweep"))),
               (status = 400, description = "id is not an integer", body = ErrorBody),
               (status = 401, description = "no or wrong API key", body = ErrorBody),
               (status = 404, description = "no such sweep", body = ErrorBody),
               (status = 409, description = "already finished", body = ErrorBody)))]
 #[deprecated = "use POST /api/v1/sweeps/{id}/cancel"]
-pub async fn sweep_abort(
-    state: State<AppState>,
-    id: Path<i64>,
-) -> ApiResult<(StatusCode, Json<SweepBody>)> {
+pub async fn sweep_abort(state: State<AppState>, id: Path<i64>) -> ApiResult<Response> {
     sweep_cancel(state, id).await
+}
+
+/// 202 for a sweep action: the sweep as it is now, and where to follow it.
+fn sweep_accepted(id: i64, body: SweepBody) -> Response {
+    (
+        StatusCode::ACCEPTED,
+        [(header::LOCATION, format!("/api/v1/sweeps/{id}"))],
+        Json(body),
+    )
+        .into_response()
 }

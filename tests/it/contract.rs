@@ -288,8 +288,7 @@ async fn every_documented_status_of_every_operation_is_what_the_router_answers()
         .await
         .unwrap()
         .unwrap();
-    // Every 201 and 202 says where the new resource or job is, except the sweep actions,
-    // which answer the sweep at the URL the request named.
+    // Every 201 and 202 says where the new resource, job or acted-on sweep is.
     let mut located = BTreeSet::new();
     for item in doc["paths"].as_object().unwrap().values() {
         for (m, op) in item.as_object().unwrap() {
@@ -301,19 +300,15 @@ async fn every_documented_status_of_every_operation_is_what_the_router_answers()
                 let Some(r) = op["responses"].get(s) else {
                     continue;
                 };
-                if r["headers"].get("Location").is_some() {
-                    located.insert((id.to_string(), s.to_string()));
-                } else {
-                    assert!(
-                        ["sweep_pause", "sweep_resume", "sweep_cancel", "sweep_abort"]
-                            .contains(&id),
-                        "{id} {s} documents no Location"
-                    );
-                }
+                assert!(
+                    r["headers"].get("Location").is_some(),
+                    "{id} {s} documents no Location"
+                );
+                located.insert((id.to_string(), s.to_string()));
             }
         }
     }
-    assert_eq!(located.len(), 7, "{located:?}");
+    assert_eq!(located.len(), 11, "{located:?}");
     let mut t = Table {
         app: gonio::api::router(srv.state.clone()),
         seen: BTreeSet::new(),
