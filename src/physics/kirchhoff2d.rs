@@ -1068,7 +1068,8 @@ mod tests {
                 [a, b].map(|z| Heightfield::new("g", n, n, d, d, z).unwrap())
             })
             .collect();
-        let deg: Vec<f64> = (0..12).map(|i| -54.0 + 6.0 * i as f64).collect();
+        // 2° steps across the whole lobe, so its area and width can be read off the curve.
+        let deg: Vec<f64> = (0..36).map(|i| -56.0 + 2.0 * i as f64).collect();
         let req = request(&deg, &[0.0]);
         let opt = Kirchhoff2dOptions {
             window_um: Some(20.48),
@@ -1116,5 +1117,49 @@ mod tests {
         // The specular peak is where the series has it.
         let imax = |v: &[f64]| (0..v.len()).max_by(|&a, &b| v[a].total_cmp(&v[b])).unwrap();
         assert_eq!(imax(got), imax(&truth));
+        // Sum rule over the sweep: the lobe's area (trapezoid in θl) carries the energy the
+        // series gives it, within its standard error.
+        let area = |v: &[f64]| {
+            p.theta_l
+                .windows(2)
+                .zip(v.windows(2))
+                .map(|(t, y)| (t[1] - t[0]) * (y[0] + y[1]) / 2.0)
+                .sum::<f64>()
+        };
+        let area_ratio = area(got) / area(&truth);
+        // Width: the lobe's RMS angular width about its centroid (second moment in θl), an
+        // integral like the area, so it does not hang on one sample or the coherent spike.
+        let rms_width = |v: &[f64]| {
+            let a = area(v);
+            let moment = |f: &dyn Fn(f64) -> f64| {
+                p.theta_l
+                    .windows(2)
+                    .zip(v.windows(2))
+                    .map(|(t, y)| (t[1] - t[0]) * (f(t[0]) * y[0] + f(t[1]) * y[1]) / 2.0)
+                    .sum::<f64>()
+                    / a
+            };
+            let c = moment(&|t| t);
+            moment(&|t| (t - c) * (t - c)).sqrt()
+        };
+        let width_ratio = rms_width(got) / rms_width(&truth);
+        // The area's standard error if the per-angle errors were fully correlated (an upper
+        // bound): Σ std·Δθ over the area.
+        let area_se = area(std) / area(got);
+        eprintln!(
+            "lobe area ratio {area_ratio:.4} (standard error at most {area_se:.4}), RMS width ratio {width_ratio:.4} (series RMS width {:.2}°)",
+            rms_width(&truth).to_degrees()
+        );
+        // Within twice that bound: a lost or doubled factor, a wrong Jacobian or a missing
+        // coherent term moves the area by far more.
+        assert!(
+            (area_ratio - 1.0).abs() <= 2.0 * area_se,
+            "area ratio {area_ratio}, standard error at most {area_se}"
+        );
+        assert!(area_se < 0.04, "{area_se}");
+        assert!(
+            (width_ratio - 1.0).abs() <= 0.05,
+            "RMS width ratio {width_ratio}"
+        );
     }
 }
