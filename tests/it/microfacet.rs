@@ -167,6 +167,75 @@ fn one_radius_with_a_large_facet_approaches_the_geometric_optics_limit() {
 }
 
 #[test]
+fn bandlimited_inputs_without_smoothing_and_the_nonneg_fit_match_the_series() {
+    // Two settings the defaults do not exercise, on the middle surface of the common-scale
+    // test (g ≈ 32.6 at specular): κs = 0 (no smoothness term, Eq. 7.5 off) fitted to the
+    // MACF-bandlimited projections (§8.5.2), and the non-negative fit (§6.4.1). Each is scored
+    // against the windowed Beckmann series after its own least-squares scale.
+    let (sigma, t) = (0.25, 2.5);
+    let set = gaussian_set(sigma, t, 1024, 4096, 80.0, 22);
+    let scaled_nrmse = |got: &[f64], want: &[f64]| {
+        let peak = want.iter().cloned().fold(0.0, f64::max);
+        let (num, den) = got.iter().zip(want).fold((0.0, 0.0), |(n, d), (g, w)| {
+            (n + g * w / (peak * peak), d + g * g / (peak * peak))
+        });
+        let s = num / den;
+        let scaled: Vec<f64> = got.iter().map(|g| g * s).collect();
+        (nrmse(&scaled, want), s)
+    };
+
+    let bandlimited = Params {
+        kappa_s: Choice::Value(0.0),
+        bandlimited: true,
+        ..Params::default()
+    };
+    let p = predict(std::slice::from_ref(&set), &request(bandlimited)).unwrap();
+    let r = p.report.microfacet.as_ref().unwrap();
+    assert_eq!(r.inputs, "bandlimited");
+    assert_eq!(r.kappa_s.value, 0.0, "{:?}", r.kappa_s);
+    let want = gaussian_truth(&p, sigma, t, 80.0);
+    let (e, s) = scaled_nrmse(&p.curves[0].intensity, &want);
+    eprintln!(
+        "κs = 0, bandlimited: NRMSE {e:.4}, scale {s:.4}, condition number {:.2e}",
+        r.condition_number
+    );
+    assert!(r.condition_number.is_finite());
+    assert!(e <= 0.05, "κs = 0 bandlimited: NRMSE {e}");
+    assert!((s - 1.0).abs() <= 0.1, "κs = 0 bandlimited: scale {s}");
+
+    let nonneg = Params {
+        nonneg: true,
+        facet_distribution: true,
+        ..Params::default()
+    };
+    let p = predict(std::slice::from_ref(&set), &request(nonneg)).unwrap();
+    let r = p.report.microfacet.as_ref().unwrap();
+    assert!(
+        r.nonneg && r.solver.contains("lawson-hanson"),
+        "{}",
+        r.solver
+    );
+    assert_eq!(r.negative_coefficients, 0);
+    let facets = r
+        .facet_distribution
+        .as_ref()
+        .expect("facet distribution asked for");
+    assert!(
+        facets.iter().all(|f| f.coefficient >= 0.0),
+        "a negative facet coefficient"
+    );
+    // Every dictionary element is a non-negative PSD, so a non-negative model predicts no
+    // value below zero (up to rounding).
+    let top = p.curves[0].diffuse.iter().cloned().fold(0.0, f64::max);
+    assert!(p.curves[0].diffuse.iter().all(|&v| v >= -1e-12 * top));
+    let want = gaussian_truth(&p, sigma, t, 80.0);
+    let (e, s) = scaled_nrmse(&p.curves[0].intensity, &want);
+    eprintln!("nonneg: NRMSE {e:.4}, scale {s:.4}");
+    assert!(e <= 0.05, "nonneg: NRMSE {e}");
+    assert!((s - 1.0).abs() <= 0.1, "nonneg: scale {s}");
+}
+
+#[test]
 fn degenerate_inputs_are_errors_through_predict() {
     let one = gaussian_set(0.25, 1.5, 1, 1024, 20.0, 5);
     let err = predict(&[one], &request(Params::default())).unwrap_err();
