@@ -1728,3 +1728,133 @@ async fn every_documented_status_of_every_operation_is_what_the_router_answers()
     // under load can take longer than this test should; the stop itself is tested in server.rs.
     let _ = timeout(Duration::from_secs(60), srv.shutdown()).await;
 }
+
+/// Every paginated list of the document pages the same way: newest first, at most `limit`
+/// items, `next_before` the cursor of the next page and null on the last. Walking each list
+/// two items at a time by its `next_before` gives exactly the one-page list, in order, each
+/// item once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_list_walked_by_next_before_is_the_whole_list_once_in_order() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = test_config(dir.path());
+    let doc = gonio::api::openapi::document(&cfg);
+    let srv = timeout(Duration::from_secs(60), server::start(cfg))
+        .await
+        .unwrap()
+        .unwrap();
+    let app = gonio::api::router(srv.state.clone());
+    let mut samples = Vec::new();
+    for i in 0..5 {
+        let body = json!({"name": format!("page-{i}"), "material": "al"});
+        let r = send(
+            &app,
+            Method::POST,
+            "/api/v1/samples",
+            true,
+            Payload::Json(body),
+        )
+        .await;
+        assert_eq!(r.status, 201, "{}", r.body);
+        samples.push(r.body["id"].as_i64().unwrap());
+    }
+    let gsf = synthetic_gsf(5);
+    for _ in 0..3 {
+        let path = format!("/api/v1/samples/{}/afm", samples[0]);
+        let files = multipart(&[("a.gsf", &gsf)], &[("azimuth_deg", "0")]);
+        let r = send(&app, Method::POST, &path, true, files).await;
+        assert_eq!(r.status, 201, "{}", r.body);
+    }
+    for _ in 0..3 {
+        let body = json!({"sample_id": samples[0], "theta_l": {"from": -30, "to": -20, "step": 5}});
+        let r = send(
+            &app,
+            Method::POST,
+            "/api/v1/predictions",
+            true,
+            Payload::Json(body),
+        )
+        .await;
+        assert_eq!(r.status, 202, "{}", r.body);
+    }
+    let ids = |v: &Value| -> Vec<i64> {
+        v["items"]
+            .as_array()
+            .unwrap_or_else(|| panic!("no items: {v}"))
+            .iter()
+            .map(|i| i["id"].as_i64().unwrap())
+            .collect()
+    };
+    let mut walked = std::collections::BTreeMap::new();
+    for (template, item) in doc["paths"].as_object().unwrap() {
+        let Some(op) = item.get("get") else { continue };
+        let params = op["parameters"].as_array().cloned().unwrap_or_default();
+        // Lists newest first by an id cursor (`before` → `next_before`); the step-ordered
+        // sweep points page by `after` instead.
+        if !params.iter().any(|p| p["name"] == "before") {
+            continue;
+        }
+        let path = template.replace("{id}", &samples[0].to_string());
+        assert!(!path.contains('{'), "{template}: unknown path parameter");
+        let all = send(
+            &app,
+            Method::GET,
+            &format!("{path}?limit=500"),
+            true,
+            Payload::None,
+        )
+        .await;
+        assert_eq!(all.status, 200, "{path}: {}", all.body);
+        assert!(
+            all.body["next_before"].is_null(),
+            "{path}: one page holds all"
+        );
+        let want = ids(&all.body);
+        assert!(
+            want.windows(2).all(|w| w[0] > w[1]),
+            "{path}: not newest first: {want:?}"
+        );
+        let (mut got, mut before, mut pages) = (Vec::new(), None::<i64>, 0);
+        loop {
+            let q = before.map_or(String::new(), |b| format!("&before={b}"));
+            let r = send(
+                &app,
+                Method::GET,
+                &format!("{path}?limit=2{q}"),
+                true,
+                Payload::None,
+            )
+            .await;
+            assert_eq!(r.status, 200, "{path}: {}", r.body);
+            let page = ids(&r.body);
+            assert!(page.len() <= 2, "{path}: {} items for limit 2", page.len());
+            got.extend(page);
+            pages += 1;
+            assert!(pages <= want.len() + 1, "{path}: next_before never ends");
+            match r.body["next_before"].as_i64() {
+                Some(b) => before = Some(b),
+                None => break,
+            }
+        }
+        assert_eq!(got, want, "{path}: walked by next_before");
+        walked.insert(op["operationId"].as_str().unwrap().to_string(), want.len());
+    }
+    // The test walked real pages: every list the service has, three of them several pages long.
+    for op in [
+        "samples_list",
+        "afm_list",
+        "predictions_list",
+        "jobs_list",
+        "sweeps_list",
+        "calibrations_list",
+    ] {
+        assert!(walked.contains_key(op), "{op} is not paginated: {walked:?}");
+    }
+    for (op, n) in [
+        ("samples_list", 5),
+        ("afm_list", 3),
+        ("predictions_list", 3),
+    ] {
+        assert_eq!(walked[op], n, "{walked:?}");
+    }
+    assert!(walked["jobs_list"] >= 3, "{walked:?}");
+}
