@@ -24,6 +24,7 @@ mod accuracy_plot;
 pub mod client;
 mod kirchhoff2d;
 pub mod load;
+mod validate;
 mod workers;
 
 use super::predict::{InputSpec, load, parse_sweep};
@@ -61,6 +62,9 @@ pub enum BenchWhat {
     /// Prediction throughput with 1 and 2 `gonio worker`s on PostgreSQL against the SQLite
     /// single process, and claim latency under concurrent claimers (needs a PostgreSQL server).
     Workers(workers::WorkersBench),
+    /// The 1D routes from simulated AFM scans against the 2D Kirchhoff route on the same maps
+    /// (Gaussian, exponential, anisotropic and leafing-flake surfaces).
+    Validate(validate::ValidateBench),
 }
 
 #[derive(Debug, Args)]
@@ -105,6 +109,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
         BenchWhat::Kirchhoff2d(b) => kirchhoff2d::run(b),
         BenchWhat::Load(b) => load::run(b),
         BenchWhat::Workers(b) => workers::run(b),
+        BenchWhat::Validate(b) => validate::run(b),
     }
 }
 
