@@ -21,6 +21,7 @@
 
 pub mod afm;
 pub mod auth;
+pub mod brdf;
 pub mod error;
 pub mod events;
 pub mod extract;

@@ -134,6 +134,8 @@ fn shapes(doc: &mut Value) {
         .collect();
     names.push(Value::Null);
     schemas["PredictionCreate"]["properties"]["material"]["enum"] = Value::Array(names);
+    // The BRDF request object: axis forms and item ranges, hand-written with its type.
+    schemas["PredictionCreate"]["properties"]["brdf"] = super::brdf::request_schema();
     // Angle items: a prediction's inside the open (-90, 90), a plan's in [-90, 90]; exposures
     // positive.
     schemas["PredictionCreate"]["properties"]["theta_l_deg"]["items"] =

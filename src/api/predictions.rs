@@ -1,5 +1,6 @@
-//! `/api/v1/predictions`: create (a compute job), list, get as JSON or CSV, compare with a
-//! sweep in measured units, plot. And `/api/v1/calibrations`: fix G from a reference sample.
+//! `/api/v1/predictions`: create (a compute job; θl curves, or with `brdf` a full BRDF, see
+//! [`super::brdf`]), list, get as JSON, CSV or (a BRDF's table) `.npy`, compare with a sweep
+//! in measured units, plot. And `/api/v1/calibrations`: fix G from a reference sample.
 //!
 //! The physics options are one nested object, [`PhysicsOptions`] (the service's type, used as
 //! it is): add a physics knob there, not here.
@@ -73,6 +74,10 @@ pub struct PredictionCreate {
     pub batch_ids: Option<Vec<i64>>,
     #[serde(default)]
     pub priority: i64,
+    /// A full BRDF for arbitrary light and view directions instead of θl curves (the
+    /// schema, completed by the document, states its forms and limits).
+    #[schema(value_type = Option<Object>)]
+    pub brdf: Option<super::brdf::BrdfCreate>,
 }
 
 const _: () = assert!(MAX_ANGLES == 10_000 && MAX_AZIMUTHS == 64);
@@ -227,7 +232,12 @@ pub struct PredictionBody {
     pub params: serde_json::Value,
     pub batch_ids: Vec<i64>,
     pub state: PredictionStateBody,
+    /// The θl curves (null for a BRDF and until done).
     pub result: Option<CurvesBody>,
+    /// A BRDF prediction's table layout (and its values in the GET of one done prediction);
+    /// absent for θl curves.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub brdf: Option<super::brdf::BrdfBody>,
     /// The physics report (bandlimits, plateaus, phase sampling, warnings, timings).
     #[schema(value_type = Option<Object>)]
     pub report: Option<serde_json::Value>,
@@ -238,6 +248,7 @@ pub struct PredictionBody {
 
 impl From<PredictionRow> for PredictionBody {
     fn from(p: PredictionRow) -> Self {
+        let brdf = super::brdf::BrdfBody::of_params(&p.params);
         PredictionBody {
             id: p.id,
             sample_id: p.sample_id,
@@ -249,7 +260,8 @@ impl From<PredictionRow> for PredictionBody {
                 PredictionState::Done => PredictionStateBody::Done,
                 PredictionState::Failed => PredictionStateBody::Failed,
             },
-            result: p.result.map(Into::into),
+            result: p.result.filter(|_| brdf.is_none()).map(Into::into),
+            brdf,
             report: p.report,
             error: p.error,
             created_at: p.created_at,
@@ -276,9 +288,9 @@ pub struct PredictionPage {
               (status = 400, description = "unreadable body", body = ErrorBody),
               (status = 401, description = "no or wrong API key", body = ErrorBody),
               (status = 404, description = "no such sample", body = ErrorBody),
-              (status = 409, description = "fields each valid but not usable together or with what is stored: the sample has no (such) AFM batches, its material is not in the optics table (give `material` or `index`), the material is not tabulated at the wavelength, both `index` and `material`, both `theta_l_deg` and `theta_l`", body = ErrorBody),
+              (status = 409, description = "fields each valid but not usable together or with what is stored: the sample has no (such) AFM batches, its material is not in the optics table (give `material` or `index`), the material is not tabulated at the wavelength, both `index` and `material`, both `theta_l_deg` and `theta_l`; with `brdf`: both `directions` and `grid`, both `wavelength_um` and `brdf.wavelengths_um`, a θl-curve field (theta_v_deg, theta_l_deg, theta_l, azimuths_deg), physics.accuracy, or a method other than macf", body = ErrorBody),
               (status = 413, description = "body too large", body = ErrorBody),
-              (status = 422, description = "a field outside what its schema states (named)", body = ErrorBody)))]
+              (status = 422, description = "a field outside what its schema states (named), or a BRDF table above 4000000 values (pairs × channels; names brdf.grid or brdf.directions)", body = ErrorBody)))]
 pub async fn predictions_create(
     State(s): State<AppState>,
     Json(b): Json<PredictionCreate>,
@@ -300,6 +312,7 @@ pub async fn predictions_create(
         azimuths_deg: b.azimuths_deg,
         batch_ids: b.batch_ids,
         priority: b.priority,
+        brdf: b.brdf.map(Into::into),
     };
     let (prediction, job) = s.service.prediction_create(input).await?;
     let mut r = created(
@@ -343,12 +356,14 @@ pub async fn predictions_list(
 pub enum DataFormat {
     Json,
     Csv,
+    Npy,
 }
 
 #[derive(Debug, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
 pub struct GetFormat {
-    /// json (default) or csv; `Accept: text/csv` also selects CSV.
+    /// json (default), csv, or npy (a BRDF's table); `Accept: text/csv` also selects CSV,
+    /// `Accept: application/x-npy` the table.
     #[param(inline)]
     pub format: Option<DataFormat>,
     /// CSV with diffuse and coherent columns.
@@ -357,28 +372,42 @@ pub struct GetFormat {
 }
 
 #[utoipa::path(get, path = "/api/v1/predictions/{id}", operation_id = "prediction_get", tag = "predictions", params(("id" = i64, Path), GetFormat),
-    responses((status = 200, description = "the prediction (JSON) or its curves (CSV)",
-                  content((PredictionBody = "application/json"), (String = "text/csv"))),
+    responses((status = 200, description = "the prediction (JSON; a BRDF's values in `brdf.values`), its curves or BRDF rows (CSV), or a BRDF's table (.npy: NumPy format 1.0, little-endian float64, C order, shape `brdf.npy_shape` = [θl, φl, θv, φv, channel] for a grid or [pair, channel] for directions, total BRDF in sr⁻¹, as `gonio brdf --npy` writes it)",
+                  content((PredictionBody = "application/json"), (String = "text/csv"), (String = "application/x-npy"))),
               (status = 400, description = "unreadable id or query", body = ErrorBody),
               (status = 401, description = "no or wrong API key", body = ErrorBody),
               (status = 404, description = "no such prediction", body = ErrorBody),
-              (status = 409, description = "CSV asked for before the prediction is done", body = ErrorBody)))]
+              (status = 409, description = "CSV or table asked for before the prediction is done, or a table of a θl-curve prediction", body = ErrorBody)))]
 pub async fn prediction_get(
     State(s): State<AppState>,
     Path(id): Path<i64>,
     Query(f): Query<GetFormat>,
     headers: HeaderMap,
 ) -> ApiResult<Response> {
-    let wants_csv = match f.format {
-        Some(DataFormat::Csv) => true,
-        Some(DataFormat::Json) => false,
-        None => headers
-            .get(header::ACCEPT)
-            .and_then(|v| v.to_str().ok())
-            .is_some_and(|a| a.contains("text/csv")),
-    };
-    if !wants_csv {
-        return Ok(Json(PredictionBody::from(s.service.prediction_get(id).await?)).into_response());
+    let accept = headers
+        .get(header::ACCEPT)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("");
+    let format = f.format.unwrap_or(if accept.contains("text/csv") {
+        DataFormat::Csv
+    } else if accept.contains("application/x-npy") {
+        DataFormat::Npy
+    } else {
+        DataFormat::Json
+    });
+    match format {
+        DataFormat::Json => {
+            let mut body = PredictionBody::from(s.service.prediction_get(id).await?);
+            if let Some(b) = &mut body.brdf {
+                b.values = s.service.prediction_brdf_values(id).await?;
+            }
+            return Ok(Json(body).into_response());
+        }
+        DataFormat::Npy => {
+            let npy = s.service.prediction_npy(id).await?;
+            return Ok(([(header::CONTENT_TYPE, "application/x-npy")], npy).into_response());
+        }
+        DataFormat::Csv => {}
     }
     let kind = if f.components {
         CsvKind::Components

@@ -2,7 +2,8 @@
 //! view directions, per wavelength or RGB channel.
 //!
 //! Flow: parse the direction grid (`--theta-l --phi-l --theta-v --phi-v`, each FROM:TO:STEP, a
-//! comma list or one value; their Cartesian product) or a `--directions` CSV, and the channels
+//! comma list or one value; their Cartesian product) or a `--directions` CSV (the grammar,
+//! grid and layout are `service::brdf`'s, which the API's `brdf` request shares), and the channels
 //! → refuse a table beyond [`brdf::MAX_VALUES`] before reading anything → read the inputs as
 //! `gonio predict` does (`FILE[@AZIMUTH_DEG[:BATCH]]`, one tilt per batch) →
 //! [`brdf::brdf`] → CSV on stdout or `--out`, the renderer table on `--npy`, JSON report on
@@ -16,11 +17,11 @@
 //! with a dozen lines of loader, read exactly.
 
 use super::predict::{InputSpec, InterpolationArg, load, parse_input, selector};
-use crate::physics::brdf::{self, BrdfRequest, Channel, FresnelAngle, Pair};
+use crate::physics::brdf::{self, Channel, FresnelAngle};
 use crate::physics::material;
-use anyhow::{Context, bail, ensure};
+use crate::service::brdf::{self as spec, Grid, Layout, parse_angles, parse_directions};
+use anyhow::{Context, ensure};
 use clap::{Args, ValueEnum};
-use num_complex::Complex64;
 use serde::Serialize;
 use std::io::Write;
 use std::path::PathBuf;
@@ -91,97 +92,6 @@ pub struct BrdfArgs {
     pub files: Vec<String>,
 }
 
-/// Angles in degrees from `FROM:TO:STEP` (inclusive), `A,B,C` or one value; `flag` names the
-/// option in errors. At most `limit` values.
-pub fn parse_angles(flag: &str, text: &str, limit: usize) -> anyhow::Result<Vec<f64>> {
-    let num = |s: &str| -> anyhow::Result<f64> {
-        let v: f64 = s
-            .trim()
-            .parse()
-            .with_context(|| format!("{flag} {text:?}: {s:?} is not a number of degrees"))?;
-        ensure!(v.is_finite(), "{flag} {text:?}: {s} is not finite");
-        Ok(v)
-    };
-    if text.contains(',') {
-        let v: Vec<f64> = text.split(',').map(num).collect::<anyhow::Result<_>>()?;
-        ensure!(
-            v.len() <= limit,
-            "{flag}: {} values, at most {limit}",
-            v.len()
-        );
-        return Ok(v);
-    }
-    let parts: Vec<&str> = text.split(':').collect();
-    match parts.as_slice() {
-        [one] => Ok(vec![num(one)?]),
-        [from, to, step] => {
-            let (from, to, step) = (num(from)?, num(to)?, num(step)?);
-            if step == 0.0 || (to - from) * step < 0.0 {
-                bail!("{flag} {text:?}: step {step} does not lead from {from} to {to}");
-            }
-            let n = ((to - from) / step + 1e-9).floor() + 1.0;
-            ensure!(
-                n <= limit as f64,
-                "{flag} {text:?}: {n} values, at most {limit}"
-            );
-            Ok((0..n as usize).map(|i| from + i as f64 * step).collect())
-        }
-        _ => bail!("{flag} {text:?}: expected FROM:TO:STEP, a comma list or one angle in degrees"),
-    }
-}
-
-/// Rows `theta_l_deg,phi_l_deg,theta_v_deg,phi_v_deg` (degrees) of a directions file; a first
-/// line that does not parse as numbers is a header.
-pub fn parse_directions(name: &str, text: &str) -> anyhow::Result<Vec<[f64; 4]>> {
-    let mut rows = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
-        let parsed: Result<Vec<f64>, _> = fields.iter().map(|f| f.parse::<f64>()).collect();
-        match parsed {
-            Err(_) if i == 0 => continue,
-            Err(_) => bail!("{name}, line {}: {line:?} is not four numbers", i + 1),
-            Ok(v) => {
-                ensure!(
-                    v.len() == 4,
-                    "{name}, line {}: {} fields, expected theta_l_deg,phi_l_deg,theta_v_deg,phi_v_deg",
-                    i + 1,
-                    v.len()
-                );
-                ensure!(
-                    v.iter().all(|x| x.is_finite()),
-                    "{name}, line {}: non-finite angle",
-                    i + 1
-                );
-                ensure!(
-                    rows.len() < brdf::MAX_VALUES,
-                    "{name}: more than {} directions",
-                    brdf::MAX_VALUES
-                );
-                rows.push([v[0], v[1], v[2], v[3]]);
-            }
-        }
-    }
-    ensure!(!rows.is_empty(), "{name}: no directions");
-    Ok(rows)
-}
-
-/// The grid as the report states it (degrees), or the directions file.
-#[derive(Debug, Serialize)]
-struct Layout {
-    /// Shape of the `.npy` array; the last axis is the channel.
-    npy_shape: Vec<usize>,
-    npy_axes: Vec<&'static str>,
-    theta_l_deg: Option<Vec<f64>>,
-    phi_l_deg: Option<Vec<f64>>,
-    theta_v_deg: Option<Vec<f64>>,
-    phi_v_deg: Option<Vec<f64>>,
-    directions_file: Option<String>,
-}
-
 #[derive(Debug, Serialize)]
 struct CliReport<'a> {
     files: Vec<String>,
@@ -221,31 +131,17 @@ fn channels(args: &BrdfArgs) -> anyhow::Result<Vec<Channel>> {
         .map(material::parse_index)
         .transpose()?;
     let mat = match (&args.material, fixed) {
-        (_, Some(_)) => None,
-        (Some(name), None) => Some(material::lookup(name).with_context(|| {
+        (Some(name), None) => material::lookup(name).with_context(|| {
             let known: Vec<&str> = material::all().iter().map(|m| m.name).collect();
             format!(
                 "--material {name:?} is not known (known: {}); give --index n+κi",
                 known.join(", ")
             )
-        })?),
-        (None, None) => Some(material::lookup("al").expect("aluminium is built in")),
+        })?,
+        // A fixed index does not read the material; aluminium is the default one.
+        _ => material::lookup("al").expect("aluminium is built in"),
     };
-    waves
-        .into_iter()
-        .map(|(label, wavelength)| {
-            let index: Complex64 = match (fixed, mat) {
-                (Some(m), _) => m,
-                (None, Some(m)) => m.index_at(wavelength)?,
-                (None, None) => unreachable!("an index or a material is always chosen"),
-            };
-            Ok(Channel {
-                label,
-                wavelength,
-                index,
-            })
-        })
-        .collect()
+    Ok(spec::channels(waves, fixed, mat)?)
 }
 
 pub fn run(args: BrdfArgs) -> anyhow::Result<ExitCode> {
@@ -262,75 +158,32 @@ pub fn run(args: BrdfArgs) -> anyhow::Result<ExitCode> {
             let name = path.display().to_string();
             let text = std::fs::read_to_string(path).with_context(|| format!("reading {name}"))?;
             let rows = parse_directions(&name, &text)?;
-            let layout = Layout {
-                npy_shape: vec![rows.len(), channels.len()],
-                npy_axes: vec!["pair", "channel"],
-                theta_l_deg: None,
-                phi_l_deg: None,
-                theta_v_deg: None,
-                phi_v_deg: None,
-                directions_file: Some(name),
-            };
+            let layout = Layout::of_directions(rows.len(), channels.len(), Some(name));
             (rows, layout)
         }
         None => {
-            let tl = parse_angles("--theta-l", &args.theta_l, limit)?;
-            let pl = parse_angles("--phi-l", &args.phi_l, limit)?;
-            let tv = parse_angles("--theta-v", &args.theta_v, limit)?;
-            let pv = parse_angles("--phi-v", &args.phi_v, limit)?;
-            let pairs = [tl.len(), pl.len(), tv.len(), pv.len()]
-                .iter()
-                .try_fold(1usize, |a, &b| a.checked_mul(b))
-                .unwrap_or(usize::MAX);
-            let values = pairs.saturating_mul(channels.len());
-            ensure!(
-                values <= limit,
-                "BRDF grid too large: {} × {} × {} × {} directions × {} channel(s) = {values} values, at most {limit}; use coarser steps or fewer channels",
-                tl.len(),
-                pl.len(),
-                tv.len(),
-                pv.len(),
-                channels.len()
-            );
-            let mut rows = Vec::with_capacity(pairs);
-            for &a in &tl {
-                for &b in &pl {
-                    for &c in &tv {
-                        for &d in &pv {
-                            rows.push([a, b, c, d]);
-                        }
-                    }
-                }
-            }
-            let layout = Layout {
-                npy_shape: vec![tl.len(), pl.len(), tv.len(), pv.len(), channels.len()],
-                npy_axes: vec!["theta_l", "phi_l", "theta_v", "phi_v", "channel"],
-                theta_l_deg: Some(tl),
-                phi_l_deg: Some(pl),
-                theta_v_deg: Some(tv),
-                phi_v_deg: Some(pv),
-                directions_file: None,
+            let grid = Grid {
+                theta_l: parse_angles("--theta-l", &args.theta_l, limit)?,
+                phi_l: parse_angles("--phi-l", &args.phi_l, limit)?,
+                theta_v: parse_angles("--theta-v", &args.theta_v, limit)?,
+                phi_v: parse_angles("--phi-v", &args.phi_v, limit)?,
             };
-            (rows, layout)
+            grid.check_size("grid", channels.len(), limit)?;
+            (
+                spec::grid_rows(&grid),
+                Layout::of_grid(&grid, channels.len()),
+            )
         }
     };
-    let req = BrdfRequest {
-        pairs: rows
-            .iter()
-            .map(|r| Pair {
-                theta_l: r[0].to_radians(),
-                phi_l: r[1].to_radians(),
-                theta_v: r[2].to_radians(),
-                phi_v: r[3].to_radians(),
-            })
-            .collect(),
+    let req = spec::request(
+        &rows,
         channels,
-        interpolation: args.interpolation.into(),
-        fresnel: match args.fresnel {
+        args.interpolation.into(),
+        match args.fresnel {
             FresnelArg::Half => FresnelAngle::Half,
             FresnelArg::MeanNormal => FresnelAngle::MeanNormal,
         },
-    };
+    );
     // Every angle and channel checked before the files are read.
     brdf::validate_request(&req)?;
 
@@ -405,53 +258,4 @@ pub fn run(args: BrdfArgs) -> anyhow::Result<ExitCode> {
         std::fs::write(path, json + "\n").with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(ExitCode::SUCCESS)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn angles_are_ranges_lists_or_one_value() {
-        assert_eq!(parse_angles("--phi-v", "0:350:10", 1000).unwrap().len(), 36);
-        assert_eq!(
-            parse_angles("--phi-v", "10, 20,45", 1000).unwrap(),
-            vec![10.0, 20.0, 45.0]
-        );
-        assert_eq!(parse_angles("--theta-l", "-30", 1000).unwrap(), vec![-30.0]);
-        let e = parse_angles("--theta-v", "0:80", 1000)
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("--theta-v") && e.contains("FROM:TO:STEP"), "{e}");
-        assert!(parse_angles("--phi-l", "0:10:-1", 1000).is_err());
-        assert!(
-            parse_angles("--phi-l", "0:1e9:1e-3", 1000)
-                .unwrap_err()
-                .to_string()
-                .contains("at most")
-        );
-        assert!(parse_angles("--phi-l", "nan", 1000).is_err());
-    }
-
-    #[test]
-    fn direction_files_name_the_bad_line() {
-        let rows = parse_directions(
-            "d.csv",
-            "theta_l_deg,phi_l_deg,theta_v_deg,phi_v_deg\n10,0,20,180\n# c\n30,5,40,90\n",
-        )
-        .unwrap();
-        assert_eq!(
-            rows,
-            vec![[10.0, 0.0, 20.0, 180.0], [30.0, 5.0, 40.0, 90.0]]
-        );
-        let e = parse_directions("d.csv", "10,0,20,180\n10,0,x,1\n")
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("d.csv, line 2"), "{e}");
-        let e = parse_directions("d.csv", "10,0,20\n")
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("3 fields"), "{e}");
-        assert!(parse_directions("d.csv", "a,b,c,d\n").is_err());
-    }
 }

@@ -1,5 +1,6 @@
 //! Compute jobs: predictions. [`run`] loads the stored profile sets, builds the physics request
-//! from the stored [`PredictionParams`] and runs `physics::predict` inside the service's own
+//! from the stored [`PredictionParams`] and runs `physics::predict` (or, for a BRDF request,
+//! `physics::brdf` through [`super::brdf::compute`]) inside the service's own
 //! [`ComputePool`] (entered from a blocking thread, never from the async runtime's threads);
 //! the result is stored by `lifecycle::finish` in the same transaction that ends the job.
 //!
@@ -13,6 +14,7 @@
 //! (set, hz) spectrum and each evaluated angle is one rayon task, so no stage holds a core for
 //! longer than one task, and the kernel preempts a low-priority task when an HTTP thread wakes.
 
+use super::brdf::BrdfParams;
 use super::lifecycle::PredictionResult;
 use super::predictions::PhysicsOptions;
 use crate::physics::{self, PredictRequest, Prediction};
@@ -127,6 +129,11 @@ pub struct PredictionParams {
     /// Where the index came from, when looked up by material name.
     pub material: Option<String>,
     pub azimuths_deg: Vec<f64>,
+    /// A BRDF for arbitrary directions instead of θl curves (then `theta_l_deg` and
+    /// `azimuths_deg` are empty and `theta_v_deg` is unused); absent in curve predictions and
+    /// in rows stored before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub brdf: Option<BrdfParams>,
 }
 
 impl PredictionParams {
@@ -179,11 +186,35 @@ async fn compute(
         .afm_profile_sets(&row.batch_ids)
         .await
         .map_err(internal)?;
-    let labels: Vec<String> = params.azimuths_deg.iter().map(|a| format!("{a}")).collect();
-    let req = params.request();
     // CPU-heavy and synchronous: a blocking thread enters the compute pool, so the API's
     // threads keep answering.
     let pool = pool.clone();
+    if let Some(b) = params.brdf.clone() {
+        let interpolation = params.physics.interpolation;
+        let out = tokio::task::spawn_blocking(move || {
+            pool.install(|| super::brdf::compute(&sets, &b, interpolation))
+        })
+        .await
+        .map_err(|e| (format!("BRDF worker panicked: {e}"), false))?
+        .map_err(|e| (e.to_string(), false))?;
+        // The table first, outside the finishing transaction (it is read only once the
+        // prediction is done, and a rerun replaces it).
+        store
+            .prediction_npy_put(id, &out.npy)
+            .await
+            .map_err(internal)?;
+        return Ok(PredictionResult {
+            curves: PredictedCurves {
+                theta_l_deg: Vec::new(),
+                curves: Vec::new(),
+            },
+            report: out.report,
+            csv: out.csv,
+            csv_components: out.csv_components,
+        });
+    }
+    let labels: Vec<String> = params.azimuths_deg.iter().map(|a| format!("{a}")).collect();
+    let req = params.request();
     tokio::task::spawn_blocking(move || -> Result<PredictionResult, String> {
         pool.install(|| predict_and_write(&sets, &req, &labels))
     })

@@ -18,6 +18,7 @@
 //! sweep running, one transaction) → `sweep::executor` measures, reporting each point and any
 //! pause to this layer's recorder → the outcome finishes the job and the sweep together.
 
+pub mod brdf;
 pub mod compute;
 pub mod events;
 pub mod instrument;

@@ -6,6 +6,7 @@
 //! it is and the stored [`PredictionParams`](super::compute::PredictionParams) flattens in: a
 //! new physics knob is a field there plus one line in [`PhysicsOptions::apply`].
 
+use super::brdf::{BrdfInput, BrdfParams, ChannelParams};
 use super::compute::PredictionParams;
 use super::lifecycle::NewPrediction;
 use super::plot::{PlotFormat, PlotSpec, Scale, Series, render};
@@ -120,6 +121,68 @@ pub struct PredictionInput {
     /// Default: all of the sample's batches.
     pub batch_ids: Option<Vec<i64>>,
     pub priority: i64,
+    /// A BRDF for arbitrary directions instead of θl curves.
+    pub brdf: Option<BrdfInput>,
+}
+
+/// Where a request's complex index comes from: fixed, or a material's table.
+enum IndexSource {
+    Fixed(num_complex::Complex64),
+    /// A material of the optics table (the request's or the sample's).
+    Material(&'static material::Material),
+}
+
+/// The request's `index` or `material` (default: the sample's material).
+fn index_source(
+    sample: &Sample,
+    index: &Option<String>,
+    material_name: &Option<String>,
+) -> Result<IndexSource> {
+    match (index, material_name) {
+        (Some(_), Some(_)) => Err(ServiceError::Conflict(
+            "index: give index or material, not both".into(),
+        )),
+        (Some(text), None) => Ok(IndexSource::Fixed(
+            material::parse_index(text)
+                .map_err(|e| ServiceError::invalid("index", e.to_string()))?,
+        )),
+        (None, m) => {
+            let name = m.clone().unwrap_or_else(|| sample.material.clone());
+            material::lookup(&name)
+                .map(IndexSource::Material)
+                .ok_or_else(|| {
+                    let known: Vec<&str> = material::all().iter().map(|m| m.name).collect();
+                    let msg = format!(
+                        "unknown material {name:?}; known: {}; or give `index` as n+κi",
+                        known.join(", ")
+                    );
+                    // The request's own name is a bad value; the sample's (free text) is what is
+                    // stored, which the request is fine to meet with a `material` or `index`.
+                    match m {
+                        Some(_) => ServiceError::invalid("material", msg),
+                        None => ServiceError::Conflict(format!(
+                            "material: sample {}'s material: {msg}",
+                            sample.id
+                        )),
+                    }
+                })
+        }
+    }
+}
+
+impl IndexSource {
+    /// The index at `wavelength_um`, and the material's name when it came from one.
+    fn at(&self, wavelength_um: f64) -> Result<(num_complex::Complex64, Option<String>)> {
+        match self {
+            IndexSource::Fixed(m) => Ok((*m, None)),
+            // The material and wavelength are each valid; together they may not be.
+            IndexSource::Material(mat) => Ok((
+                mat.index_at(wavelength_um)
+                    .map_err(|e| ServiceError::Conflict(format!("wavelength_um: {e}")))?,
+                Some(mat.name.to_string()),
+            )),
+        }
+    }
 }
 
 /// A prediction in measured units next to a sweep.
@@ -170,8 +233,11 @@ fn paired(p: &PredictionRow, points: &[SweepPoint]) -> compare::Paired {
 
 impl Service {
     /// Validates and queues a prediction (prediction and job in one transaction).
-    pub async fn prediction_create(&self, b: PredictionInput) -> Result<(PredictionRow, Job)> {
+    pub async fn prediction_create(&self, mut b: PredictionInput) -> Result<(PredictionRow, Job)> {
         let sample = self.store.sample_get(b.sample_id).await?;
+        if let Some(brdf_in) = b.brdf.take() {
+            return self.brdf_prediction_create(sample, b, brdf_in).await;
+        }
         let theta_v_deg = b.theta_v_deg.unwrap_or(self.config.sweep.theta_v_deg);
         if !(theta_v_deg.is_finite() && theta_v_deg.abs() < 90.0) {
             return Err(ServiceError::invalid(
@@ -211,43 +277,8 @@ impl Service {
                 format!("{wavelength_um} must be positive"),
             ));
         }
-        let (index, material_name) = match (&b.index, &b.material) {
-            (Some(_), Some(_)) => {
-                return Err(ServiceError::Conflict(
-                    "index: give index or material, not both".into(),
-                ));
-            }
-            (Some(text), None) => (
-                material::parse_index(text)
-                    .map_err(|e| ServiceError::invalid("index", e.to_string()))?,
-                None,
-            ),
-            (None, m) => {
-                let name = m.clone().unwrap_or_else(|| sample.material.clone());
-                let mat = material::lookup(&name).ok_or_else(|| {
-                    let known: Vec<&str> = material::all().iter().map(|m| m.name).collect();
-                    let msg = format!(
-                        "unknown material {name:?}; known: {}; or give `index` as n+κi",
-                        known.join(", ")
-                    );
-                    // The request's own name is a bad value; the sample's (free text) is what is
-                    // stored, which the request is fine to meet with a `material` or `index`.
-                    match m {
-                        Some(_) => ServiceError::invalid("material", msg),
-                        None => ServiceError::Conflict(format!(
-                            "material: sample {}'s material: {msg}",
-                            sample.id
-                        )),
-                    }
-                })?;
-                (
-                    // The material and wavelength are each valid; together they may not be.
-                    mat.index_at(wavelength_um)
-                        .map_err(|e| ServiceError::Conflict(format!("wavelength_um: {e}")))?,
-                    Some(mat.name.to_string()),
-                )
-            }
-        };
+        let (index, material_name) =
+            index_source(&sample, &b.index, &b.material)?.at(wavelength_um)?;
         if let Some(p) = &b.physics.microfacet {
             if b.physics.method != Method::Microfacet {
                 // Valid alone, not with this method: the documented 409.
@@ -281,8 +312,57 @@ impl Service {
                 format!("give 1 to {MAX_AZIMUTHS} finite angles"),
             ));
         }
+        let batch_ids = self.batches_for(&sample, b.batch_ids).await?;
+        let params = PredictionParams {
+            physics: b.physics,
+            theta_v_deg,
+            theta_l_deg,
+            wavelength_um,
+            index: [index.re, index.im],
+            material: material_name,
+            azimuths_deg,
+            brdf: None,
+        };
+        self.queue_prediction(sample.id, params, &batch_ids, b.priority)
+            .await
+    }
+
+    /// Stores `params` as a pending prediction with its compute job (one transaction).
+    async fn queue_prediction(
+        &self,
+        sample_id: i64,
+        params: PredictionParams,
+        batch_ids: &[i64],
+        priority: i64,
+    ) -> Result<(PredictionRow, Job)> {
+        let method = serde_json::to_value(params.physics.method)
+            .ok()
+            .and_then(|v| v.as_str().map(str::to_string))
+            .unwrap_or_default();
+        let params_json =
+            serde_json::to_value(&params).map_err(|e| ServiceError::Internal(e.to_string()))?;
+        let (id, job) = self
+            .create_prediction_with_job(
+                &NewPrediction {
+                    sample_id,
+                    method: &method,
+                    params: &params_json,
+                    batch_ids,
+                },
+                priority,
+            )
+            .await?;
+        Ok((
+            self.store.prediction_get(id).await?,
+            self.queue.get(job).await?,
+        ))
+    }
+
+    /// The requested AFM batches (checked to be the sample's), or all of them; a conflict
+    /// when there are none.
+    async fn batches_for(&self, sample: &Sample, ids: Option<Vec<i64>>) -> Result<Vec<i64>> {
         let all = self.store.afm_batch_ids(sample.id).await?;
-        let batch_ids = match b.batch_ids {
+        let batch_ids = match ids {
             Some(ids) => {
                 if let Some(bad) = ids.iter().find(|id| !all.contains(id)) {
                     return Err(ServiceError::Conflict(format!(
@@ -300,36 +380,119 @@ impl Service {
                 sample.id, sample.id
             )));
         }
+        Ok(batch_ids)
+    }
+
+    /// Validates and queues a BRDF prediction (`b.brdf` set): every direction, channel and
+    /// the table size are checked before anything is queued; it then runs as a compute job
+    /// like a curve prediction.
+    async fn brdf_prediction_create(
+        &self,
+        sample: Sample,
+        b: PredictionInput,
+        brdf_in: BrdfInput,
+    ) -> Result<(PredictionRow, Job)> {
+        // Fields of a θl curve: each valid, but not with a BRDF (the documented 409).
+        for (given, name) in [
+            (b.theta_v_deg.is_some(), "theta_v_deg"),
+            (b.theta_l_deg.is_some(), "theta_l_deg"),
+            (b.theta_l.is_some(), "theta_l"),
+            (b.azimuths_deg.is_some(), "azimuths_deg"),
+        ] {
+            if given {
+                return Err(ServiceError::Conflict(format!(
+                    "{name}: applies to θl curves, not to a BRDF (give the directions in brdf)"
+                )));
+            }
+        }
+        if b.physics.method != Method::Macf || b.physics.microfacet.is_some() {
+            return Err(ServiceError::Conflict(
+                "physics.method: the BRDF runs on the MACF route only (\"method\": \"macf\")"
+                    .into(),
+            ));
+        }
+        if b.physics.accuracy != crate::physics::Accuracy::default() {
+            return Err(ServiceError::Conflict(
+                "physics.accuracy: applies to θl curves; the BRDF chooses its own discretisation"
+                    .into(),
+            ));
+        }
+        let default_wavelength = b.wavelength_um.unwrap_or(self.config.optics.wavelength_um);
+        let waves = match (&brdf_in.wavelengths_um, b.wavelength_um) {
+            (Some(_), Some(_)) => {
+                return Err(ServiceError::Conflict(
+                    "wavelength_um: give wavelength_um or brdf.wavelengths_um, not both".into(),
+                ));
+            }
+            (Some(w), None) => w.clone(),
+            (None, _) => vec![default_wavelength],
+        };
+        if waves.is_empty() || waves.len() > super::brdf::MAX_CHANNELS {
+            return Err(ServiceError::invalid(
+                "brdf.wavelengths_um",
+                format!("give 1 to {} wavelengths", super::brdf::MAX_CHANNELS),
+            ));
+        }
+        for (i, w) in waves.iter().enumerate() {
+            if !(w.is_finite() && *w > 0.0) {
+                return Err(ServiceError::invalid(
+                    if brdf_in.wavelengths_um.is_some() {
+                        format!("brdf.wavelengths_um[{i}]")
+                    } else {
+                        "wavelength_um".to_string()
+                    },
+                    format!("{w} must be a positive number of um"),
+                ));
+            }
+        }
+        let source = index_source(&sample, &b.index, &b.material)?;
+        let mut channels = Vec::with_capacity(waves.len());
+        let mut material_name = None;
+        for w in &waves {
+            let (index, name) = source.at(*w)?;
+            material_name = name;
+            channels.push(crate::physics::brdf::Channel {
+                label: format!("{w}um"),
+                wavelength: *w,
+                index,
+            });
+        }
+        let (rows, layout, grid) = brdf_in.rows(channels.len())?;
+        let req = super::brdf::request(
+            &rows,
+            channels.clone(),
+            b.physics.interpolation,
+            brdf_in.fresnel,
+        );
+        crate::physics::brdf::validate_request(&req)
+            .map_err(|e| super::brdf::request_error(e, grid))?;
+        let batch_ids = self.batches_for(&sample, b.batch_ids).await?;
+        let first = &channels[0];
         let params = PredictionParams {
             physics: b.physics,
-            theta_v_deg,
-            theta_l_deg,
-            wavelength_um,
-            index: [index.re, index.im],
+            theta_v_deg: 0.0,
+            theta_l_deg: Vec::new(),
+            wavelength_um: first.wavelength,
+            index: [first.index.re, first.index.im],
             material: material_name,
-            azimuths_deg,
+            azimuths_deg: Vec::new(),
+            brdf: Some(BrdfParams {
+                layout,
+                // A grid is stored as its axes (the layout), a list as its rows.
+                directions: (!grid).then_some(rows),
+                channels: channels
+                    .iter()
+                    .map(|c| ChannelParams {
+                        label: c.label.clone(),
+                        wavelength_um: c.wavelength,
+                        index: [c.index.re, c.index.im],
+                    })
+                    .collect(),
+                fresnel: brdf_in.fresnel,
+            }),
         };
-        let method = serde_json::to_value(params.physics.method)
-            .ok()
-            .and_then(|v| v.as_str().map(str::to_string))
-            .unwrap_or_default();
-        let params_json =
-            serde_json::to_value(&params).map_err(|e| ServiceError::Internal(e.to_string()))?;
-        let (id, job) = self
-            .create_prediction_with_job(
-                &NewPrediction {
-                    sample_id: sample.id,
-                    method: &method,
-                    params: &params_json,
-                    batch_ids: &batch_ids,
-                },
-                b.priority,
-            )
-            .await?;
-        Ok((
-            self.store.prediction_get(id).await?,
-            self.queue.get(job).await?,
-        ))
+        self.queue_prediction(sample.id, params, &batch_ids, b.priority)
+            .await
     }
 
     pub async fn prediction_list(
@@ -357,6 +520,11 @@ impl Service {
 
     async fn done_prediction(&self, id: i64) -> Result<(PredictionRow, Sample)> {
         let p = self.store.prediction_get(id).await?;
+        if p.params.get("brdf").is_some() {
+            return Err(ServiceError::Conflict(format!(
+                "prediction {id} is a BRDF, not a θl curve; download its table (?format=csv or ?format=npy)"
+            )));
+        }
         if p.state != PredictionState::Done {
             return Err(ServiceError::Conflict(format!(
                 "prediction {id} is {}, not done",

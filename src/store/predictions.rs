@@ -1,5 +1,6 @@
 //! Predictions: the request as submitted, then (once the compute job ran) the curves, the
-//! physics report and the CSV renderings.
+//! physics report and the CSV renderings; a BRDF prediction's renderer table (`.npy` bytes)
+//! in `prediction_tables`.
 
 use super::{Result, Store, StoreError, Tx, from_json, now_ms, to_json};
 use crate::store::db::{self, Row};
@@ -233,5 +234,94 @@ impl Store {
             what: "prediction",
             id,
         })
+    }
+
+    /// Stores the `.npy` table of BRDF prediction `id` (its compute job, just before the
+    /// transaction that ends the job; a rerun of the job replaces it).
+    pub async fn prediction_npy_put(&self, id: i64, npy: &[u8]) -> Result<()> {
+        db::query(
+            "INSERT INTO prediction_tables (prediction_id, npy, created_at) VALUES (?, ?, ?)
+             ON CONFLICT (prediction_id) DO UPDATE SET npy = excluded.npy, created_at = excluded.created_at",
+        )
+        .bind(id)
+        .bind(npy)
+        .bind(now_ms())
+        .execute(self.pool())
+        .await
+        .map_err(StoreError::db("store BRDF table"))?;
+        Ok(())
+    }
+
+    /// The `.npy` table of a done BRDF prediction; `None` while it is not done (or not a BRDF).
+    pub async fn prediction_npy(&self, id: i64) -> Result<Option<Vec<u8>>> {
+        let row: Option<Option<Vec<u8>>> = db::query(
+            "SELECT t.npy FROM predictions p LEFT JOIN prediction_tables t ON t.prediction_id = p.id
+             AND p.state = 'done' WHERE p.id = ?",
+        )
+        .bind(id)
+        .scalar_optional(self.pool())
+        .await
+        .map_err(StoreError::db("get BRDF table"))?;
+        row.ok_or(StoreError::NotFound {
+            what: "prediction",
+            id,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::samples::NewSample;
+    use crate::store::testutil::{TestDb, test_dbs};
+
+    #[tokio::test]
+    async fn a_brdf_table_is_served_only_once_its_prediction_is_done() {
+        for t in test_dbs().await {
+            a_brdf_table_is_served_only_once_its_prediction_is_done_on(&t).await;
+        }
+    }
+
+    async fn a_brdf_table_is_served_only_once_its_prediction_is_done_on(t: &TestDb) {
+        let store = &t.store;
+        let s = store
+            .sample_create(NewSample {
+                name: "s".into(),
+                material: "Al".into(),
+                notes: "".into(),
+            })
+            .await
+            .unwrap();
+        let mut tx = store.begin().await.unwrap();
+        let id = store
+            .prediction_insert(&mut tx, s.id, "macf", &serde_json::json!({"brdf": {}}), &[])
+            .await
+            .unwrap();
+        tx.commit().await.unwrap();
+        assert!(matches!(
+            store.prediction_npy(id + 1000).await,
+            Err(StoreError::NotFound { .. })
+        ));
+        assert_eq!(store.prediction_npy(id).await.unwrap(), None);
+        // Every byte value survives (BLOB / BYTEA), and a rerun replaces the first table.
+        let bytes: Vec<u8> = (0..=255u8).cycle().take(1000).collect();
+        store.prediction_npy_put(id, b"first run").await.unwrap();
+        store.prediction_npy_put(id, &bytes).await.unwrap();
+        assert_eq!(
+            store.prediction_npy(id).await.unwrap(),
+            None,
+            "pending: not served"
+        );
+        let empty = PredictedCurves {
+            theta_l_deg: vec![],
+            curves: vec![],
+        };
+        let mut tx = store.begin().await.unwrap();
+        store
+            .prediction_finish(&mut tx, id, &empty, &serde_json::json!({}), "csv", "csv")
+            .await
+            .unwrap();
+        tx.commit().await.unwrap();
+        assert_eq!(store.prediction_npy(id).await.unwrap(), Some(bytes));
     }
 }

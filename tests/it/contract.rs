@@ -759,6 +759,34 @@ async fn every_documented_status_of_every_operation_is_what_the_router_answers()
         413,
     )
     .await;
+    // The BRDF request: a polar angle below the horizon is named (422); directions and a grid
+    // together are the 409.
+    let e = t
+        .row(
+            "predictions_create",
+            M::POST,
+            "/api/v1/predictions",
+            true,
+            j(json!({"sample_id": s1, "brdf": {"grid": {"theta_v_deg": [0, 90]}}})),
+            422,
+        )
+        .await;
+    assert!(
+        e["error"]["message"]
+            .as_str()
+            .unwrap_or_default()
+            .contains("brdf.grid.theta_v_deg[1]"),
+        "{e}"
+    );
+    t.row(
+        "predictions_create",
+        M::POST,
+        "/api/v1/predictions",
+        true,
+        j(json!({"sample_id": s1, "brdf": {"directions": [[30, 0, 10, 0]], "grid": {}}})),
+        409,
+    )
+    .await;
     t.row(
         "predictions_list",
         M::GET,
@@ -813,6 +841,16 @@ async fn every_documented_status_of_every_operation_is_what_the_router_answers()
     assert_eq!(job["state"], "succeeded", "{job}");
     t.row("prediction_get", M::GET, &pp, false, Payload::None, 200)
         .await;
+    // A θl-curve prediction has no BRDF table.
+    t.row(
+        "prediction_get",
+        M::GET,
+        &format!("{pp}?format=npy"),
+        false,
+        Payload::None,
+        409,
+    )
+    .await;
     t.row(
         "prediction_plot",
         M::GET,

@@ -3,6 +3,7 @@
 
 mod afm;
 mod aniso;
+mod brdf_api;
 mod camera;
 mod contract;
 mod dashboard;
