@@ -1,13 +1,14 @@
 //! `/api/v1/instrument`: status, and home / move (queued on the instrument lane, so they never
 //! interleave with a sweep) / stop (immediate); `ports` lists the machine's serial ports with
 //! their USB ids (read-only, the data of `gonio motor list --json`), so the operator can find
-//! the TDC001 to configure as `motor.port`.
+//! the TDC001 to configure as `motor.port`; `sim/faults` injects faults into simulated devices.
 
 use super::extract::Json;
 use super::jobs::JobBody;
 use super::{ApiError, ApiResult, AppState, ErrorBody};
 use crate::instrument::motor::ports::{self, PortInfo, PortKind};
 use crate::sweep::InstrumentStatus;
+use crate::sweep::faults::InjectFault;
 use axum::extract::State;
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
@@ -171,4 +172,150 @@ pub async fn instrument_ports() -> ApiResult<Json<Vec<SerialPort>>> {
         .map_err(|e| ApiError::Internal(format!("serial port listing panicked: {e}")))?
         .map_err(|e| ApiError::Unavailable(e.to_string()))?;
     Ok(Json(found.into_iter().map(SerialPort::from).collect()))
+}
+
+/// A fault for the simulated instruments.
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, ToSchema, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum SimFaultName {
+    /// The emulated controller's port disappears (USB cable pulled).
+    MotorUnplug,
+    /// The port comes back under the same path.
+    MotorReplug,
+    /// The next `count` controller frames lose their first byte (garbage on the wire).
+    MotorGarbage,
+    /// The next `count` MOVE_COMPLETED frames are lost.
+    MotorLoseMoveCompleted,
+    /// The current or next motion freezes until a stop.
+    MotorStall,
+    /// The controller ignores the next `count` keep-alive ACKs (its updates lapse).
+    MotorKeepaliveLapse,
+    /// The next `count` commands get no reply.
+    MotorNoReply,
+    /// Disarms every motor wire fault (a pulled port stays pulled).
+    MotorClear,
+    /// The next `count` camera calls answer "PTP Device Busy".
+    CameraBusy,
+    /// The next capture hangs for `seconds`.
+    CameraTimeout,
+    /// The next `count` captures deliver half a raw file.
+    CameraTruncated,
+    /// The next `count` captures are saturated everywhere.
+    CameraSaturated,
+    /// The camera vanishes until `camera_replug`.
+    CameraVanish,
+    CameraReplug,
+    /// Disarms every camera fault and replugs it.
+    CameraClear,
+}
+
+/// Which fault to inject into the simulated motor or camera.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SimFaultRequest {
+    pub fault: SimFaultName,
+    /// How many frames, commands, calls or captures the fault affects (the counted faults;
+    /// 1 when left out).
+    #[schema(minimum = 1, maximum = 1000000)]
+    pub count: Option<u32>,
+    /// How long the capture hangs (`camera_timeout` only), seconds.
+    #[schema(minimum = 0.001, maximum = 600)]
+    pub seconds: Option<f64>,
+}
+
+/// The fault that was armed.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct SimFaultBody {
+    pub fault: SimFaultName,
+    /// "motor" or "camera".
+    pub device: String,
+    pub count: Option<u32>,
+    pub seconds: Option<f64>,
+}
+
+impl SimFaultRequest {
+    fn to_fault(&self) -> Result<InjectFault, ApiError> {
+        use SimFaultName as N;
+        let count = match self.count {
+            None => 1,
+            Some(n) if (1..=1_000_000).contains(&n) => n,
+            Some(n) => {
+                return Err(ApiError::invalid(format!(
+                    "count: {n} is outside [1, 1000000]"
+                )));
+            }
+        };
+        let counted = matches!(
+            self.fault,
+            N::MotorGarbage
+                | N::MotorLoseMoveCompleted
+                | N::MotorKeepaliveLapse
+                | N::MotorNoReply
+                | N::CameraBusy
+                | N::CameraTruncated
+                | N::CameraSaturated
+        );
+        if self.count.is_some() && !counted {
+            return Err(ApiError::invalid(
+                "count: only motor_garbage, motor_lose_move_completed, motor_keepalive_lapse, \
+                 motor_no_reply, camera_busy, camera_truncated and camera_saturated take a count"
+                    .to_string(),
+            ));
+        }
+        if self.seconds.is_some() != (self.fault == N::CameraTimeout) {
+            return Err(ApiError::invalid(
+                "seconds: give it for camera_timeout, and only for it".to_string(),
+            ));
+        }
+        Ok(match self.fault {
+            N::MotorUnplug => InjectFault::MotorUnplug,
+            N::MotorReplug => InjectFault::MotorReplug,
+            N::MotorGarbage => InjectFault::MotorGarbage { count },
+            N::MotorLoseMoveCompleted => InjectFault::MotorLoseMoveCompleted { count },
+            N::MotorStall => InjectFault::MotorStall,
+            N::MotorKeepaliveLapse => InjectFault::MotorKeepaliveLapse { count },
+            N::MotorNoReply => InjectFault::MotorNoReply { count },
+            N::MotorClear => InjectFault::MotorClear,
+            N::CameraBusy => InjectFault::CameraBusy { count },
+            N::CameraTimeout => {
+                let seconds = self.seconds.unwrap_or(0.0);
+                if !(seconds.is_finite() && (0.001..=600.0).contains(&seconds)) {
+                    return Err(ApiError::invalid(format!(
+                        "seconds: {seconds} is outside [0.001, 600]"
+                    )));
+                }
+                InjectFault::CameraTimeout { seconds }
+            }
+            N::CameraTruncated => InjectFault::CameraTruncated { count },
+            N::CameraSaturated => InjectFault::CameraSaturated { count },
+            N::CameraVanish => InjectFault::CameraVanish,
+            N::CameraReplug => InjectFault::CameraReplug,
+            N::CameraClear => InjectFault::CameraClear,
+        })
+    }
+}
+
+/// Injects a fault into the simulated motor (the APT emulator of `motor.port = "sim"`) or the
+/// simulated camera (`camera.backend = "sim"`), at once, whatever is running: to see what a
+/// sweep does when the lab misbehaves. A real device is never touched (409).
+#[utoipa::path(post, path = "/api/v1/instrument/sim/faults", operation_id = "instrument_sim_fault", tag = "instrument", request_body = SimFaultRequest,
+    responses((status = 200, description = "the fault is armed", body = SimFaultBody),
+              (status = 400, description = "unreadable body", body = ErrorBody),
+              (status = 401, description = "no or wrong API key", body = ErrorBody),
+              (status = 409, description = "the device the fault is for is not simulated", body = ErrorBody),
+              (status = 413, description = "body too large", body = ErrorBody),
+              (status = 422, description = "unknown fault, or a count or seconds outside its range or given to a fault that takes none", body = ErrorBody)))]
+pub async fn instrument_sim_fault(
+    State(s): State<AppState>,
+    Json(b): Json<SimFaultRequest>,
+) -> ApiResult<Json<SimFaultBody>> {
+    let fault = b.to_fault()?;
+    let device = fault.device().to_string();
+    s.service.instrument_sim_fault(fault).await?;
+    Ok(Json(SimFaultBody {
+        fault: b.fault,
+        device,
+        count: b.count,
+        seconds: b.seconds,
+    }))
 }

@@ -83,7 +83,7 @@ pub(crate) fn created<T: Serialize>(location: String, body: T) -> Response {
         predictions::calibrations_create, predictions::calibrations_list, predictions::calibration_get,
         jobs::jobs_list, jobs::job_get, jobs::job_cancel, jobs::job_reorder, jobs::workers_list,
         instrument::instrument_status, instrument::instrument_home, instrument::instrument_move, instrument::instrument_stop,
-        instrument::instrument_ports,
+        instrument::instrument_ports, instrument::instrument_sim_fault,
         events::events_stream,
         metrics::healthz, metrics::metrics,
     ),
@@ -222,6 +222,10 @@ pub fn router(state: AppState) -> Router {
         .route(
             "/instrument/ports",
             guard(get(instrument::instrument_ports)),
+        )
+        .route(
+            "/instrument/sim/faults",
+            guard(post(instrument::instrument_sim_fault)),
         )
         // Polling fallback of the event stream: every read above answers with an ETag and
         // 304 to a matching If-None-Match (the stream itself is not buffered).

@@ -1,12 +1,14 @@
 //! The instrument as the operator sees it: status, home and move (queued on the instrument
 //! lane, so they never interleave with a sweep) and stop (immediate: an emergency stop does not
-//! wait in the queue).
+//! wait in the queue); and, for simulated devices only, fault injection (immediate too: a
+//! fault is meant to hit whatever is running).
 
 use super::events::Event;
 use super::{Result, Service, ServiceError};
 use crate::queue::{Job, JobSpec, JobState, Lane};
 use crate::store::now_ms;
 use crate::sweep::InstrumentStatus;
+use crate::sweep::faults::{FaultError, InjectFault};
 
 /// Home and move jump the queue: an operator at the bench should not wait behind sweeps.
 pub const OPERATOR_PRIORITY: i64 = 100;
@@ -44,6 +46,24 @@ impl Service {
         self.instruments.stop_motor().await;
         self.publish_instrument("stop").await;
         Ok((self.instruments.status().await, job.map(|j| j.id)))
+    }
+
+    /// Injects `fault` into the simulated motor or camera; a device that is real refuses
+    /// (conflict). Logged at warn, so a fault in the journal is never mistaken for the lab's.
+    pub async fn instrument_sim_fault(&self, fault: InjectFault) -> Result<()> {
+        let sim = self.instruments.sim.clone();
+        let what = format!("{fault:?}");
+        tokio::task::spawn_blocking(move || sim.apply(&fault))
+            .await
+            .map_err(|e| ServiceError::Internal(format!("fault injection panicked: {e}")))?
+            .map_err(|e| match e {
+                FaultError::NotSimulated { .. } => ServiceError::Conflict(e.to_string()),
+                FaultError::Replug(_) => ServiceError::Internal(e.to_string()),
+            })?;
+        // No status is read here: it would be a command to the device, and a fault armed for
+        // the next commands (no reply, busy) must meet the sweep's, not this one.
+        tracing::warn!(fault = %what, "simulated fault injected by the operator");
+        Ok(())
     }
 
     /// Publishes where the stage is after `action`.

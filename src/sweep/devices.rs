@@ -4,6 +4,7 @@
 //! device actors; [`Instruments`] is the pair plus the last error, shared with the API for
 //! status and emergency stop.
 
+use super::faults::SimControls;
 use super::plan::BracketOverrides;
 use crate::instrument::camera::CameraError;
 use crate::instrument::camera::hdr::{HdrError, Roi};
@@ -49,6 +50,19 @@ impl DeviceError {
             DeviceError::Camera(e) => e.is_transient(),
             _ => false,
         }
+    }
+
+    /// Whether a sweep that meets this at a step should pause there for the operator rather
+    /// than fail: a device that went away or stopped answering (after the drivers' own
+    /// retries), or a bracket that could not be measured (a raw file cut short in transfer,
+    /// every site saturated). Nothing of the step is stored yet, so running it again after a
+    /// resume is safe. Refusals, settings and controller error reports fail the sweep.
+    pub fn pauses_sweep(&self) -> bool {
+        self.is_transient()
+            || matches!(
+                self,
+                DeviceError::Hdr(HdrError::Raw(_) | HdrError::NoValidPixels { .. })
+            )
     }
 }
 
@@ -131,6 +145,8 @@ pub struct Instruments {
     pub detector: Arc<dyn Detector>,
     last_error: Arc<Mutex<Option<String>>>,
     pub simulated: bool,
+    /// Fault inputs of the simulated devices (none for real ones).
+    pub sim: SimControls,
 }
 
 impl Instruments {
@@ -140,7 +156,14 @@ impl Instruments {
             detector,
             last_error: Arc::new(Mutex::new(None)),
             simulated,
+            sim: SimControls::default(),
         }
+    }
+
+    /// The same instruments with the simulated devices' fault inputs.
+    pub fn with_sim(mut self, sim: SimControls) -> Instruments {
+        self.sim = sim;
+        self
     }
 
     pub fn record_error(&self, e: &str) {
@@ -239,6 +262,8 @@ pub(crate) mod fakes {
     pub struct Log {
         pub moves: Mutex<Vec<f64>>,
         pub stops: Mutex<u32>,
+        /// The next this many acquisitions fail as an unplugged camera would.
+        pub failing_acquisitions: Mutex<u32>,
     }
 
     struct FakeStage(Arc<Log>);
@@ -276,7 +301,19 @@ pub(crate) mod fakes {
     impl Acquirer for FakeAcq {
         fn acquire(&mut self) -> BoxFut<'_, Result<Acquisition, DeviceError>> {
             let p = self.0.moves.lock().unwrap().last().copied().unwrap_or(0.0);
+            let fail = {
+                let mut n = self.0.failing_acquisitions.lock().unwrap();
+                let fail = *n > 0;
+                *n = n.saturating_sub(1);
+                fail
+            };
             Box::pin(async move {
+                if fail {
+                    return Err(DeviceError::Camera(CameraError::Io {
+                        op: "capture".into(),
+                        detail: "fake camera unplugged".into(),
+                    }));
+                }
                 Ok(Acquisition {
                     exposures_s: vec![0.01],
                     flux: 1000.0 + p,

@@ -2,7 +2,9 @@
 //! stored: move → settle → acquire (bracket + HDR) → hand the point to the [`Recorder`] (which
 //! writes the frames atomically and the point durably before returning) → next step; control
 //! signals (pause, cancel, shutdown) are honoured between points, and the stage is stopped on
-//! abort, on failure and on shutdown.
+//! abort, on failure and on shutdown. A device fault that an operator can fix
+//! ([`DeviceError::pauses_sweep`]) pauses the sweep at its step instead of failing it; the
+//! resumed sweep reads the stage afresh and measures that step again.
 //!
 //! The executor writes no state: pausing and resuming are reported to the [`Recorder`], and how
 //! the sweep ended is the returned [`JobOutcome`]; the service layer, which implements the
@@ -147,8 +149,8 @@ impl Executor {
             .cloned()
             .collect();
         // Checked from where the stage really is, once homed: an unhomed counter means nothing.
-        let refuse = |start: f64| -> Result<(), Stop> {
-            let violations = check_limits(&todo, &self.limits, start);
+        let refuse = |start: f64, rest: &[Step]| -> Result<(), Stop> {
+            let violations = check_limits(rest, &self.limits, start);
             match violations.first() {
                 Some(v) => Err(Stop::Failed {
                     error: format!(
@@ -166,7 +168,7 @@ impl Executor {
             tracing::info!("stage not homed; homing before the sweep");
             here = self.instruments.stage.home().await?;
         }
-        refuse(here.position_deg)?;
+        refuse(here.position_deg, &todo)?;
         let mut acq: Box<dyn Acquirer> = self
             .instruments
             .detector
@@ -183,7 +185,7 @@ impl Executor {
             .rfind(|s| stored.contains(&(s.index as i64)))
             .map(|s| s.azimuth_deg);
         let total = steps.len();
-        for step in &todo {
+        for (i, step) in todo.iter().enumerate() {
             let azimuth_change = prev_azimuth.is_some_and(|a| (a - step.azimuth_deg).abs() > 1e-9);
             let reason = (azimuth_change && plan.pause_between_azimuths).then(|| {
                 format!(
@@ -194,9 +196,16 @@ impl Executor {
             self.checkpoint(rec, control, reason).await?;
             prev_azimuth = Some(step.azimuth_deg);
 
-            let moved = self.instruments.stage.move_to(step.theta_l_deg).await?;
-            tokio::time::sleep(Duration::from_secs_f64(plan.settle_s)).await;
-            let a = acq.acquire().await?;
+            let (moved, a) = loop {
+                match self.measure(plan, step, acq.as_mut()).await {
+                    Ok(m) => break m,
+                    Err(e) if e.pauses_sweep() => {
+                        let here = self.pause_on_fault(rec, control, step, e).await?;
+                        refuse(here.position_deg, &todo[i..])?;
+                    }
+                    Err(e) => return Err(e.into()),
+                }
+            };
             done_here += 1;
             let finished = stored.len() + done_here;
             let per_step = started.elapsed().as_secs_f64() / done_here as f64;
@@ -214,6 +223,75 @@ impl Executor {
             rec.point(step, &moved, a, progress).await?;
         }
         Ok(())
+    }
+
+    /// One step's device work: move, settle, acquire. Nothing is stored until it returns.
+    async fn measure(
+        &self,
+        plan: &SweepPlan,
+        step: &Step,
+        acq: &mut dyn Acquirer,
+    ) -> Result<(StageReading, Acquisition), DeviceError> {
+        let moved = self.instruments.stage.move_to(step.theta_l_deg).await?;
+        tokio::time::sleep(Duration::from_secs_f64(plan.settle_s)).await;
+        let a = acq.acquire().await?;
+        Ok((moved, a))
+    }
+
+    /// A device failed at `step` in a way an operator can fix (unplugged, not answering, an
+    /// unmeasurable bracket): stop the stage, pause the sweep with the error as its reason and
+    /// wait for a resume. Then the stage is read afresh (homed again if the controller lost
+    /// its home), never assumed to be where it was; a failure there pauses again. Returns the
+    /// fresh reading; the caller runs the step again from it.
+    async fn pause_on_fault(
+        &self,
+        rec: &dyn Recorder,
+        control: &mut ControlRx,
+        step: &Step,
+        mut error: DeviceError,
+    ) -> Result<StageReading, Stop> {
+        loop {
+            // A cancel or shutdown asked meanwhile (its stop may be what failed the step)
+            // ends the sweep instead.
+            match *control.borrow() {
+                Control::Cancel => return Err(Stop::Cancelled),
+                Control::Shutdown => return Err(Stop::Shutdown),
+                Control::Run | Control::Pause => {}
+            }
+            tracing::warn!(step = step.index, error = %error, "device fault; pausing the sweep");
+            self.instruments.stop_motor().await;
+            let why = format!(
+                "step {} (θl {}°): {error}; the step will be measured again on resume",
+                step.index, step.theta_l_deg
+            );
+            self.instruments.record_error(&why);
+            match self.wait_for_resume(rec, control, &why).await? {
+                Control::Cancel => return Err(Stop::Cancelled),
+                Control::Shutdown => return Err(Stop::Shutdown),
+                Control::Run | Control::Pause => {}
+            }
+            let fresh = async {
+                let here = self.instruments.stage.status().await?;
+                if here.homed {
+                    Ok(here)
+                } else {
+                    tracing::info!("stage not homed after the fault; homing");
+                    self.instruments.stage.home().await
+                }
+            };
+            match fresh.await {
+                Ok(here) => {
+                    tracing::info!(
+                        step = step.index,
+                        position_deg = here.position_deg,
+                        "resumed after a device fault; stage position read afresh"
+                    );
+                    return Ok(here);
+                }
+                Err(e) if e.pauses_sweep() => error = e,
+                Err(e) => return Err(e.into()),
+            }
+        }
     }
 
     /// Runs the plan's steps not yet stored; returns how the sweep ended. Whatever ends it
@@ -417,6 +495,59 @@ pub(crate) mod tests {
         assert_eq!(
             *rec.states.lock().unwrap(),
             vec!["paused: paused by the operator".to_string()]
+        );
+    }
+
+    #[tokio::test]
+    async fn a_device_fault_pauses_at_the_step_and_the_resumed_sweep_measures_it_once() {
+        let log = Arc::new(Log::default());
+        *log.failing_acquisitions.lock().unwrap() = 2;
+        let ex = Arc::new(executor(&log));
+        let rec = Arc::new(Memory::default());
+        let (tx, mut ctl) = watch::channel(Control::Run);
+        let (ex2, rec2) = (ex.clone(), rec.clone());
+        let task = tokio::spawn(async move {
+            ex2.sweep(&plan(&[-30.0, -25.0, -20.0]), rec2.as_ref(), &mut ctl)
+                .await
+        });
+        let wait_states = |n: usize| {
+            let rec = rec.clone();
+            async move {
+                tokio::time::timeout(Duration::from_secs(10), async {
+                    while rec.states.lock().unwrap().len() < n {
+                        tokio::time::sleep(Duration::from_millis(5)).await;
+                    }
+                })
+                .await
+                .unwrap()
+            }
+        };
+        // Both failures hit step 0: the first pauses; resumed, the step fails again and
+        // pauses again; the second resume measures it.
+        wait_states(1).await;
+        assert!(rec.points.lock().unwrap().is_empty());
+        tx.send(Control::Run).unwrap();
+        wait_states(3).await;
+        tx.send(Control::Run).unwrap();
+        let outcome = tokio::time::timeout(Duration::from_secs(10), task)
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(outcome, JobOutcome::Succeeded);
+        let states = rec.states.lock().unwrap().clone();
+        assert_eq!(states.len(), 4, "{states:?}");
+        assert!(
+            states[0].starts_with("paused: step 0 (θl -30°)") && states[0].contains("unplugged"),
+            "{states:?}"
+        );
+        assert_eq!(states[1], "resumed");
+        let steps: Vec<usize> = rec.points.lock().unwrap().iter().map(|p| p.0).collect();
+        assert_eq!(steps, vec![0, 1, 2], "every step once, none skipped");
+        // The stage was stopped at each fault and moved to step 0 once per attempt.
+        assert_eq!(*log.stops.lock().unwrap(), 2);
+        assert_eq!(
+            *log.moves.lock().unwrap(),
+            vec![-30.0, -30.0, -30.0, -25.0, -20.0]
         );
     }
 

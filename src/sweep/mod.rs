@@ -7,7 +7,8 @@
 //! [`devices`] ([`Stage`], [`Detector`], failing with [`DeviceError`]) gathered in
 //! [`Instruments`], [`rig::open`] (the real or simulated devices from [`rig::RigSettings`]),
 //! the [`executor::Executor`] that runs sweep, home and move jobs and reports points and
-//! pauses to an [`executor::Recorder`], and [`compare`] (measured curve, G, NRMSE).
+//! pauses to an [`executor::Recorder`], [`faults`] (faults injected into the simulated
+//! devices of a running service) and [`compare`] (measured curve, G, NRMSE).
 //!
 //! This module writes no state: the service layer implements the recorder and changes sweep
 //! and job states. It does not read the configuration file either (`config` depends on it,
@@ -16,6 +17,7 @@
 pub mod compare;
 pub mod devices;
 pub mod executor;
+pub mod faults;
 pub mod plan;
 pub mod rig;
 

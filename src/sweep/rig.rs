@@ -9,6 +9,7 @@ use super::devices::{
     Acquirer, Acquisition, BoxFut, Detector, DeviceError, FrameFile, Instruments, Stage,
     StageReading,
 };
+use super::faults::SimControls;
 use super::plan::BracketOverrides;
 use crate::instrument::camera::bracket::BracketPolicy;
 use crate::instrument::camera::hdr::{self, FluxEstimate, HdrOptions, Roi};
@@ -160,6 +161,31 @@ struct CameraAcquirer {
     prev: Option<(FluxEstimate, Vec<f64>)>,
 }
 
+/// Brackets taken per point when a raw file does not decode.
+const RAW_ATTEMPTS: u32 = 2;
+
+type Measured = (FluxEstimate, hdr::IntensityMap, Roi);
+
+impl CameraAcquirer {
+    /// Captures `exposures` and runs the HDR on them.
+    async fn bracket(&self, exposures: &[f64]) -> Result<(Vec<RawFrame>, Measured), DeviceError> {
+        let mut frames: Vec<RawFrame> = Vec::with_capacity(exposures.len());
+        for &t in exposures {
+            frames.push(self.camera.capture(t).await.map_err(DeviceError::from)?);
+        }
+        let (roi, opts) = (self.roi, self.opts);
+        let for_hdr = frames.clone();
+        // Raw decoding and HDR are CPU work: a blocking thread.
+        let measured = tokio::task::spawn_blocking(move || hdr::measure_with(&for_hdr, roi, &opts))
+            .await
+            .map_err(|e| DeviceError::Panicked {
+                what: "HDR worker",
+                detail: e.to_string(),
+            })??;
+        Ok((frames, measured))
+    }
+}
+
 impl Acquirer for CameraAcquirer {
     fn acquire(&mut self) -> BoxFut<'_, Result<Acquisition, DeviceError>> {
         Box::pin(async move {
@@ -167,24 +193,22 @@ impl Acquirer for CameraAcquirer {
                 Some((est, ex)) => self.policy.next(est, ex, est.saturated_fraction()),
                 None => self.policy.first(),
             };
-            let mut frames: Vec<RawFrame> = Vec::with_capacity(exposures.len());
-            for &t in &exposures {
-                frames.push(self.camera.capture(t).await.map_err(DeviceError::from)?);
-            }
+            // A raw file that does not decode was most likely cut short in transfer: the
+            // bracket is taken once more (nothing is stored yet) before the error goes up.
+            let mut attempt = 1;
+            let (frames, (est, map, roi)) = loop {
+                match self.bracket(&exposures).await {
+                    Err(DeviceError::Hdr(hdr::HdrError::Raw(e))) if attempt < RAW_ATTEMPTS => {
+                        tracing::warn!(error = %e, attempt, "a raw frame does not decode; taking the bracket again");
+                        attempt += 1;
+                    }
+                    other => break other?,
+                }
+            };
             let captured_at = frames
                 .last()
                 .map(|f| f.captured_at)
                 .unwrap_or_else(std::time::SystemTime::now);
-            let (roi, opts) = (self.roi, self.opts);
-            let for_hdr = frames.clone();
-            // Raw decoding and HDR are CPU work: a blocking thread.
-            let (est, map, roi) =
-                tokio::task::spawn_blocking(move || hdr::measure_with(&for_hdr, roi, &opts))
-                    .await
-                    .map_err(|e| DeviceError::Panicked {
-                        what: "HDR worker",
-                        detail: e.to_string(),
-                    })??;
             self.roi = Some(roi);
             self.prev = Some((est, exposures.clone()));
             let mut npy = Vec::new();
@@ -328,6 +352,7 @@ pub async fn open(cfg: &RigSettings) -> Result<Instruments, RigError> {
             source,
         })?;
 
+    let mut camera_faults = None;
     let camera = match cfg.camera_backend {
         CameraBackendKind::Sim => {
             let sim_cfg: SimCameraConfig = match sim_table {
@@ -349,6 +374,7 @@ pub async fn open(cfg: &RigSettings) -> Result<Instruments, RigError> {
                 }
             };
             let backend = SimCamera::new(sim_cfg, angle, sim_reflectance(cfg)?);
+            camera_faults = Some(backend.faults());
             CameraHandle::spawn_with(Box::new(backend), &cam_cfg)
         }
         CameraBackendKind::Gphoto2 => open_gphoto(&gphoto_model, &gphoto_port, &cam_cfg)?,
@@ -358,6 +384,10 @@ pub async fn open(cfg: &RigSettings) -> Result<Instruments, RigError> {
         .await
         .map_err(|e| RigError::Camera(e.to_string()))?;
     let simulated = emulator.is_some() || cfg.camera_backend == CameraBackendKind::Sim;
+    let sim = SimControls {
+        emulator: emulator.clone(),
+        camera: camera_faults,
+    };
     let stage = MotorStage {
         motor,
         _emulator: emulator,
@@ -367,11 +397,7 @@ pub async fn open(cfg: &RigSettings) -> Result<Instruments, RigError> {
         cfg: cam_cfg,
         overhead_s: cfg.camera_overhead_s,
     };
-    Ok(Instruments::new(
-        Arc::new(stage),
-        Arc::new(detector),
-        simulated,
-    ))
+    Ok(Instruments::new(Arc::new(stage), Arc::new(detector), simulated).with_sim(sim))
 }
 
 #[cfg(feature = "camera-gphoto2")]

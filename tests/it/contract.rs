@@ -111,6 +111,16 @@ const PROVOKED_ELSEWHERE: &[(&str, &str, &str)] = &[
         "the key check answers it alike for every guarded operation after repeated failures from one address: faults::a_lan_facing_daemon_asks_for_the_key_on_reads_and_limits_failed_attempts, api::auth tests",
     ),
     (
+        "instrument_sim_fault",
+        "409",
+        "needs a daemon whose motor or camera is real: sweep::faults::tests::a_device_that_is_not_simulated_refuses_faults",
+    ),
+    (
+        "instrument_sim_fault",
+        "429",
+        "the key check answers it alike for every guarded operation after repeated failures from one address: faults::a_lan_facing_daemon_asks_for_the_key_on_reads_and_limits_failed_attempts, api::auth tests",
+    ),
+    (
         "instrument_ports",
         "503",
         "needs a machine without sysfs; the handler maps that error (instrument_ports_lists_this_machine_and_is_documented)",
@@ -1315,6 +1325,56 @@ async fn every_documented_status_of_every_operation_is_what_the_router_answers()
         "/api/v1/instrument/move",
         true,
         j(json!({"position_deg": 1.0, "pad": "x".repeat(3 << 20)})),
+        413,
+    )
+    .await;
+    // Fault injection into the simulated instruments: a fault that disarms the others, so
+    // the rows after it see healthy devices.
+    let sim = "/api/v1/instrument/sim/faults";
+    let cleared = t
+        .row(
+            "instrument_sim_fault",
+            M::POST,
+            sim,
+            true,
+            j(json!({"fault": "camera_clear"})),
+            200,
+        )
+        .await;
+    assert_eq!(cleared["device"], "camera", "{cleared}");
+    t.row(
+        "instrument_sim_fault",
+        M::POST,
+        sim,
+        false,
+        j(json!({"fault": "motor_clear"})),
+        401,
+    )
+    .await;
+    t.row(
+        "instrument_sim_fault",
+        M::POST,
+        sim,
+        true,
+        j(json!({"fault": "motor_clear", "count": 3})),
+        422,
+    )
+    .await;
+    t.row(
+        "instrument_sim_fault",
+        M::POST,
+        sim,
+        true,
+        Payload::Raw("application/json", b"{".to_vec()),
+        400,
+    )
+    .await;
+    t.row(
+        "instrument_sim_fault",
+        M::POST,
+        sim,
+        true,
+        j(json!({"fault": "motor_clear", "pad": "x".repeat(3 << 20)})),
         413,
     )
     .await;

@@ -88,6 +88,12 @@ pub enum SimFault {
     Hang(Duration),
     /// Every call fails with an I/O error until [`SimFaults::replug`].
     Unplugged,
+    /// The next `n` captures deliver only the first half of the raw file (a download cut
+    /// short), which the raw decoder refuses.
+    Truncated(u32),
+    /// The next `n` captures are white at every site (a room light left on, a shutter stuck
+    /// open): nothing in them can be measured.
+    Saturated(u32),
 }
 
 #[derive(Debug, Default)]
@@ -95,6 +101,15 @@ struct FaultState {
     busy: u32,
     hang: Option<Duration>,
     unplugged: bool,
+    truncated: u32,
+    saturated: u32,
+}
+
+/// What a capture that passed [`SimFaults::check`] must do to its frame.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct FrameFault {
+    truncate: bool,
+    saturate: bool,
 }
 
 /// Handle to inject [`SimFault`]s into a running [`SimCamera`] (it lives on the actor thread).
@@ -108,11 +123,31 @@ impl SimFaults {
             SimFault::Busy(n) => s.busy += n,
             SimFault::Hang(d) => s.hang = Some(d),
             SimFault::Unplugged => s.unplugged = true,
+            SimFault::Truncated(n) => s.truncated += n,
+            SimFault::Saturated(n) => s.saturated += n,
         }
     }
 
     pub fn replug(&self) {
         self.0.lock().unwrap_or_else(|p| p.into_inner()).unplugged = false;
+    }
+
+    /// Disarms every fault (and plugs the camera back in).
+    pub fn clear(&self) {
+        *self.0.lock().unwrap_or_else(|p| p.into_inner()) = FaultState::default();
+    }
+
+    /// Takes the frame faults armed for the next capture.
+    fn frame_fault(&self) -> FrameFault {
+        let mut s = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        let mut take = |n: &mut u32| {
+            let armed = *n > 0;
+            *n = n.saturating_sub(1);
+            armed
+        };
+        let truncate = take(&mut s.truncated);
+        let saturate = take(&mut s.saturated);
+        FrameFault { truncate, saturate }
     }
 
     /// Applies pending faults to call `op`; `Err` if the call must fail.
@@ -355,8 +390,12 @@ impl CameraBackend for SimCamera {
         let mut rng = ChaCha8Rng::seed_from_u64(
             self.cfg.seed ^ self.frames.wrapping_mul(0xD1B5_4A32_D192_ED03),
         );
-        let data = self.render(theta, exposure_s, &mut rng);
-        let bytes = write_dng(&DngSpec {
+        let fault = self.faults.frame_fault();
+        let mut data = self.render(theta, exposure_s, &mut rng);
+        if fault.saturate {
+            data.fill(self.cfg.white);
+        }
+        let mut bytes = write_dng(&DngSpec {
             width: self.cfg.width,
             height: self.cfg.height,
             data: &data,
@@ -368,6 +407,9 @@ impl CameraBackend for SimCamera {
             exposure_s: Some(exposure_s),
         })
         .map_err(|e| CameraError::Sim(e.to_string()))?;
+        if fault.truncate {
+            bytes.truncate(bytes.len() / 2);
+        }
         Ok(RawFrame {
             bytes,
             exposure_s,
@@ -461,6 +503,39 @@ mod tests {
         let w0 = half_width(0.0);
         let w60 = half_width(60.0);
         assert!((w60 / w0 - 2.0).abs() < 0.15, "{w0} {w60}");
+    }
+
+    #[test]
+    fn armed_frame_faults_cut_or_whiten_the_next_captures_only() {
+        let mut c = cam(0.5);
+        let faults = c.faults();
+        faults.inject(SimFault::Truncated(1));
+        let cut = c.capture(0.002).unwrap();
+        let whole = c.capture(0.002).unwrap();
+        assert!(cut.bytes.len() * 2 <= whole.bytes.len() + 1, "half a file");
+        assert!(super::super::raw::decode(&cut.bytes, &cut.file_name).is_err());
+        let m = super::super::raw::decode(&whole.bytes, &whole.file_name).unwrap();
+        assert!(
+            m.data.iter().any(|&v| v < 16383.0),
+            "a clean frame is not white"
+        );
+        faults.inject(SimFault::Saturated(1));
+        let white = c.capture(0.002).unwrap();
+        let m = super::super::raw::decode(&white.bytes, &white.file_name).unwrap();
+        assert!(
+            m.data.iter().all(|&v| v == 16383.0),
+            "every site at the white level"
+        );
+        let after = c.capture(0.002).unwrap();
+        let m = super::super::raw::decode(&after.bytes, &after.file_name).unwrap();
+        assert!(
+            m.data.iter().any(|&v| v < 16383.0),
+            "the fault was for one capture"
+        );
+        faults.inject(SimFault::Unplugged);
+        assert!(c.capture(0.002).is_err());
+        faults.clear();
+        assert!(c.capture(0.002).is_ok(), "clear plugs the camera back");
     }
 
     #[test]
