@@ -43,9 +43,21 @@ fn gonio() -> Command {
 /// Starts `gonio serve --sim` with `data_dir`, extra environment and `listen`; waits (bounded)
 /// for the address line. Every stdout line is kept for the test to inspect.
 fn spawn(data_dir: &Path, listen: &str, env: &[(&str, &str)]) -> Daemon {
-    let mut cmd = gonio();
+    spawn_in(gonio(), data_dir, listen, env, &[])
+}
+
+/// [`spawn`] with `cmd` as the start of the command line (the binary itself, or a wrapper
+/// that ends by exec-ing the binary given after it) and `extra` arguments of `serve`.
+fn spawn_in(
+    mut cmd: Command,
+    data_dir: &Path,
+    listen: &str,
+    env: &[(&str, &str)],
+    extra: &[&std::ffi::OsStr],
+) -> Daemon {
     cmd.args(["serve", "--sim", "--listen", listen, "--data-dir"])
         .arg(data_dir)
+        .args(extra)
         .env("GONIO_SIM__TIME_SCALE", "50")
         .env("GONIO_LOG", "warn")
         .env_remove("NOTIFY_SOCKET")
@@ -876,4 +888,572 @@ fn a_refused_upload_is_answered_after_its_whole_body_is_read() {
         answer.contains("multipart"),
         "the reason names the multipart body: {answer}"
     );
+}
+
+// ---------------------------------------------------------------------------------------------
+// Instrument faults through the running daemon: injected over `POST /api/v1/instrument/sim/
+// faults` into the APT emulator and the simulated camera while a sweep runs; the sweep's
+// states, pause reasons and stored points are read back over HTTP.
+
+/// A running daemon's HTTP surface, with the key.
+struct Lab {
+    http: reqwest::Client,
+    base: String,
+}
+
+impl Lab {
+    fn new(d: &Daemon) -> Lab {
+        Lab {
+            http: client(),
+            base: format!("http://{}", d.addr),
+        }
+    }
+
+    async fn get(&self, path: &str) -> Value {
+        let r = self
+            .http
+            .get(format!("{}{path}", self.base))
+            .bearer_auth(KEY)
+            .send()
+            .await
+            .unwrap_or_else(|e| panic!("GET {path}: {e}"));
+        assert_eq!(r.status(), StatusCode::OK, "GET {path}");
+        r.json().await.unwrap()
+    }
+
+    async fn post(&self, path: &str, body: Value) -> (StatusCode, Value) {
+        let r = self
+            .http
+            .post(format!("{}{path}", self.base))
+            .bearer_auth(KEY)
+            .json(&body)
+            .send()
+            .await
+            .unwrap_or_else(|e| panic!("POST {path}: {e}"));
+        let status = r.status();
+        (status, r.json().await.unwrap_or(Value::Null))
+    }
+
+    /// Arms a fault in the simulated instruments; it must be accepted.
+    async fn fault(&self, body: Value) {
+        let (status, v) = self
+            .post("/api/v1/instrument/sim/faults", body.clone())
+            .await;
+        assert_eq!(status, StatusCode::OK, "fault {body}: {v}");
+        assert_eq!(v["fault"], body["fault"], "{v}");
+    }
+
+    async fn sample(&self) -> i64 {
+        let (status, v) = self
+            .post(
+                "/api/v1/samples",
+                json!({"name": "faulty lab", "material": "Al"}),
+            )
+            .await;
+        assert_eq!(status, StatusCode::CREATED, "{v}");
+        v["id"].as_i64().unwrap()
+    }
+
+    async fn sweep(&self, sample: i64, angles: &[f64], settle_s: f64) -> i64 {
+        let (status, v) = self
+            .post(
+                "/api/v1/sweeps",
+                json!({"sample_id": sample, "plan": {"theta_l_deg": angles, "settle_s": settle_s}}),
+            )
+            .await;
+        assert!(status.is_success(), "{v}");
+        v["sweep"]["id"].as_i64().unwrap()
+    }
+
+    /// Polls the sweep until `done` holds, at most `secs`.
+    async fn wait_sweep(&self, id: i64, secs: u64, done: impl Fn(&Value) -> bool) -> Value {
+        let deadline = Instant::now() + Duration::from_secs(secs);
+        loop {
+            let v = self.get(&format!("/api/v1/sweeps/{id}")).await;
+            if done(&v) {
+                return v;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "sweep {id} did not get there within {secs} s: {v}"
+            );
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+
+    async fn resume(&self, id: i64) {
+        let (status, v) = self
+            .post(&format!("/api/v1/sweeps/{id}/resume"), json!({}))
+            .await;
+        assert_eq!(status, StatusCode::ACCEPTED, "resume: {v}");
+    }
+
+    /// The stored points: (step index, θl, stage position read at the point).
+    async fn points(&self, id: i64) -> Vec<(i64, f64, f64)> {
+        self.get(&format!("/api/v1/sweeps/{id}/points")).await["items"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| {
+                (
+                    p["step_index"].as_i64().unwrap(),
+                    p["theta_l_deg"].as_f64().unwrap(),
+                    p["position_deg"].as_f64().unwrap(),
+                )
+            })
+            .collect()
+    }
+}
+
+fn settled(v: &Value) -> bool {
+    ["paused", "completed", "failed", "aborted", "interrupted"]
+        .contains(&v["state"].as_str().unwrap_or(""))
+}
+
+/// The points are steps 0, 1, … (no gap, none twice), each at its planned angle, with the stage
+/// read there (the driver's tolerance is well under 0.05°).
+fn assert_no_gap(points: &[(i64, f64, f64)], angles: &[f64], what: &str) {
+    let steps: Vec<i64> = points.iter().map(|p| p.0).collect();
+    assert_eq!(
+        steps,
+        (0..points.len() as i64).collect::<Vec<_>>(),
+        "{what}: step indices with a gap or a duplicate"
+    );
+    for &(i, theta, pos) in points {
+        assert_eq!(theta, angles[i as usize], "{what}: step {i}");
+        assert!(
+            (pos - theta).abs() < 0.05,
+            "{what}: step {i} stored at {pos}° for θl {theta}°"
+        );
+    }
+}
+
+/// Runs the sweep to its end, resuming each time it pauses (at most `max_pauses`); returns
+/// the final sweep and every pause reason seen.
+async fn run_through_pauses(lab: &Lab, id: i64, max_pauses: usize) -> (Value, Vec<String>) {
+    let mut reasons = Vec::new();
+    loop {
+        let v = lab.wait_sweep(id, 120, settled).await;
+        if v["state"] != "paused" {
+            return (v, reasons);
+        }
+        reasons.push(v["last_error"].as_str().unwrap_or("").to_string());
+        assert!(
+            reasons.len() <= max_pauses,
+            "paused {} times: {reasons:?}",
+            reasons.len()
+        );
+        lab.resume(id).await;
+        lab.wait_sweep(id, 30, |v| v["state"] != "paused").await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_motor_port_vanishing_mid_move_pauses_the_sweep_until_replugged_and_resumed() {
+    let dir = tempfile::tempdir().unwrap();
+    // A slow stage (time scale 4: 40 °/s), so the 40° moves take about 1.5 s and the cable
+    // is pulled while the stage travels.
+    let d = spawn(
+        &dir.path().join("data"),
+        "127.0.0.1:0",
+        &[("GONIO_SIM__TIME_SCALE", "4")],
+    );
+    let lab = Lab::new(&d);
+    let sample = lab.sample().await;
+    let angles = [-60.0, -20.0, -60.0, -20.0, -60.0, -20.0];
+    let id = lab.sweep(sample, &angles, 0.1).await;
+    lab.wait_sweep(id, 120, |v| v["points_stored"].as_i64() >= Some(2))
+        .await;
+    // Half-way through the third move.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    lab.fault(json!({"fault": "motor_unplug"})).await;
+    let t0 = Instant::now();
+    let paused = lab.wait_sweep(id, 60, settled).await;
+    assert_eq!(paused["state"], "paused", "{paused}");
+    let why = paused["last_error"].as_str().unwrap_or("");
+    assert!(
+        why.contains("disconnected") && why.contains("step "),
+        "the pause says which step and why: {why}"
+    );
+    assert!(t0.elapsed() < Duration::from_secs(30), "{:?}", t0.elapsed());
+    let before = lab.points(id).await;
+    assert!(
+        before.len() >= 2 && before.len() < angles.len(),
+        "{before:?}"
+    );
+    assert_no_gap(&before, &angles, "while unplugged");
+    // The stage does not answer: the status says so instead of a stale angle.
+    let st = lab.get("/api/v1/instrument").await;
+    assert!(st["position_deg"].is_null(), "{st}");
+    // Paused means paused: nothing happens while the cable is out.
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let still = lab.get(&format!("/api/v1/sweeps/{id}")).await;
+    assert_eq!(still["state"], "paused");
+    assert_eq!(lab.points(id).await, before);
+
+    lab.fault(json!({"fault": "motor_replug"})).await;
+    // The driver reconnects on its own (backoff); the operator resumes once it answers.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while lab.get("/api/v1/instrument").await["position_deg"].is_null() {
+        assert!(Instant::now() < deadline, "the driver did not reconnect");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    lab.resume(id).await;
+    let (done, reasons) = run_through_pauses(&lab, id, 0).await;
+    assert_eq!(done["state"], "completed", "{done} {reasons:?}");
+    let after = lab.points(id).await;
+    assert_eq!(after.len(), angles.len());
+    assert_eq!(
+        &after[..before.len()],
+        &before[..],
+        "earlier points untouched"
+    );
+    assert_no_gap(&after, &angles, "after the replug");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lost_move_completed_and_garbage_on_the_wire_end_in_typed_pauses_not_wrong_points() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = spawn(&dir.path().join("data"), "127.0.0.1:0", &[]);
+    let lab = Lab::new(&d);
+    let sample = lab.sample().await;
+    let angles: Vec<f64> = (0..10).map(|k| -70.0 + 6.0 * k as f64).collect();
+    let id = lab.sweep(sample, &angles, 0.2).await;
+    lab.wait_sweep(id, 120, |v| v["points_stored"].as_i64() >= Some(2))
+        .await;
+    lab.fault(json!({"fault": "motor_lose_move_completed", "count": 1}))
+        .await;
+    let t0 = Instant::now();
+    let paused = lab.wait_sweep(id, 60, settled).await;
+    // The move's deadline (motion time × 1.5 + 3 s) ends it, with the stage stopped.
+    assert!(t0.elapsed() < Duration::from_secs(20), "{:?}", t0.elapsed());
+    assert_eq!(paused["state"], "paused", "{paused}");
+    let why = paused["last_error"].as_str().unwrap_or("").to_string();
+    assert!(why.contains("did not confirm"), "a move timeout: {why}");
+    assert_no_gap(&lab.points(id).await, &angles, "after the lost completion");
+    // Garbage on the next frames: the decoder skips it; a frame it costs is a typed pause.
+    lab.fault(json!({"fault": "motor_garbage", "count": 40}))
+        .await;
+    lab.resume(id).await;
+    let (done, reasons) = run_through_pauses(&lab, id, 5).await;
+    assert_eq!(done["state"], "completed", "{done} {reasons:?}");
+    for r in &reasons {
+        assert!(
+            r.contains("did not confirm") || r.contains("no reply"),
+            "an untyped pause: {r}"
+        );
+    }
+    assert_no_gap(&lab.points(id).await, &angles, "after the garbage");
+    assert_eq!(lab.points(id).await.len(), angles.len());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_busy_camera_is_retried_and_a_vanished_one_pauses_the_sweep_without_a_gap() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = spawn(&dir.path().join("data"), "127.0.0.1:0", &[]);
+    let lab = Lab::new(&d);
+    let sample = lab.sample().await;
+    let angles: Vec<f64> = (0..8).map(|k| -60.0 + 5.0 * k as f64).collect();
+
+    // Busy three times (below the five retries): retried with backoff, no pause. Nobody
+    // resumes this sweep, so completing proves it never paused.
+    lab.fault(json!({"fault": "camera_busy", "count": 3})).await;
+    let first = lab.sweep(sample, &angles, 0.05).await;
+    let done = lab.wait_sweep(first, 120, settled).await;
+    assert_eq!(done["state"], "completed", "{done}");
+    assert_no_gap(&lab.points(first).await, &angles, "busy");
+    assert_eq!(lab.points(first).await.len(), angles.len());
+
+    // The camera vanishes mid-sweep: the sweep pauses at the step, nothing skipped.
+    let id = lab.sweep(sample, &angles, 0.3).await;
+    lab.wait_sweep(id, 120, |v| v["points_stored"].as_i64() >= Some(2))
+        .await;
+    lab.fault(json!({"fault": "camera_vanish"})).await;
+    let paused = lab.wait_sweep(id, 60, settled).await;
+    assert_eq!(paused["state"], "paused", "{paused}");
+    let why = paused["last_error"].as_str().unwrap_or("");
+    assert!(why.contains("unplugged"), "the pause says why: {why}");
+    let before = lab.points(id).await;
+    assert!(before.len() < angles.len(), "{before:?}");
+    assert_no_gap(&before, &angles, "vanished");
+    // Resumed before the camera is back: it pauses again at the same step (the capture fails
+    // at once), and stores nothing.
+    lab.resume(id).await;
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let again = lab.get(&format!("/api/v1/sweeps/{id}")).await;
+    assert_eq!(again["state"], "paused", "{again}");
+    assert_eq!(lab.points(id).await, before, "no point without a camera");
+
+    // Busy beyond the retries: a typed pause too.
+    lab.fault(json!({"fault": "camera_replug"})).await;
+    lab.fault(json!({"fault": "camera_busy", "count": 1000}))
+        .await;
+    lab.resume(id).await;
+    let busy = lab
+        .wait_sweep(id, 60, |v| {
+            v["state"] == "paused" && v["last_error"].as_str().is_some_and(|e| e.contains("busy"))
+                || v["state"] != "paused" && v["state"] != "running"
+        })
+        .await;
+    assert_eq!(busy["state"], "paused", "{busy}");
+    lab.fault(json!({"fault": "camera_clear"})).await;
+    lab.resume(id).await;
+    let (done, reasons) = run_through_pauses(&lab, id, 0).await;
+    assert_eq!(done["state"], "completed", "{done} {reasons:?}");
+    let after = lab.points(id).await;
+    assert_eq!(&after[..before.len()], &before[..]);
+    assert_eq!(after.len(), angles.len());
+    assert_no_gap(&after, &angles, "after the replug");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_hung_capture_times_out_into_a_pause_and_the_step_is_measured_after_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    // A 1 s capture deadline (plus the exposure and the 6.2 s of busy backoff the handle
+    // allows on top), so a 9 s hang outlives it and the test stays short.
+    let short = dir.path().join("short-deadline.toml");
+    std::fs::write(&short, "[camera]\ncapture_timeout_s = 1.0\n").unwrap();
+    let d = spawn_in(
+        gonio(),
+        &dir.path().join("data"),
+        "127.0.0.1:0",
+        &[],
+        &["--config".as_ref(), short.as_os_str()],
+    );
+    let lab = Lab::new(&d);
+    let sample = lab.sample().await;
+    let angles: Vec<f64> = (0..6).map(|k| -60.0 + 5.0 * k as f64).collect();
+    let id = lab.sweep(sample, &angles, 0.3).await;
+    lab.wait_sweep(id, 120, |v| v["points_stored"].as_i64() >= Some(2))
+        .await;
+    lab.fault(json!({"fault": "camera_timeout", "seconds": 9.0}))
+        .await;
+    let t0 = Instant::now();
+    let paused = lab.wait_sweep(id, 60, settled).await;
+    assert_eq!(paused["state"], "paused", "{paused}");
+    let why = paused["last_error"].as_str().unwrap_or("");
+    assert!(
+        why.contains("no answer within"),
+        "the pause says why: {why}"
+    );
+    // Bounded by the deadline, not by the hang's end or a stuck sweep.
+    assert!(t0.elapsed() < Duration::from_secs(20), "{:?}", t0.elapsed());
+    let before = lab.points(id).await;
+    assert!(before.len() < angles.len(), "{before:?}");
+    assert_no_gap(&before, &angles, "timed out");
+    // Once the hung call has returned, the resumed sweep measures the step and goes on (a
+    // resume while the actor is still stuck would pause again at once: at most one more).
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    lab.resume(id).await;
+    let (done, reasons) = run_through_pauses(&lab, id, 1).await;
+    assert_eq!(done["state"], "completed", "{done} {reasons:?}");
+    let after = lab.points(id).await;
+    assert_eq!(
+        &after[..before.len()],
+        &before[..],
+        "earlier points untouched"
+    );
+    assert_eq!(after.len(), angles.len());
+    assert_no_gap(&after, &angles, "after the timeout");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_truncated_raw_file_is_taken_again_and_a_saturated_camera_pauses_the_sweep() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = spawn(&dir.path().join("data"), "127.0.0.1:0", &[]);
+    let lab = Lab::new(&d);
+    let sample = lab.sample().await;
+    let angles: Vec<f64> = (0..8).map(|k| -60.0 + 5.0 * k as f64).collect();
+    let id = lab.sweep(sample, &angles, 0.3).await;
+    lab.wait_sweep(id, 120, |v| v["points_stored"].as_i64() >= Some(1))
+        .await;
+    // One frame cut short: the bracket is taken again, no pause.
+    lab.fault(json!({"fault": "camera_truncated", "count": 1}))
+        .await;
+    lab.wait_sweep(id, 120, |v| {
+        v["points_stored"].as_i64() >= Some(3) || settled(v)
+    })
+    .await;
+    // Every frame white: nothing to measure, the sweep pauses and says why.
+    lab.fault(json!({"fault": "camera_saturated", "count": 1000}))
+        .await;
+    let paused = lab.wait_sweep(id, 60, settled).await;
+    assert_eq!(paused["state"], "paused", "{paused}");
+    let why = paused["last_error"].as_str().unwrap_or("");
+    assert!(why.contains("saturated"), "the pause says why: {why}");
+    assert_no_gap(&lab.points(id).await, &angles, "saturated");
+    lab.fault(json!({"fault": "camera_clear"})).await;
+    lab.resume(id).await;
+    let (done, reasons) = run_through_pauses(&lab, id, 0).await;
+    assert_eq!(done["state"], "completed", "{done} {reasons:?}");
+    let after = lab.points(id).await;
+    assert_eq!(after.len(), angles.len());
+    assert_no_gap(&after, &angles, "after clearing");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn malformed_fault_requests_are_refused_with_a_reason() {
+    // (The 409 for a device that is not simulated needs a daemon with a real motor or camera;
+    // `sweep::faults` tests the refusal itself.)
+    let dir = tempfile::tempdir().unwrap();
+    let d = spawn(&dir.path().join("data"), "127.0.0.1:0", &[]);
+    let lab = Lab::new(&d);
+    for bad in [
+        json!({"fault": "motor_melt"}),
+        json!({"fault": "motor_unplug", "count": 2}),
+        json!({"fault": "camera_busy", "count": 0}),
+        json!({"fault": "camera_timeout"}),
+        json!({"fault": "camera_timeout", "seconds": 1e9}),
+        json!({"fault": "camera_busy", "seconds": 1.0}),
+    ] {
+        let (status, v) = lab.post("/api/v1/instrument/sim/faults", bad.clone()).await;
+        assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{bad}: {v}");
+        assert!(v["error"]["message"].as_str().unwrap().len() > 10, "{v}");
+    }
+}
+
+/// How the second daemon of the disk test is kept from writing a sweep's results.
+enum DiskLimit {
+    /// A tiny tmpfs over the sweep's results directory, in a user and mount namespace of its
+    /// own (`unshare`): writes fail with ENOSPC, a real full disk.
+    Tmpfs,
+    /// Where namespaces are not allowed: a file-size limit (RLIMIT_FSIZE through `prlimit`,
+    /// SIGXFSZ ignored so writes fail with EFBIG instead of killing the daemon) below the
+    /// size of one raw frame, which the camera is made to render large. Root is not exempt
+    /// from it, unlike from a read-only mode bit.
+    FileSize,
+}
+
+fn disk_limit() -> DiskLimit {
+    let ok = Command::new("unshare")
+        .args(["--user", "--map-root-user", "--mount", "sh", "-c"])
+        .arg("d=$(mktemp -d) && mount -t tmpfs -o size=64k tmpfs \"$d\" && umount \"$d\" && rmdir \"$d\"")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if ok {
+        DiskLimit::Tmpfs
+    } else {
+        DiskLimit::FileSize
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_disk_fails_the_sweep_with_its_reason_and_keeps_earlier_results() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let angles: Vec<f64> = (0..6).map(|k| -60.0 + 5.0 * k as f64).collect();
+    // A first sweep on a healthy disk: the earlier results.
+    let (sample, first_points, first_files) = {
+        let d = spawn(&data, "127.0.0.1:0", &[]);
+        let lab = Lab::new(&d);
+        let sample = lab.sample().await;
+        let id = lab.sweep(sample, &angles, 0.05).await;
+        let done = lab.wait_sweep(id, 120, settled).await;
+        assert_eq!(done["state"], "completed", "{done}");
+        assert_eq!(id, 1);
+        let files: Vec<(PathBuf, Vec<u8>)> = walk(&data.join("sweeps/1"))
+            .into_iter()
+            .map(|p| {
+                let h = sha256_file(&p);
+                (p, h)
+            })
+            .collect();
+        assert!(!files.is_empty());
+        (sample, lab.points(id).await, files)
+    };
+    // The second daemon cannot store sweep 2's results.
+    let limit = disk_limit();
+    let results = data.join("sweeps/2");
+    std::fs::create_dir_all(&results).unwrap();
+    let big = dir.path().join("big-frames.toml");
+    std::fs::write(&big, "[camera.sim]\nwidth = 2048\nheight = 1536\n").unwrap();
+    let (wrapper, extra): (Command, Vec<&std::ffi::OsStr>) = match limit {
+        DiskLimit::Tmpfs => {
+            eprintln!("disk full: a 192 KiB tmpfs over the sweep's results directory");
+            let mut c = Command::new("unshare");
+            c.args(["--user", "--map-root-user", "--mount", "sh", "-c"])
+                .arg("mount -t tmpfs -o size=192k tmpfs \"$0\" && exec \"$@\"")
+                .arg(&results)
+                .arg(env!("CARGO_BIN_EXE_gonio"));
+            (c, vec![])
+        }
+        DiskLimit::FileSize => {
+            eprintln!(
+                "disk full: no mount namespace here; RLIMIT_FSIZE of 2 MiB with 2048×1536 frames"
+            );
+            let mut c = Command::new("sh");
+            c.args([
+                "-c",
+                "trap '' XFSZ; exec prlimit --fsize=2097152 -- \"$@\"",
+                "sh",
+            ])
+            .arg(env!("CARGO_BIN_EXE_gonio"));
+            (c, vec!["--config".as_ref(), big.as_os_str()])
+        }
+    };
+    let d = spawn_in(wrapper, &data, "127.0.0.1:0", &[], &extra);
+    let lab = Lab::new(&d);
+    let id = lab.sweep(sample, &angles, 0.05).await;
+    assert_eq!(id, 2);
+    let t0 = Instant::now();
+    let failed = lab.wait_sweep(id, 120, settled).await;
+    assert!(t0.elapsed() < Duration::from_secs(60), "{:?}", t0.elapsed());
+    assert_eq!(failed["state"], "failed", "{failed}");
+    let why = failed["last_error"].as_str().unwrap_or("");
+    assert!(
+        why.contains("No space left") || why.contains("too large"),
+        "the stored reason names the disk: {why}"
+    );
+    assert_eq!(failed["job"]["state"], "failed", "{failed}");
+    // Whatever of sweep 2 was stored has no gap; sweep 1 is intact, row by row and on disk.
+    let partial = lab.points(id).await;
+    assert!(partial.len() < angles.len(), "{partial:?}");
+    assert_no_gap(&partial, &angles, "sweep 2");
+    assert_eq!(lab.points(1).await, first_points);
+    for (p, h) in &first_files {
+        assert_eq!(&sha256_file(p), h, "{} changed", p.display());
+    }
+    let map = lab
+        .http
+        .get(format!("{}/api/v1/sweeps/1/points/0/map", lab.base))
+        .bearer_auth(KEY)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(
+        map.status(),
+        StatusCode::OK,
+        "an earlier map is still served"
+    );
+    // The service keeps answering, and keeps writing what is not a result file.
+    let h = lab
+        .http
+        .get(format!("{}/healthz", lab.base))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(h.status(), StatusCode::OK);
+    let (status, v) = lab
+        .post(
+            "/api/v1/samples",
+            json!({"name": "after the disk filled", "material": "Au"}),
+        )
+        .await;
+    assert_eq!(status, StatusCode::CREATED, "{v}");
+}
+
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap().flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out.sort();
+    out
 }
