@@ -6,7 +6,9 @@
 //! FFTs alone (same count and size, same two-core pattern) to show how close the pipeline comes
 //! to raw FFT throughput. Build with `--release`.
 //!
-//! `gonio bench load` ([`load`]) measures the API's responsiveness while predictions compute.
+//! `gonio bench load` ([`load`]) measures the API's responsiveness while predictions compute;
+//! `gonio bench soak` (`soak.rs`) runs a sweep of thousands of points and watches the daemon's
+//! memory and descriptors.
 //!
 //! The peer is the repo's own reference, `tests/peer/numpy_macf.py` (found through the crate's
 //! directory at build time), unless `--peer` names another script speaking the same contract:
@@ -24,6 +26,7 @@ mod accuracy_plot;
 pub mod client;
 mod kirchhoff2d;
 pub mod load;
+mod soak;
 mod workers;
 
 use super::predict::{InputSpec, load, parse_sweep};
@@ -58,6 +61,9 @@ pub enum BenchWhat {
     /// Status-request latency and throughput idle and while predictions run (the real daemon
     /// as a child process), and the predictions' own time.
     Load(load::LoadBench),
+    /// A long simulated sweep with clients polling and the event stream open: the daemon's
+    /// memory and descriptors at start and end, every point stored once.
+    Soak(soak::SoakBench),
     /// Prediction throughput with 1 and 2 `gonio worker`s on PostgreSQL against the SQLite
     /// single process, and claim latency under concurrent claimers (needs a PostgreSQL server).
     Workers(workers::WorkersBench),
@@ -104,6 +110,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
         BenchWhat::Microfacet(b) => microfacet::run(b),
         BenchWhat::Kirchhoff2d(b) => kirchhoff2d::run(b),
         BenchWhat::Load(b) => load::run(b),
+        BenchWhat::Soak(b) => soak::run(b),
         BenchWhat::Workers(b) => workers::run(b),
     }
 }
