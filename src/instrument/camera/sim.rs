@@ -140,7 +140,7 @@ impl SimFaults {
     /// Takes the frame faults armed for the next capture.
     fn frame_fault(&self) -> FrameFault {
         let mut s = self.0.lock().unwrap_or_else(|p| p.into_inner());
-        let mut take = |n: &mut u32| {
+        let take = |n: &mut u32| {
             let armed = *n > 0;
             *n = n.saturating_sub(1);
             armed
