@@ -166,8 +166,11 @@ async fn follow_events(
 }
 
 pub fn run(b: SoakBench) -> anyhow::Result<ExitCode> {
-    if b.points == 0 {
-        bail!("--points must be at least 1");
+    if !(1..=9001).contains(&b.points) {
+        bail!(
+            "--points: {} is outside [1, 9001] (distinct angles at least 0.01° apart over −80° … 10°)",
+            b.points
+        );
     }
     let dir = std::env::temp_dir().join(format!("gonio-bench-soak-{}", std::process::id()));
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -188,14 +191,19 @@ fn run_in(b: &SoakBench, dir: &Path) -> anyhow::Result<ExitCode> {
         .worker_threads(2)
         .enable_all()
         .build()?;
-    // The angles: back and forth over −80° … 10° (clear of the blocked range), so the stage
-    // moves at every step.
-    let angles: Vec<f64> = (0..b.points)
+    // The angles: evenly over −80° … 10° (clear of the blocked range) on a 0.001° grid. A
+    // sweep's steps are its distinct angles in order (the plan sorts them and merges repeats),
+    // so every point needs an angle of its own; at most 9001 keeps them ≥ 0.01° apart. The
+    // stage moves at every step.
+    let n = b.points;
+    let angles: Vec<f64> = (0..n)
         .map(|i| {
-            let k = (i % 181) as f64;
-            let up = (i / 181) % 2 == 0;
-            let a = if up { -80.0 + 0.5 * k } else { 10.0 - 0.5 * k };
-            (a * 10.0).round() / 10.0
+            let f = if n == 1 {
+                0.0
+            } else {
+                i as f64 / (n - 1) as f64
+            };
+            ((-80.0 + 90.0 * f) * 1000.0).round() / 1000.0
         })
         .collect();
     let out = rt.block_on(async {
