@@ -1049,7 +1049,7 @@ async fn run_through_pauses(lab: &Lab, id: i64, max_pauses: usize) -> (Value, Ve
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "its angle list repeats -60/-20, which the plan sorts and merges into 2 steps, so the sweep ends before the unplug: needs distinct angles"]
+#[ignore = "fails: first its repeated angles merged into 2 steps; with distinct ones a 120 s wait times out (not yet diagnosed)"]
 async fn the_motor_port_vanishing_mid_move_pauses_the_sweep_until_replugged_and_resumed() {
     let dir = tempfile::tempdir().unwrap();
     // A slow stage (time scale 4: 40 °/s), so the 40° moves take about 1.5 s and the cable
@@ -1061,7 +1061,8 @@ async fn the_motor_port_vanishing_mid_move_pauses_the_sweep_until_replugged_and_
     );
     let lab = Lab::new(&d);
     let sample = lab.sample().await;
-    let angles = [-60.0, -20.0, -60.0, -20.0, -60.0, -20.0];
+    // Distinct and rising (a plan sorts its angles and merges repeats), 40°–45° apart.
+    let angles = [-90.0, -50.0, -10.0, 35.0, 75.0];
     let id = lab.sweep(sample, &angles, 0.1).await;
     lab.wait_sweep(id, 120, |v| v["points_stored"].as_i64() >= Some(2))
         .await;
