@@ -30,6 +30,7 @@ pub mod gwy;
 pub mod ibw;
 pub mod jpk;
 pub mod map;
+pub mod mdt;
 pub mod mi;
 pub mod nanoscope;
 pub mod nid;
@@ -38,11 +39,13 @@ pub mod opd;
 pub mod opdx;
 pub mod park;
 pub mod plu;
+pub mod plux;
 mod scan;
 pub mod sdf;
 pub mod sur;
 mod tiff;
 pub mod units;
+pub mod vk4;
 pub mod wsxm;
 pub mod x3p;
 pub mod xyz;
@@ -133,10 +136,12 @@ pub fn read_bytes(file_name: &str, bytes: &[u8]) -> Result<Scan, AfmError> {
         return Err(AfmError::UnknownFormat {
             file: file_name.to_string(),
             tried: tried.join(", "),
-            hint: format!(
-                "the first bytes are {:?}",
-                String::from_utf8_lossy(&bytes[..bytes.len().min(24)])
-            ),
+            hint: not_read(bytes).map(str::to_string).unwrap_or_else(|| {
+                format!(
+                    "the first bytes are {:?}",
+                    String::from_utf8_lossy(&bytes[..bytes.len().min(24)])
+                )
+            }),
         });
     };
     let channels =
@@ -172,11 +177,14 @@ pub fn parse_as(format: Format, bytes: &[u8]) -> Result<Vec<Channel>, Malformed>
         Format::Sdf => sdf::parse(bytes)?,
         Format::Jpk => jpk::parse(bytes)?,
         Format::SensofarPlu => plu::parse(bytes)?,
+        Format::SensofarPlux => plux::parse(bytes)?,
         Format::DektakOpdx => opdx::parse(bytes)?,
         Format::WykoOpd => opd::parse(bytes)?,
         Format::Bcr => bcr::parse(bytes)?,
         Format::DigitalSurf => sur::parse(bytes)?,
         Format::MolecularImaging => mi::parse(bytes)?,
+        Format::NtMdt => mdt::parse(bytes)?,
+        Format::KeyenceVk4 => vk4::parse(bytes)?,
     };
     for c in &channels {
         check_channel(c)?;
@@ -204,6 +212,28 @@ fn check_channel(c: &Channel) -> Result<(), Malformed> {
     Ok(())
 }
 
+/// The HDF5 signature; an HDF5 superblock sits at byte 0 or at 512, 1024, 2048, … (HDF5
+/// File Format Specification, "Format Signature").
+const HDF5_SIGNATURE: &[u8; 8] = b"\x89HDF\r\n\x1a\n";
+
+/// Why a file in a format gonio knows but does not read is refused, for the error's hint.
+///
+/// Zygo `.datx` is HDF5. Reading it needs an HDF5 reader: the `hdf5` and `hdf5-metno` crates
+/// bind the libhdf5 C library (a C dependency in every build), and the pure-Rust readers are
+/// incomplete for what DATX uses (compound attributes, chunked deflated datasets), with no
+/// redistributable `.datx` to check one against. So such a file is recognised and refused.
+fn not_read(bytes: &[u8]) -> Option<&'static str> {
+    let hdf5 = std::iter::once(0)
+        .chain((9..32).map(|k| 1usize << k))
+        .take_while(|&at| at < bytes.len())
+        .any(|at| bytes[at..].starts_with(HDF5_SIGNATURE));
+    hdf5.then_some(
+        "this is an HDF5 file (Zygo `.datx` is one), which gonio does not read; export the \
+         surface from Zygo Mx as ISO 25178-72 `.x3p` or convert it with SurfaceTopography \
+         (which reads `.datx`) to `.gsf`, and open that",
+    )
+}
+
 /// The format of `bytes`: magic numbers first, text structure last. The extension decides only
 /// between formats the content cannot tell apart (an Igor wave has no magic beyond its
 /// version number, so it needs `.ibw` or a sane header).
@@ -219,6 +249,7 @@ pub fn detect(file_name: &str, bytes: &[u8]) -> Option<Format> {
         ),
         (Format::GwyddionNative, gwy::detect),
         (Format::X3p, x3p::detect),
+        (Format::SensofarPlux, plux::detect),
         (Format::ParkTiff, park::detect),
         (Format::NanoScope, nanoscope::detect),
         (Format::NanosurfNid, nid::detect),
@@ -226,6 +257,8 @@ pub fn detect(file_name: &str, bytes: &[u8]) -> Option<Format> {
         (Format::NumPy, npy::detect),
         (Format::Sdf, sdf::detect),
         (Format::MolecularImaging, mi::detect),
+        (Format::NtMdt, mdt::detect),
+        (Format::KeyenceVk4, vk4::detect),
         (Format::DigitalSurf, sur::detect),
         (Format::Bcr, bcr::detect),
         (Format::DektakOpdx, opdx::detect),
@@ -267,11 +300,15 @@ mod tests {
             (sdf::tests::TEXT.as_bytes().to_vec(), Format::Sdf),
             (sdf::tests::binary(), Format::Sdf),
             (mi::tests::file(), Format::MolecularImaging),
+            (mdt::tests::file(), Format::NtMdt),
+            (nid::tests::ezd(), Format::NanosurfNid),
+            (vk4::tests::file(), Format::KeyenceVk4),
             (sur::tests::file(), Format::DigitalSurf),
             (bcr::tests::bcrf_unicode(), Format::Bcr),
             (opdx::tests::profile(), Format::DektakOpdx),
             (opd::tests::file(), Format::WykoOpd),
             (plu::tests::file(), Format::SensofarPlu),
+            (plux::tests::file(), Format::SensofarPlux),
             (jpk::tests::file(), Format::Jpk),
         ];
         for (bytes, format) in cases {
@@ -279,5 +316,27 @@ mod tests {
             let scan = read_bytes("scan.dat", &bytes).unwrap_or_else(|e| panic!("{e}"));
             assert_eq!(scan.format, format);
         }
+    }
+
+    /// A Zygo `.datx` is HDF5: recognised by its signature (at 0 or after a 512-byte user
+    /// block) and refused with a message naming the format and what to convert it to.
+    #[test]
+    fn an_hdf5_file_is_refused_by_name() {
+        for pad in [0usize, 512] {
+            let mut b = vec![0u8; pad];
+            b.extend_from_slice(HDF5_SIGNATURE);
+            b.extend_from_slice(&[0; 64]);
+            let e = read_bytes("scan.datx", &b).unwrap_err().to_string();
+            assert!(e.starts_with("scan.datx: not a recognised AFM file"), "{e}");
+            assert!(
+                e.contains("HDF5") && e.contains(".datx") && e.contains(".x3p"),
+                "{e}"
+            );
+        }
+        // Not at a superblock position: no such hint.
+        let mut b = vec![0u8; 100];
+        b.extend_from_slice(HDF5_SIGNATURE);
+        let e = read_bytes("scan.datx", &b).unwrap_err().to_string();
+        assert!(!e.contains("HDF5"), "{e}");
     }
 }

@@ -1,9 +1,15 @@
-//! Nanosurf NID (`.nid`): an INI-style Latin-1 header, the marker `#!`, then the images as
+//! Nanosurf NID (`.nid`) and easyScan EZD (`.ezd`, the older easyScan 1/2 files of the same
+//! layout): an INI-style Latin-1 header, the marker `#!`, then the images as
 //! raw integers in the order the `[DataSet]` section lists them (group by group, channel by
 //! channel). Each image's section `[DataSet-G:C]` gives `Points`, `Lines`, the lateral ranges
 //! `Dim0Range`/`Dim1Range` with units, and the value scaling `Dim2Min`, `Dim2Range`,
 //! `Dim2Unit` over the full integer range of `SaveBits`: value = min + range · u / 2^bits with
 //! `u` the count shifted to be unsigned. Lines are stored bottom first.
+//!
+//! EZD files differ in details Gwyddion's `ezdfile` module handles too: header lines starting
+//! with `--` are comments, 8-bit images occur, and a group may have no `Gr{g}-Name`, in which
+//! case the image's own `Frame` key (`Scan forward`, `Scan backward`) names it. Content cannot
+//! tell EZD from NID (both start `[DataSet]`), so both are one format here.
 
 use super::bin::{Bytes, Num};
 use super::error::Malformed;
@@ -30,7 +36,7 @@ impl Ini {
         let mut current: Option<String> = None;
         for (k, raw) in text.lines().enumerate() {
             let line = raw.trim();
-            if line.is_empty() {
+            if line.is_empty() || line.starts_with("--") {
                 continue;
             }
             if let Some(name) = line.strip_prefix('[').and_then(|l| l.strip_suffix(']')) {
@@ -117,6 +123,8 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<Channel>, Malformed> {
                 }
             };
             let num = match (bits, signed) {
+                (8, true) => Num::I8,
+                (8, false) => Num::U8,
                 (16, true) => Num::I16,
                 (16, false) => Num::U16,
                 (32, true) => Num::I32,
@@ -124,7 +132,7 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<Channel>, Malformed> {
                 _ => {
                     return Err(Malformed::field(
                         &format!("[{sec}] SaveBits"),
-                        format!("{bits} bits is not 16 or 32"),
+                        format!("{bits} bits is not 8, 16 or 32"),
                     ));
                 }
             };
@@ -162,11 +170,16 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<Channel>, Malformed> {
                 }
             }
             let dim2 = ini.str(&sec, "Dim2Name").unwrap_or("").to_string();
+            // EZD: no group name, the image's `Frame` says which scan it is.
+            let frame = match group_name.as_str() {
+                "" => ini.str(&sec, "Frame").unwrap_or(""),
+                g => g,
+            };
             channels.push(Channel {
-                name: if group_name.is_empty() {
+                name: if frame.is_empty() {
                     dim2
                 } else {
-                    format!("{group_name} ({dim2})")
+                    format!("{frame} ({dim2})")
                 },
                 unit: ini.str(&sec, "Dim2Unit").unwrap_or("").to_string(),
                 nx,
@@ -182,7 +195,7 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<Channel>, Malformed> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     fn file(extra: usize) -> Vec<u8> {
@@ -214,6 +227,40 @@ mod tests {
         for (a, b) in c.data.iter().zip(want) {
             assert!((a - b).abs() < 1e-18, "{a} vs {b}");
         }
+    }
+
+    /// An easyScan EZD header: a comment line, no group name (the image's `Frame` names it),
+    /// 8-bit unsigned counts, a prefixed unit. SurfaceTopography 1.27.1 (`EZDReader`, run by
+    /// `tests/peer/surfacetopography_check.py`, which sizes it 6000 × 4000 nm) reads
+    /// the same file (without the comment line and the blank line before `#!`, which it does
+    /// not accept) as `Scan forward
+    /// (Topography)`, 6 × 4 µm, heights [[0, 127, −64], [−128, −127, −126]] nm (rows of x):
+    /// the values asserted below.
+    pub(crate) fn ezd() -> Vec<u8> {
+        let h = "[DataSet]\r\nVersion=1\r\nGroupCount=1\r\nGr0-Count=1\r\nGr0-Ch0=DataSet-0:0\r\n\r\n\
+                 [DataSet-Info]\r\nDate=02-01-2024\r\nTime=10:00:00\r\n\r\n[DataSet-0:0]\r\n-- easyScan 2 export\r\nFrame=Scan forward\r\nPoints=3\r\nLines=2\r\n\
+                 Dim0Range=6\r\nDim0Unit=um\r\nDim1Range=4\r\nDim1Unit=um\r\nDim2Name=Topography\r\n\
+                 Dim2Unit=nm\r\nDim2Min=-128\r\nDim2Range=256\r\nSaveMode=Binary\r\nSaveBits=8\r\n\
+                 SaveSign=Unsigned\r\nSaveOrder=Intel\r\n\r\n#!";
+        let mut b = h.as_bytes().to_vec();
+        b.extend_from_slice(&[0, 1, 2, 128, 255, 64]);
+        b
+    }
+
+    #[test]
+    fn reads_an_easyscan_ezd_with_8_bit_counts() {
+        let c = parse(&ezd()).unwrap().remove(0);
+        assert_eq!(
+            (c.name.as_str(), c.unit.as_str(), c.nx, c.ny, c.size_x),
+            ("Scan forward (Topography)", "nm", 3, 2, 6.0)
+        );
+        // -128 + 256 · u / 256, the file's first row is the bottom line.
+        assert_eq!(c.data, vec![0.0, 127.0, -64.0, -128.0, -127.0, -126.0]);
+    }
+
+    #[test]
+    fn fuzzed_ezd_files_never_panic() {
+        crate::afm::bin::fuzz(&ezd(), parse, true);
     }
 
     #[test]

@@ -41,11 +41,14 @@ pub enum Format {
     SensofarPlu,
     Jpk,
     WykoOpd,
+    NtMdt,
+    SensofarPlux,
+    KeyenceVk4,
 }
 
 impl Format {
     /// Every format, in the order detection tries them.
-    pub const ALL: [Format; 19] = [
+    pub const ALL: [Format; 22] = [
         Format::GwyddionSimpleField,
         Format::GwyddionNative,
         Format::X3p,
@@ -54,11 +57,14 @@ impl Format {
         Format::Sdf,
         Format::ParkTiff,
         Format::MolecularImaging,
+        Format::NtMdt,
+        Format::KeyenceVk4,
         Format::DigitalSurf,
         Format::Bcr,
         Format::DektakOpdx,
         Format::WykoOpd,
         Format::SensofarPlu,
+        Format::SensofarPlux,
         Format::Jpk,
         Format::IgorBinaryWave,
         Format::NanoScope,
@@ -118,10 +124,10 @@ impl Format {
                     "SurfaceTopography 1.27.1 on spot_1-1000nm.ibw and AFMReader's sample_0.ibw",
                 ),
                 Format::NanosurfNid => (
-                    "Nanosurf NID",
-                    &["nid"],
+                    "Nanosurf NID / easyScan EZD",
+                    &["nid", "ezd"],
                     "INI header with `[DataSet]` and the `#!` data marker",
-                    "SurfaceTopography 1.27.1 on nid-1.nid",
+                    "SurfaceTopography 1.27.1 on nid-1.nid; EZD (8-bit, `Frame` names, `--` comments): SurfaceTopography 1.27.1 (EZDReader) on a file built to Gwyddion's ezdfile description, values in the unit test; no redistributable EZD file found",
                 ),
                 Format::ParkTiff => (
                     "Park Systems TIFF",
@@ -200,6 +206,24 @@ impl Format {
                     &["opd"],
                     "block `Directory` after the two-byte prelude",
                     "SurfaceTopography 1.27.1 on opd-1.opd (116 missing points)",
+                ),
+                Format::SensofarPlux => (
+                    "Sensofar PLUx",
+                    &["plux"],
+                    "zip holding `index.xml` with `<IMAGE_SIZE_X>`",
+                    "SurfaceTopography 1.27.1 (PLUXReader) on a file built to Gwyddion's sensofarx description, values in the unit test; no redistributable real file found",
+                ),
+                Format::KeyenceVk4 => (
+                    "Keyence VK4",
+                    &["vk4"],
+                    "magic `VK4_` and a zero file type",
+                    "SurfaceTopography 1.27.1 (VKReader) on a file built to Gwyddion's keyence description, values in the unit test; no redistributable real file found",
+                ),
+                Format::NtMdt => (
+                    "NT-MDT MDT (scanned frames)",
+                    &["mdt"],
+                    "magic `01 B0 93 FF` and a declared size equal to the file's",
+                    "SurfaceTopography 1.27.1 (MDTReader) on a file built to Gwyddion's nt-mdt description, values in the unit test; no redistributable real file found; MDA frames not read",
                 ),
             };
         FormatInfo {

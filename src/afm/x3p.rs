@@ -28,7 +28,7 @@ fn member(at: &str, what: impl Into<String>) -> Malformed {
     Malformed::new(Location::Member(at.to_string()), what)
 }
 
-fn read_member(
+pub(super) fn read_member(
     zip: &mut zip::ZipArchive<std::io::Cursor<&[u8]>>,
     name: &str,
 ) -> Result<Vec<u8>, Malformed> {

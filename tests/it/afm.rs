@@ -798,6 +798,27 @@ fn formats_lists_every_reader_with_its_reference() {
     }
 }
 
+/// The readers added without a real sample are listed with their extensions and say so.
+#[test]
+fn formats_lists_the_readers_checked_on_built_files_only() {
+    let infos: Vec<afm::FormatInfo> = afm::Format::ALL.iter().map(|f| f.info()).collect();
+    for ext in ["mdt", "ezd", "plux", "vk4"] {
+        let i = infos
+            .iter()
+            .find(|i| i.extensions.contains(&ext))
+            .unwrap_or_else(|| panic!(".{ext} is not listed"));
+        assert!(
+            i.checked_against.contains("no redistributable"),
+            ".{ext}: `{}` should say no real file backs it",
+            i.checked_against
+        );
+    }
+    // Not read yet: no reader may claim these.
+    for ext in ["lext", "datx"] {
+        assert!(infos.iter().all(|i| !i.extensions.contains(&ext)), ".{ext}");
+    }
+}
+
 #[test]
 fn inspect_lists_several_files_and_counts_missing_points() {
     let dir = tempfile::tempdir().unwrap();

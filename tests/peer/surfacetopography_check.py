@@ -1,0 +1,136 @@
+#!/usr/bin/env python3
+"""Independent check of gonio's readers for formats without a redistributable real file.
+
+Builds, byte for byte, the small files the Rust unit tests build (`src/afm/mdt.rs`,
+`nid.rs` (EZD), `plux.rs`, `vk4.rs`) from the same format descriptions, but with its own code,
+then reads each with SurfaceTopography (PyPI, checked with 1.27.1) and prints what that reader
+makes of it: channel name, grid, physical size and unit, and the heights as a list of rows of x
+(`h[:, j]` for each line j, masked points as `None`). The Rust tests assert these values.
+
+    python3 -m venv /tmp/st && /tmp/st/bin/pip install SurfaceTopography==1.27.1
+    /tmp/st/bin/python tests/peer/surfacetopography_check.py
+
+Differences from the Rust builders, where SurfaceTopography is stricter than the format:
+the EZD file has no `--` comment line and no blank line before `#!`.
+"""
+
+import io
+import math
+import struct
+import tempfile
+import zipfile
+
+import numpy as np
+from SurfaceTopography import open_topography
+
+
+def mdt():
+    """NT-MDT: a text frame (type 3), then a scanned frame (type 0) titled `Height`, 1 dot."""
+    header_size = 22
+
+    def frame(kind, title, dots):
+        var_size = 77
+        body = b""
+        for off, step, unit in [(0.0, 0.5, -2), (0.0, 0.25, -2), (10.0, 0.5, -1)]:
+            body += struct.pack("<ffh", off, step, unit)
+        body = body.ljust(var_size, b"\0")
+        body += struct.pack("<4H", 0, 3, 2, dots)
+        if dots:
+            body += b"\xaa" * (14 + 16 * dots)
+        body += struct.pack("<6h", 0, 2, -4, 100, -100, 7)
+        body += struct.pack("<I", len(title)) + title.encode()
+        head = struct.pack("<IH", header_size + len(body), kind) + bytes([0, 1])
+        head += struct.pack("<6H", 2024, 1, 2, 3, 4, 5) + struct.pack("<H", var_size)
+        return head + body
+
+    text = struct.pack("<IH", header_size + 4, 3) + bytes([0, 1])
+    text += struct.pack("<6H", 2024, 1, 2, 3, 4, 5) + struct.pack("<H", 0) + b"\0" * 4
+    frames = text + frame(0, "Height", 1)
+    head = bytearray(33)
+    head[:4] = b"\x01\xb0\x93\xff"
+    head[4:8] = struct.pack("<I", len(frames))
+    head[12:14] = struct.pack("<H", 1)
+    return bytes(head) + frames
+
+
+def ezd():
+    """easyScan EZD: no group name, `Frame=Scan forward`, 8-bit unsigned counts."""
+    h = (
+        "[DataSet]\r\nVersion=1\r\nGroupCount=1\r\nGr0-Count=1\r\nGr0-Ch0=DataSet-0:0\r\n\r\n"
+        "[DataSet-Info]\r\nDate=02-01-2024\r\nTime=10:00:00\r\n\r\n[DataSet-0:0]\r\n"
+        "Frame=Scan forward\r\nPoints=3\r\nLines=2\r\n"
+        "Dim0Range=6\r\nDim0Unit=um\r\nDim1Range=4\r\nDim1Unit=um\r\nDim2Name=Topography\r\n"
+        "Dim2Unit=nm\r\nDim2Min=-128\r\nDim2Range=256\r\nSaveMode=Binary\r\nSaveBits=8\r\n"
+        "SaveSign=Unsigned\r\nSaveOrder=Intel\r\n#!"
+    )
+    return h.encode() + bytes([0, 1, 2, 128, 255, 64])
+
+
+def plux():
+    """Sensofar PLUx: index.xml (3 x 2, 0.5 x 0.25 um pixels), recipe.txt, LAYER_0.raw."""
+    index = (
+        '<?xml version="1.0"?><xml><GENERAL><DATE>2024-01-02</DATE>'
+        "<IMAGE_SIZE_X>3</IMAGE_SIZE_X><IMAGE_SIZE_Y>2</IMAGE_SIZE_Y>"
+        "<FOV_X>0.5</FOV_X><FOV_Y>0.25</FOV_Y></GENERAL>"
+        "<INFO><ITEM_0><NAME>Device</NAME><VALUE>S neox</VALUE></ITEM_0></INFO>"
+        "<LAYER_0><FILENAME_Z>LAYER_0.raw</FILENAME_Z></LAYER_0></xml>"
+    )
+    raw = struct.pack("<6f", 1.0, 2.0, 3.0, math.nan, -5.0, 6.0)
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr("index.xml", index)
+        z.writestr("recipe.txt", "<xml></xml>")
+        z.writestr("LAYER_0.raw", raw)
+    return out.getvalue()
+
+
+def vk4():
+    """Keyence VK4: 16-bit heights 3 x 2 (2 pm per count, pitches 500 x 250 nm), 8-bit light."""
+    b = bytearray(84 + 304)
+    b[:4] = b"VK4_"
+
+    def put(at, v):
+        b[at : at + 4] = struct.pack("<I", v)
+
+    put(84, 304)
+    put(252, 500_000)
+    put(256, 250_000)
+    put(260, 2)
+
+    def image(bits, values):
+        at = len(b)
+        b.extend(struct.pack("<7I", 3, 2, bits, 0, len(values) * bits // 8, 0, 0))
+        b.extend(b"\0" * 768)
+        for v in values:
+            b.extend(struct.pack("<I", v)[: bits // 8])
+        return at
+
+    put(12 + 4 * 6, image(16, [0, 1, 2, 1000, 65535, 7]))
+    put(12 + 4 * 3, image(8, [0, 128, 255, 64, 32, 16]))
+    return bytes(b)
+
+
+def show(name, data, suffix):
+    with tempfile.NamedTemporaryFile(suffix=suffix) as f:
+        f.write(data)
+        f.flush()
+        reader = open_topography(f.name)
+        for ch in reader.channels:
+            t = ch.topography()
+            h = t.heights()
+            mask = np.ma.getmaskarray(h)
+            rows = [
+                [None if mask[i, j] else float(h[i, j]) for i in range(h.shape[0])]
+                for j in range(h.shape[1])
+            ]
+            print(
+                f"{name}: {type(reader).__name__} channel `{ch.name}` grid {t.nb_grid_pts} "
+                f"size {t.physical_sizes} unit {t.unit} rows {rows}"
+            )
+
+
+if __name__ == "__main__":
+    show("mdt", mdt(), ".mdt")
+    show("ezd", ezd(), ".ezd")
+    show("plux", plux(), ".plux")
+    show("vk4", vk4(), ".vk4")
