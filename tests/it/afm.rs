@@ -844,7 +844,7 @@ fn inspect_lists_several_files_and_counts_missing_points() {
     let docs = v.as_array().unwrap();
     assert_eq!(docs.len(), 2);
     assert_eq!(docs[0]["channels"][0]["missing"], 2);
-    assert_eq!(docs[1]["format"], "Nanosurf NID");
+    assert_eq!(docs[1]["format"], "Nanosurf NID / easyScan EZD");
     // Ours holds all eight images, SurfaceTopography keeps four.
     assert_eq!(docs[1]["channels"].as_array().unwrap().len(), 8);
     // One unreadable file among several: the others are still listed, the exit code says so.
