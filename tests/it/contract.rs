@@ -1676,7 +1676,9 @@ async fn every_documented_status_of_every_operation_is_what_the_router_answers()
         M::POST,
         "/api/v1/calibrations",
         true,
-        j(cal(w1, p1)),
+        // w2 was aborted while queued: no stored point to fit G to (w1 is still measuring
+        // and may have enough points by now).
+        j(cal(w2, p1)),
         409,
     )
     .await;
