@@ -32,14 +32,14 @@ fn browser() -> Option<(PathBuf, PathBuf)> {
     Some((chromium, which("chromedriver")?))
 }
 
-fn test_config(dir: &Path) -> Config {
+fn test_config(dir: &Path, settle_s: f64) -> Config {
     let mut cfg = Config {
         listen: "127.0.0.1:0".parse().unwrap(),
         data_dir: dir.to_path_buf(),
         ..Default::default()
     };
     cfg.api.keys = vec![KEY.to_string()];
-    cfg.sweep.settle_s = 0.05;
+    cfg.sweep.settle_s = settle_s;
     cfg.sim.time_scale = 50.0;
     cfg.motor.port = "sim".into();
     cfg
@@ -175,12 +175,12 @@ async fn until(c: &Client, secs: u64, what: &str, expr: &str) -> Value {
         if Instant::now() > deadline {
             let alert = c
                 .execute(
-                    "return [document.querySelector('#alert').textContent, window.gonioErrors || []]",
+                    "return [document.querySelector('#alert').textContent, window.gonioErrors || [], document.body.innerText.slice(0, 3000)]",
                     vec![],
                 )
                 .await
                 .unwrap_or(Value::Null);
-            panic!("{what}: not true within {secs} s: {expr} (page alert, errors: {alert})");
+            panic!("{what}: not true within {secs} s: {expr} (page alert, errors, text: {alert})");
         }
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
@@ -250,7 +250,8 @@ async fn give_key(c: &Client, key: &str) {
 
 /// Runs `body` with a browser on a fresh profile and a fresh server; the browser session is
 /// closed and chromedriver stopped whatever the body does.
-async fn with_dashboard<F, Fut>(name: &str, body: F)
+/// `settle_s` (real seconds per step) sets how long a sweep lasts whatever the machine's speed.
+async fn with_dashboard<F, Fut>(name: &str, settle_s: f64, body: F)
 where
     F: FnOnce(Client, RunningServer) -> Fut,
     Fut: Future<Output = ()> + Send + 'static,
@@ -266,7 +267,7 @@ where
     let profile = tempfile::tempdir().unwrap();
     let srv = timeout(
         Duration::from_secs(60),
-        server::start(test_config(dir.path())),
+        server::start(test_config(dir.path(), settle_s)),
     )
     .await
     .expect("server starts")
@@ -289,7 +290,9 @@ where
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn queue_a_sweep_watch_it_grow_cancel_a_job_and_see_a_bad_upload_refused() {
-    with_dashboard("sweep_flow", |c, srv| async move {
+    // One second per step: the first sweep (17 steps) still runs while two more are queued,
+    // reordered and cancelled from the page, however fast the machine.
+    with_dashboard("sweep_flow", 1.0, |c, srv| async move {
         let base = format!("http://{}", srv.addr);
         c.goto(&format!("{base}/")).await.unwrap();
         until(&c, 20, "the page starts", "document.body.dataset.ready === 'true'").await;
@@ -401,7 +404,7 @@ async fn queue_a_sweep_watch_it_grow_cancel_a_job_and_see_a_bad_upload_refused()
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_operator_is_asked_to_turn_the_sample_and_a_wrong_key_shows_401() {
-    with_dashboard("operator_and_401", |c, srv| async move {
+    with_dashboard("operator_and_401", 0.05, |c, srv| async move {
         let base = format!("http://{}", srv.addr);
         c.goto(&format!("{base}/")).await.unwrap();
         until(&c, 20, "the page starts", "document.body.dataset.ready === 'true'").await;
@@ -492,7 +495,7 @@ async fn reads_behind_the_key_then_drop_two_scans_predict_calibrate_and_see_the_
     };
     let dir = tempfile::tempdir().unwrap();
     let profile = tempfile::tempdir().unwrap();
-    let mut cfg = test_config(dir.path());
+    let mut cfg = test_config(dir.path(), 0.05);
     // A LAN-facing daemon: reading needs the key too.
     cfg.api.read_only_open = Some(false);
     let srv = timeout(Duration::from_secs(60), server::start(cfg))
@@ -608,7 +611,7 @@ async fn the_event_stream_announces_a_home_over_http() {
     let dir = tempfile::tempdir().unwrap();
     let srv = timeout(
         Duration::from_secs(60),
-        server::start(test_config(dir.path())),
+        server::start(test_config(dir.path(), 0.05)),
     )
     .await
     .expect("server starts")
