@@ -572,14 +572,20 @@ impl super::Service {
         sweep_id: i64,
         step_index: i64,
     ) -> ServiceResult<Vec<u8>> {
-        let (points, _) = self.sweep_points(sweep_id, Some(step_index - 1), 1).await?;
+        // Steps count from 0: a negative index names no point (and `step_index - 1` would
+        // overflow at i64::MIN).
+        let not_found = ServiceError::NotFound {
+            what: "sweep point",
+            id: step_index,
+        };
+        let Some(after) = step_index.checked_sub(1).filter(|_| step_index >= 0) else {
+            return Err(not_found);
+        };
+        let (points, _) = self.sweep_points(sweep_id, Some(after), 1).await?;
         let p = points
             .into_iter()
             .find(|p| p.step_index == step_index)
-            .ok_or(ServiceError::NotFound {
-                what: "sweep point",
-                id: step_index,
-            })?;
+            .ok_or(not_found)?;
         let rel = p.map_path.ok_or(ServiceError::NotFound {
             what: "intensity map of sweep point",
             id: step_index,
