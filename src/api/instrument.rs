@@ -255,15 +255,17 @@ impl SimFaultRequest {
                 | N::CameraTruncated
                 | N::CameraSaturated
         );
+        // A count or seconds given to a fault that takes none (or seconds left out of the one
+        // that needs it): each field valid, not usable together, a 409 as for every such pair.
         if self.count.is_some() && !counted {
-            return Err(ApiError::invalid(
+            return Err(ApiError::Conflict(
                 "count: only motor_garbage, motor_lose_move_completed, motor_keepalive_lapse, \
                  motor_no_reply, camera_busy, camera_truncated and camera_saturated take a count"
                     .to_string(),
             ));
         }
         if self.seconds.is_some() != (self.fault == N::CameraTimeout) {
-            return Err(ApiError::invalid(
+            return Err(ApiError::Conflict(
                 "seconds: give it for camera_timeout, and only for it".to_string(),
             ));
         }
@@ -302,9 +304,9 @@ impl SimFaultRequest {
     responses((status = 200, description = "the fault is armed", body = SimFaultBody),
               (status = 400, description = "unreadable body", body = ErrorBody),
               (status = 401, description = "no or wrong API key", body = ErrorBody),
-              (status = 409, description = "the device the fault is for is not simulated", body = ErrorBody),
+              (status = 409, description = "the device the fault is for is not simulated, or a count or seconds given to a fault that takes none (seconds left out of camera_timeout)", body = ErrorBody),
               (status = 413, description = "body too large", body = ErrorBody),
-              (status = 422, description = "unknown fault, or a count or seconds outside its range or given to a fault that takes none", body = ErrorBody)))]
+              (status = 422, description = "unknown fault, or a count or seconds outside its range", body = ErrorBody)))]
 pub async fn instrument_sim_fault(
     State(s): State<AppState>,
     Json(b): Json<SimFaultRequest>,

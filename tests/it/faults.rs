@@ -1304,16 +1304,32 @@ async fn malformed_fault_requests_are_refused_with_a_reason() {
     let dir = tempfile::tempdir().unwrap();
     let d = spawn(&dir.path().join("data"), "127.0.0.1:0", &[]);
     let lab = Lab::new(&d);
-    for bad in [
-        json!({"fault": "motor_melt"}),
-        json!({"fault": "motor_unplug", "count": 2}),
-        json!({"fault": "camera_busy", "count": 0}),
-        json!({"fault": "camera_timeout"}),
-        json!({"fault": "camera_timeout", "seconds": 1e9}),
-        json!({"fault": "camera_busy", "seconds": 1.0}),
+    // Outside the schema: 422. Each field valid but not with this fault: 409.
+    for (bad, want) in [
+        (
+            json!({"fault": "motor_melt"}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+        ),
+        (
+            json!({"fault": "camera_busy", "count": 0}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+        ),
+        (
+            json!({"fault": "camera_timeout", "seconds": 1e9}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+        ),
+        (
+            json!({"fault": "motor_unplug", "count": 2}),
+            StatusCode::CONFLICT,
+        ),
+        (json!({"fault": "camera_timeout"}), StatusCode::CONFLICT),
+        (
+            json!({"fault": "camera_busy", "seconds": 1.0}),
+            StatusCode::CONFLICT,
+        ),
     ] {
         let (status, v) = lab.post("/api/v1/instrument/sim/faults", bad.clone()).await;
-        assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{bad}: {v}");
+        assert_eq!(status, want, "{bad}: {v}");
         assert!(v["error"]["message"].as_str().unwrap().len() > 10, "{v}");
     }
 }
