@@ -204,6 +204,7 @@ pub struct JobFilter {
 pub struct JobReorder {
     /// New priority (higher runs first).
     #[serde(default, deserialize_with = "super::extract::non_null")]
+    #[schema(minimum = -1000000000, maximum = 1000000000)]
     pub priority: Option<i64>,
     /// Put the job just before this queued job (taking its priority).
     #[serde(default, deserialize_with = "super::extract::non_null")]
@@ -273,12 +274,21 @@ pub async fn job_cancel(
               (status = 404, description = "no such job", body = ErrorBody),
               (status = 409, description = "the job (or the one to go before) is not queued", body = ErrorBody),
               (status = 413, description = "body too large", body = ErrorBody),
-              (status = 422, description = "neither priority nor before given", body = ErrorBody)))]
+              (status = 422, description = "neither priority nor before given, or a priority outside its range", body = ErrorBody)))]
 pub async fn job_reorder(
     State(s): State<AppState>,
     Path(id): Path<i64>,
     Json(b): Json<JobReorder>,
 ) -> ApiResult<Json<JobBody>> {
+    // The schema's range, checked here too: a number past i64 reaches this point saturated.
+    if let Some(p) = b
+        .priority
+        .filter(|p| !(-1_000_000_000..=1_000_000_000).contains(p))
+    {
+        return Err(ApiError::invalid(format!(
+            "priority: {p} is outside [-1000000000, 1000000000]"
+        )));
+    }
     if b.priority.is_none() && b.before.is_none() {
         return Err(ApiError::invalid("give `priority`, `before` or both"));
     }

@@ -1259,6 +1259,19 @@ async fn every_documented_status_of_every_operation_is_what_the_router_answers()
         M::POST,
         &w2r,
         true,
+        // Past i64: refused, not saturated to i64::MIN.
+        Payload::Raw(
+            "application/json",
+            br#"{"priority": -9223372036854775809}"#.to_vec(),
+        ),
+        422,
+    )
+    .await;
+    t.row(
+        "job_reorder",
+        M::POST,
+        &w2r,
+        true,
         j(json!({"priority": 1, "pad": "x".repeat(3 << 20)})),
         413,
     )
@@ -1394,8 +1407,17 @@ async fn every_documented_status_of_every_operation_is_what_the_router_answers()
         M::POST,
         sim,
         true,
-        j(json!({"fault": "motor_clear", "count": 3})),
+        j(json!({"fault": "camera_busy", "count": 0})),
         422,
+    )
+    .await;
+    t.row(
+        "instrument_sim_fault",
+        M::POST,
+        sim,
+        true,
+        j(json!({"fault": "motor_clear", "count": 3})),
+        409,
     )
     .await;
     t.row(
