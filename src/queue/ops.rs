@@ -894,7 +894,14 @@ mod tests {
         b.beat().await.unwrap();
         let w = a.workers(60_000).await.unwrap();
         assert_eq!(w.len(), 2, "{w:?}");
-        let (sa, sb) = (&w[0], &w[1]);
+        // Found by id: the list is in id order, and ids end in a per-process counter, so
+        // "…:10" sorts before "…:9" once enough queues were made.
+        let find = |id: &str| {
+            w.iter()
+                .find(|x| x.id == id)
+                .unwrap_or_else(|| panic!("{id}: {w:?}"))
+        };
+        let (sa, sb) = (find(a.holder()), find(b.holder()));
         assert_eq!(
             (sa.id.as_str(), sa.role.as_str(), sa.slots),
             (a.holder(), "serve", 0)
@@ -909,6 +916,9 @@ mod tests {
         assert!(sb.heartbeat_at >= sb.started_at);
         b.unregister().await.unwrap();
         let w = a.workers(60_000).await.unwrap();
-        assert!(w[1].stopped_at.is_some());
+        let stopped = w.iter().find(|x| x.id == b.holder()).unwrap();
+        assert!(stopped.stopped_at.is_some(), "{w:?}");
+        let running = w.iter().find(|x| x.id == a.holder()).unwrap();
+        assert!(running.stopped_at.is_none(), "{w:?}");
     }
 }
