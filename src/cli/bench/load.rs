@@ -69,11 +69,17 @@ impl Drop for Daemon {
     }
 }
 
-/// Starts `binary serve --sim` on a free loopback port with `data_dir` and the key `key`;
-/// returns once it prints its address (bounded: 60 s).
-pub fn spawn_daemon(binary: &Path, data_dir: &Path, key: &str) -> anyhow::Result<Daemon> {
-    let mut child = Command::new(binary)
-        .args(["serve", "--sim", "--listen", "127.0.0.1:0", "--data-dir"])
+/// Starts `binary serve --sim` on a free loopback port with `data_dir`, the key `key` and the
+/// extra environment `env` (configuration overrides); returns once it prints its address
+/// (bounded: 120 s). The one way the benches start a daemon.
+pub fn spawn_daemon(
+    binary: &Path,
+    data_dir: &Path,
+    key: &str,
+    env: &[(&str, String)],
+) -> anyhow::Result<Daemon> {
+    let mut cmd = Command::new(binary);
+    cmd.args(["serve", "--sim", "--listen", "127.0.0.1:0", "--data-dir"])
         .arg(data_dir)
         .env("GONIO_API__KEYS", format!("[\"{key}\"]"))
         .env(
@@ -81,7 +87,11 @@ pub fn spawn_daemon(binary: &Path, data_dir: &Path, key: &str) -> anyhow::Result
             std::env::var("GONIO_LOG").unwrap_or_else(|_| "warn".into()),
         )
         .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
+        .stderr(Stdio::inherit());
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    let mut child = cmd
         .spawn()
         .with_context(|| format!("starting {}", binary.display()))?;
     let stdout = child.stdout.take().context("child stdout")?;
@@ -98,8 +108,8 @@ pub fn spawn_daemon(binary: &Path, data_dir: &Path, key: &str) -> anyhow::Result
         addr: "127.0.0.1:0".parse().expect("literal address"),
     };
     let addr = rx
-        .recv_timeout(Duration::from_secs(60))
-        .context("the daemon did not print its address within 60 s")?;
+        .recv_timeout(Duration::from_secs(120))
+        .context("the daemon did not print its address within 120 s")?;
     d.addr = addr.parse().with_context(|| format!("address {addr:?}"))?;
     Ok(d)
 }
@@ -272,7 +282,7 @@ fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode
         None => std::env::current_exe().context("locating this binary")?,
     };
     let data = dir.join("data");
-    let daemon = spawn_daemon(&binary, &data, KEY)?;
+    let daemon = spawn_daemon(&binary, &data, KEY, &[])?;
     let addr = daemon.addr;
     eprintln!("daemon pid {} on {addr}", daemon.child.id());
     let rt = tokio::runtime::Builder::new_multi_thread()

@@ -12,12 +12,12 @@
 //! a Markdown table for BENCHMARKS.md; exits 1 when a point is missing or doubled.
 
 use super::client::Conn;
+use super::load::Daemon;
 use anyhow::{Context, bail};
 use clap::Args;
-use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitCode, Stdio};
+use std::process::ExitCode;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
@@ -50,50 +50,9 @@ pub struct SoakBench {
 
 const KEY: &str = "bench-soak-key-7a6b5c4d";
 
-struct Daemon {
-    child: Child,
-    addr: SocketAddr,
-}
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
 fn spawn(binary: &Path, data_dir: &Path, time_scale: f64) -> anyhow::Result<Daemon> {
-    let mut child = Command::new(binary)
-        .args(["serve", "--sim", "--listen", "127.0.0.1:0", "--data-dir"])
-        .arg(data_dir)
-        .env("GONIO_API__KEYS", format!("[\"{KEY}\"]"))
-        .env("GONIO_SIM__TIME_SCALE", time_scale.to_string())
-        .env(
-            "GONIO_LOG",
-            std::env::var("GONIO_LOG").unwrap_or_else(|_| "warn".into()),
-        )
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .with_context(|| format!("starting {}", binary.display()))?;
-    let stdout = child.stdout.take().context("child stdout")?;
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            if let Some(a) = line.strip_prefix("gonio listening on http://") {
-                let _ = tx.send(a.trim().to_string());
-            }
-        }
-    });
-    let mut d = Daemon {
-        child,
-        addr: "127.0.0.1:0".parse().expect("literal address"),
-    };
-    let addr = rx
-        .recv_timeout(Duration::from_secs(60))
-        .context("the daemon did not print its address within 60 s")?;
-    d.addr = addr.parse().with_context(|| format!("address {addr:?}"))?;
-    Ok(d)
+    let env = [("GONIO_SIM__TIME_SCALE", time_scale.to_string())];
+    super::load::spawn_daemon(binary, data_dir, KEY, &env)
 }
 
 /// Resident memory (KiB) and open descriptors of process `pid`, from `/proc`.

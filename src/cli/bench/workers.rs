@@ -22,7 +22,6 @@ use crate::queue::{JobSpec, Lane, Queue};
 use crate::store::{DbOptions, Store, now_ms};
 use anyhow::{Context, bail};
 use clap::Args;
-use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitCode, Stdio};
@@ -208,40 +207,7 @@ async fn fresh_schema(base: &str) -> anyhow::Result<(String, String)> {
 }
 
 fn spawn_serve(binary: &Path, data: &Path, env: &[(&str, String)]) -> anyhow::Result<Daemon> {
-    let mut cmd = Command::new(binary);
-    cmd.args(["serve", "--sim", "--listen", "127.0.0.1:0", "--data-dir"])
-        .arg(data)
-        .env("GONIO_API__KEYS", format!("[\"{KEY}\"]"))
-        .env(
-            "GONIO_LOG",
-            std::env::var("GONIO_LOG").unwrap_or_else(|_| "warn".into()),
-        )
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit());
-    for (k, v) in env {
-        cmd.env(k, v);
-    }
-    let mut child = cmd
-        .spawn()
-        .with_context(|| format!("starting {}", binary.display()))?;
-    let stdout = child.stdout.take().context("child stdout")?;
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            if let Some(a) = line.strip_prefix("gonio listening on http://") {
-                let _ = tx.send(a.trim().to_string());
-            }
-        }
-    });
-    let mut d = Daemon {
-        child,
-        addr: "127.0.0.1:0".parse().expect("literal address"),
-    };
-    let addr = rx
-        .recv_timeout(Duration::from_secs(120))
-        .context("gonio serve did not print its address within 120 s")?;
-    d.addr = addr.parse().with_context(|| format!("address {addr:?}"))?;
-    Ok(d)
+    super::load::spawn_daemon(binary, data, KEY, env)
 }
 
 /// A worker process, killed when dropped.
