@@ -44,8 +44,10 @@ impl Service {
             }
         }
         self.instruments.stop_motor().await;
-        self.publish_instrument("stop").await;
-        Ok((self.instruments.status().await, job.map(|j| j.id)))
+        // One status read serves the event and the reply: each read may wait on a busy device.
+        let st = self.instruments.status().await;
+        self.publish_instrument_status("stop", &st);
+        Ok((st, job.map(|j| j.id)))
     }
 
     /// Injects `fault` into the simulated motor or camera; a device that is real refuses
@@ -69,11 +71,16 @@ impl Service {
     /// Publishes where the stage is after `action`.
     pub(crate) async fn publish_instrument(&self, action: &'static str) {
         let st = self.instruments.status().await;
+        self.publish_instrument_status(action, &st);
+    }
+
+    /// Publishes `st` as where the stage is after `action`.
+    fn publish_instrument_status(&self, action: &'static str, st: &InstrumentStatus) {
         self.events.publish(Event::Instrument {
             action,
             position_deg: st.position_deg,
             homed: st.homed,
-            error: st.last_error,
+            error: st.last_error.clone(),
             at_ms: now_ms(),
         });
     }

@@ -13,7 +13,7 @@ use serde::Serialize;
 use std::future::Future;
 use std::pin::Pin;
 use std::sync::{Arc, Mutex};
-use std::time::SystemTime;
+use std::time::{Duration, SystemTime};
 
 pub type BoxFut<'a, T> = Pin<Box<dyn Future<Output = T> + Send + 'a>>;
 
@@ -126,6 +126,10 @@ pub trait Detector: Send + Sync {
     fn describe(&self) -> BoxFut<'_, Result<serde_json::Value, DeviceError>>;
 }
 
+/// How long a status read waits for each device: above the motor's default reply budget
+/// (3 × 0.5 s), well under an HTTP client's patience (schemathesis and lab scripts use 10 s).
+pub const STATUS_WAIT: Duration = Duration::from_secs(2);
+
 /// Snapshot for `/api/v1/instrument` and `/metrics`.
 #[derive(Clone, Debug, Serialize)]
 pub struct InstrumentStatus {
@@ -144,6 +148,10 @@ pub struct Instruments {
     pub stage: Arc<dyn Stage>,
     pub detector: Arc<dyn Detector>,
     last_error: Arc<Mutex<Option<String>>>,
+    /// The camera's last description, shown while it is too busy to give a new one.
+    last_camera: Arc<Mutex<Option<serde_json::Value>>>,
+    /// How long [`Instruments::status`] waits for each device ([`STATUS_WAIT`]).
+    status_wait: Duration,
     pub simulated: bool,
     /// Fault inputs of the simulated devices (none for real ones).
     pub sim: SimControls,
@@ -155,6 +163,8 @@ impl Instruments {
             stage,
             detector,
             last_error: Arc::new(Mutex::new(None)),
+            last_camera: Arc::new(Mutex::new(None)),
+            status_wait: STATUS_WAIT,
             simulated,
             sim: SimControls::default(),
         }
@@ -174,22 +184,54 @@ impl Instruments {
         self.last_error.lock().expect("last_error lock").clone()
     }
 
+    /// Reads both devices, each under [`STATUS_WAIT`] (`status_wait`), so the status endpoint, `/healthz` and
+    /// `/metrics` answer promptly even while a device is busy or hung (a capture in progress,
+    /// a camera that stopped answering, a controller that lost its replies). A stage that does
+    /// not answer in time has no position (unknown, never a stale one); a camera that does not
+    /// shows its last description. Either way `last_error` says which device and why.
     pub async fn status(&self) -> InstrumentStatus {
-        let (stage, camera) = tokio::join!(self.stage.status(), self.detector.describe());
-        let mut last_error = self.last_error();
+        let wait = self.status_wait;
+        let (stage, camera) = tokio::join!(
+            tokio::time::timeout(wait, self.stage.status()),
+            tokio::time::timeout(wait, self.detector.describe())
+        );
+        let mut errors = Vec::new();
+        let late = |what: &str| {
+            format!(
+                "{what}: no answer to the status query within {} s (busy or hung)",
+                wait.as_secs_f64()
+            )
+        };
         let (position_deg, homed, moving) = match stage {
-            Ok(r) => (Some(r.position_deg), r.homed, r.moving),
-            Err(e) => {
-                last_error = Some(format!("stage: {e}"));
+            Ok(Ok(r)) => (Some(r.position_deg), r.homed, r.moving),
+            Ok(Err(e)) => {
+                errors.push(format!("stage: {e}"));
+                (None, false, false)
+            }
+            Err(_) => {
+                errors.push(late("stage"));
                 (None, false, false)
             }
         };
         let camera = match camera {
-            Ok(c) => Some(c),
-            Err(e) => {
-                last_error = Some(format!("camera: {e}"));
+            Ok(Ok(c)) => {
+                *self.last_camera.lock().expect("last_camera lock") = Some(c.clone());
+                Some(c)
+            }
+            Ok(Err(e)) => {
+                errors.push(format!("camera: {e}"));
                 None
             }
+            Err(_) => {
+                errors.push(late("camera"));
+                self.last_camera.lock().expect("last_camera lock").clone()
+            }
+        };
+        // A device that failed this read says so; otherwise the last error recorded stands.
+        let last_error = if errors.is_empty() {
+            self.last_error()
+        } else {
+            Some(errors.join("; "))
         };
         InstrumentStatus {
             position_deg,
@@ -264,6 +306,15 @@ pub(crate) mod fakes {
         pub stops: Mutex<u32>,
         /// The next this many acquisitions fail as an unplugged camera would.
         pub failing_acquisitions: Mutex<u32>,
+        /// While set, status and describe never answer (a hung controller and camera).
+        pub hung: Mutex<bool>,
+    }
+
+    /// Never resolves while `log.hung` is set when it is polled first.
+    async fn maybe_hang(log: &Log) {
+        if *log.hung.lock().unwrap() {
+            std::future::pending::<()>().await;
+        }
     }
 
     struct FakeStage(Arc<Log>);
@@ -291,7 +342,10 @@ pub(crate) mod fakes {
         }
         fn status(&self) -> BoxFut<'_, Result<StageReading, DeviceError>> {
             let p = self.0.moves.lock().unwrap().last().copied().unwrap_or(0.0);
-            Box::pin(async move { Ok(at(p)) })
+            Box::pin(async move {
+                maybe_hang(&self.0).await;
+                Ok(at(p))
+            })
         }
     }
 
@@ -348,7 +402,10 @@ pub(crate) mod fakes {
             Ok(0.0)
         }
         fn describe(&self) -> BoxFut<'_, Result<serde_json::Value, DeviceError>> {
-            Box::pin(async { Ok(serde_json::Value::Null) })
+            Box::pin(async {
+                maybe_hang(&self.0).await;
+                Ok(serde_json::json!({ "model": "fake camera" }))
+            })
         }
     }
 
@@ -358,5 +415,53 @@ pub(crate) mod fakes {
             Arc::new(FakeDetector(log.clone())),
             true,
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::fakes::{Log, fake_instruments};
+    use super::*;
+
+    /// A hung stage and camera cannot hold a status read (and with it `/healthz`) beyond the
+    /// wait: the stage then has no position, the camera its last description, and the error
+    /// names the device.
+    #[tokio::test]
+    async fn status_is_bounded_when_devices_hang() {
+        let log = Arc::new(Log::default());
+        let mut inst = fake_instruments(&log);
+        inst.status_wait = Duration::from_millis(100);
+        let ok = inst.status().await;
+        assert_eq!(ok.position_deg, Some(0.0));
+        assert_eq!(
+            ok.camera,
+            Some(serde_json::json!({ "model": "fake camera" }))
+        );
+        assert_eq!(ok.last_error, None);
+
+        *log.hung.lock().unwrap() = true;
+        let t0 = std::time::Instant::now();
+        let hung = inst.status().await;
+        let took = t0.elapsed();
+        assert!(
+            took >= Duration::from_millis(100),
+            "returned before the wait: {took:?}"
+        );
+        assert!(took < Duration::from_secs(5), "status waited {took:?}");
+        assert_eq!(
+            hung.position_deg, None,
+            "a stage that did not answer has no position"
+        );
+        assert!(!hung.homed && !hung.moving);
+        assert_eq!(
+            hung.camera, ok.camera,
+            "the camera keeps its last description"
+        );
+        let err = hung.last_error.expect("an error names the late device");
+        assert_eq!(
+            err,
+            "stage: no answer to the status query within 0.1 s (busy or hung); \
+             camera: no answer to the status query within 0.1 s (busy or hung)"
+        );
     }
 }
