@@ -210,15 +210,29 @@ fn expand_range(r: &AngleRange) -> Result<Vec<f64>> {
     }
     // Either way round: the angles between the two ends.
     let (from, to) = (r.from.min(r.to), r.from.max(r.to));
-    let n = ((to - from) / r.step + 1e-9).floor() as usize + 1;
+    // Counted in f64 first: a tiny step must not saturate the cast and overflow the + 1.
+    let steps = ((to - from) / r.step + 1e-9).floor();
+    if steps >= MAX_ANGLES as f64 {
+        return Err(ServiceError::invalid(
+            "theta_l",
+            format!("gives {} angles; at most {MAX_ANGLES}", steps + 1.0),
+        ));
+    }
+    let n = steps as usize + 1;
     if n > MAX_ANGLES {
         return Err(ServiceError::invalid(
             "theta_l",
             format!("gives {n} angles; at most {MAX_ANGLES}"),
         ));
     }
+    // Rounded to 1e-9° so that 0.1-degree steps give 0.3, not 0.30000000000000004, but never
+    // onto ±90: an end inside (-90, 90) stays inside (-89.99999999999997 must not become -90).
     Ok((0..n)
-        .map(|k| ((from + k as f64 * r.step) * 1e9).round() / 1e9)
+        .map(|k| {
+            let v = from + k as f64 * r.step;
+            let rounded = (v * 1e9).round() / 1e9;
+            if rounded.abs() < 90.0 { rounded } else { v }
+        })
         .collect())
 }
 
@@ -742,5 +756,43 @@ impl Service {
 
     pub async fn calibration_get(&self, id: i64) -> Result<Calibration> {
         Ok(self.store.calibration_get(id).await?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn range_ends_inside_the_open_interval_stay_inside() {
+        let r = AngleRange {
+            from: -89.99999999999997,
+            to: 3.158987224473426e-101,
+            step: 6.404018452204999e16,
+        };
+        assert_eq!(expand_range(&r).unwrap(), vec![-89.99999999999997]);
+        let r = AngleRange {
+            from: 0.0,
+            to: 0.3,
+            step: 0.1,
+        };
+        assert_eq!(expand_range(&r).unwrap(), vec![0.0, 0.1, 0.2, 0.3]);
+        let r = AngleRange {
+            from: 89.9999999999,
+            to: 89.99999999999997,
+            step: 1.0,
+        };
+        let got = expand_range(&r).unwrap();
+        assert_eq!(got.len(), 1);
+        assert!(got[0] < 90.0, "{got:?}");
+        let tiny = AngleRange {
+            from: -80.0,
+            to: 80.0,
+            step: 1e-300,
+        };
+        assert!(
+            expand_range(&tiny).is_err(),
+            "a step that gives too many angles is refused"
+        );
     }
 }
