@@ -164,47 +164,99 @@ struct CameraAcquirer {
 /// Brackets taken per point when a raw file does not decode.
 const RAW_ATTEMPTS: u32 = 2;
 
+/// Extra exposures taken at one angle when its bracket was planned from the previous angle and
+/// Φ changed by more than the policy's headroom (a sweep that starts at grazing incidence and
+/// climbs towards specular; a sample turned between azimuths): each is one frame more, shorter
+/// than the shortest for sites saturated in every exposure, longer than the longest for a ROI
+/// below the noise floor ([`BracketPolicy::retake_shorter`], [`BracketPolicy::retake_longer`]).
+/// With the default step ratio of 8, four retakes span a factor of 4096 in Φ.
+const RANGE_RETAKES: usize = 4;
+
 type Measured = (FluxEstimate, hdr::IntensityMap, Roi);
 
 impl CameraAcquirer {
-    /// Captures `exposures` and runs the HDR on them.
-    async fn bracket(&self, exposures: &[f64]) -> Result<(Vec<RawFrame>, Measured), DeviceError> {
+    /// Captures `exposures` in order.
+    async fn capture(&self, exposures: &[f64]) -> Result<Vec<RawFrame>, DeviceError> {
         let mut frames: Vec<RawFrame> = Vec::with_capacity(exposures.len());
         for &t in exposures {
             frames.push(self.camera.capture(t).await.map_err(DeviceError::from)?);
         }
+        Ok(frames)
+    }
+
+    /// Runs the HDR on `frames` (raw decoding and HDR are CPU work: a blocking thread).
+    async fn hdr(&self, frames: &[RawFrame]) -> Result<Measured, DeviceError> {
         let (roi, opts) = (self.roi, self.opts);
-        let for_hdr = frames.clone();
-        // Raw decoding and HDR are CPU work: a blocking thread.
+        let for_hdr = frames.to_vec();
         let measured = tokio::task::spawn_blocking(move || hdr::measure_with(&for_hdr, roi, &opts))
             .await
             .map_err(|e| DeviceError::Panicked {
                 what: "HDR worker",
                 detail: e.to_string(),
             })??;
-        Ok((frames, measured))
+        Ok(measured)
+    }
+
+    /// The bracket `exposures` with its HDR outcome, taken once more if a raw file does not
+    /// decode (most likely cut short in transfer; nothing is stored yet). A capture failure is
+    /// the outer error; the frames come back with any HDR failure, so that an angle whose
+    /// every site clipped keeps them and needs only a shorter frame more.
+    async fn bracket(
+        &self,
+        exposures: &[f64],
+    ) -> Result<(Vec<RawFrame>, Result<Measured, DeviceError>), DeviceError> {
+        let mut attempt = 1;
+        loop {
+            let frames = self.capture(exposures).await?;
+            match self.hdr(&frames).await {
+                Err(DeviceError::Hdr(hdr::HdrError::Raw(e))) if attempt < RAW_ATTEMPTS => {
+                    tracing::warn!(error = %e, attempt, "a raw frame does not decode; taking the bracket again");
+                    attempt += 1;
+                }
+                measured => return Ok((frames, measured)),
+            }
+        }
+    }
+
+    /// The extra exposure this angle needs, if any: shorter while sites are saturated in
+    /// every exposure, else longer while the ROI is below the noise floor.
+    fn retake(&self, measured: &Result<Measured, DeviceError>, exposures: &[f64]) -> Option<f64> {
+        match measured {
+            Err(DeviceError::Hdr(hdr::HdrError::NoValidPixels { saturated, .. })) => {
+                self.policy.retake_shorter(*saturated, exposures)
+            }
+            Ok((est, _, _)) => self
+                .policy
+                .retake_shorter(est.saturated_pixels, exposures)
+                .or_else(|| self.policy.retake_longer(est, exposures)),
+            Err(_) => None,
+        }
     }
 }
 
 impl Acquirer for CameraAcquirer {
     fn acquire(&mut self) -> BoxFut<'_, Result<Acquisition, DeviceError>> {
         Box::pin(async move {
-            let exposures = match &self.prev {
+            let mut exposures = match &self.prev {
                 Some((est, ex)) => self.policy.next(est, ex, est.saturated_fraction()),
                 None => self.policy.first(),
             };
-            // A raw file that does not decode was most likely cut short in transfer: the
-            // bracket is taken once more (nothing is stored yet) before the error goes up.
-            let mut attempt = 1;
-            let (frames, (est, map, roi)) = loop {
-                match self.bracket(&exposures).await {
-                    Err(DeviceError::Hdr(hdr::HdrError::Raw(e))) if attempt < RAW_ATTEMPTS => {
-                        tracing::warn!(error = %e, attempt, "a raw frame does not decode; taking the bracket again");
-                        attempt += 1;
-                    }
-                    other => break other?,
-                }
-            };
+            let (mut frames, mut measured) = self.bracket(&exposures).await?;
+            for _ in 0..RANGE_RETAKES {
+                let Some(t) = self.retake(&measured, &exposures) else {
+                    break;
+                };
+                tracing::info!(
+                    exposure_s = t,
+                    taken = ?exposures,
+                    "the bracket planned from the previous angle does not cover this one; one more exposure"
+                );
+                let extra = self.capture(&[t]).await?;
+                frames.extend(extra);
+                exposures.push(t);
+                measured = self.hdr(&frames).await;
+            }
+            let (est, map, roi) = measured?;
             let captured_at = frames
                 .last()
                 .map(|f| f.captured_at)
@@ -420,4 +472,67 @@ fn open_gphoto(_model: &str, _port: &str, _cfg: &CameraConfig) -> Result<CameraH
     Err(RigError::Camera(
         "camera.backend = \"gphoto2\" needs a build with `--features camera-gphoto2`; use \"sim\" otherwise".into(),
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::{AtomicU64, Ordering};
+
+    /// A simulated camera whose sample is 10⁴ times brighter at positive angles than at
+    /// negative ones, looking at the angle in `angle` (f64 bits).
+    fn step_camera(angle: &Arc<AtomicU64>) -> SimCamera {
+        let a = angle.clone();
+        let source: Arc<dyn Fn() -> f64 + Send + Sync> =
+            Arc::new(move || f64::from_bits(a.load(Ordering::SeqCst)));
+        let phi: Arc<dyn Fn(f64) -> f64 + Send + Sync> =
+            Arc::new(|t: f64| if t > 0.0 { 1.0 } else { 1e-4 });
+        SimCamera::new(SimCameraConfig::default(), source, phi)
+    }
+
+    /// An angle 10⁴ times brighter than the one the bracket was planned from clips every
+    /// site of the planned bracket; the acquirer takes shorter frames at that angle until the
+    /// ROI is measured, and the flux matches the simulated camera's noise-free truth.
+    #[tokio::test]
+    async fn a_jump_in_flux_beyond_the_headroom_is_measured_with_extra_exposures() {
+        let angle = Arc::new(AtomicU64::new((-30.0f64).to_bits()));
+        let cfg = CameraConfig::default();
+        let truth = step_camera(&angle);
+        let camera = CameraHandle::spawn_with(Box::new(step_camera(&angle)), &cfg);
+        camera.configure(&cfg).await.unwrap();
+        let mut acq = CameraAcquirer {
+            camera,
+            policy: cfg.bracket.clone(),
+            opts: cfg.hdr_options(),
+            roi: None,
+            prev: None,
+        };
+        let dark = acq.acquire().await.unwrap();
+        let want = truth.expected_flux(-30.0, &dark.roi);
+        assert!(
+            (dark.flux / want - 1.0).abs() < 0.05,
+            "{} vs {want}",
+            dark.flux
+        );
+
+        let (est, ex) = acq.prev.clone().unwrap();
+        let planned = acq.policy.next(&est, &ex, est.saturated_fraction());
+        angle.store(30.0f64.to_bits(), Ordering::SeqCst);
+        let bright = acq.acquire().await.unwrap();
+        let want = truth.expected_flux(30.0, &bright.roi);
+        assert!(
+            (bright.flux / want - 1.0).abs() < 0.05,
+            "{} vs {want} with exposures {:?} (planned {planned:?})",
+            bright.flux,
+            bright.exposures_s
+        );
+        assert!(
+            bright.exposures_s.len() > planned.len(),
+            "extra exposures: {:?}, planned {planned:?}",
+            bright.exposures_s
+        );
+        let shortest = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
+        assert!(shortest(&bright.exposures_s) < shortest(&planned));
+        assert_eq!(bright.frames.len(), bright.exposures_s.len());
+    }
 }
