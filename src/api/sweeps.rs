@@ -612,7 +612,7 @@ pub async fn sweep_pause(State(s): State<AppState>, Path(id): Path<i64>) -> ApiR
 }
 
 #[utoipa::path(post, path = "/api/v1/sweeps/{id}/resume", operation_id = "sweep_resume", tag = "sweeps", params(("id" = i64, Path)),
-    responses((status = 202, description = "a paused sweep continues; an interrupted one is queued and resumes after its last stored point", body = SweepBody,
+    responses((status = 202, description = "a paused sweep continues (the reply waits up to 2 s for it to be running again); an interrupted one is queued and resumes after its last stored point", body = SweepBody,
                   headers(("Location" = String, description = "URL of the sweep"))),
               (status = 400, description = "id is not an integer", body = ErrorBody),
               (status = 401, description = "no or wrong API key", body = ErrorBody),

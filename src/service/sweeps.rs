@@ -3,11 +3,17 @@
 //! checked against the stage's one [`crate::instrument::motor::Limits`] before anything is
 //! stored; the sweep and its job are created in one transaction.
 
+use super::events::Event;
 use super::{Page, Paged, Result, Service, ServiceError};
 use crate::queue::{Control, Job, JobState};
 use crate::store::SweepState;
 use crate::store::sweeps::{NewSweep, Sweep, SweepPoint};
 use crate::sweep::plan::{self, PlanOverrides, Step, SweepPlan, Violation};
+use std::time::Duration;
+use tokio::sync::broadcast;
+
+/// How long a resume's reply waits for the paused executor to take it.
+pub const RESUME_ACK_WAIT: Duration = Duration::from_secs(2);
 
 /// The expanded plan with its limit check and estimate.
 #[derive(Clone, Debug)]
@@ -140,10 +146,39 @@ impl Service {
 
     /// A paused sweep continues; an interrupted one is queued again (it resumes after its last
     /// stored point) together with its job.
+    ///
+    /// A paused sweep's executor takes the resume at once and marks the sweep running; the
+    /// reply waits for that (at most [`RESUME_ACK_WAIT`]), so a client that resumes and then
+    /// polls never mistakes the pause it just ended for a new one. A sweep that pauses again
+    /// straight away (its device still unplugged) is reported as it is then.
     pub async fn sweep_resume(&self, id: i64) -> Result<Sweep> {
         let (sweep, job) = self.sweep_job(id).await?;
+        let mut events = self.events.subscribe();
         match (job.state, sweep.state) {
-            (JobState::Running, SweepState::Paused) if self.queue.signal(job.id, Control::Run) => {}
+            (JobState::Running, SweepState::Paused) if self.queue.signal(job.id, Control::Run) => {
+                let resumed = async {
+                    loop {
+                        match events.recv().await {
+                            Ok(Event::SweepState {
+                                sweep_id,
+                                to: SweepState::Running,
+                                ..
+                            }) if sweep_id == id => return,
+                            Ok(_) | Err(broadcast::error::RecvError::Lagged(_)) => {}
+                            Err(broadcast::error::RecvError::Closed) => return,
+                        }
+                    }
+                };
+                if tokio::time::timeout(RESUME_ACK_WAIT, resumed)
+                    .await
+                    .is_err()
+                {
+                    tracing::info!(
+                        sweep = id,
+                        "resume signalled; the sweep has not taken it yet"
+                    );
+                }
+            }
             (JobState::Interrupted, _) => {
                 self.job_resume(job.id, "resumed by the operator").await?;
             }

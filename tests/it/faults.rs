@@ -59,10 +59,17 @@ fn spawn_in(
         .arg(data_dir)
         .args(extra)
         .env("GONIO_SIM__TIME_SCALE", "50")
-        .env("GONIO_LOG", "warn")
         .env_remove("NOTIFY_SOCKET")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null());
+        .stdout(Stdio::piped());
+    // GONIO_TEST_DAEMON_LOG=info (or any level) shows the daemon's log on the test's stderr,
+    // for diagnosing a failure; by default the daemon's warnings are discarded.
+    match std::env::var("GONIO_TEST_DAEMON_LOG") {
+        Ok(level) => cmd
+            .env("GONIO_LOG", level)
+            .env_remove("GONIO_TEST_DAEMON_LOG")
+            .stderr(Stdio::inherit()),
+        Err(_) => cmd.env("GONIO_LOG", "warn").stderr(Stdio::null()),
+    };
     if !env.iter().any(|(k, _)| *k == "GONIO_API__KEYS") {
         cmd.env("GONIO_API__KEYS", format!("[\"{KEY}\"]"));
     }
@@ -1049,7 +1056,6 @@ async fn run_through_pauses(lab: &Lab, id: i64, max_pauses: usize) -> (Value, Ve
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "fails: first its repeated angles merged into 2 steps; with distinct ones a 120 s wait times out (not yet diagnosed)"]
 async fn the_motor_port_vanishing_mid_move_pauses_the_sweep_until_replugged_and_resumed() {
     let dir = tempfile::tempdir().unwrap();
     // A slow stage (time scale 4: 40 °/s), so the 40° moves take about 1.5 s and the cable
@@ -1114,7 +1120,6 @@ async fn the_motor_port_vanishing_mid_move_pauses_the_sweep_until_replugged_and_
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "fails against the daemon as first written (2026-12-23 run): not yet diagnosed, see the faults branch report"]
 async fn a_lost_move_completed_and_garbage_on_the_wire_end_in_typed_pauses_not_wrong_points() {
     let dir = tempfile::tempdir().unwrap();
     let d = spawn(&dir.path().join("data"), "127.0.0.1:0", &[]);
@@ -1151,7 +1156,6 @@ async fn a_lost_move_completed_and_garbage_on_the_wire_end_in_typed_pauses_not_w
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "fails against the daemon as first written (2026-12-23 run): not yet diagnosed, see the faults branch report"]
 async fn a_busy_camera_is_retried_and_a_vanished_one_pauses_the_sweep_without_a_gap() {
     let dir = tempfile::tempdir().unwrap();
     let d = spawn(&dir.path().join("data"), "127.0.0.1:0", &[]);
@@ -1211,7 +1215,6 @@ async fn a_busy_camera_is_retried_and_a_vanished_one_pauses_the_sweep_without_a_
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "fails against the daemon as first written (2026-12-23 run): not yet diagnosed, see the faults branch report"]
 async fn a_hung_capture_times_out_into_a_pause_and_the_step_is_measured_after_resume() {
     let dir = tempfile::tempdir().unwrap();
     // A 1 s capture deadline (plus the exposure and the 6.2 s of busy backoff the handle
@@ -1263,7 +1266,6 @@ async fn a_hung_capture_times_out_into_a_pause_and_the_step_is_measured_after_re
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "fails against the daemon as first written (2026-12-23 run): not yet diagnosed, see the faults branch report"]
 async fn a_truncated_raw_file_is_taken_again_and_a_saturated_camera_pauses_the_sweep() {
     let dir = tempfile::tempdir().unwrap();
     let d = spawn(&dir.path().join("data"), "127.0.0.1:0", &[]);
