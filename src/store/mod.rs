@@ -72,6 +72,14 @@ pub enum StoreError {
         what: &'static str,
         source: serde_json::Error,
     },
+    #[error(
+        "database {file} is locked by another process (still busy after {waited_s} s; is another gonio serve using this data dir?): {source}"
+    )]
+    Locked {
+        file: PathBuf,
+        waited_s: f64,
+        source: sqlx::Error,
+    },
     #[error("database_url {url:?}: {message}")]
     Url { url: String, message: String },
     #[error(
@@ -222,6 +230,57 @@ pub struct Store {
     data: DataDir,
 }
 
+/// Takes and releases the write lock of the SQLite file `file` once on a single connection,
+/// so that a database another process holds (another `gonio serve` on the same data dir, a
+/// backup tool, an open `sqlite3` shell in a transaction) is reported in one busy timeout as
+/// locked, naming the file, instead of behind the pool's connection retries and every
+/// migration's own wait.
+async fn probe_write_lock(file: &Path, base: &SqliteConnectOptions) -> Result<()> {
+    use sqlx::Connection;
+    let locked = |source: sqlx::Error| StoreError::Locked {
+        file: file.to_path_buf(),
+        waited_s: BUSY_TIMEOUT.as_secs_f64(),
+        source,
+    };
+    let mut conn = sqlx::sqlite::SqliteConnection::connect_with(base)
+        .await
+        .map_err(|e| {
+            if is_busy(&e) {
+                locked(e)
+            } else {
+                StoreError::Db {
+                    op: "open database",
+                    source: e,
+                }
+            }
+        })?;
+    let probe = async {
+        sqlx::query("BEGIN IMMEDIATE").execute(&mut conn).await?;
+        sqlx::query("ROLLBACK").execute(&mut conn).await
+    };
+    let r = probe.await;
+    let _ = conn.close().await;
+    match r {
+        Ok(_) => Ok(()),
+        Err(e) if is_busy(&e) => Err(locked(e)),
+        Err(e) => Err(StoreError::Db {
+            op: "open database",
+            source: e,
+        }),
+    }
+}
+
+/// SQLITE_BUSY or SQLITE_LOCKED (primary codes 5 and 6, any extended code).
+fn is_busy(e: &sqlx::Error) -> bool {
+    match e {
+        sqlx::Error::Database(d) => d
+            .code()
+            .and_then(|c| c.parse::<i64>().ok())
+            .is_some_and(|c| matches!(c & 0xff, 5 | 6)),
+        _ => false,
+    }
+}
+
 impl Store {
     /// Opens (creating if needed) `<data_dir>/gonio.sqlite`, applies migrations.
     pub async fn open(data_dir: &Path) -> Result<Store> {
@@ -262,6 +321,7 @@ impl Store {
             .journal_mode(SqliteJournalMode::Wal)
             .foreign_keys(true)
             .busy_timeout(BUSY_TIMEOUT);
+        probe_write_lock(file, &base).await?;
         // General rows (samples, jobs, predictions): NORMAL is safe in WAL mode against
         // corruption; a power cut may lose the last commits, which the queue recovers from.
         let pool = SqlitePoolOptions::new()
