@@ -129,6 +129,13 @@ fn serve_must_fail(data_dir: &Path, secs: u64) -> (bool, String) {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
+    // Read while it runs: a daemon whose log fills the pipe would block on its next write.
+    let mut stderr = child.stderr.take().unwrap();
+    let reader = std::thread::spawn(move || {
+        let mut err = String::new();
+        let _ = stderr.read_to_string(&mut err);
+        err
+    });
     let deadline = Instant::now() + Duration::from_secs(secs);
     let status = loop {
         if let Some(s) = child.try_wait().unwrap() {
@@ -137,17 +144,12 @@ fn serve_must_fail(data_dir: &Path, secs: u64) -> (bool, String) {
         if Instant::now() > deadline {
             let _ = child.kill();
             let _ = child.wait();
-            panic!("gonio serve kept running on a database it cannot use ({secs} s)");
+            let err = reader.join().unwrap_or_default();
+            panic!("gonio serve kept running on a database it cannot use ({secs} s): {err}");
         }
         std::thread::sleep(Duration::from_millis(50));
     };
-    let mut err = String::new();
-    child
-        .stderr
-        .take()
-        .unwrap()
-        .read_to_string(&mut err)
-        .unwrap();
+    let err = reader.join().unwrap();
     (status.success(), err)
 }
 
@@ -180,13 +182,16 @@ fn a_corrupt_database_at_start_up_is_refused_and_left_untouched() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "known failure, not yet understood: with this test's sqlx holder of the exclusive lock, `gonio serve` had not exited after 90 s; with a sqlite3 holder in another process it exits in 10 s with `database is locked`"]
+
 async fn a_locked_database_at_start_up_is_a_clear_error_in_bounded_time() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
     // A real database (a first daemon run), then another process holds its write lock.
     drop(spawn(&data, "127.0.0.1:0", &[]));
     let db = data.join("gonio.sqlite");
+    // Hashed before the lock is taken: closing any descriptor of the file in this process
+    // would release every POSIX lock the process holds on it, the holder's included.
+    let before = sha256_file(&db);
     use sqlx::Connection;
     let mut holder =
         sqlx::sqlite::SqliteConnection::connect(&format!("sqlite://{}?mode=rw", db.display()))
@@ -200,7 +205,6 @@ async fn a_locked_database_at_start_up_is_a_clear_error_in_bounded_time() {
         .execute(&mut holder)
         .await
         .unwrap();
-    let before = sha256_file(&db);
     let data2 = data.clone();
     let t0 = Instant::now();
     let (ok, err) = tokio::task::spawn_blocking(move || serve_must_fail(&data2, 90))
@@ -211,9 +215,14 @@ async fn a_locked_database_at_start_up_is_a_clear_error_in_bounded_time() {
         err.contains("locked") || err.contains("busy"),
         "the error says the database is locked: {err}"
     );
+    assert!(
+        err.contains("gonio.sqlite") && err.contains("another process"),
+        "the error names the file and the likely cause: {err}"
+    );
     assert!(t0.elapsed() < Duration::from_secs(60), "{:?}", t0.elapsed());
-    // Compared while the lock is still held: closing the last connection checkpoints the
-    // first run's WAL into the file, which is SQLite's doing, not the refused daemon's.
+    // Compared while the holder's connection is still open (the refused daemon has exited;
+    // reading releases the lock, which no longer matters): closing the last connection
+    // checkpoints the first run's WAL into the file, which is SQLite's doing, not the daemon's.
     assert_eq!(sha256_file(&db), before, "a locked database was written");
     sqlx::query("ROLLBACK").execute(&mut holder).await.unwrap();
     drop(holder);
