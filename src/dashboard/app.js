@@ -190,8 +190,8 @@ function what(job) {
 // ---------------------------------------------------------------- plots (SVG)
 
 /** Decade ticks of a log axis over [lo, hi] (lo > 0): 10^k for every k in range; when the
- * range is under two decades, 2× and 5× are added so the axis still has labels. Mirrors
- * `service::plot::log_ticks`. */
+ * range is under two decades, 2× and 5× are added, and where that still gives fewer than three
+ * labels, the linear axis' 1-2-5 ticks are used instead. Mirrors `service::plot::log_ticks`. */
 export function logTicks(lo, hi) {
   const k0 = Math.ceil(Math.log10(lo) - 1e-9), k1 = Math.floor(Math.log10(hi) + 1e-9);
   let step = Math.max(1, Math.ceil((k1 - k0 + 1) / 8));
@@ -203,6 +203,11 @@ export function logTicks(lo, hi) {
       if (v >= lo && v <= hi) out.push(v);
     }
     out.sort((a, b) => a - b);
+  }
+  if (out.length < 3) {
+    // Narrower than the 2× and 5× multiples can label: the 1-2-5 ticks of a linear axis.
+    const lin = linearTicks(lo, hi, 4).filter((v) => v > 0 && v >= lo * (1 - 1e-9) && v <= hi * (1 + 1e-9));
+    if (lin.length > out.length) return lin;
   }
   return out;
 }

@@ -81,7 +81,8 @@ fn err<E: std::fmt::Display>(e: E) -> PlotError {
 
 /// Labelled ticks of a log axis over `[lo, hi]` (0 < lo ≤ hi): the powers of ten in range,
 /// every `n`-th decade when there are more than [`MAX_TICKS`]; under two decades, the 2× and
-/// 5× multiples too, so even a narrow axis has at least two labels. Ascending.
+/// 5× multiples too; and where those still give fewer than three labels (a factor of about 2.5
+/// or less), the 1-2-5 ticks of a linear axis instead. Ascending.
 pub fn log_ticks(lo: f64, hi: f64) -> Vec<f64> {
     if !(lo > 0.0 && hi >= lo && hi.is_finite()) {
         return Vec::new();
@@ -105,6 +106,18 @@ pub fn log_ticks(lo: f64, hi: f64) -> Vec<f64> {
             }
         }
         out.sort_by(f64::total_cmp);
+    }
+    if out.len() < 3 {
+        // Narrower than the 2× and 5× multiples can label (a factor of about 2.5 or less):
+        // the 1-2-5 ticks of a linear axis over the same range, which on so short a log axis
+        // are as evenly spaced to the eye.
+        let lin: Vec<f64> = linear_ticks(lo, hi, 4)
+            .into_iter()
+            .filter(|v| *v > 0.0 && *v >= lo * (1.0 - eps) && *v <= hi * (1.0 + eps))
+            .collect();
+        if lin.len() > out.len() {
+            out = lin;
+        }
     }
     out
 }
@@ -679,6 +692,15 @@ mod tests {
             );
         }
         assert!(log_ticks(0.0, 1.0).is_empty() && log_ticks(2.0, 1.0).is_empty());
+        // Narrower than a factor of 2.5 (a flat curve with the plot's 1.6× margins): the
+        // 1-2-5 ticks of a linear axis, at least three, all inside and ascending.
+        for (lo, hi) in [(1.31, 3.68), (2.1 / 1.6, 2.3 * 1.6), (611.0, 640.0), (7.2e-5, 9.9e-5)] {
+            let t = log_ticks(lo, hi);
+            assert!(t.len() >= 3 && t.len() <= MAX_TICKS, "[{lo}, {hi}]: {t:?}");
+            assert!(t.iter().all(|v| *v >= lo && *v <= hi), "[{lo}, {hi}]: {t:?}");
+            assert!(t.windows(2).all(|w| w[0] < w[1]), "[{lo}, {hi}]: {t:?}");
+        }
+        assert_eq!(log_ticks(1.31, 3.68), vec![1.5, 2.0, 2.5, 3.0, 3.5]);
     }
 
     #[test]
