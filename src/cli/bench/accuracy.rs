@@ -2,7 +2,7 @@
 //! ([`KNOBS`]) over synthetic surfaces with known truth ([`CASES`]: `physics::synth` lines,
 //! `physics::truth` series or Hankel transforms), and writes `DIR/accuracy.csv`
 //! (`case,lines,dx_um,hz_tolerance,precision,bandlimit,nrmse,peak_error,wall_s,peak_rss_mib`,
-//! then `method,setting,estimated_error`), `DIR/accuracy.svg`/`.png` (error against wall time,
+//! then `method,setting,estimated_error,estimated_parts`), `DIR/accuracy.svg`/`.png` (error against wall time,
 //! log–log, Pareto front per case; [`super::accuracy_plot`]) and `DIR/summary.md` (the
 //! recommended default and why). Seeds are fixed. A case or a knob setting is one row of its
 //! table. The anisotropic cases ([`super::accuracy_aniso`]) add rows with the settings
@@ -246,6 +246,21 @@ pub struct Row {
     pub wall_s: f64,
     pub peak_rss_mib: Option<f64>,
     pub estimated_error: f64,
+    /// The estimate's parts, `name=value` joined by `;` (statistical first, then each
+    /// discretisation part), so an estimate far from the actual error shows which part is off.
+    pub estimated_parts: String,
+}
+
+/// `statistical=…;lag_sampling=…;…` of an error estimate (relative NRMSE each).
+pub(crate) fn parts(e: &crate::physics::predict::ErrorEstimate) -> String {
+    let mut out: Vec<String> = Vec::new();
+    if let Some(s) = e.statistical {
+        out.push(format!("statistical={s:.4e}"));
+    }
+    for d in &e.discretisation {
+        out.push(format!("{}={:.4e}", d.what, d.error));
+    }
+    out.join(";")
 }
 
 /// Resets the kernel's peak-RSS mark of this process (Linux `clear_refs` 5); false elsewhere.
@@ -364,9 +379,10 @@ pub fn run(b: AccuracyBench) -> anyhow::Result<ExitCode> {
                 wall_s: wall,
                 peak_rss_mib: if rss { peak_rss_mib() } else { None },
                 estimated_error: p.report.error.total,
+                estimated_parts: parts(&p.report.error),
             };
             eprintln!(
-                "{:<16} {:<15} lines {:>4} dx {:.4} {} NRMSE {:.4} (est. {:.4}) peak {:.4} {:.3} s",
+                "{:<16} {:<15} lines {:>4} dx {:.4} {} NRMSE {:.4} (est. {:.4}: {}) peak {:.4} {:.3} s",
                 row.case,
                 row.setting,
                 row.lines,
@@ -374,6 +390,7 @@ pub fn run(b: AccuracyBench) -> anyhow::Result<ExitCode> {
                 row.precision,
                 row.nrmse,
                 row.estimated_error,
+                row.estimated_parts,
                 row.peak_error,
                 row.wall_s
             );
@@ -400,15 +417,15 @@ pub fn run(b: AccuracyBench) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// The CSV of the contract, then `method,setting,estimated_error`.
+/// The CSV of the contract, then `method,setting,estimated_error,estimated_parts`.
 pub fn to_csv(rows: &[Row]) -> String {
     let mut s = String::from(
-        "case,lines,dx_um,hz_tolerance,precision,bandlimit,nrmse,peak_error,wall_s,peak_rss_mib,method,setting,estimated_error\n",
+        "case,lines,dx_um,hz_tolerance,precision,bandlimit,nrmse,peak_error,wall_s,peak_rss_mib,method,setting,estimated_error,estimated_parts\n",
     );
     for r in rows {
         let _ = writeln!(
             s,
-            "{},{},{:.6},{},{},{},{:.6e},{:.6e},{:.4},{},macf,{},{:.6e}",
+            "{},{},{:.6},{},{},{},{:.6e},{:.6e},{:.4},{},macf,{},{:.6e},{}",
             r.case,
             r.lines,
             r.dx_um,
@@ -420,7 +437,8 @@ pub fn to_csv(rows: &[Row]) -> String {
             r.wall_s,
             fmt_opt(r.peak_rss_mib),
             r.setting,
-            r.estimated_error
+            r.estimated_error,
+            r.estimated_parts
         );
     }
     s

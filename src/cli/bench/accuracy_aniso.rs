@@ -301,6 +301,7 @@ pub fn run(
                 wall_s: wall,
                 peak_rss_mib: if rss { peak_rss_mib() } else { None },
                 estimated_error: p.report.error.total,
+                estimated_parts: super::accuracy::parts(&p.report.error),
             });
             runs.push(AnisoRun {
                 case: case.name,
