@@ -329,16 +329,45 @@ pub struct WorkerBody {
 #[derive(Debug, Serialize, ToSchema)]
 pub struct WorkerList {
     pub items: Vec<WorkerBody>,
+    /// Give it as `after` for the next page; absent on the last page.
+    pub next_after: Option<String>,
 }
 
-#[utoipa::path(get, path = "/api/v1/workers", operation_id = "workers_list", tag = "jobs",
-    responses((status = 200, description = "processes heard from within the last hour, oldest first, with their current jobs", body = WorkerList),
-              (status = 401, description = "no or wrong API key", body = ErrorBody)))]
-pub async fn workers_list(State(s): State<AppState>) -> ApiResult<Json<WorkerList>> {
-    let items = s
+/// Pagination of the workers: in id order, `limit` of them after the id `after`.
+#[derive(Debug, Default, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct WorkerPageQuery {
+    /// Workers per page (default 100).
+    #[param(minimum = 1, maximum = 500)]
+    #[serde(default, deserialize_with = "super::extract::query_int")]
+    pub limit: Option<u32>,
+    /// Only workers whose id sorts after this one (the `next_after` of the previous page).
+    #[param(max_length = 300)]
+    pub after: Option<String>,
+}
+
+#[utoipa::path(get, path = "/api/v1/workers", operation_id = "workers_list", tag = "jobs", params(WorkerPageQuery),
+    responses((status = 200, description = "processes heard from within the last hour, in id order, with their current jobs", body = WorkerList),
+              (status = 400, description = "unreadable query", body = ErrorBody),
+              (status = 401, description = "no or wrong API key", body = ErrorBody),
+              (status = 422, description = "limit out of range, or an `after` longer than 300 characters", body = ErrorBody)))]
+pub async fn workers_list(
+    State(s): State<AppState>,
+    Query(q): Query<WorkerPageQuery>,
+) -> ApiResult<Json<WorkerList>> {
+    let page = PageQuery {
+        limit: q.limit,
+        before: None,
+    }
+    .page()?;
+    if q.after.as_ref().is_some_and(|a| a.chars().count() > 300) {
+        return Err(ApiError::invalid("after: at most 300 characters"));
+    }
+    let (workers, next_after) = s
         .service
-        .workers_list()
-        .await?
+        .workers_list(page.limit as usize, q.after.as_deref())
+        .await?;
+    let items = workers
         .into_iter()
         .map(|w| WorkerBody {
             id: w.id,
@@ -354,5 +383,5 @@ pub async fn workers_list(State(s): State<AppState>) -> ApiResult<Json<WorkerLis
             current_jobs: w.current_jobs,
         })
         .collect();
-    Ok(Json(WorkerList { items }))
+    Ok(Json(WorkerList { items, next_after }))
 }

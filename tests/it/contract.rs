@@ -1307,6 +1307,50 @@ async fn every_documented_status_of_every_operation_is_what_the_router_answers()
         )
         .await;
     assert!(w["items"].is_array(), "{w}");
+    // One page of one (this serve is the only process): no next page; after the last id,
+    // nothing; an unreadable or out-of-range limit names its problem.
+    let one = t
+        .row(
+            "workers_list",
+            M::GET,
+            "/api/v1/workers?limit=1",
+            false,
+            Payload::None,
+            200,
+        )
+        .await;
+    assert_eq!(one["items"].as_array().map(Vec::len), Some(1), "{one}");
+    assert!(one["next_after"].is_null(), "{one}");
+    let last = one["items"][0]["id"].as_str().unwrap().to_string();
+    let past = t
+        .row(
+            "workers_list",
+            M::GET,
+            &format!("/api/v1/workers?after={last}"),
+            false,
+            Payload::None,
+            200,
+        )
+        .await;
+    assert_eq!(past["items"], json!([]), "{past}");
+    t.row(
+        "workers_list",
+        M::GET,
+        "/api/v1/workers?limit=many",
+        false,
+        Payload::None,
+        400,
+    )
+    .await;
+    t.row(
+        "workers_list",
+        M::GET,
+        "/api/v1/workers?limit=0",
+        false,
+        Payload::None,
+        422,
+    )
+    .await;
     t.row(
         "instrument_ports",
         M::GET,
