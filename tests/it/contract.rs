@@ -1900,7 +1900,7 @@ async fn every_documented_status_of_every_operation_is_what_the_router_answers()
 /// two items at a time by its `next_before` gives exactly the one-page list, in order, each
 /// item once.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn every_list_walked_by_next_before_is_the_whole_list_once_in_order() {
+async fn every_list_walked_by_its_cursor_is_the_whole_list_once_in_order() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = test_config(dir.path());
     let doc = gonio::api::openapi::document(&cfg);
@@ -2023,4 +2023,119 @@ async fn every_list_walked_by_next_before_is_the_whole_list_once_in_order() {
         assert_eq!(walked[op], n, "{walked:?}");
     }
     assert!(walked["jobs_list"] >= 3, "{walked:?}");
+
+    // The lists in step or id order page by `after` → `next_after`: a finished sweep's points
+    // (five steps) and the workers (this serve).
+    let body = json!({"sample_id": samples[0], "plan": {"theta_l_deg": [-40, -35, -30, -25, -20], "settle_s": 0.0}});
+    let r = send(
+        &app,
+        Method::POST,
+        "/api/v1/sweeps",
+        true,
+        Payload::Json(body),
+    )
+    .await;
+    assert!(r.status == 201 || r.status == 202, "{}", r.body);
+    let sweep = r.body["sweep"]["id"].as_i64().unwrap();
+    let deadline = std::time::Instant::now() + Duration::from_secs(90);
+    loop {
+        let r = send(
+            &app,
+            Method::GET,
+            &format!("/api/v1/sweeps/{sweep}"),
+            true,
+            Payload::None,
+        )
+        .await;
+        if r.body["state"] == "completed" {
+            break;
+        }
+        assert!(
+            !["failed", "aborted"].contains(&r.body["state"].as_str().unwrap_or("")),
+            "{}",
+            r.body
+        );
+        assert!(
+            std::time::Instant::now() < deadline,
+            "sweep did not finish: {}",
+            r.body
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let mut walked_after = std::collections::BTreeMap::new();
+    for (template, item) in doc["paths"].as_object().unwrap() {
+        let Some(op) = item.get("get") else { continue };
+        let params = op["parameters"].as_array().cloned().unwrap_or_default();
+        if !params.iter().any(|p| p["name"] == "after") {
+            continue;
+        }
+        let path = template.replace("{id}", &sweep.to_string());
+        assert!(!path.contains('{'), "{template}: unknown path parameter");
+        let key = |v: &Value| -> Vec<Value> {
+            v["items"]
+                .as_array()
+                .unwrap_or_else(|| panic!("no items: {v}"))
+                .iter()
+                .map(|i| {
+                    let k = if i.get("step_index").is_some() {
+                        "step_index"
+                    } else {
+                        "id"
+                    };
+                    i[k].clone()
+                })
+                .collect()
+        };
+        let all = send(
+            &app,
+            Method::GET,
+            &format!("{path}?limit=500"),
+            true,
+            Payload::None,
+        )
+        .await;
+        assert_eq!(all.status, 200, "{path}: {}", all.body);
+        assert!(
+            all.body["next_after"].is_null(),
+            "{path}: one page holds all"
+        );
+        let want = key(&all.body);
+        assert!(!want.is_empty(), "{path}: nothing to walk");
+        let (mut got, mut after, mut pages) = (Vec::new(), None::<String>, 0);
+        loop {
+            let q = after
+                .as_ref()
+                .map_or(String::new(), |a| format!("&after={a}"));
+            let r = send(
+                &app,
+                Method::GET,
+                &format!("{path}?limit=2{q}"),
+                true,
+                Payload::None,
+            )
+            .await;
+            assert_eq!(r.status, 200, "{path}: {}", r.body);
+            let page = key(&r.body);
+            assert!(page.len() <= 2, "{path}: {} items for limit 2", page.len());
+            got.extend(page);
+            pages += 1;
+            assert!(pages <= want.len() + 1, "{path}: next_after never ends");
+            match &r.body["next_after"] {
+                Value::Null => break,
+                Value::String(a) => after = Some(a.clone()),
+                v => after = Some(v.to_string()),
+            }
+        }
+        assert_eq!(got, want, "{path}: walked by next_after");
+        walked_after.insert(op["operationId"].as_str().unwrap().to_string(), want.len());
+    }
+    assert_eq!(
+        walked_after.get("sweep_points"),
+        Some(&5),
+        "{walked_after:?}"
+    );
+    assert!(
+        walked_after.contains_key("workers_list"),
+        "{walked_after:?}"
+    );
 }
