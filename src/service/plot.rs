@@ -694,10 +694,18 @@ mod tests {
         assert!(log_ticks(0.0, 1.0).is_empty() && log_ticks(2.0, 1.0).is_empty());
         // Narrower than a factor of 2.5 (a flat curve with the plot's 1.6× margins): the
         // 1-2-5 ticks of a linear axis, at least three, all inside and ascending.
-        for (lo, hi) in [(1.31, 3.68), (2.1 / 1.6, 2.3 * 1.6), (611.0, 640.0), (7.2e-5, 9.9e-5)] {
+        for (lo, hi) in [
+            (1.31, 3.68),
+            (2.1 / 1.6, 2.3 * 1.6),
+            (611.0, 640.0),
+            (7.2e-5, 9.9e-5),
+        ] {
             let t = log_ticks(lo, hi);
             assert!(t.len() >= 3 && t.len() <= MAX_TICKS, "[{lo}, {hi}]: {t:?}");
-            assert!(t.iter().all(|v| *v >= lo && *v <= hi), "[{lo}, {hi}]: {t:?}");
+            assert!(
+                t.iter().all(|v| *v >= lo && *v <= hi),
+                "[{lo}, {hi}]: {t:?}"
+            );
             assert!(t.windows(2).all(|w| w[0] < w[1]), "[{lo}, {hi}]: {t:?}");
         }
         assert_eq!(log_ticks(1.31, 3.68), vec![1.5, 2.0, 2.5, 3.0, 3.5]);
