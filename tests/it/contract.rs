@@ -1899,6 +1899,59 @@ async fn every_documented_status_of_every_operation_is_what_the_router_answers()
 /// items, `next_before` the cursor of the next page and null on the last. Walking each list
 /// two items at a time by its `next_before` gives exactly the one-page list, in order, each
 /// item once.
+/// Walks the list at `path` two items a page, the cursor going back as `param` from the
+/// response's `next_<param>`, and checks that the pages together are the single page of 500
+/// (which must hold all); returns each item's `key` in order.
+async fn walk_pages(app: &axum::Router, path: &str, param: &str, key: &str) -> Vec<Value> {
+    let keys = |v: &Value| -> Vec<Value> {
+        v["items"]
+            .as_array()
+            .unwrap_or_else(|| panic!("{path}: no items: {v}"))
+            .iter()
+            .map(|i| i[key].clone())
+            .collect()
+    };
+    let next = format!("next_{param}");
+    let all = send(
+        app,
+        Method::GET,
+        &format!("{path}?limit=500"),
+        true,
+        Payload::None,
+    )
+    .await;
+    assert_eq!(all.status, 200, "{path}: {}", all.body);
+    assert!(all.body[&next].is_null(), "{path}: one page holds all");
+    let want = keys(&all.body);
+    let (mut got, mut cursor, mut pages) = (Vec::new(), None::<String>, 0);
+    loop {
+        let q = cursor
+            .as_ref()
+            .map_or(String::new(), |c| format!("&{param}={c}"));
+        let r = send(
+            app,
+            Method::GET,
+            &format!("{path}?limit=2{q}"),
+            true,
+            Payload::None,
+        )
+        .await;
+        assert_eq!(r.status, 200, "{path}: {}", r.body);
+        let page = keys(&r.body);
+        assert!(page.len() <= 2, "{path}: {} items for limit 2", page.len());
+        got.extend(page);
+        pages += 1;
+        assert!(pages <= want.len() + 1, "{path}: {next} never ends");
+        match &r.body[&next] {
+            Value::Null => break,
+            Value::String(c) => cursor = Some(c.clone()),
+            v => cursor = Some(v.to_string()),
+        }
+    }
+    assert_eq!(got, want, "{path}: walked by {next}");
+    want
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_list_walked_by_its_cursor_is_the_whole_list_once_in_order() {
     let dir = tempfile::tempdir().unwrap();
@@ -1942,66 +1995,23 @@ async fn every_list_walked_by_its_cursor_is_the_whole_list_once_in_order() {
         .await;
         assert_eq!(r.status, 202, "{}", r.body);
     }
-    let ids = |v: &Value| -> Vec<i64> {
-        v["items"]
-            .as_array()
-            .unwrap_or_else(|| panic!("no items: {v}"))
-            .iter()
-            .map(|i| i["id"].as_i64().unwrap())
-            .collect()
-    };
     let mut walked = std::collections::BTreeMap::new();
     for (template, item) in doc["paths"].as_object().unwrap() {
         let Some(op) = item.get("get") else { continue };
         let params = op["parameters"].as_array().cloned().unwrap_or_default();
         // Lists newest first by an id cursor (`before` → `next_before`); the step-ordered
-        // sweep points page by `after` instead.
+        // sweep points and the workers page by `after` instead (below).
         if !params.iter().any(|p| p["name"] == "before") {
             continue;
         }
         let path = template.replace("{id}", &samples[0].to_string());
         assert!(!path.contains('{'), "{template}: unknown path parameter");
-        let all = send(
-            &app,
-            Method::GET,
-            &format!("{path}?limit=500"),
-            true,
-            Payload::None,
-        )
-        .await;
-        assert_eq!(all.status, 200, "{path}: {}", all.body);
+        let want = walk_pages(&app, &path, "before", "id").await;
+        let ids: Vec<i64> = want.iter().map(|v| v.as_i64().unwrap()).collect();
         assert!(
-            all.body["next_before"].is_null(),
-            "{path}: one page holds all"
+            ids.windows(2).all(|w| w[0] > w[1]),
+            "{path}: not newest first: {ids:?}"
         );
-        let want = ids(&all.body);
-        assert!(
-            want.windows(2).all(|w| w[0] > w[1]),
-            "{path}: not newest first: {want:?}"
-        );
-        let (mut got, mut before, mut pages) = (Vec::new(), None::<i64>, 0);
-        loop {
-            let q = before.map_or(String::new(), |b| format!("&before={b}"));
-            let r = send(
-                &app,
-                Method::GET,
-                &format!("{path}?limit=2{q}"),
-                true,
-                Payload::None,
-            )
-            .await;
-            assert_eq!(r.status, 200, "{path}: {}", r.body);
-            let page = ids(&r.body);
-            assert!(page.len() <= 2, "{path}: {} items for limit 2", page.len());
-            got.extend(page);
-            pages += 1;
-            assert!(pages <= want.len() + 1, "{path}: next_before never ends");
-            match r.body["next_before"].as_i64() {
-                Some(b) => before = Some(b),
-                None => break,
-            }
-        }
-        assert_eq!(got, want, "{path}: walked by next_before");
         walked.insert(op["operationId"].as_str().unwrap().to_string(), want.len());
     }
     // The test walked real pages: every list the service has, three of them several pages long.
@@ -2071,62 +2081,12 @@ async fn every_list_walked_by_its_cursor_is_the_whole_list_once_in_order() {
         }
         let path = template.replace("{id}", &sweep.to_string());
         assert!(!path.contains('{'), "{template}: unknown path parameter");
-        let key = |v: &Value| -> Vec<Value> {
-            v["items"]
-                .as_array()
-                .unwrap_or_else(|| panic!("no items: {v}"))
-                .iter()
-                .map(|i| {
-                    let k = if i.get("step_index").is_some() {
-                        "step_index"
-                    } else {
-                        "id"
-                    };
-                    i[k].clone()
-                })
-                .collect()
+        let key = if template.contains("/points") {
+            "step_index"
+        } else {
+            "id"
         };
-        let all = send(
-            &app,
-            Method::GET,
-            &format!("{path}?limit=500"),
-            true,
-            Payload::None,
-        )
-        .await;
-        assert_eq!(all.status, 200, "{path}: {}", all.body);
-        assert!(
-            all.body["next_after"].is_null(),
-            "{path}: one page holds all"
-        );
-        let want = key(&all.body);
-        assert!(!want.is_empty(), "{path}: nothing to walk");
-        let (mut got, mut after, mut pages) = (Vec::new(), None::<String>, 0);
-        loop {
-            let q = after
-                .as_ref()
-                .map_or(String::new(), |a| format!("&after={a}"));
-            let r = send(
-                &app,
-                Method::GET,
-                &format!("{path}?limit=2{q}"),
-                true,
-                Payload::None,
-            )
-            .await;
-            assert_eq!(r.status, 200, "{path}: {}", r.body);
-            let page = key(&r.body);
-            assert!(page.len() <= 2, "{path}: {} items for limit 2", page.len());
-            got.extend(page);
-            pages += 1;
-            assert!(pages <= want.len() + 1, "{path}: next_after never ends");
-            match &r.body["next_after"] {
-                Value::Null => break,
-                Value::String(a) => after = Some(a.clone()),
-                v => after = Some(v.to_string()),
-            }
-        }
-        assert_eq!(got, want, "{path}: walked by next_after");
+        let want = walk_pages(&app, &path, "after", key).await;
         walked_after.insert(op["operationId"].as_str().unwrap().to_string(), want.len());
     }
     assert_eq!(
