@@ -165,16 +165,22 @@ pub struct PageQuery {
 
 impl PageQuery {
     pub fn page(&self) -> Result<Page, ApiError> {
-        let limit = self.limit.unwrap_or(Page::DEFAULT_LIMIT);
-        if !(1..=Page::MAX_LIMIT).contains(&limit) {
-            return Err(ApiError::invalid(format!(
-                "limit {limit}: give 1 to {}",
-                Page::MAX_LIMIT
-            )));
-        }
         Ok(Page {
-            limit,
+            limit: page_limit(self.limit)?,
             before: self.before,
         })
     }
+}
+
+/// A list's `limit` query value: [`Page::DEFAULT_LIMIT`] when absent, 1 to
+/// [`Page::MAX_LIMIT`] otherwise (a 422 naming the value).
+pub fn page_limit(limit: Option<u32>) -> Result<u32, ApiError> {
+    let limit = limit.unwrap_or(Page::DEFAULT_LIMIT);
+    if !(1..=Page::MAX_LIMIT).contains(&limit) {
+        return Err(ApiError::invalid(format!(
+            "limit {limit}: give 1 to {}",
+            Page::MAX_LIMIT
+        )));
+    }
+    Ok(limit)
 }

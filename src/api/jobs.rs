@@ -355,17 +355,13 @@ pub async fn workers_list(
     State(s): State<AppState>,
     Query(q): Query<WorkerPageQuery>,
 ) -> ApiResult<Json<WorkerList>> {
-    let page = PageQuery {
-        limit: q.limit,
-        before: None,
-    }
-    .page()?;
+    let limit = super::extract::page_limit(q.limit)?;
     if q.after.as_ref().is_some_and(|a| a.chars().count() > 300) {
         return Err(ApiError::invalid("after: at most 300 characters"));
     }
     let (workers, next_after) = s
         .service
-        .workers_list(page.limit as usize, q.after.as_deref())
+        .workers_list(limit as usize, q.after.as_deref())
         .await?;
     let items = workers
         .into_iter()

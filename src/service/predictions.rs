@@ -219,12 +219,6 @@ fn expand_range(r: &AngleRange) -> Result<Vec<f64>> {
         ));
     }
     let n = steps as usize + 1;
-    if n > MAX_ANGLES {
-        return Err(ServiceError::invalid(
-            "theta_l",
-            format!("gives {n} angles; at most {MAX_ANGLES}"),
-        ));
-    }
     // Rounded to 1e-9° so that 0.1-degree steps give 0.3, not 0.30000000000000004, but never
     // onto ±90: an end inside (-90, 90) stays inside (-89.99999999999997 must not become -90).
     Ok((0..n)
