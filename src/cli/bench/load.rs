@@ -1,16 +1,19 @@
 //! `gonio bench load`: is the API still responsive while predictions compute?
 //!
-//! Flow: start the real daemon as a child process (`gonio serve --sim`, this same binary, a
-//! temporary data dir, a free port, a generated key), create a sample and upload a synthetic
-//! rough-surface scan, time the same prediction in this process on rayon's global pool (the
-//! pre-pool path, child idle) and once through the service with no other load; then hammer
-//! `GET /api/v1/jobs` and `GET /api/v1/instrument` from `--clients` client tasks (one
-//! keep-alive connection each) for `--seconds`, first idle, then while predictions run back to
-//! back. Reports p50 / p99 / max latency and throughput of both phases and the predictions'
-//! own times (job started → finished), as a Markdown table for BENCHMARKS.md.
+//! Flow: time the prediction's physics in this process on rayon's global pool; then start the
+//! real daemon as a child process (`gonio serve --sim`, this same binary, a temporary data dir,
+//! a free port, a generated key), create a sample, upload a synthetic rough-surface scan, time
+//! one prediction through the service with no other load, and hammer `GET /api/v1/jobs` and
+//! `GET /api/v1/instrument` from `--clients` client tasks (one keep-alive connection each) for
+//! `--seconds`, first idle, then while predictions run back to back. All of that twice: with
+//! the compute pool as configured, and with the same pool at normal priority
+//! (`workers.compute_nice = 0`, the scheduling predictions had before the priority change), so
+//! the prediction's slowdown is measured under the same HTTP load. Reports p50 / p99 / max
+//! latency and throughput and the predictions' own times (job started → finished), as a
+//! Markdown table for BENCHMARKS.md.
 //!
-//! The child inherits the environment, so `GONIO_WORKERS__COMPUTE_NICE=0` or
-//! `GONIO_WORKERS__COMPUTE_THREADS=…` compare pool settings without rebuilding.
+//! The children inherit the environment, so `GONIO_WORKERS__COMPUTE_NICE=…` or
+//! `GONIO_WORKERS__COMPUTE_THREADS=…` change the configured pool without rebuilding.
 
 use super::client::{Conn, multipart};
 use crate::afm::{self, Channel};
@@ -227,69 +230,42 @@ async fn predict_once(conn: &mut Conn, sample: i64, theta_l: &[f64]) -> anyhow::
     }
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    if v.is_empty() {
-        f64::NAN
-    } else {
-        v[v.len() / 2]
-    }
+/// What one daemon gives: its idle prediction, then the two hammered phases.
+struct ServiceFigures {
+    service_idle_s: f64,
+    idle: Phase,
+    loaded: Phase,
+    /// Job times of the predictions run during the loaded phase, s.
+    times: Vec<f64>,
 }
 
-pub fn run(b: LoadBench) -> anyhow::Result<ExitCode> {
-    let theta_l = parse_sweep(&b.theta_l)?;
-    let dir = std::env::temp_dir().join(format!("gonio-bench-load-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let result = run_in(&b, &theta_l, &dir);
-    let _ = std::fs::remove_dir_all(&dir);
-    result
-}
-
-fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode> {
-    let gsf_path = dir.join("surface.gsf");
-    let gsf = synthetic_gsf(b, &gsf_path)?;
-
-    // Today's path: physics::predict on rayon's global pool, in this process.
-    let inputs = [InputSpec {
-        path: gsf_path.clone(),
-        azimuth_deg: Some(0.0),
-        batch: Some("bench".into()),
-    }];
-    let (sets, _) = load(&inputs, None, &crate::cli::predict::TermProgress::new())?;
-    let req = PredictRequest {
-        method: Method::Macf,
-        theta_v: THETA_V_DEG.to_radians(),
-        theta_l: theta_l.iter().map(|d| d.to_radians()).collect(),
-        wavelength: 0.5,
-        index: Complex64::new(0.8126, 6.0481),
-        azimuths: vec![0.0],
-        interpolation: crate::physics::Interpolation::Auto,
-        accuracy: Default::default(),
-        microfacet: Default::default(),
-    };
-    let mut global = Vec::new();
-    for _ in 0..b.repeat.max(1) {
-        let t0 = Instant::now();
-        physics::predict(&sets, &req)?;
-        global.push(t0.elapsed().as_secs_f64());
-    }
-    drop(sets);
-    let global_s = median(global);
-    eprintln!("in-process prediction on rayon's global pool: {global_s:.3} s (median)");
-
-    let binary = match &b.binary {
-        Some(p) => p.clone(),
-        None => std::env::current_exe().context("locating this binary")?,
-    };
-    let data = dir.join("data");
-    let daemon = spawn_daemon(&binary, &data, KEY, &[])?;
+/// Starts a daemon with `env`, uploads `gsf`, times one prediction with no load, then hammers
+/// the status endpoints idle and while predictions run back to back.
+fn service_phases(
+    b: &LoadBench,
+    binary: &Path,
+    data: &Path,
+    gsf: &[u8],
+    theta_l: &[f64],
+    env: &[(&str, String)],
+) -> anyhow::Result<ServiceFigures> {
+    let daemon = spawn_daemon(binary, data, KEY, env)?;
     let addr = daemon.addr;
-    eprintln!("daemon pid {} on {addr}", daemon.child.id());
+    let label: Vec<String> = env.iter().map(|(k, v)| format!("{k}={v}")).collect();
+    eprintln!(
+        "daemon pid {} on {addr} ({})",
+        daemon.child.id(),
+        if label.is_empty() {
+            "configured pool".into()
+        } else {
+            label.join(" ")
+        }
+    );
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(b.clients.max(1))
         .enable_all()
         .build()?;
-    let out = rt.block_on(async {
+    rt.block_on(async {
         let mut conn = Conn::new(addr, KEY);
         let v = conn
             .post_json(
@@ -301,7 +277,7 @@ fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode
         let sample = v["id"].as_i64().with_context(|| format!("sample: {v}"))?;
         let (ct, body) = multipart(
             &[("azimuth_deg", "0"), ("batch", "b1")],
-            ("file", "surface.gsf", &gsf),
+            ("file", "surface.gsf", gsf),
         );
         let r = conn
             .request(
@@ -346,17 +322,82 @@ fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode
         let loaded = hammer(addr, b.clients, b.seconds).await?;
         busy.store(false, Ordering::Relaxed);
         let times = driver.await??;
-        anyhow::Ok((service_idle_s, idle, loaded, times))
-    });
-    drop(daemon);
-    let (service_idle_s, idle, loaded, times) = out?;
-    let loaded_s = median(times.clone());
+        Ok(ServiceFigures {
+            service_idle_s,
+            idle,
+            loaded,
+            times,
+        })
+    })
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v[v.len() / 2]
+    }
+}
+
+pub fn run(b: LoadBench) -> anyhow::Result<ExitCode> {
+    let theta_l = parse_sweep(&b.theta_l)?;
+    let dir = std::env::temp_dir().join(format!("gonio-bench-load-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let result = run_in(&b, &theta_l, &dir);
+    let _ = std::fs::remove_dir_all(&dir);
+    result
+}
+
+fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode> {
+    let gsf_path = dir.join("surface.gsf");
+    let gsf = synthetic_gsf(b, &gsf_path)?;
+
+    // The physics alone (no store read, no results written), on rayon's global pool here.
+    let inputs = [InputSpec {
+        path: gsf_path.clone(),
+        azimuth_deg: Some(0.0),
+        batch: Some("bench".into()),
+    }];
+    let (sets, _) = load(&inputs, None, &crate::cli::predict::TermProgress::new())?;
+    let req = PredictRequest {
+        method: Method::Macf,
+        theta_v: THETA_V_DEG.to_radians(),
+        theta_l: theta_l.iter().map(|d| d.to_radians()).collect(),
+        wavelength: 0.5,
+        index: Complex64::new(0.8126, 6.0481),
+        azimuths: vec![0.0],
+        interpolation: crate::physics::Interpolation::Auto,
+        accuracy: Default::default(),
+        microfacet: Default::default(),
+    };
+    let mut global = Vec::new();
+    for _ in 0..b.repeat.max(1) {
+        let t0 = Instant::now();
+        physics::predict(&sets, &req)?;
+        global.push(t0.elapsed().as_secs_f64());
+    }
+    drop(sets);
+    let global_s = median(global);
+    eprintln!("in-process prediction on rayon's global pool: {global_s:.3} s (median)");
+
+    let binary = match &b.binary {
+        Some(p) => p.clone(),
+        None => std::env::current_exe().context("locating this binary")?,
+    };
+    // The pool as configured (the environment's settings), then the same pool at normal
+    // priority: the scheduling predictions had before the priority change (rayon's global pool
+    // has the same one thread per core), under the same HTTP load, so the slowdown the target
+    // bounds is the change's own and not the load's.
+    let new = service_phases(b, &binary, &dir.join("data"), &gsf, theta_l, &[])?;
+    let nice0 = [("GONIO_WORKERS__COMPUTE_NICE", "0".to_string())];
+    let reference = service_phases(b, &binary, &dir.join("data-nice0"), &gsf, theta_l, &nice0)?;
 
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
-    println!("| quantity | idle | under compute |");
-    println!("|---|---|---|");
+    println!("| quantity | idle | under compute | under compute, pool at normal priority |");
+    println!("|---|---|---|---|");
     println!(
-        "| setup | {cores} cores, {} clients, {} s per phase | {} lines × {} points, {} angles |",
+        "| setup | {cores} cores, {} clients, {} s per phase | {} lines × {} points, {} angles | same |",
         b.clients,
         b.seconds,
         b.lines,
@@ -364,7 +405,12 @@ fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode
         theta_l.len()
     );
     let row = |name: &str, f: &dyn Fn(&Phase) -> String| {
-        println!("| {name} | {} | {} |", f(&idle), f(&loaded));
+        println!(
+            "| {name} | {} | {} | {} |",
+            f(&new.idle),
+            f(&new.loaded),
+            f(&reference.loaded)
+        );
     };
     row("requests", &|p| p.latencies.len().to_string());
     row("errors", &|p| p.errors.to_string());
@@ -376,21 +422,24 @@ fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode
     row("max", &|p| format!("{:.2} ms", p.q(1.0)));
     row("requests over 50 ms", &|p| p.over(50.0).to_string());
     println!(
-        "| prediction, in-process on rayon's global pool (median of {}) | {global_s:.3} s | |",
+        "| prediction, physics only, in-process on rayon's global pool (median of {}) | {global_s:.3} s | | |",
         b.repeat.max(1)
     );
+    let (new_s, ref_s) = (median(new.times.clone()), median(reference.times.clone()));
     println!(
-        "| prediction through the service (job time) | {service_idle_s:.3} s | {loaded_s:.3} s (median of {}) |",
-        times.len()
+        "| prediction through the service (job time: store read, physics, results) | {:.3} s | {new_s:.3} s (median of {}) | {ref_s:.3} s (median of {}) |",
+        new.service_idle_s,
+        new.times.len(),
+        reference.times.len()
     );
+    let slowdown = new_s / ref_s - 1.0;
     println!(
-        "| prediction slowdown vs the global pool | {:+.1} % | {:+.1} % |",
-        100.0 * (service_idle_s / global_s - 1.0),
-        100.0 * (loaded_s / global_s - 1.0)
+        "| prediction slowdown from the priority change, under the same load | | {:+.1} % | |",
+        100.0 * slowdown
     );
-    let ok = loaded.q(0.99) < 5.0 && loaded.over(50.0) == 0 && loaded_s <= 1.2 * global_s;
+    let ok = new.loaded.q(0.99) < 5.0 && new.loaded.over(50.0) == 0 && slowdown <= 0.2;
     println!(
-        "| targets (p99 < 5 ms, none over 50 ms, ≤ 20 % slower) | | {} |",
+        "| targets (p99 < 5 ms, none over 50 ms, ≤ 20 % slower) | | {} | |",
         if ok { "met" } else { "NOT met" }
     );
     Ok(ExitCode::SUCCESS)
