@@ -47,6 +47,12 @@ pub struct LoadBench {
     /// Light angles FROM:TO:STEP, degrees.
     #[arg(long, default_value = "-60:10:0.5", allow_hyphen_values = true)]
     pub theta_l: String,
+    /// Requests per second of all clients together, paced (each client sends on a fixed
+    /// schedule, latency counted from when a request was due); default: as fast as each client
+    /// gets its answers (closed loop), which makes the HTTP side take whatever the compute
+    /// leaves and so differs between pool settings.
+    #[arg(long, value_name = "REQ_PER_S")]
+    pub rate: Option<f64>,
     /// Repetitions of the in-process reference prediction (the median is reported).
     #[arg(long, default_value_t = 3)]
     pub repeat: usize,
@@ -158,7 +164,12 @@ impl Phase {
 }
 
 /// `clients` tasks, each on its own connection, alternate the two status GETs until `stop`.
-async fn hammer(addr: SocketAddr, clients: usize, seconds: f64) -> anyhow::Result<Phase> {
+async fn hammer(
+    addr: SocketAddr,
+    clients: usize,
+    seconds: f64,
+    rate: Option<f64>,
+) -> anyhow::Result<Phase> {
     let stop = Arc::new(AtomicBool::new(false));
     let mut tasks = Vec::new();
     for c in 0..clients {
@@ -166,6 +177,14 @@ async fn hammer(addr: SocketAddr, clients: usize, seconds: f64) -> anyhow::Resul
         tasks.push(tokio::spawn(async move {
             let mut conn = Conn::new(addr, KEY);
             let (mut lat, mut errors) = (Vec::new(), 0usize);
+            // Paced: one request per tick of this client's share of the rate. A late tick
+            // fires at once (burst) and its latency counts from when it was due, so a stall
+            // is charged to every request it delayed (no coordinated omission).
+            let mut ticks = rate.map(|r| {
+                let mut t = tokio::time::interval(Duration::from_secs_f64(clients as f64 / r));
+                t.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
+                t
+            });
             let mut i = c;
             while !stop.load(Ordering::Relaxed) {
                 let path = if i % 2 == 0 {
@@ -174,7 +193,10 @@ async fn hammer(addr: SocketAddr, clients: usize, seconds: f64) -> anyhow::Resul
                     "/api/v1/instrument"
                 };
                 i += 1;
-                let t0 = Instant::now();
+                let t0 = match &mut ticks {
+                    Some(t) => t.tick().await.into_std(),
+                    None => Instant::now(),
+                };
                 match conn.get(path).await {
                     Ok(r) if r.status == 200 => lat.push(t0.elapsed()),
                     _ => errors += 1,
@@ -298,7 +320,7 @@ fn service_phases(
         eprintln!("service prediction, no HTTP load: {service_idle_s:.3} s");
 
         eprintln!("phase 1: {} clients, idle, {} s", b.clients, b.seconds);
-        let idle = hammer(addr, b.clients, b.seconds).await?;
+        let idle = hammer(addr, b.clients, b.seconds, b.rate).await?;
 
         eprintln!(
             "phase 2: {} clients while predictions run, {} s",
@@ -319,7 +341,7 @@ fn service_phases(
         };
         // Let the first prediction start before measuring.
         tokio::time::sleep(Duration::from_millis(300)).await;
-        let loaded = hammer(addr, b.clients, b.seconds).await?;
+        let loaded = hammer(addr, b.clients, b.seconds, b.rate).await?;
         busy.store(false, Ordering::Relaxed);
         let times = driver.await??;
         Ok(ServiceFigures {
@@ -341,6 +363,11 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 pub fn run(b: LoadBench) -> anyhow::Result<ExitCode> {
+    if let Some(r) = b.rate
+        && !(r.is_finite() && r > 0.0)
+    {
+        bail!("--rate: must be a positive number of requests per second, got {r}");
+    }
     let theta_l = parse_sweep(&b.theta_l)?;
     let dir = std::env::temp_dir().join(format!("gonio-bench-load-{}", std::process::id()));
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -397,8 +424,12 @@ fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode
     println!("| quantity | idle | under compute | under compute, pool at normal priority |");
     println!("|---|---|---|---|");
     println!(
-        "| setup | {cores} cores, {} clients, {} s per phase | {} lines × {} points, {} angles | same |",
+        "| setup | {cores} cores, {} clients {}, {} s per phase | {} lines × {} points, {} angles | same |",
         b.clients,
+        match b.rate {
+            Some(r) => format!("paced at {r} req/s together"),
+            None => "closed loop".to_string(),
+        },
         b.seconds,
         b.lines,
         b.points,
