@@ -689,3 +689,106 @@ fn an_undersampled_cusp_keeps_its_level() {
         p.report.warnings
     );
 }
+
+// ---- the jackknife against the spread over independent realizations ----
+
+/// Per-angle spread of Φ over `k` independent realizations (seeds `seed0..seed0 + k`) of
+/// `acf` at 128 lines × 2048 points over 40 um (the `--quick` bench size), and the ratio of
+/// each realization's jackknife standard error to that spread: RMS over the angles where the
+/// mean Φ is above 1 % of its peak, per realization. Returns (median ratio, all ratios).
+fn jackknife_over_spread(acf: Acf, sigma: f64, t: f64, k: usize, seed0: u64) -> (f64, Vec<f64>) {
+    let (lines, points, length) = (128, 2048, 40.0);
+    let dx = length / points as f64;
+    let mut req = request(sweep(), AL);
+    req.accuracy = gonio::physics::Accuracy::exact();
+    let mut actual = Vec::new();
+    let runs: Vec<(Vec<f64>, Vec<f64>)> = (0..k as u64)
+        .map(|i| {
+            let z = synth::profiles(acf, sigma, t, lines, points, length, seed0 + i);
+            let set = ProfileSet::new("r", 0.0, "b", dx, &z).unwrap();
+            let p = predict(&[set], &req).unwrap();
+            let c = &p.curves[0];
+            let want = match acf {
+                Acf::Gaussian => gaussian_truth(&p, sigma, t, length),
+                Acf::Exponential => exponential_truth(&p, &req, sigma, t),
+            };
+            actual.push((
+                nrmse(&c.intensity, &want),
+                p.report.error.statistical.unwrap_or(f64::NAN),
+            ));
+            (
+                c.intensity.clone(),
+                c.intensity_std.clone().expect("a standard error per angle"),
+            )
+        })
+        .collect();
+    actual.sort_by(|a, b| a.0.total_cmp(&b.0));
+    eprintln!(
+        "{acf:?}: NRMSE against the truth over the realizations {:.4}–{:.4} (median {:.4}); statistical part (all angles) {:?}",
+        actual[0].0,
+        actual[k - 1].0,
+        actual[k / 2].0,
+        actual
+            .iter()
+            .map(|a| (a.1 * 1e4).round() / 1e4)
+            .collect::<Vec<_>>()
+    );
+    let n = runs[0].0.len();
+    let kf = k as f64;
+    let mean: Vec<f64> = (0..n)
+        .map(|a| runs.iter().map(|r| r.0[a]).sum::<f64>() / kf)
+        .collect();
+    let spread: Vec<f64> = (0..n)
+        .map(|a| (runs.iter().map(|r| (r.0[a] - mean[a]).powi(2)).sum::<f64>() / (kf - 1.0)).sqrt())
+        .collect();
+    let peak = mean.iter().cloned().fold(0.0, f64::max);
+    let lit: Vec<usize> = (0..n).filter(|&a| mean[a] > 0.01 * peak).collect();
+    let rms = |v: &dyn Fn(usize) -> f64| {
+        (lit.iter().map(|&a| v(a).powi(2)).sum::<f64>() / lit.len() as f64).sqrt()
+    };
+    let s_spread = rms(&|a| spread[a]);
+    let mut ratios: Vec<f64> = runs.iter().map(|r| rms(&|a| r.1[a]) / s_spread).collect();
+    let per_angle: Vec<f64> = {
+        let mut v: Vec<f64> = lit
+            .iter()
+            .map(|&a| {
+                let mut q: Vec<f64> = runs.iter().map(|r| r.1[a] / spread[a]).collect();
+                q.sort_by(f64::total_cmp);
+                q[k / 2]
+            })
+            .collect();
+        v.sort_by(f64::total_cmp);
+        v
+    };
+    ratios.sort_by(f64::total_cmp);
+    let median = ratios[k / 2];
+    eprintln!(
+        "{acf:?} σ={sigma} T={t}: spread {:.4} of the peak over {k} realizations, jackknife/spread median {median:.3} (range {:.3}–{:.3}), per-angle median ratio quartiles {:.3} {:.3} {:.3}",
+        s_spread / peak,
+        ratios[0],
+        ratios[k - 1],
+        per_angle[per_angle.len() / 4],
+        per_angle[per_angle.len() / 2],
+        per_angle[3 * per_angle.len() / 4],
+    );
+    (median, ratios)
+}
+
+/// The jackknife standard error of one realization agrees with the independent truth, the
+/// spread of Φ over 12 independent realizations, within a factor 1.5 on a rough Gaussian
+/// surface (g ≈ 60 at specular) and on the exponential (cusp) one (g ≈ 47). With 12
+/// realizations the spread itself is known to about ±20 % (χ² with 11 degrees of freedom per
+/// angle, pooled over correlated angles), well inside the factor asked.
+#[test]
+fn jackknife_matches_the_spread_over_realizations() {
+    for (acf, sigma, t, seed0) in [
+        (Acf::Gaussian, 0.339, 4.0, 7100),
+        (Acf::Exponential, 0.3, 3.0, 7200),
+    ] {
+        let (median, _) = jackknife_over_spread(acf, sigma, t, 12, seed0);
+        assert!(
+            (1.0 / 1.5..=1.5).contains(&median),
+            "{acf:?}: jackknife / realization spread = {median}"
+        );
+    }
+}
