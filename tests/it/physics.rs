@@ -792,3 +792,87 @@ fn jackknife_matches_the_spread_over_realizations() {
         );
     }
 }
+
+/// Richardson at a resolution threshold: on the exponential surface (σ = 0.3 um, T = 3 um,
+/// g ≈ 47 at specular; its MACF decays over T/g ≈ 0.064 um) the analysed spacing dx×4
+/// (0.078 um) still resolves the collapse with the sub-sample cusp model, but every second lag
+/// (0.156 um) does not when the model is refitted there: a plain (Φ_2h − Φ_h)/3 put the
+/// lag-sampling part at 12 % against an actual error under 1 %. At dx×4 the lag-sampling and
+/// cusp-model parts (in quadrature: the discretisation of the MACF at spacing h) are within a
+/// factor 3 of the actual resampling error (the change from the native-spacing run on the
+/// same lines), and the method names the regime check;
+/// at dx×8, past the threshold (actual error tens of percent against the exact transform, a
+/// numerical Hankel transform of the true MACF), the total estimate is still conservative.
+#[test]
+fn lag_sampling_estimate_holds_at_a_resolution_threshold() {
+    let (sigma, t) = (0.3, 3.0);
+    let (lines, points, length) = (128, 2048, 40.0);
+    let dx = length / points as f64;
+    let z = synth::profiles(Acf::Exponential, sigma, t, lines, points, length, 9005);
+    let set = ProfileSet::new("exponential", 0.0, "b", dx, &z).unwrap();
+    let mut req = request(sweep(), AL);
+    req.accuracy = gonio::physics::Accuracy::exact();
+    let native = predict(std::slice::from_ref(&set), &req).unwrap();
+    let want = exponential_truth(&native, &req, sigma, t);
+    let peak = want.iter().cloned().fold(0.0, f64::max);
+    for factor in [4.0, 8.0] {
+        req.accuracy = gonio::physics::Accuracy {
+            dx: gonio::physics::Resample::Um(dx * factor),
+            ..Default::default()
+        };
+        let p = predict(std::slice::from_ref(&set), &req).unwrap();
+        assert_eq!(p.theta_l, native.theta_l);
+        let got = &p.curves[0].intensity;
+        let actual = nrmse(got, &want);
+        let resampling = nrmse(got, &native.curves[0].intensity)
+            * native.curves[0]
+                .intensity
+                .iter()
+                .cloned()
+                .fold(0.0, f64::max)
+            / peak;
+        let e = &p.report.error;
+        let lag = e
+            .discretisation
+            .iter()
+            .find(|d| d.what == "lag_sampling")
+            .expect("a lag-sampling part");
+        eprintln!(
+            "dx×{factor}: actual {actual:.4} (change from native {resampling:.4}), estimated {:.4}, statistical {:.4}, parts {:?}; lag_sampling: {}",
+            e.total,
+            e.statistical.unwrap_or(f64::NAN),
+            e.discretisation
+                .iter()
+                .map(|d| (d.what.clone(), d.error))
+                .collect::<Vec<_>>(),
+            lag.method
+        );
+        assert!(
+            lag.method.contains("successive differences"),
+            "{}",
+            lag.method
+        );
+        // The discretisation of the MACF at lag spacing h: the piecewise-linear slices
+        // (lag_sampling) and, where they collapse within a sample, the cusp model.
+        let lags = e
+            .discretisation
+            .iter()
+            .filter(|d| d.what == "lag_sampling" || d.what == "cusp_model")
+            .map(|d| d.error * d.error)
+            .sum::<f64>()
+            .sqrt();
+        if factor == 4.0 {
+            assert!(
+                lags >= resampling / 3.0 && lags <= 3.0 * resampling,
+                "dx×4: lag_sampling ⊕ cusp_model {lags} vs actual resampling error {resampling}"
+            );
+        } else {
+            assert!(actual > 0.1, "dx×8 is past the threshold: actual {actual}");
+            assert!(
+                e.total >= actual,
+                "dx×8: estimated {} below actual {actual}",
+                e.total
+            );
+        }
+    }
+}

@@ -9,9 +9,10 @@
 //!   effect is the separate bandlimit part) and the plateau re-estimated, and
 //!   `var = (B − 1)/B Σ_b (Φ_(−b) − Φ_(·))²` per angle.
 //! - *Lag sampling* (resampling along the lines and the projection quadrature): Richardson.
-//!   Stages 3–5 on every second lag of the same MACF (spacing 2h, same cuts and plateaus) give
-//!   Φ_2h; the piecewise-linear MACF and the trapezoid projection are second order, so the
-//!   error at h is ≈ (Φ_2h − Φ_h)/3.
+//!   Stages 3–5 on every second lag of the same MACF (spacing 2h, same cuts, plateaus and cusp
+//!   fits) give Φ_2h; the piecewise-linear MACF and the trapezoid projection are second order,
+//!   so the error at h is ≈ (Φ_2h − Φ_h)/3 — when a third level Φ_4h confirms that regime (the
+//!   successive differences shrink by ≈ 4); otherwise ‖Φ_2h − Φ_h‖ itself ([`lag_sampling`]).
 //! - *Bandlimit*: the change when every cut moves 25 % outward (same plateaus).
 //! - *Cusp model* (where a MACF collapses within a few samples, [`super::cusp`]): the change
 //!   when the exponential's rate is fitted from lag 2 instead of lag 1.
@@ -177,6 +178,118 @@ pub(crate) fn jackknife(
         .collect())
 }
 
+/// Stages 3–5 at `stride` times the lag spacing of `r` with the main run's cuts, plateaus and
+/// cusp fits: one coarser level of the same discretisation (the sub-sample cusp model, fitted
+/// once in um⁻¹ from the finest lags, is part of the scheme; refitted from the coarse lags it
+/// is lost where the coarse decay sinks into the noise, a different scheme, not a coarser one).
+fn coarse_level(
+    stages: &Stages<'_>,
+    r: &[Vec<Vec<Complex64>>],
+    main: &MacfSlices,
+    stride: usize,
+) -> Option<Vec<AzimuthCurve>> {
+    let mut ignored = Vec::new();
+    let (mut macf, _, curves) = stages
+        .run(r, CutRule::Fixed(main, 1.0), stride, &mut ignored)
+        .ok()?;
+    let mut changed = false;
+    for (c, m) in macf
+        .cusps
+        .iter_mut()
+        .flatten()
+        .zip(main.cusps.iter().flatten())
+    {
+        if c.fit != m.fit {
+            c.fit = m.fit;
+            changed = true;
+        }
+    }
+    if !changed {
+        return Some(curves);
+    }
+    let p_bar = evaluate::evaluate(
+        stages.geometry,
+        &macf,
+        stages.azimuths,
+        stages.k,
+        stages.window,
+        &mut ignored,
+    );
+    Some(assemble::curves(
+        &stages.geometry.angles,
+        stages.azimuths,
+        stages.index,
+        &p_bar,
+    ))
+}
+
+/// Range of the ratio of successive differences `‖Φ_4h − Φ_2h‖ / ‖Φ_2h − Φ_h‖` taken as the
+/// second-order regime (4 expected; 2.5–6.5 is an order between 1.3 and 2.7).
+pub(crate) const RICHARDSON_RATIO: (f64, f64) = (2.5, 6.5);
+
+/// The lag-sampling part: Richardson from Φ_h (`curves`) and Φ_2h, trusted only when a third
+/// level Φ_4h shows the coarse levels in the second-order regime. The piecewise-linear MACF
+/// and the trapezoid projection are second order, so there e_h ≈ (Φ_2h − Φ_h)/3. Past a
+/// resolution threshold (a MACF that collapses within a sample at 2h but not at h) the
+/// differences do not shrink as h²; then the estimate falls back to ‖Φ_2h − Φ_h‖ itself (an
+/// upper bound on e_h whenever the error at least doubles from h to 2h, i.e. converges at
+/// first order or better: ‖e_2h‖ − ‖e_h‖ ≤ ‖Φ_2h − Φ_h‖), and the method says so.
+/// `None` when not even the 2h level runs.
+pub(crate) fn lag_sampling(
+    stages: &Stages<'_>,
+    r: &[Vec<Vec<Complex64>>],
+    main: &MacfSlices,
+    curves: &[AzimuthCurve],
+    peak: f64,
+) -> Option<DiscretisationPart> {
+    let coarse = coarse_level(stages, r, main, 2)?;
+    let d1 = relative_nrmse(&coarse, curves, peak);
+    let d2 = coarse_level(stages, r, main, 4).map(|c| relative_nrmse(&c, &coarse, peak));
+    let (error, method) = richardson(d1, d2);
+    Some(DiscretisationPart {
+        what: "lag_sampling".into(),
+        error,
+        method,
+    })
+}
+
+/// The lag-sampling error at h from the successive differences `d1 = ‖Φ_2h − Φ_h‖` and
+/// `d2 = ‖Φ_4h − Φ_2h‖` (`None`: no 4h level), and the method text saying which rule applied.
+fn richardson(d1: f64, d2: Option<f64>) -> (f64, String) {
+    let same = "same cuts, plateaus and cusp fits";
+    match d2 {
+        _ if d1 == 0.0 => (
+            0.0,
+            format!("Richardson: Φ at twice the lag spacing equals Φ ({same})"),
+        ),
+        None => (
+            d1 / 3.0,
+            format!(
+                "Richardson: (Φ at twice the lag spacing − Φ)/3, {same}; no third level to check the regime (too few lags at 4×)"
+            ),
+        ),
+        Some(d2) => {
+            let q = d2 / d1;
+            if (RICHARDSON_RATIO.0..=RICHARDSON_RATIO.1).contains(&q) {
+                (
+                    d1 / 3.0,
+                    format!(
+                        "Richardson: (Φ at twice the lag spacing − Φ)/3, {same}; successive differences at 4h, 2h, h shrink by {q:.2} (4 expected): second-order regime"
+                    ),
+                )
+            } else {
+                (
+                    d1,
+                    format!(
+                        "|Φ at twice the lag spacing − Φ| itself, {same}: successive differences at 4h, 2h, h shrink by {q:.2}, outside {}–{} (4 expected), so the coarse levels are not in the second-order regime and (Φ_2h − Φ)/3 is not trusted",
+                        RICHARDSON_RATIO.0, RICHARDSON_RATIO.1
+                    ),
+                )
+            }
+        }
+    }
+}
+
 /// Inputs of [`estimate`] beyond the stages.
 pub(crate) struct EstimateInputs<'a> {
     pub pooled: &'a Pooled,
@@ -229,12 +342,8 @@ pub(crate) fn estimate(
         est.statistical_method = "not estimated: error_blocks = 0".into();
         None
     };
-    if let Ok((_, _, coarse)) = stages.run(inp.r, CutRule::Fixed(inp.main, 1.0), 2, &mut ignored) {
-        est.discretisation.push(DiscretisationPart {
-            what: "lag_sampling".into(),
-            error: relative_nrmse(&coarse, inp.curves, peak) / 3.0,
-            method: "Richardson: (Φ at twice the lag spacing − Φ)/3, same cuts and plateaus".into(),
-        });
+    if let Some(part) = lag_sampling(stages, inp.r, inp.main, inp.curves, peak) {
+        est.discretisation.push(part);
     }
     if let Ok((_, _, wide)) = stages.run(inp.r, CutRule::Fixed(inp.main, 1.25), 1, &mut ignored) {
         est.discretisation.push(DiscretisationPart {
@@ -354,4 +463,34 @@ pub(crate) fn estimate(
     let disc: f64 = est.discretisation.iter().map(|p| p.error * p.error).sum();
     est.total = (est.statistical.unwrap_or(0.0).powi(2) + disc).sqrt();
     (std, est)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn richardson_trusts_only_the_second_order_regime() {
+        // Φ_h = Φ + C h²: differences C(4 − 1)h² and C(16 − 4)h², ratio 4, error C h².
+        let c = 0.02;
+        let (e, m) = richardson(3.0 * c, Some(12.0 * c));
+        assert!((e - c).abs() < 1e-15, "{e}");
+        assert!(
+            m.contains("4.00") && m.contains("second-order regime"),
+            "{m}"
+        );
+        // Past a threshold between h and 2h: Φ_4h ≈ Φ_2h (ratio ≈ 0): the difference itself.
+        let (e, m) = richardson(0.36, Some(0.02));
+        assert_eq!(e, 0.36);
+        assert!(m.contains("not trusted") && m.contains("0.06"), "{m}");
+        // First order (ratio 2, outside the range): the difference, which bounds C h there.
+        let (e, _) = richardson(c, Some(2.0 * c));
+        assert_eq!(e, c);
+        let (e, m) = richardson(0.09, None);
+        assert!(
+            (e - 0.03).abs() < 1e-15 && m.contains("no third level"),
+            "{m}"
+        );
+        assert_eq!(richardson(0.0, Some(0.1)).0, 0.0);
+    }
 }
