@@ -21,6 +21,11 @@
 //! factor and is deliberately not applied (neither Gwyddion nor SurfaceTopography apply it).
 //! When `Data length` disagrees with the image's own grid but fits the scan list's
 //! `Samps/line` × `Lines` (seen in version 5.30 files), the scan list's grid is used.
+//! From version 9.2 NanoScope stores every image as 4-byte integers, also those whose
+//! `Bytes/pixel` says 2: when `Bytes/pixel` is 2 and `Data length` is 4 bytes per point, the
+//! values are read as int32 and scaled by `HARD / 2^16` as `Bytes/pixel` says
+//! (SurfaceTopography's `DI.py` does the same from version 9.2; see tests/data/afm/README.md
+//! for the evidence in AFMReader's sample_0.spm).
 
 use super::error::Malformed;
 use super::scan::Channel;
@@ -461,14 +466,32 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<Channel>, Malformed> {
                 (nx, ny) = (gx, gy);
             }
         }
-        let need = nx.checked_mul(ny).and_then(|n| n.checked_mul(bpp));
+        // NanoScope 9.x PeakForce files store every image as 4-byte integers, also those
+        // whose `Bytes/pixel` says 2 (AFMReader's sample_0.spm: `Data length` 4194304 for a
+        // 1024 × 1024 image, and the upper two bytes of every value are the sign extension
+        // of the lower two). `Bytes/pixel` then still sets the scale (`HARD / 2^16` per
+        // count, the `V/LSB` the header prints); only the storage width follows
+        // `Data length`, as SurfaceTopography reads it.
+        let stored = match s.get("Data length").and_then(|e| first_number(&e.value)) {
+            Some(len)
+                if bpp == 2
+                    && nx
+                        .checked_mul(ny)
+                        .and_then(|n| n.checked_mul(4))
+                        .is_some_and(|n| n as f64 == len) =>
+            {
+                4
+            }
+            _ => bpp,
+        };
+        let need = nx.checked_mul(ny).and_then(|n| n.checked_mul(stored));
         let Some(need) =
             need.filter(|&n| offset.checked_add(n).is_some_and(|end| end <= bytes.len()))
         else {
             return Err(Malformed::at_offset(
                 offset,
                 format!(
-                    "image of {nx} × {ny} × {bpp} bytes at offset {offset} runs past the end of the file ({} bytes)",
+                    "image of {nx} × {ny} × {stored} bytes at offset {offset} runs past the end of the file ({} bytes)",
                     bytes.len()
                 ),
             ));
@@ -489,11 +512,11 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<Channel>, Malformed> {
         let (per_count, unit) = z_scaling(&img, &sections, bpp, &name)?;
         let raw = &bytes[offset..offset + need];
         let mut data = vec![0.0; nx * ny];
-        for (row, line) in raw.chunks_exact(nx * bpp).enumerate() {
+        for (row, line) in raw.chunks_exact(nx * stored).enumerate() {
             // Stored bottom line first.
             let out = &mut data[(ny - 1 - row) * nx..(ny - row) * nx];
-            for (o, c) in out.iter_mut().zip(line.chunks_exact(bpp)) {
-                let count = if bpp == 2 {
+            for (o, c) in out.iter_mut().zip(line.chunks_exact(stored)) {
+                let count = if stored == 2 {
                     i16::from_le_bytes([c[0], c[1]]) as f64
                 } else {
                     i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f64
@@ -683,6 +706,66 @@ mod tests {
         for (a, b) in h.data.iter().zip(want) {
             assert!((a - b).abs() < 1e-18, "{a} vs {b}");
         }
+    }
+
+    /// NanoScope 9.x PeakForce: `Bytes/pixel: 2` but `Data length` of 4 bytes per point,
+    /// as in AFMReader's sample_0.spm (whose `Peak Force Error` and `Height` store int32
+    /// values that fit in 16 bits). The values are 4-byte integers; the scale per count is
+    /// still the 16-bit one, `HARD / 2^16` (the header's `V/LSB`).
+    #[test]
+    fn a_two_byte_image_stored_in_four_bytes_is_read_as_int32_at_the_16_bit_scale() {
+        let counts = [-372i32, 860, 4, -31, 70000, -1];
+        let data: Vec<u8> = counts.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let b = build(
+            &[
+                "\\*File list",
+                "\\Version: 0x09300201",
+                "\\*Ciao scan list",
+                "\\@Sens. ForceDeflSens: V 2.000000 nm/V",
+                "\\*Ciao image list",
+                "\\Data offset: 2048",
+                "\\Data length: 24",
+                "\\Bytes/pixel: 2",
+                "\\Samps/line: 3",
+                "\\Number of lines: 2",
+                "\\Scan Size: 3 2 nm",
+                "\\@2:Image Data: S [] \"Peak Force Error\"",
+                "\\@Z magnify: C [2:Z scale] 0.006591797",
+                "\\@2:Z scale: V [Sens. ForceDeflSens] (0.00006250000 V/LSB) 4.096000 V",
+            ],
+            &data,
+        );
+        let h = &parse(&b).unwrap()[0];
+        assert_eq!(
+            (h.name.as_str(), h.unit.as_str()),
+            ("Peak Force Error", "nm")
+        );
+        // 4.096 V / 2^16 = 6.25e-5 V per count, × 2 nm/V; bottom line stored first.
+        let want = [-31, 70000, -1, -372, 860, 4].map(|c| c as f64 * 6.25e-5 * 2.0);
+        for (a, b) in h.data.iter().zip(want) {
+            assert!((a - b).abs() < 1e-12, "{a} vs {b}");
+        }
+        // Declared 2 bytes with a `Data length` of 2 bytes per point stays 16-bit.
+        let short: Vec<u8> = [1i16, 2, 3, 4, 5, 6]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        let b = build(
+            &[
+                "\\*File list",
+                "\\*Ciao image list",
+                "\\Data offset: 2048",
+                "\\Data length: 12",
+                "\\Bytes/pixel: 2",
+                "\\Samps/line: 3",
+                "\\Number of lines: 2",
+                "\\Scan Size: 3 2 nm",
+                "\\@2:Image Data: S [Height] \"Height\"",
+                "\\@2:Z scale: V (0.00006250000 V/LSB) 4.096000 V",
+            ],
+            &short,
+        );
+        assert_eq!(parse(&b).unwrap()[0].at(0, 0), 4.0 * 6.25e-5);
     }
 
     #[test]

@@ -95,7 +95,8 @@ fn our_name(e: &Value) -> &str {
 ///
 /// EXPECTED gives heights and sizes in one unit `U` when the channel is a height; then ours
 /// are converted from the channel's unit to `U`. For other channels its unit is the pair
-/// `[lateral unit, null]` and the values are as the file stores them, which for NanoScope
+/// `[lateral unit, null]` (or `[lateral unit, value unit]`) and the values are as the file
+/// stores them, which for NanoScope
 /// means raw counts: ours carry the file's scale to physical units (V, deg). Those are compared
 /// up to one positive factor fitted from `h[0,0]`, so grid, orientation and every value still
 /// have to agree.
@@ -129,10 +130,14 @@ fn check_channel(file: &str, c: &Channel, e: &Value) {
             (u.clone(), 1.0)
         }
         Value::Array(pair) => {
+            // `[lateral, null]`, or `[lateral, unit]` when the reader names the value unit
+            // but still gives raw counts (NanoScope `Adhesion` in V): then ours is that unit.
             assert!(
-                pair[1].is_null() && !c.is_height(),
-                "{}",
-                what("non-height channel")
+                !c.is_height() && (pair[1].is_null() || pair[1].as_str() == Some(c.unit.as_str())),
+                "{}: unit {} against the independent reader's {}",
+                what("non-height channel"),
+                c.unit,
+                pair[1]
             );
             (
                 pair[0].as_str().unwrap().to_string(),
@@ -334,8 +339,9 @@ fn expected_jpk_image_scan() {
     check_file("sample_0.jpk");
 }
 
+/// NanoScope 9.3 PeakForce: every image is stored as 4-byte integers, also the two whose
+/// `Bytes/pixel` says 2 (`Peak Force Error`, `Height`); see `src/afm/nanoscope.rs`.
 #[test]
-#[ignore = "known discrepancy: in AFMReader's sample_0.spm the `Peak Force Error` channel's max reads 455.29 here against SurfaceTopography's 860 (its Z scale); not yet resolved"]
 fn expected_nanoscope_spm_peakforce_eight_channels_from_afmreader() {
     check_file("sample_0.spm");
 }
