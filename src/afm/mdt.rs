@@ -235,8 +235,10 @@ pub(crate) mod tests {
     use super::*;
 
     /// One frame's bytes: a 3 × 2 height image in nm (x step 0.5 µm, y step 0.25 µm, z
-    /// offset 10 nm, step 0.5 nm), titled `Height`, with `dots` dots. `file()` is built alike
-    /// by `tests/peer/surfacetopography_check.py`; SurfaceTopography 1.27.1 (`MDTReader`,
+    /// offset 10 nm, step 0.5 nm), titled `Height`, with `dots` dots. `file()` is the same
+    /// bytes as `tests/peer/built/built.mdt`, which `tests/peer/surfacetopography_check.py`
+    /// builds with its own code and the live peer test (tests/it/afm.rs) has
+    /// SurfaceTopography 1.27.1 read; that reader (`MDTReader`,
     /// which names the channel `Height` from the ADC index 0 rather than the title) reads it
     /// as 3 × 2, 1.5 × 0.5 µm, heights [[0.06, −0.04, 0.0135], [0.01, 0.011, 0.008]] µm (rows
     /// of x, top line first): the nm values asserted below.
@@ -291,6 +293,14 @@ pub(crate) mod tests {
         text[..4].copy_from_slice(&((FRAME_HEADER + 4) as u32).to_le_bytes());
         text[20..22].copy_from_slice(&0u16.to_le_bytes());
         container(&[text, frame(FRAME_SCANNED, "Height", 1)])
+    }
+
+    #[test]
+    fn the_builder_writes_the_peer_checked_bytes() {
+        assert_eq!(
+            file(),
+            include_bytes!("../../tests/peer/built/built.mdt").to_vec()
+        );
     }
 
     #[test]

@@ -332,22 +332,36 @@ pub(crate) mod tests {
         }
     }
 
-    /// An easyScan EZD header: a comment line, no group name (the image's `Frame` names it),
-    /// 8-bit unsigned counts, a prefixed unit. SurfaceTopography 1.27.1 (`EZDReader`, run by
-    /// `tests/peer/surfacetopography_check.py`, which sizes it 6000 × 4000 nm) reads
-    /// the same file (without the comment line and the blank line before `#!`, which it does
-    /// not accept) as `Scan forward
-    /// (Topography)`, 6 × 4 µm, heights [[0, 127, −64], [−128, −127, −126]] nm (rows of x):
-    /// the values asserted below.
+    /// An easyScan EZD header: no group name (the image's `Frame` names it), 8-bit unsigned
+    /// counts, a prefixed unit; the same bytes as `tests/peer/built/built.ezd`, which
+    /// `tests/peer/surfacetopography_check.py` builds with its own code and the live peer test
+    /// (tests/it/afm.rs) has SurfaceTopography 1.27.1 (`EZDReader`) read: `Scan forward
+    /// (Topography)`, 6 × 4 µm (it says 6000 × 4000 nm), heights [[0, 127, −64], [−128, −127,
+    /// −126]] nm (rows of x), the values asserted below.
     pub(crate) fn ezd() -> Vec<u8> {
-        let h = "[DataSet]\r\nVersion=1\r\nGroupCount=1\r\nGr0-Count=1\r\nGr0-Ch0=DataSet-0:0\r\n\r\n\
-                 [DataSet-Info]\r\nDate=02-01-2024\r\nTime=10:00:00\r\n\r\n[DataSet-0:0]\r\n-- easyScan 2 export\r\nFrame=Scan forward\r\nPoints=3\r\nLines=2\r\n\
-                 Dim0Range=6\r\nDim0Unit=um\r\nDim1Range=4\r\nDim1Unit=um\r\nDim2Name=Topography\r\n\
-                 Dim2Unit=nm\r\nDim2Min=-128\r\nDim2Range=256\r\nSaveMode=Binary\r\nSaveBits=8\r\n\
-                 SaveSign=Unsigned\r\nSaveOrder=Intel\r\n\r\n#!";
-        let mut b = h.as_bytes().to_vec();
+        ezd_with("", "")
+    }
+
+    /// [`ezd`] with `comment` after the image's section name and `before_data` before `#!`.
+    fn ezd_with(comment: &str, before_data: &str) -> Vec<u8> {
+        let h = format!(
+            "[DataSet]\r\nVersion=1\r\nGroupCount=1\r\nGr0-Count=1\r\nGr0-Ch0=DataSet-0:0\r\n\r\n\
+             [DataSet-Info]\r\nDate=02-01-2024\r\nTime=10:00:00\r\n\r\n[DataSet-0:0]\r\n{comment}Frame=Scan forward\r\nPoints=3\r\nLines=2\r\n\
+             Dim0Range=6\r\nDim0Unit=um\r\nDim1Range=4\r\nDim1Unit=um\r\nDim2Name=Topography\r\n\
+             Dim2Unit=nm\r\nDim2Min=-128\r\nDim2Range=256\r\nSaveMode=Binary\r\nSaveBits=8\r\n\
+             SaveSign=Unsigned\r\nSaveOrder=Intel\r\n{before_data}#!"
+        );
+        let mut b = h.into_bytes();
         b.extend_from_slice(&[0, 1, 2, 128, 255, 64]);
         b
+    }
+
+    #[test]
+    fn the_ezd_builder_writes_the_peer_checked_bytes() {
+        assert_eq!(
+            ezd(),
+            include_bytes!("../../tests/peer/built/built.ezd").to_vec()
+        );
     }
 
     #[test]
@@ -359,6 +373,16 @@ pub(crate) mod tests {
         );
         // -128 + 256 · u / 256, the file's first row is the bottom line.
         assert_eq!(c.data, vec![0.0, 127.0, -64.0, -128.0, -127.0, -126.0]);
+    }
+
+    /// easyScan writes `--` comment lines and may leave a blank line before `#!` (Gwyddion's
+    /// `ezdfile` skips both); SurfaceTopography 1.27.1 refuses such a file, so this variant is
+    /// checked against the plain one: the same channel.
+    #[test]
+    fn comment_lines_and_a_blank_line_before_the_data_change_nothing() {
+        let plain = parse(&ezd()).unwrap();
+        let commented = parse(&ezd_with("-- easyScan 2 export\r\n", "\r\n")).unwrap();
+        assert_eq!(commented, plain);
     }
 
     #[test]

@@ -127,9 +127,12 @@ pub(crate) mod tests {
     use std::io::Write;
 
     /// A zip of `index.xml` (3 × 2 grid, 0.5 × 0.25 µm pixels), `recipe.txt` and
-    /// `LAYER_0.raw` (one point not measured), the members deflated as SensoSCAN writes them.
-    /// SurfaceTopography 1.27.1 (`PLUXReader`, run by `tests/peer/surfacetopography_check.py`,
-    /// which names the layer `Layer 0`) reads the same members as a 3 × 2 grid of
+    /// `LAYER_0.raw` (one point not measured), the members deflated as SensoSCAN writes them:
+    /// the members of `tests/peer/built/built.plux` (two zip writers deflate differently, so
+    /// the members, not the zip bytes, are compared), which
+    /// `tests/peer/surfacetopography_check.py` builds with its own code and the live peer test
+    /// (tests/it/afm.rs) has SurfaceTopography 1.27.1 (`PLUXReader`, which names the layer
+    /// `Layer 0`) read as a 3 × 2 grid of
     /// 1.5 × 0.5 µm, heights [[1, 2, 3], [masked, −5, 6]] µm (rows of x): the values asserted
     /// below.
     pub(crate) fn file() -> Vec<u8> {
@@ -156,6 +159,25 @@ pub(crate) mod tests {
         }
         z.finish().unwrap();
         out.into_inner()
+    }
+
+    /// Every member of a zip, by name, with its uncompressed bytes.
+    fn members(zip: &[u8]) -> Vec<(String, Vec<u8>)> {
+        let mut z = zip::ZipArchive::new(std::io::Cursor::new(zip)).unwrap();
+        let mut out = Vec::new();
+        for k in 0..z.len() {
+            let mut m = z.by_index(k).unwrap();
+            let mut body = Vec::new();
+            std::io::Read::read_to_end(&mut m, &mut body).unwrap();
+            out.push((m.name().unwrap().to_string(), body));
+        }
+        out
+    }
+
+    #[test]
+    fn the_builder_writes_the_peer_checked_members() {
+        let built = include_bytes!("../../tests/peer/built/built.plux");
+        assert_eq!(members(&file()), members(built));
     }
 
     #[test]

@@ -127,7 +127,7 @@ impl Format {
                     "Nanosurf NID / easyScan EZD",
                     &["nid", "ezd"],
                     "INI header with `[DataSet]` and the `#!` data marker",
-                    "SurfaceTopography 1.27.1 on nid-1.nid; EZD (8-bit, `Frame` names, `--` comments): SurfaceTopography 1.27.1 (EZDReader) on a file built to Gwyddion's ezdfile description, values in the unit test; no redistributable EZD file found",
+                    "SurfaceTopography 1.27.1 on nid-1.nid; EZD (8-bit, `Frame` names): SurfaceTopography 1.27.1 (EZDReader) live in CI on a file built to Gwyddion's ezdfile description (tests/peer/built/built.ezd; `--` comments by unit test only); no redistributable EZD file found",
                 ),
                 Format::ParkTiff => (
                     "Park Systems TIFF",
@@ -211,19 +211,19 @@ impl Format {
                     "Sensofar PLUx",
                     &["plux"],
                     "zip holding `index.xml` with `<IMAGE_SIZE_X>`",
-                    "SurfaceTopography 1.27.1 (PLUXReader) on a file built to Gwyddion's sensofarx description, values in the unit test; no redistributable real file found",
+                    "SurfaceTopography 1.27.1 (PLUXReader) live in CI on a file built to Gwyddion's sensofarx description (tests/peer/built/built.plux); no redistributable real file found",
                 ),
                 Format::KeyenceVk4 => (
                     "Keyence VK4",
                     &["vk4"],
                     "magic `VK4_` and a zero file type",
-                    "SurfaceTopography 1.27.1 (VKReader) on a file built to Gwyddion's keyence description, values in the unit test; no redistributable real file found",
+                    "SurfaceTopography 1.27.1 (VKReader) live in CI on a file built to Gwyddion's keyence description (tests/peer/built/built.vk4); no redistributable real file found",
                 ),
                 Format::NtMdt => (
                     "NT-MDT MDT (scanned frames)",
                     &["mdt"],
                     "magic `01 B0 93 FF` and a declared size equal to the file's",
-                    "SurfaceTopography 1.27.1 (MDTReader) on a file built to Gwyddion's nt-mdt description, values in the unit test; no redistributable real file found; MDA frames not read",
+                    "SurfaceTopography 1.27.1 (MDTReader) live in CI on a file built to Gwyddion's nt-mdt description (tests/peer/built/built.mdt); no redistributable real file found; MDA frames not read",
                 ),
             };
         FormatInfo {

@@ -129,8 +129,10 @@ pub(crate) mod tests {
     use super::*;
 
     /// A VK4 with a 3 × 2 height image (16-bit, 2 pm per count, pitches 500 × 250 nm) and an
-    /// 8-bit light image. SurfaceTopography 1.27.1 (`VKReader`, run by
-    /// `tests/peer/surfacetopography_check.py`; it reads heights only) reads the same bytes as sizes
+    /// 8-bit light image: the bytes of `tests/peer/built/built.vk4`, which
+    /// `tests/peer/surfacetopography_check.py` builds with its own code and the live peer test
+    /// (tests/it/afm.rs) has SurfaceTopography 1.27.1 (`VKReader`; it reads heights only,
+    /// naming them `Default`) read as sizes
     /// 1.5e6 × 0.5e6 pm and heights [[0, 2, 4], [2000, 131070, 14]] pm (rows of x): the values
     /// asserted below.
     pub(crate) fn file() -> Vec<u8> {
@@ -157,6 +159,14 @@ pub(crate) mod tests {
         let l = image(&mut b, 8, &[0, 128, 255, 64, 32, 16]);
         put(&mut b, TABLE + 4 * 3, l);
         b
+    }
+
+    #[test]
+    fn the_builder_writes_the_peer_checked_bytes() {
+        assert_eq!(
+            file(),
+            include_bytes!("../../tests/peer/built/built.vk4").to_vec()
+        );
     }
 
     #[test]

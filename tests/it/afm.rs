@@ -7,7 +7,7 @@
 //! directory `$GONIO_AFM_EXTERNAL` holds them (checked by size before use) and are skipped,
 //! saying so, otherwise.
 
-use gonio::afm::{self, Channel, units};
+use gonio::afm::{self, Channel, Format, units};
 use serde_json::Value;
 use std::path::PathBuf;
 
@@ -1112,4 +1112,177 @@ async fn an_upload_without_azimuth_takes_the_files_scan_angle() {
     tokio::time::timeout(Duration::from_secs(30), srv.shutdown())
         .await
         .unwrap();
+}
+
+/// The python that runs `tests/peer/surfacetopography_check.py`: `$GONIO_SURFACETOPOGRAPHY_PYTHON`
+/// (a python with SurfaceTopography 1.27.1; `.ci/surfacetopography` makes one and prints its
+/// path). Unset, the peer test is skipped with a message, except in CI (`GONIO_CI` set and not
+/// `0`), where a missing peer is a failure.
+fn surfacetopography_python() -> Option<String> {
+    if let Some(p) = std::env::var("GONIO_SURFACETOPOGRAPHY_PYTHON")
+        .ok()
+        .filter(|p| !p.is_empty())
+    {
+        return Some(p);
+    }
+    let ci = std::env::var("GONIO_CI").is_ok_and(|v| !v.is_empty() && v != "0");
+    assert!(
+        !ci,
+        "GONIO_CI is set but GONIO_SURFACETOPOGRAPHY_PYTHON is not: CI must run the \
+         SurfaceTopography peer (`.ci/surfacetopography` prints the python to set it to)"
+    );
+    eprintln!(
+        "skipped: set GONIO_SURFACETOPOGRAPHY_PYTHON to a python with SurfaceTopography 1.27.1 \
+         (`.ci/surfacetopography` makes one) to run tests/peer/surfacetopography_check.py"
+    );
+    None
+}
+
+/// Every member of a zip, by name, with its uncompressed bytes.
+fn zip_members(bytes: &[u8]) -> Vec<(String, Vec<u8>)> {
+    let mut z = zip::ZipArchive::new(std::io::Cursor::new(bytes)).expect("a zip");
+    (0..z.len())
+        .map(|k| {
+            let mut m = z.by_index(k).unwrap();
+            let mut body = Vec::new();
+            std::io::Read::read_to_end(&mut m, &mut body).unwrap();
+            (m.name().unwrap().to_string(), body)
+        })
+        .collect()
+}
+
+/// The live SurfaceTopography peer for the formats without a redistributable real file
+/// (NT-MDT, easyScan EZD, Sensofar PLUx, Keyence VK4). `tests/peer/surfacetopography_check.py`
+/// builds the files with its own code into a fresh folder and prints, per channel, what
+/// SurfaceTopography reads. The files must be those of `tests/peer/built/` (which the unit
+/// tests' builders reproduce byte for byte; the PLUx zip member for member, as two zip writers
+/// deflate differently), and gonio, detecting the format from the content, must read each the
+/// same: channel, grid, physical sizes, unit and every height, masked points included.
+#[test]
+fn surfacetopography_reads_the_built_files_as_gonio_does() {
+    let Some(python) = surfacetopography_python() else {
+        return;
+    };
+    let script =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/peer/surfacetopography_check.py");
+    let dir = tempfile::tempdir().unwrap();
+    let out = std::process::Command::new(&python)
+        .arg(&script)
+        .arg(dir.path())
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run {python}: {e}"));
+    assert!(
+        out.status.success(),
+        "{} failed: {}",
+        script.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let lines: Vec<Value> = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l}")))
+        .collect();
+    // File, SurfaceTopography's reader and channel name, gonio's format and channel name:
+    // where SurfaceTopography names the channel generically (`Layer 0`, `Default`), gonio's
+    // name is the one it gives (`Topography` for a single-layer PLUx, `Height` for VK4).
+    let files = [
+        ("built.mdt", "MDTReader", "Height", Format::NtMdt, "Height"),
+        (
+            "built.ezd",
+            "EZDReader",
+            "Scan forward (Topography)",
+            Format::NanosurfNid,
+            "Scan forward (Topography)",
+        ),
+        (
+            "built.plux",
+            "PLUXReader",
+            "Layer 0",
+            Format::SensofarPlux,
+            "Topography",
+        ),
+        (
+            "built.vk4",
+            "VKReader",
+            "Default",
+            Format::KeyenceVk4,
+            "Height",
+        ),
+    ];
+    let built = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/peer/built");
+    for (file, reader, st_name, format, name) in files {
+        let path = dir.path().join(file);
+        let ours = std::fs::read(&path).unwrap_or_else(|e| panic!("{file} not written: {e}"));
+        let committed = std::fs::read(built.join(file)).unwrap();
+        if file.ends_with(".plux") {
+            assert_eq!(
+                zip_members(&ours),
+                zip_members(&committed),
+                "{file}: members"
+            );
+        } else {
+            assert_eq!(
+                ours, committed,
+                "{file}: the script's bytes differ from the builders'"
+            );
+        }
+        let peer: Vec<&Value> = lines.iter().filter(|l| l["file"] == file).collect();
+        assert_eq!(peer.len(), 1, "{file}: SurfaceTopography channels {peer:?}");
+        let p = peer[0];
+        assert_eq!(
+            (p["reader"].as_str(), p["channel"].as_str()),
+            (Some(reader), Some(st_name))
+        );
+        let scan = afm::open(&path).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(scan.format, format, "{file}: detected format");
+        let heights: Vec<&Channel> = scan.channels.iter().filter(|c| c.is_height()).collect();
+        assert_eq!(heights.len(), 1, "{file}: height channels");
+        let c = heights[0];
+        let what = |s: &str| format!("{file} `{}`: {s}", c.name);
+        assert_eq!(c.name, name, "{file}: channel name");
+        let grid = [p["nb_grid_pts"][0].as_u64(), p["nb_grid_pts"][1].as_u64()];
+        assert_eq!(
+            grid,
+            [Some(c.nx as u64), Some(c.ny as u64)],
+            "{}",
+            what("grid")
+        );
+        let unit = p["unit"].as_str().unwrap();
+        let fxy = units::length_factor(&c.xy_unit, unit)
+            .unwrap_or_else(|| panic!("{}", what("lateral unit")));
+        let fz = units::length_factor(&c.unit, unit).unwrap_or_else(|| panic!("{}", what("unit")));
+        close(
+            c.size_x * fxy,
+            p["physical_sizes"][0].as_f64().unwrap(),
+            &what("size x"),
+        );
+        close(
+            c.size_y * fxy,
+            p["physical_sizes"][1].as_f64().unwrap(),
+            &what("size y"),
+        );
+        let rows = p["rows"].as_array().unwrap();
+        assert_eq!(rows.len(), c.ny, "{}", what("lines"));
+        for (j, row) in rows.iter().enumerate() {
+            let row = row.as_array().unwrap();
+            assert_eq!(row.len(), c.nx, "{}", what("points per line"));
+            for (i, v) in row.iter().enumerate() {
+                let got = c.at(i, j) * fz;
+                match v.as_f64() {
+                    // SurfaceTopography holds some of these as float32: 1e-6 relative.
+                    Some(want) => assert!(
+                        (got - want).abs() <= 1e-6 * want.abs().max(1e-12),
+                        "{}: got {got}, SurfaceTopography {want}",
+                        what(&format!("h[{i},{j}]"))
+                    ),
+                    None => assert!(got.is_nan(), "{}", what(&format!("h[{i},{j}] is masked"))),
+                }
+            }
+        }
+    }
+    assert_eq!(
+        lines.len(),
+        files.len(),
+        "SurfaceTopography read other channels: {lines:?}"
+    );
 }

@@ -1,27 +1,33 @@
 #!/usr/bin/env python3
 """Independent check of gonio's readers for formats without a redistributable real file.
 
-Builds, byte for byte, the small files the Rust unit tests build (`src/afm/mdt.rs`,
-`nid.rs` (EZD), `plux.rs`, `vk4.rs`) from the same format descriptions, but with its own code,
-then reads each with SurfaceTopography (PyPI, checked with 1.27.1) and prints what that reader
-makes of it: channel name, grid, physical size and unit, and the heights as a list of rows of x
-(`h[:, j]` for each line j, masked points as `None`). The Rust tests assert these values.
+Builds the small files the Rust unit tests build (`src/afm/mdt.rs`, `nid.rs` (EZD),
+`plux.rs`, `vk4.rs`) from the same format descriptions, but with its own code, writes them
+into the folder given as the argument (`built.mdt`, `built.ezd`, `built.plux`, `built.vk4`),
+then reads each with SurfaceTopography (PyPI, checked with 1.27.1) and prints, one JSON object
+a line, what that reader makes of each channel: `file`, `reader`, `channel`, `nb_grid_pts`,
+`physical_sizes`, `unit` and `rows`, the heights as a list of lines (`rows[j][i]` is
+`h[i, j]`, i along x; a masked point is `null`).
 
-    python3 -m venv /tmp/st && /tmp/st/bin/pip install SurfaceTopography==1.27.1
-    /tmp/st/bin/python tests/peer/surfacetopography_check.py
+    .ci/surfacetopography            # a venv with SurfaceTopography 1.27.1; prints its python
+    PYTHON tests/peer/surfacetopography_check.py DIR
 
-Differences from the Rust builders, where SurfaceTopography is stricter than the format:
-the EZD file has no `--` comment line and no blank line before `#!`.
+The Rust integration test `afm::surfacetopography_reads_the_built_files_as_gonio_does`
+(tests/it/afm.rs) runs this with `GONIO_SURFACETOPOGRAPHY_PYTHON`, checks that the files are
+the ones the Rust builders make (the same bytes as `tests/peer/built/`; for the PLUx zip the
+same members, since two zip writers do not deflate alike) and compares gonio's reading of
+them with these lines.
 """
 
 import io
+import json
 import math
+import os
 import struct
-import tempfile
+import sys
 import zipfile
 
 import numpy as np
-from SurfaceTopography import open_topography
 
 
 def mdt():
@@ -110,27 +116,42 @@ def vk4():
     return bytes(b)
 
 
-def show(name, data, suffix):
-    with tempfile.NamedTemporaryFile(suffix=suffix) as f:
-        f.write(data)
-        f.flush()
-        reader = open_topography(f.name)
-        for ch in reader.channels:
-            t = ch.topography()
-            h = t.heights()
-            mask = np.ma.getmaskarray(h)
-            rows = [
-                [None if mask[i, j] else float(h[i, j]) for i in range(h.shape[0])]
-                for j in range(h.shape[1])
-            ]
-            print(
-                f"{name}: {type(reader).__name__} channel `{ch.name}` grid {t.nb_grid_pts} "
-                f"size {t.physical_sizes} unit {t.unit} rows {rows}"
-            )
+def channels(path, reader):
+    """One JSON-ready dict per channel SurfaceTopography reads from `path`."""
+    out = []
+    for ch in reader.channels:
+        t = ch.topography()
+        h = t.heights()
+        mask = np.ma.getmaskarray(h)
+        rows = [
+            [None if mask[i, j] else float(h[i, j]) for i in range(h.shape[0])]
+            for j in range(h.shape[1])
+        ]
+        out.append(
+            {
+                "file": os.path.basename(path),
+                "reader": type(reader).__name__,
+                "channel": ch.name,
+                "nb_grid_pts": [int(n) for n in t.nb_grid_pts],
+                "physical_sizes": [float(s) for s in t.physical_sizes],
+                "unit": t.unit,
+                "rows": rows,
+            }
+        )
+    return out
 
 
 if __name__ == "__main__":
-    show("mdt", mdt(), ".mdt")
-    show("ezd", ezd(), ".ezd")
-    show("plux", plux(), ".plux")
-    show("vk4", vk4(), ".vk4")
+    if len(sys.argv) != 2:
+        sys.exit(f"usage: {sys.argv[0]} DIR (the folder to write the built files into)")
+    from SurfaceTopography import open_topography
+    from SurfaceTopography import __version__ as st_version
+
+    if st_version != "1.27.1":
+        print(f"warning: SurfaceTopography {st_version}, checked with 1.27.1", file=sys.stderr)
+    for name, build in [("built.mdt", mdt), ("built.ezd", ezd), ("built.plux", plux), ("built.vk4", vk4)]:
+        path = os.path.join(sys.argv[1], name)
+        with open(path, "wb") as f:
+            f.write(build())
+        for line in channels(path, open_topography(path)):
+            print(json.dumps(line))
