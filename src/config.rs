@@ -474,6 +474,41 @@ mod tests {
         assert!(err.contains("soft_limits_deg"), "{err}");
     }
 
+    /// Every `[database]` key has a default, so each can be set from the environment; the
+    /// CA file's empty default means none.
+    #[test]
+    fn every_database_key_is_settable_from_the_environment() {
+        let cfg = Config::default();
+        assert_eq!(cfg.database, crate::store::DbOptions::default());
+        assert_eq!(cfg.database.ssl_root_cert, None);
+        let (cfg, ignored) = Config::load(
+            None,
+            env(&[
+                ("GONIO_DATABASE__SSL_MODE", "verify-full"),
+                ("GONIO_DATABASE__SSL_ROOT_CERT", "/etc/gonio/db-ca.pem"),
+                ("GONIO_DATABASE__MAX_CONNECTIONS", "3"),
+                ("GONIO_DATABASE__MIN_CONNECTIONS", "1"),
+                ("GONIO_DATABASE__ACQUIRE_TIMEOUT_S", "2.5"),
+                ("GONIO_DATABASE__CONNECT_ATTEMPTS", "7"),
+                ("GONIO_DATABASE__CONNECT_BACKOFF_S", "0.5"),
+            ]),
+        )
+        .unwrap();
+        assert!(ignored.is_empty(), "{ignored:?}");
+        assert_eq!(
+            cfg.database,
+            crate::store::DbOptions {
+                max_connections: 3,
+                min_connections: 1,
+                acquire_timeout_s: 2.5,
+                connect_attempts: 7,
+                connect_backoff_s: 0.5,
+                ssl_mode: crate::store::SslMode::VerifyFull,
+                ssl_root_cert: Some("/etc/gonio/db-ca.pem".into()),
+            }
+        );
+    }
+
     #[test]
     fn env_overrides_top_level_and_section_keys_with_typed_values() {
         let (cfg, ignored) = Config::load(

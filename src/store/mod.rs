@@ -100,6 +100,14 @@ pub enum StoreError {
         waited_s: f64,
         source: sqlx::Error,
     },
+    #[error(
+        "TLS to the database at {url} failed with ssl_mode {ssl_mode} ({source}); the server may not offer TLS (set database.ssl_mode = \"disable\" or \"prefer\" for such a server) or its certificate did not verify against database.ssl_root_cert"
+    )]
+    Tls {
+        url: String,
+        ssl_mode: String,
+        source: sqlx::Error,
+    },
 }
 
 impl StoreError {
@@ -167,7 +175,17 @@ pub struct DbOptions {
     pub connect_backoff_s: f64,
     pub ssl_mode: SslMode,
     /// PEM file of the CA that signed the server's certificate (verify-ca / verify-full).
+    /// Empty in the configuration (the default, so that `GONIO_DATABASE__SSL_ROOT_CERT` has a
+    /// key to set) means none.
+    #[serde(deserialize_with = "empty_path_is_none")]
     pub ssl_root_cert: Option<PathBuf>,
+}
+
+fn empty_path_is_none<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> std::result::Result<Option<PathBuf>, D::Error> {
+    let p: Option<PathBuf> = Option::deserialize(d)?;
+    Ok(p.filter(|p| !p.as_os_str().is_empty()))
 }
 
 impl Default for DbOptions {
@@ -414,11 +432,12 @@ impl Store {
     }
 }
 
-/// Connects to PostgreSQL with bounded retries (see [`Store::connect`]).
-async fn connect_pg(url: &str, opts: &DbOptions) -> Result<sqlx::PgPool> {
-    let shown = redact(url);
+/// The driver's settings for `url` and the `[database]` section: TLS (`ssl_mode`, unless the
+/// URL names its own `sslmode`; `ssl_root_cert`), the application name the server shows, and
+/// the pool limits. A CA file that cannot be read is an error here, before any connection.
+pub(crate) fn pg_options(url: &str, opts: &DbOptions) -> Result<(PgConnectOptions, PgPoolOptions)> {
     let bad = |message: String| StoreError::Url {
-        url: shown.clone(),
+        url: redact(url),
         message,
     };
     let mut conn = PgConnectOptions::from_str(url).map_err(|e| bad(e.to_string()))?;
@@ -436,17 +455,51 @@ async fn connect_pg(url: &str, opts: &DbOptions) -> Result<sqlx::PgPool> {
     if let Some(ca) = &opts.ssl_root_cert {
         if !ca.is_file() {
             return Err(bad(format!(
-                "ssl_root_cert {} is not a readable file",
+                "database.ssl_root_cert {} is not a readable file",
                 ca.display()
             )));
         }
         conn = conn.ssl_root_cert(ca);
     }
     conn = conn.application_name("gonio");
-    let pool_opts = PgPoolOptions::new()
+    let pool = PgPoolOptions::new()
         .max_connections(opts.max_connections.max(1))
         .min_connections(opts.min_connections.min(opts.max_connections))
         .acquire_timeout(Duration::from_secs_f64(opts.acquire_timeout_s.max(0.1)));
+    Ok((conn, pool))
+}
+
+/// A TLS failure rather than an unreachable server: the driver's own TLS error (e.g. a server
+/// without TLS under `require`), or, with TLS in use, an I/O error of kind `InvalidData`,
+/// which is how rustls reports a certificate that does not verify during the handshake.
+fn is_tls_failure(e: &sqlx::Error, mode: PgSslMode) -> bool {
+    match e {
+        sqlx::Error::Tls(_) => true,
+        sqlx::Error::Io(io) => {
+            !matches!(mode, PgSslMode::Disable) && io.kind() == std::io::ErrorKind::InvalidData
+        }
+        _ => false,
+    }
+}
+
+/// libpq's name of an `sslmode` (the spelling of `database.ssl_mode`).
+fn ssl_mode_name(m: PgSslMode) -> &'static str {
+    match m {
+        PgSslMode::Disable => "disable",
+        PgSslMode::Allow => "allow",
+        PgSslMode::Prefer => "prefer",
+        PgSslMode::Require => "require",
+        PgSslMode::VerifyCa => "verify-ca",
+        PgSslMode::VerifyFull => "verify-full",
+    }
+}
+
+/// Connects to PostgreSQL with bounded retries (see [`Store::connect`]). A TLS failure (the
+/// server offers no TLS, or its certificate does not verify) is not retried: it is a setting
+/// to change, not a server that is still starting.
+async fn connect_pg(url: &str, opts: &DbOptions) -> Result<sqlx::PgPool> {
+    let shown = redact(url);
+    let (conn, pool_opts) = pg_options(url, opts)?;
     let attempts = opts.connect_attempts.max(1);
     let started = std::time::Instant::now();
     let mut pause = Duration::from_secs_f64(opts.connect_backoff_s.max(0.0));
@@ -455,6 +508,13 @@ async fn connect_pg(url: &str, opts: &DbOptions) -> Result<sqlx::PgPool> {
         n += 1;
         match pool_opts.clone().connect_with(conn.clone()).await {
             Ok(pool) => return Ok(pool),
+            Err(source) if is_tls_failure(&source, conn.get_ssl_mode()) => {
+                return Err(StoreError::Tls {
+                    url: shown,
+                    ssl_mode: ssl_mode_name(conn.get_ssl_mode()).to_string(),
+                    source,
+                });
+            }
             Err(source) if n < attempts && is_connection_error(&source) => {
                 tracing::warn!(url = %shown, attempt = n, of = attempts, error = %source,
                     retry_in_s = pause.as_secs_f64(), "database not reachable; retrying");
@@ -621,6 +681,186 @@ mod tests {
             plan.iter().any(|(_, _, _, d)| d.contains("jobs_by_sweep")),
             "{plan:?}"
         );
+    }
+}
+
+#[cfg(test)]
+mod connect_tests {
+    use super::*;
+
+    /// Every `[database]` key reaches the driver: TLS mode and CA file on the connect options,
+    /// the limits on the pool.
+    #[test]
+    fn the_database_section_reaches_the_driver_options() {
+        let ca = tempfile::NamedTempFile::new().unwrap();
+        let opts = DbOptions {
+            max_connections: 3,
+            min_connections: 1,
+            acquire_timeout_s: 2.5,
+            ssl_mode: SslMode::VerifyFull,
+            ssl_root_cert: Some(ca.path().to_path_buf()),
+            ..DbOptions::default()
+        };
+        let (c, p) = pg_options("postgres://gonio:pw@db.example:6543/lab", &opts).unwrap();
+        assert_eq!(ssl_mode_name(c.get_ssl_mode()), "verify-full");
+        assert_eq!(
+            (c.get_host(), c.get_port(), c.get_database()),
+            ("db.example", 6543, Some("lab"))
+        );
+        assert_eq!(c.get_application_name(), Some("gonio"));
+        // The driver has no getter for the CA; its Debug form names the file.
+        let shown = format!("{c:?}");
+        assert!(shown.contains(&format!("File({:?})", ca.path())), "{shown}");
+        assert_eq!(p.get_max_connections(), 3);
+        assert_eq!(p.get_min_connections(), 1);
+        assert_eq!(p.get_acquire_timeout(), Duration::from_millis(2500));
+        // Each configured mode maps onto libpq's mode of the same name.
+        for (mode, name) in [
+            (SslMode::Disable, "disable"),
+            (SslMode::Allow, "allow"),
+            (SslMode::Prefer, "prefer"),
+            (SslMode::Require, "require"),
+            (SslMode::VerifyCa, "verify-ca"),
+        ] {
+            let o = DbOptions {
+                ssl_mode: mode,
+                ..DbOptions::default()
+            };
+            let (c, _) = pg_options("postgres://gonio@h/db", &o).unwrap();
+            assert_eq!(ssl_mode_name(c.get_ssl_mode()), name);
+        }
+    }
+
+    #[test]
+    fn an_sslmode_in_the_url_wins_and_a_missing_ca_file_is_named() {
+        let o = DbOptions {
+            ssl_mode: SslMode::Require,
+            ..DbOptions::default()
+        };
+        let (c, _) = pg_options("postgres://gonio@h/db?sslmode=disable", &o).unwrap();
+        assert_eq!(ssl_mode_name(c.get_ssl_mode()), "disable");
+        let o = DbOptions {
+            ssl_root_cert: Some("/nonexistent/gonio-ca.pem".into()),
+            ..DbOptions::default()
+        };
+        let e = pg_options("postgres://gonio:secret@h/db", &o).unwrap_err();
+        let msg = e.to_string();
+        assert!(
+            msg.contains("database.ssl_root_cert /nonexistent/gonio-ca.pem"),
+            "{msg}"
+        );
+        assert!(!msg.contains("secret"), "{msg}");
+    }
+
+    /// A port nobody listens on: every attempt is made, with the doubling pauses between, and
+    /// the error names the URL (without its password) and the count.
+    #[tokio::test]
+    async fn an_unreachable_server_is_retried_a_bounded_number_of_times() {
+        let port = {
+            let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+            l.local_addr().unwrap().port()
+        };
+        let url = format!("postgres://gonio:hunter2@127.0.0.1:{port}/gonio");
+        let o = DbOptions {
+            connect_attempts: 3,
+            connect_backoff_s: 0.1,
+            // Each attempt: the driver's own retries of a refused connection, for this long.
+            acquire_timeout_s: 0.5,
+            ..DbOptions::default()
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let t0 = std::time::Instant::now();
+        let e = Store::connect(&url, dir.path(), &o).await.unwrap_err();
+        let took = t0.elapsed();
+        match &e {
+            StoreError::Unreachable {
+                attempts, waited_s, ..
+            } => {
+                assert_eq!(*attempts, 3);
+                // Three attempts of 0.5 s, pauses of 0.1 s and 0.2 s between them.
+                assert!(*waited_s >= 1.8, "{waited_s}");
+            }
+            other => panic!("expected Unreachable, got {other:?}"),
+        }
+        assert!(took < Duration::from_secs(20), "{took:?}");
+        let msg = e.to_string();
+        assert!(
+            msg.contains(&format!("postgres://gonio:***@127.0.0.1:{port}/gonio"))
+                && msg.contains("after 3 attempt(s)"),
+            "{msg}"
+        );
+        assert!(!msg.contains("hunter2"), "{msg}");
+        assert!(e.is_connection());
+    }
+
+    /// `ssl_mode = "require"` against a server without TLS (the test server on loopback has
+    /// none): one attempt, and an error that says what to change.
+    #[tokio::test]
+    async fn requiring_tls_of_a_server_without_it_fails_at_once_with_a_clear_error() {
+        let Ok(url) = std::env::var(testutil::PG_ENV) else {
+            eprintln!("{} is unset: skipped", testutil::PG_ENV);
+            return;
+        };
+        let o = DbOptions {
+            ssl_mode: SslMode::Require,
+            connect_attempts: 5,
+            connect_backoff_s: 1.0,
+            ..DbOptions::default()
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let t0 = std::time::Instant::now();
+        let e = Store::connect(&url, dir.path(), &o).await.unwrap_err();
+        // Not retried: five attempts would have paused 1 + 2 + 4 + 8 s.
+        assert!(t0.elapsed() < Duration::from_secs(1), "{:?}", t0.elapsed());
+        let msg = e.to_string();
+        assert!(matches!(e, StoreError::Tls { .. }), "{e:?}");
+        assert!(
+            msg.contains("ssl_mode require") && msg.contains("does not support TLS"),
+            "{msg}"
+        );
+        // And the same server with TLS left to "prefer" connects in clear.
+        let o = DbOptions {
+            ssl_mode: SslMode::Prefer,
+            ..DbOptions::default()
+        };
+        let (c, p) = pg_options(&url, &o).unwrap();
+        let pool = p.connect_with(c).await.unwrap();
+        pool.close().await;
+    }
+
+    /// Against a server with TLS (`GONIO_TEST_POSTGRES_TLS_URL`, its certificate signed by the
+    /// CA in the PEM file `GONIO_TEST_POSTGRES_TLS_CA`, for the URL's host name): verify-full
+    /// with that CA connects over TLS, as the server itself reports; without the CA the
+    /// certificate does not verify and the connection is refused with the TLS error.
+    #[tokio::test]
+    async fn verify_full_checks_the_certificate_against_ssl_root_cert() {
+        let (Ok(url), Ok(ca)) = (
+            std::env::var("GONIO_TEST_POSTGRES_TLS_URL"),
+            std::env::var("GONIO_TEST_POSTGRES_TLS_CA"),
+        ) else {
+            eprintln!("GONIO_TEST_POSTGRES_TLS_URL / _CA are unset: the TLS test is skipped");
+            return;
+        };
+        let o = DbOptions {
+            ssl_mode: SslMode::VerifyFull,
+            ssl_root_cert: Some(ca.into()),
+            ..DbOptions::default()
+        };
+        let pool = connect_pg(&url, &o).await.unwrap();
+        let ssl: bool =
+            sqlx::query_scalar("SELECT ssl FROM pg_stat_ssl WHERE pid = pg_backend_pid()")
+                .fetch_one(&pool)
+                .await
+                .unwrap();
+        assert!(ssl, "the server says this connection is not encrypted");
+        pool.close().await;
+        let o = DbOptions {
+            ssl_mode: SslMode::VerifyFull,
+            ..DbOptions::default()
+        };
+        let e = connect_pg(&url, &o).await.unwrap_err();
+        assert!(matches!(e, StoreError::Tls { .. }), "{e:?}");
+        assert!(e.to_string().contains("ssl_mode verify-full"), "{e}");
     }
 }
 
