@@ -126,6 +126,13 @@ pub struct JobBody {
     pub created_at: i64,
     pub started_at: Option<i64>,
     pub finished_at: Option<i64>,
+    /// The process that claimed the job last (a `GET /api/v1/workers` id): while the job is
+    /// running, the one that holds it; afterwards, the one that ran its last attempt.
+    pub worker_id: Option<String>,
+    /// While the job is running: when its worker's lease runs out unless renewed by a
+    /// heartbeat (Unix ms); after that any serve or worker queues the job again. Absent when
+    /// the job is not running.
+    pub lease_expires_at: Option<i64>,
 }
 
 impl From<Job> for JobBody {
@@ -154,6 +161,8 @@ impl From<Job> for JobBody {
             created_at: j.created_at,
             started_at: j.started_at,
             finished_at: j.finished_at,
+            worker_id: j.worker_id,
+            lease_expires_at: j.leased_until.filter(|_| j.state == JobState::Running),
         }
     }
 }
