@@ -878,6 +878,37 @@ mod tests {
     }
 
     #[tokio::test]
+    async fn a_cancel_asked_on_another_host_reaches_the_job_at_its_workers_next_heartbeat() {
+        for t in test_dbs().await {
+            a_cancel_asked_on_another_host_reaches_the_job_at_its_workers_next_heartbeat_on(&t)
+                .await;
+        }
+    }
+
+    async fn a_cancel_asked_on_another_host_reaches_the_job_at_its_workers_next_heartbeat_on(
+        t: &TestDb,
+    ) {
+        // serve answers the API; worker holds the job (two processes on one database).
+        let serve = Queue::new(t.store.clone(), 3, Duration::ZERO);
+        let worker = Queue::new(t.store.clone(), 3, Duration::ZERO);
+        let j = predict_job(&serve, 1, 0).await;
+        let (_, ctl) = worker.claim_now(Lane::Compute).await.unwrap().unwrap();
+        let asked = serve.cancel_now(j.id).await.unwrap();
+        assert_eq!(asked.state, JobState::Running);
+        assert!(asked.cancel_requested);
+        // serve has no channel for it; the worker has not heard yet.
+        assert_eq!(*ctl.borrow(), Control::Run);
+        assert_eq!(worker.renew_leases().await.unwrap(), 1);
+        assert_eq!(*ctl.borrow(), Control::Cancel);
+        let done = worker
+            .finish_now(j.id, JobOutcome::Cancelled)
+            .await
+            .unwrap();
+        assert_eq!(done.state, JobState::Cancelled);
+        assert_eq!(done.worker_id.as_deref(), Some(worker.holder()));
+    }
+
+    #[tokio::test]
     async fn workers_report_themselves_and_the_jobs_they_hold() {
         for t in test_dbs().await {
             workers_report_themselves_and_the_jobs_they_hold_on(&t).await;
