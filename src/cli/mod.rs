@@ -13,6 +13,7 @@ pub mod motor;
 pub mod notify;
 pub mod predict;
 pub mod serve;
+pub mod store_copy;
 pub mod synth;
 pub mod worker;
 
@@ -59,6 +60,8 @@ pub enum Command {
     Kirchhoff2d(kirchhoff2d::Kirchhoff2dArgs),
     /// Write a consistent copy of the database (safe while the service runs).
     Backup(backup::BackupArgs),
+    /// Store maintenance: `gonio store copy` moves a SQLite store onto PostgreSQL.
+    Store(store_copy::StoreArgs),
     /// Synthetic height maps (random surfaces, flake paint) and simulated AFM scans, as .gsf.
     Synth(synth::SynthArgs),
 }
@@ -78,6 +81,7 @@ pub fn run(cli: Cli) -> ExitCode {
         Command::Bench(a) => bench::run(a),
         Command::Backup(a) => backup::run(a),
         Command::Synth(a) => synth::run(a),
+        Command::Store(a) => store_copy::run(a),
         Command::Kirchhoff2d(a) => kirchhoff2d::run(a),
     };
     result.unwrap_or_else(|e| {
