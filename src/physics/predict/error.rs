@@ -295,60 +295,53 @@ pub(crate) fn estimate(
                 .into(),
         });
     }
-    // A plateau rejected by the plateau test (its mean below 3 tail standard deviations) was
-    // left out (c = 0). Its level is still measured by the tail mean, whose standard error is
-    // the tail scatter over √(independent tail values) (tail ≈ L/4 lags, correlated over about
-    // one cut): where that mean stands 4 standard errors above 0 a coherent term of that level
-    // is probably real, and its specular term is counted here. On rough surfaces the tail mean
-    // is noise about 0 and nothing is counted.
+    // A plateau rejected by the plateau test (its tail mean below 3 standard errors of that
+    // mean, `Plateau::tail_se`) was left out (c = 0). The tail mean is still the unbiased
+    // estimate of the level left out (the unbiased MACF tends to c = |E m|² at long lags), so
+    // the specular term at that level, line-weighted over the groups as c is, is what leaving
+    // it out costs: a plateau of c ≈ e^{−5} on 128 lines of 40 um sits near 2 standard errors
+    // and is most of the error at specular. On rough surfaces the tail mean is noise about 0
+    // and this counts about one standard error's worth of spike, itself small.
     let hidden: Vec<f64> = inp
         .main
         .hz_reports
         .iter()
-        .enumerate()
-        .map(|(hi, h)| {
+        .map(|h| {
             if h.coherent_fraction > 0.0 {
                 return 0.0;
             }
-            h.slices
+            let lines: usize = h.slices.iter().map(|sl| sl.lines).sum();
+            let level = h
+                .slices
                 .iter()
-                .zip(stages.groups)
-                .enumerate()
-                .map(|(gi, (sl, g))| {
-                    let points = g
-                        .members
-                        .iter()
-                        .map(|&(si, _)| stages.sets[si].points())
-                        .min()
-                        .unwrap_or(1);
-                    let n_tail = (points as f64 / 4.0).max(1.0);
-                    let cut = inp.main.cuts[hi][gi].max(1) as f64;
-                    let se = sl.tail_std * (cut / n_tail).min(1.0).sqrt();
-                    if sl.tail_mean > 4.0 * se {
-                        sl.tail_mean
-                    } else {
-                        0.0
-                    }
-                })
-                .fold(0.0, f64::max)
+                .map(|sl| sl.tail_mean * sl.lines as f64)
+                .sum::<f64>()
+                / lines.max(1) as f64;
+            level.clamp(0.0, 1.0)
         })
         .collect();
     if hidden.iter().any(|&c| c > 0.0) && peak > 0.0 {
-        let (mut sum, mut n) = (0.0, 0usize);
-        for g in &stages.geometry.angles {
+        // Over the peak of the curves with the spike put back, as an actual error is taken
+        // over the truth's peak, which carries it: the diffuse peak alone can be several
+        // times lower.
+        let (mut sum, mut n, mut peak_with) = (0.0, 0usize, peak);
+        for (i, g) in stages.geometry.angles.iter().enumerate() {
             let c = hidden[stages.geometry.hz_index(g.half.hz)];
             let u = g.frequency(stages.k);
-            for &phi in stages.azimuths {
+            for (a, &phi) in stages.azimuths.iter().enumerate() {
                 let [ux, uy] = crate::physics::geometry::on_sample(u, phi);
                 let p = crate::physics::truth::coherent_window(c, stages.window, ux, uy);
-                sum += assemble::reflectance(g, stages.index, p).powi(2);
+                let spike = assemble::reflectance(g, stages.index, p);
+                let with = inp.curves.get(a).and_then(|cv| cv.intensity.get(i));
+                peak_with = peak_with.max(with.map_or(0.0, |v| v + spike));
+                sum += spike.powi(2);
                 n += 1;
             }
         }
         est.discretisation.push(DiscretisationPart {
             what: "coherent_term".into(),
-            error: (sum / n.max(1) as f64).sqrt() / peak,
-            method: "the specular term of a rejected plateau whose tail mean stands 4 standard errors above 0, left out".into(),
+            error: (sum / n.max(1) as f64).sqrt() / peak_with,
+            method: "the specular term at the tail mean of each rejected plateau (below 3 standard errors of that mean), left out, over the peak with it".into(),
         });
     }
     let disc: f64 = est.discretisation.iter().map(|p| p.error * p.error).sum();
