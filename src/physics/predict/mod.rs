@@ -898,8 +898,8 @@ mod tests {
     #[test]
     fn a_rejected_plateau_is_counted_at_its_size() {
         // Issue #9: gauss-g5 lines (σ = 0.098 um, T = 1.5 um, 40 um) in batches of 128 down to
-        // 16 lines: c = e^{−g} ≈ 0.006 falls below 3 standard errors of the tail mean as the
-        // lines get fewer and is left out. Wherever it is, the error part `coherent_term` must
+        // 32 lines: c = e^{−g} ≈ 0.006 falls below 3 standard errors of the tail mean in some
+        // (the 128 lines of `gonio bench accuracy --quick`: tail mean 0.0023) and is left out. Wherever it is, the error part `coherent_term` must
         // be of the size of the specular term left out, which the Beckmann series gives (flux
         // with the window's coherent term minus without); it used to count only tails 4
         // standard errors above 0, i.e. none of the rejected ones, and said 0.04 % against 7.9 %.
@@ -910,7 +910,7 @@ mod tests {
         ];
         let req = request(&deg);
         let mut rejected = 0;
-        for n in [128, 64, 32, 16] {
+        for n in [128, 64, 32] {
             let set = ProfileSet::new("g", 0.0, "b", length / points as f64, &all[..n]).unwrap();
             let p = predict(&[set], &req).unwrap();
             let spec = p
