@@ -428,3 +428,122 @@ fn summary_md(
     }
     md
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The bench's scans of the `--quick` gauss-iso maps with the simulator's effects switched
+    /// on one at a time: (tip radius, noise, drift, tilt added and removed).
+    fn scan(maps: &[Heightfield], s: &Sizes, effects: (f64, f64, f64, bool)) -> Vec<ProfileSet> {
+        let (tip, noise, drift, tilt) = effects;
+        let mut sets = Vec::new();
+        for (m, map) in maps.iter().enumerate() {
+            for (k, along_y) in [false, true].into_iter().enumerate() {
+                let afm = AfmSimulator {
+                    points: s.line_points,
+                    lines: 32,
+                    step: 1,
+                    line_step: 16,
+                    along_y,
+                    tip_radius: tip,
+                    noise,
+                    drift,
+                    tilt: match (tilt, along_y) {
+                        (false, _) => [0.0, 0.0],
+                        (true, true) => [-0.0015, 0.002],
+                        (true, false) => [0.002, 0.001],
+                    },
+                };
+                let batch = afm
+                    .batch(map, s.scans, 7 * 7101 + 10 * m as u64 + k as u64)
+                    .unwrap();
+                let mut scans: Vec<ProfileSet> = batch
+                    .scans
+                    .iter()
+                    .enumerate()
+                    .map(|(i, sc)| {
+                        ProfileSet::new(
+                            format!("{m}-{k}-{i}"),
+                            batch.azimuth,
+                            "b",
+                            sc.dx,
+                            &sc.lines,
+                        )
+                        .unwrap()
+                    })
+                    .collect();
+                if tilt {
+                    remove_tilt(&mut scans);
+                }
+                sets.extend(scans);
+            }
+        }
+        sets
+    }
+
+    #[test]
+    fn map_scanned_lines_keep_the_maps_coherent_level() {
+        // Issue #12, the bisection: rows cut straight from two 1024² gauss-iso maps (no tip,
+        // noise, drift or tilt), then with every effect of the bench's simulator. The MACF
+        // route's coherent fraction at specular must be found (it was 0: the plateau test
+        // compared the tail mean with single-lag scatter) and stand near the maps' own
+        // |mean e^{iqz}|² (averaged over the maps, as the MACF pools |·|² within a map), within
+        // about 3 standard errors of the pooled tail mean (~1e-3 on 2 × 512 lines of 40 um);
+        // the simulator's effects must not move it (per-line offsets cancel in the MACF).
+        let s = Sizes {
+            maps: 2,
+            n: 1024,
+            d: 0.078125,
+            line_points: 512,
+            scans: 8,
+        };
+        let maps = maps_of(&CASES[0], &s).unwrap();
+        let theta_v = THETA_V_DEG.to_radians();
+        let hz = crate::physics::geometry::InPlane::new(theta_v, -theta_v)
+            .half
+            .hz;
+        let q = 4.0 * std::f64::consts::PI / WAVELENGTH * hz;
+        let own = maps
+            .iter()
+            .map(|map| {
+                let z = map.z();
+                let (mut re, mut im) = (0.0, 0.0);
+                for v in z {
+                    let (sn, cs) = (q * v).sin_cos();
+                    re += cs;
+                    im += sn;
+                }
+                (re * re + im * im) / (z.len() * z.len()) as f64
+            })
+            .sum::<f64>()
+            / maps.len() as f64;
+        let req = PredictRequest {
+            method: Method::Macf,
+            theta_v,
+            theta_l: vec![-theta_v],
+            wavelength: WAVELENGTH,
+            index: INDEX,
+            azimuths: vec![0.0],
+            interpolation: Default::default(),
+            accuracy: Default::default(),
+            microfacet: Default::default(),
+        };
+        let c = |effects| {
+            let p = physics::predict(&scan(&maps, &s, effects), &req).unwrap();
+            p.report.hz[0].coherent_fraction
+        };
+        let rows = c((0.0, 0.0, 0.0, false));
+        let scanned = c((0.01, 0.001, 0.05, true));
+        eprintln!("own {own:.5} rows {rows:.5} scanned {scanned:.5}");
+        assert!(rows > 0.0, "no plateau on rows cut from the maps");
+        assert!(
+            (rows - own).abs() < 3e-3,
+            "rows {rows} vs the maps' own {own}"
+        );
+        assert!(
+            (scanned / rows - 1.0).abs() < 0.05,
+            "scanned {scanned} vs rows {rows}"
+        );
+    }
+}
