@@ -163,11 +163,22 @@ impl From<ServiceError> for ApiError {
                 ApiError::Conflict(d.to_string())
             }
             ServiceError::Device(d) => ApiError::Unavailable(format!("instrument: {d}")),
+            // The database's connection, not the request: 503, so a lab script retries
+            // later rather than treating the request as broken (nothing was carried out).
+            ServiceError::Store(s) if s.is_connection() => database_unavailable(),
             ServiceError::Store(s) => ApiError::Internal(s.to_string()),
             ServiceError::Queue(q) => ApiError::Internal(q.to_string()),
             ServiceError::Internal(m) => ApiError::Internal(m),
         }
     }
+}
+
+/// The store cannot be reached (its server is down or the connection pool timed out). The
+/// cause is logged where it happened; the client is told only that nothing was done.
+fn database_unavailable() -> ApiError {
+    ApiError::Unavailable(
+        "the database is unavailable; nothing was carried out, retry later (GET /healthz shows when it is back)".into(),
+    )
 }
 
 /// A file that is not a usable AFM scan: the request was well-formed, its content is not.
@@ -282,6 +293,21 @@ mod tests {
         let db = StoreError::Db {
             op: "get sample",
             source: sqlx::Error::PoolTimedOut,
+        };
+        let (s, b) = body(ServiceError::from(db).into()).await;
+        assert_eq!(s, StatusCode::SERVICE_UNAVAILABLE);
+        assert!(!b.to_string().contains("get sample"), "{b}");
+        assert_eq!(b["error"]["code"], "unavailable");
+        // The same through the queue; a statement's own failure stays a 500.
+        let db = StoreError::Db {
+            op: "claim",
+            source: sqlx::Error::PoolClosed,
+        };
+        let (s, _) = body(ServiceError::from(crate::queue::QueueError::from(db)).into()).await;
+        assert_eq!(s, StatusCode::SERVICE_UNAVAILABLE);
+        let db = StoreError::Db {
+            op: "get sample",
+            source: sqlx::Error::RowNotFound,
         };
         let (s, b) = body(ServiceError::from(db).into()).await;
         assert_eq!(s, StatusCode::INTERNAL_SERVER_ERROR);

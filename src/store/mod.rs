@@ -838,6 +838,11 @@ mod connect_tests {
             std::env::var("GONIO_TEST_POSTGRES_TLS_URL"),
             std::env::var("GONIO_TEST_POSTGRES_TLS_CA"),
         ) else {
+            // CI starts that server (.ci/pg-cluster start-tls); there a missing one is a fault.
+            assert!(
+                std::env::var_os("GONIO_CI").is_none(),
+                "GONIO_CI is set but GONIO_TEST_POSTGRES_TLS_URL / _CA are not"
+            );
             eprintln!("GONIO_TEST_POSTGRES_TLS_URL / _CA are unset: the TLS test is skipped");
             return;
         };

@@ -644,6 +644,18 @@ async fn a_database_that_goes_away_stops_the_worker_with_a_clear_error_and_loses
         assert!(Instant::now() < deadline, "/healthz still {status} {body}");
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
+    // Every other endpoint that needs the database says the same as a 503 (retry later),
+    // not a 500 (a broken request), and names nothing of the server.
+    let (status, body) = api.status("/api/v1/jobs").await;
+    assert_eq!(
+        (status, body["error"]["code"].as_str()),
+        (
+            reqwest::StatusCode::SERVICE_UNAVAILABLE,
+            Some("unavailable")
+        ),
+        "{body}"
+    );
+    assert!(!body.to_string().contains("127.0.0.1"), "{body}");
     // The worker: three failed heartbeats (each at most 2 s), then out with the reason.
     let (status, stderr) = tokio::task::block_in_place(|| a.exit_within(120));
     assert!(!status.success(), "worker a exited with {status}");
