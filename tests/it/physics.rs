@@ -692,36 +692,89 @@ fn an_undersampled_cusp_keeps_its_level() {
 
 // ---- the jackknife against the spread over independent realizations ----
 
-/// Per-angle spread of Φ over `k` independent realizations (seeds `seed0..seed0 + k`) of
-/// `acf` at 128 lines × 2048 points over 40 um (the `--quick` bench size), and the ratio of
-/// each realization's jackknife standard error to that spread: RMS over the angles where the
-/// mean Φ is above 1 % of its peak, per realization. Returns (median ratio, all ratios).
-fn jackknife_over_spread(acf: Acf, sigma: f64, t: f64, k: usize, seed0: u64) -> (f64, Vec<f64>) {
+/// One realization's prediction: Φ, its jackknife standard error, the analytic truth at the
+/// same angles and the reported error estimate (statistical part, discretisation parts by name).
+struct Realization {
+    intensity: Vec<f64>,
+    std: Vec<f64>,
+    want: Vec<f64>,
+    statistical: Option<f64>,
+    parts: Vec<(String, f64)>,
+    /// Φ of the same lines with every automatic cut moved 25 % outward
+    /// (`Bandlimit::Factor(1.25)`, no jackknife), when asked for.
+    wide: Option<Vec<f64>>,
+}
+
+/// `k` independent realizations (seeds `seed0..seed0 + k`) of `acf` at 128 lines × 2048
+/// points over 40 um (the `--quick` bench size), each predicted under `accuracy` and paired
+/// with its truth (the series for a Gaussian ACF, a numerical Hankel transform otherwise).
+fn realizations(
+    acf: Acf,
+    sigma: f64,
+    t: f64,
+    k: usize,
+    seed0: u64,
+    accuracy: gonio::physics::Accuracy,
+    wide: bool,
+) -> Vec<Realization> {
     let (lines, points, length) = (128, 2048, 40.0);
     let dx = length / points as f64;
     let mut req = request(sweep(), AL);
-    req.accuracy = gonio::physics::Accuracy::exact();
-    let mut actual = Vec::new();
-    let runs: Vec<(Vec<f64>, Vec<f64>)> = (0..k as u64)
+    req.accuracy = accuracy;
+    (0..k as u64)
         .map(|i| {
             let z = synth::profiles(acf, sigma, t, lines, points, length, seed0 + i);
             let set = ProfileSet::new("r", 0.0, "b", dx, &z).unwrap();
-            let p = predict(&[set], &req).unwrap();
-            let c = &p.curves[0];
+            let p = predict(std::slice::from_ref(&set), &req).unwrap();
+            let wide = wide.then(|| {
+                let mut w = req.clone();
+                w.accuracy.bandlimit = gonio::physics::Bandlimit::Factor(1.25);
+                w.accuracy.error_blocks = 0;
+                predict(&[set], &w).unwrap().curves[0].intensity.clone()
+            });
             let want = match acf {
                 Acf::Gaussian => gaussian_truth(&p, sigma, t, length),
                 Acf::Exponential => exponential_truth(&p, &req, sigma, t),
             };
-            actual.push((
-                nrmse(&c.intensity, &want),
-                p.report.error.statistical.unwrap_or(f64::NAN),
-            ));
+            let c = &p.curves[0];
+            Realization {
+                intensity: c.intensity.clone(),
+                std: c.intensity_std.clone().expect("a standard error per angle"),
+                want,
+                statistical: p.report.error.statistical,
+                parts: (p.report.error.discretisation.iter())
+                    .map(|d| (d.what.clone(), d.error))
+                    .collect(),
+                wide,
+            }
+        })
+        .collect()
+}
+
+/// Per-angle spread of Φ over `k` independent realizations ([`realizations`], exact
+/// accuracy) and the ratio of each realization's jackknife standard error to that spread: RMS
+/// over the angles where the mean Φ is above 1 % of its peak, per realization. Returns
+/// (median ratio, all ratios).
+fn jackknife_over_spread(acf: Acf, sigma: f64, t: f64, k: usize, seed0: u64) -> (f64, Vec<f64>) {
+    let all = realizations(
+        acf,
+        sigma,
+        t,
+        k,
+        seed0,
+        gonio::physics::Accuracy::exact(),
+        false,
+    );
+    let mut actual: Vec<(f64, f64)> = all
+        .iter()
+        .map(|r| {
             (
-                c.intensity.clone(),
-                c.intensity_std.clone().expect("a standard error per angle"),
+                nrmse(&r.intensity, &r.want),
+                r.statistical.unwrap_or(f64::NAN),
             )
         })
         .collect();
+    let runs: Vec<(Vec<f64>, Vec<f64>)> = all.into_iter().map(|r| (r.intensity, r.std)).collect();
     actual.sort_by(|a, b| a.0.total_cmp(&b.0));
     eprintln!(
         "{acf:?}: NRMSE against the truth over the realizations {:.4}–{:.4} (median {:.4}); statistical part (all angles) {:?}",
@@ -874,5 +927,170 @@ fn lag_sampling_estimate_holds_at_a_resolution_threshold() {
                 e.total
             );
         }
+    }
+}
+
+// ---- the discretisation parts against the bias over realizations ----
+
+/// RMS over the angles `lit` of the mean over realizations of `d[realization][angle]`, and
+/// the noise of that mean (per-angle spread over √K, RMS over `lit`), both over `peak`. The
+/// first has the noise removed in quadrature: an estimate of the systematic part alone.
+fn mean_and_noise(d: &[Vec<f64>], lit: &[usize], peak: f64) -> (f64, f64) {
+    let kf = d.len() as f64;
+    let (mut mean_sq, mut noise_sq) = (0.0, 0.0);
+    for &a in lit {
+        let m = d.iter().map(|r| r[a]).sum::<f64>() / kf;
+        let var = d.iter().map(|r| (r[a] - m).powi(2)).sum::<f64>() / (kf - 1.0);
+        mean_sq += m * m;
+        noise_sq += var / kf;
+    }
+    let n = lit.len() as f64;
+    (
+        ((mean_sq - noise_sq) / n).max(0.0).sqrt() / peak,
+        (noise_sq / n).sqrt() / peak,
+    )
+}
+
+/// What [`bias_and_parts`] measures, relative NRMSE (see there).
+#[derive(Debug)]
+struct BiasAndParts {
+    /// Systematic error of Φ: the mean of Φ − truth, its noise removed, and that noise.
+    bias: f64,
+    bias_noise: f64,
+    /// Systematic part of the change when every cut moves 25 % outward, and its noise.
+    widening: f64,
+    widening_noise: f64,
+    /// Median over the realizations of the reported bandlimit part, and of the other
+    /// discretisation parts in quadrature.
+    bandlimit: f64,
+    others: f64,
+}
+
+/// The systematic error of the default prediction against the reported discretisation parts,
+/// over `k` independent realizations ([`realizations`]). The bias is the mean over the
+/// realizations of Φ − truth (its statistical noise falls as 1/√k); the systematic part of the
+/// bandlimit change is the mean of Φ(cuts × 1.25) − Φ, the very difference the bandlimit part
+/// reports per realization (checked here). Both as RMS over the angles where the truth is
+/// above 1 % of its peak, over that peak.
+fn bias_and_parts(acf: Acf, sigma: f64, t: f64, k: usize, seed0: u64) -> BiasAndParts {
+    let runs = realizations(
+        acf,
+        sigma,
+        t,
+        k,
+        seed0,
+        gonio::physics::Accuracy::default(),
+        true,
+    );
+    let want = &runs[0].want;
+    for r in &runs {
+        assert_eq!(&r.want, want, "one truth for every realization");
+    }
+    let peak = want.iter().cloned().fold(0.0, f64::max);
+    let lit: Vec<usize> = (0..want.len()).filter(|&a| want[a] > 0.01 * peak).collect();
+    let part = |r: &Realization, what: &str| {
+        r.parts
+            .iter()
+            .filter(|p| p.0 == what)
+            .map(|p| p.1)
+            .sum::<f64>()
+    };
+    let diff: Vec<Vec<f64>> = runs
+        .iter()
+        .map(|r| r.intensity.iter().zip(want).map(|(a, b)| a - b).collect())
+        .collect();
+    let widening: Vec<Vec<f64>> = runs
+        .iter()
+        .map(|r| {
+            let w = r.wide.as_ref().expect("the wide-cut run");
+            let d: Vec<f64> = w.iter().zip(&r.intensity).map(|(a, b)| a - b).collect();
+            // The reported part is exactly this difference (all angles, over Φ's peak).
+            let own_peak = r.intensity.iter().cloned().fold(0.0, f64::max);
+            let rms = (d.iter().map(|x| x * x).sum::<f64>() / d.len() as f64).sqrt() / own_peak;
+            let reported = part(r, "bandlimit");
+            assert!(
+                (rms - reported).abs() <= 1e-6 * reported,
+                "Φ(Bandlimit::Factor(1.25)) − Φ gives {rms}, the reported bandlimit part {reported}"
+            );
+            d
+        })
+        .collect();
+    let (bias, bias_noise) = mean_and_noise(&diff, &lit, peak);
+    let (widening_sys, widening_noise) = mean_and_noise(&widening, &lit, peak);
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let out = BiasAndParts {
+        bias,
+        bias_noise,
+        widening: widening_sys,
+        widening_noise,
+        bandlimit: median(runs.iter().map(|r| part(r, "bandlimit")).collect()),
+        others: median(
+            runs.iter()
+                .map(|r| {
+                    (r.parts.iter())
+                        .filter(|p| p.0 != "bandlimit")
+                        .map(|p| p.1 * p.1)
+                        .sum::<f64>()
+                        .sqrt()
+                })
+                .collect(),
+        ),
+    };
+    eprintln!(
+        "{acf:?} σ={sigma} T={t}, {k} realizations: {out:?}; median lag_sampling {:.4}, statistical {:.4}, actual NRMSE {:.4}",
+        median(runs.iter().map(|r| part(r, "lag_sampling")).collect()),
+        median(
+            runs.iter()
+                .map(|r| r.statistical.unwrap_or(f64::NAN))
+                .collect()
+        ),
+        median(runs.iter().map(|r| nrmse(&r.intensity, &r.want)).collect()),
+    );
+    out
+}
+
+/// The bandlimit part against the systematic error of the default prediction, over 48
+/// independent realizations at the `--quick` size, on a g ≈ 60 Gaussian surface and the
+/// exponential (g ≈ 47) one. Measured (relative NRMSE; bias and widening over the angles where
+/// the truth is above 1 % of its peak, ± the noise of the mean over 48; parts as reported,
+/// all angles, median over the realizations):
+///
+/// | case | bias of Φ | systematic widening | bandlimit part | other parts |
+/// |---|---|---|---|---|
+/// | Gaussian g≈60 | 0.28 ± 0.53 % | 0.00 ± 0.28 % | 1.44 % | 0.54 % |
+/// | exponential | 0.70 ± 0.36 % | 0.42 ± 0.22 % | 1.39 % | 0.52 % |
+///
+/// ("systematic widening": the mean of Φ(cuts × 1.25) − Φ, the difference the bandlimit part
+/// reports per realization.) So the discretisation parts together bound the bias with room
+/// (1.5 % against ≤ 1.1 % at one noise above), and the bandlimit part is not more than 3× the
+/// bias plus its noise (1.8× and 1.3×), the threshold for calling it grossly conservative.
+/// But it is 2.2–5× its own systematic part: per realization the widening change is mostly
+/// the statistical scatter of the MACF over the extra 25 % of lags (zero-mean noise, whose
+/// mean over the realizations vanishes), which is not an error of Φ (those lags are not used).
+/// On the exponential case the systematic widening with the other parts in quadrature
+/// (0.67 %) accounts for the bias (0.70 %); the other parts alone (0.52 %) would not.
+#[test]
+fn bandlimit_part_against_the_bias_over_realizations() {
+    for (acf, sigma, t, seed0) in [
+        (Acf::Gaussian, 0.339, 4.0, 7300),
+        (Acf::Exponential, 0.3, 3.0, 7400),
+    ] {
+        let m = bias_and_parts(acf, sigma, t, 48, seed0);
+        let disc = m.bandlimit.hypot(m.others);
+        assert!(
+            disc >= m.bias + m.bias_noise,
+            "{acf:?}: discretisation parts {disc} do not bound the bias: {m:?}"
+        );
+        assert!(
+            m.bandlimit <= 3.0 * (m.bias + m.bias_noise),
+            "{acf:?}: bandlimit part more than 3× the bias plus its noise: {m:?}"
+        );
+        assert!(
+            m.bandlimit >= 1.5 * (m.widening + m.widening_noise),
+            "{acf:?}: bandlimit part no longer mostly the scatter of the extra lags: {m:?}"
+        );
     }
 }
