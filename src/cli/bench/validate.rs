@@ -143,9 +143,35 @@ fn maps_of(case: &Case, s: &Sizes) -> anyhow::Result<Vec<Heightfield>> {
     Ok(maps)
 }
 
+/// What the simulated AFM adds to a map's rows.
+#[derive(Clone, Copy, Debug)]
+struct ScanEffects {
+    /// Tip radius, um.
+    tip_radius: f64,
+    /// Height noise, um.
+    noise: f64,
+    /// Inter-line drift, um.
+    drift: f64,
+    /// One head tilt per batch, removed again as uploads remove it.
+    tilt: bool,
+}
+
+/// The bench's simulator settings.
+const BENCH_EFFECTS: ScanEffects = ScanEffects {
+    tip_radius: 0.01,
+    noise: 0.001,
+    drift: 0.05,
+    tilt: true,
+};
+
 /// The simulated AFM batches of every map: one along x, one along y (each its own head tilt,
-/// removed again per batch).
-fn scan_all(maps: &[Heightfield], s: &Sizes, seed: u64) -> anyhow::Result<Vec<ProfileSet>> {
+/// removed again per batch, when `effects.tilt`).
+fn scan_all(
+    maps: &[Heightfield],
+    s: &Sizes,
+    seed: u64,
+    effects: ScanEffects,
+) -> anyhow::Result<Vec<ProfileSet>> {
     let mut sets = Vec::new();
     for (m, map) in maps.iter().enumerate() {
         for (k, along_y) in [false, true].into_iter().enumerate() {
@@ -155,13 +181,13 @@ fn scan_all(maps: &[Heightfield], s: &Sizes, seed: u64) -> anyhow::Result<Vec<Pr
                 step: 1,
                 line_step: 16,
                 along_y,
-                tip_radius: 0.01,
-                noise: 0.001,
-                drift: 0.05,
-                tilt: if along_y {
-                    [-0.0015, 0.002]
-                } else {
-                    [0.002, 0.001]
+                tip_radius: effects.tip_radius,
+                noise: effects.noise,
+                drift: effects.drift,
+                tilt: match (effects.tilt, along_y) {
+                    (false, _) => [0.0, 0.0],
+                    (true, true) => [-0.0015, 0.002],
+                    (true, false) => [0.002, 0.001],
                 },
             };
             let batch = afm.batch(map, s.scans, seed + 10 * m as u64 + k as u64)?;
@@ -180,7 +206,9 @@ fn scan_all(maps: &[Heightfield], s: &Sizes, seed: u64) -> anyhow::Result<Vec<Pr
             // (`afm::batch::remove_tilt`, one slope per batch): left in, a 0.2 % slope turns the
             // phase by 2k hz · slope · x along each line and moves the coherent spike off the
             // specular angle, which the 2D truth (one plane removed per map) does not see.
-            remove_tilt(&mut scans);
+            if effects.tilt {
+                remove_tilt(&mut scans);
+            }
             sets.extend(scans);
         }
     }
@@ -270,7 +298,7 @@ pub fn run(b: ValidateBench) -> anyhow::Result<ExitCode> {
     for case in CASES {
         let t0 = Instant::now();
         let maps = maps_of(case, &s).with_context(|| format!("{}: making the maps", case.name))?;
-        let sets = scan_all(&maps, &s, case.seed * 7)
+        let sets = scan_all(&maps, &s, case.seed * 7, BENCH_EFFECTS)
             .with_context(|| format!("{}: scanning the maps", case.name))?;
         let made = t0.elapsed().as_secs_f64();
         let t0 = Instant::now();
@@ -433,55 +461,6 @@ fn summary_md(
 mod tests {
     use super::*;
 
-    /// The bench's scans of the `--quick` gauss-iso maps with the simulator's effects switched
-    /// on one at a time: (tip radius, noise, drift, tilt added and removed).
-    fn scan(maps: &[Heightfield], s: &Sizes, effects: (f64, f64, f64, bool)) -> Vec<ProfileSet> {
-        let (tip, noise, drift, tilt) = effects;
-        let mut sets = Vec::new();
-        for (m, map) in maps.iter().enumerate() {
-            for (k, along_y) in [false, true].into_iter().enumerate() {
-                let afm = AfmSimulator {
-                    points: s.line_points,
-                    lines: 32,
-                    step: 1,
-                    line_step: 16,
-                    along_y,
-                    tip_radius: tip,
-                    noise,
-                    drift,
-                    tilt: match (tilt, along_y) {
-                        (false, _) => [0.0, 0.0],
-                        (true, true) => [-0.0015, 0.002],
-                        (true, false) => [0.002, 0.001],
-                    },
-                };
-                let batch = afm
-                    .batch(map, s.scans, 7 * 7101 + 10 * m as u64 + k as u64)
-                    .unwrap();
-                let mut scans: Vec<ProfileSet> = batch
-                    .scans
-                    .iter()
-                    .enumerate()
-                    .map(|(i, sc)| {
-                        ProfileSet::new(
-                            format!("{m}-{k}-{i}"),
-                            batch.azimuth,
-                            "b",
-                            sc.dx,
-                            &sc.lines,
-                        )
-                        .unwrap()
-                    })
-                    .collect();
-                if tilt {
-                    remove_tilt(&mut scans);
-                }
-                sets.extend(scans);
-            }
-        }
-        sets
-    }
-
     #[test]
     fn map_scanned_lines_keep_the_maps_coherent_level() {
         // Issue #12, the bisection: rows cut straight from two 1024² gauss-iso maps (no tip,
@@ -529,12 +508,19 @@ mod tests {
             accuracy: Default::default(),
             microfacet: Default::default(),
         };
+        // The bench's scans with the simulator's effects off, then on.
         let c = |effects| {
-            let p = physics::predict(&scan(&maps, &s, effects), &req).unwrap();
-            p.report.hz[0].coherent_fraction
+            let sets = scan_all(&maps, &s, 7 * 7101, effects).unwrap();
+            physics::predict(&sets, &req).unwrap().report.hz[0].coherent_fraction
         };
-        let rows = c((0.0, 0.0, 0.0, false));
-        let scanned = c((0.01, 0.001, 0.05, true));
+        let off = ScanEffects {
+            tip_radius: 0.0,
+            noise: 0.0,
+            drift: 0.0,
+            tilt: false,
+        };
+        let rows = c(off);
+        let scanned = c(BENCH_EFFECTS);
         eprintln!("own {own:.5} rows {rows:.5} scanned {scanned:.5}");
         assert!(rows > 0.0, "no plateau on rows cut from the maps");
         assert!(
