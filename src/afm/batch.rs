@@ -265,6 +265,11 @@ pub struct BatchStats {
 /// mean-removed line, from a zero-padded FFT (padding to ≥ 2N gives the linear, not the
 /// circular, correlation). Lags are only comparable at one spacing, so only the sets sampled
 /// like the first one enter; lines of different length are truncated to the shortest.
+///
+/// The inverse transform is linear, so the power spectra of all lines are summed first and
+/// transformed back once; and two real lines share one complex transform (a in the real part,
+/// b in the imaginary part: `|Z_k|² + |Z_{m−k}|² = 2(|A_k|² + |B_k|²)`), so a batch of L lines
+/// costs L/2 + 1 transforms instead of 2L.
 fn mean_autocovariance(sets: &[ProfileSet]) -> (Vec<f64>, f64) {
     use rustfft::{FftPlanner, num_complex::Complex64};
     let Some(dx) = sets.first().map(ProfileSet::dx) else {
@@ -281,28 +286,42 @@ fn mean_autocovariance(sets: &[ProfileSet]) -> (Vec<f64>, f64) {
     let mut planner = FftPlanner::<f64>::new();
     let fwd = planner.plan_fft_forward(m);
     let inv = planner.plan_fft_inverse(m);
-    let mut acc = vec![0.0; n];
+    let lines: Vec<&[f64]> = sets
+        .iter()
+        .flat_map(|s| s.lines())
+        .map(|l| &l[..n])
+        .collect();
+    let mut power = vec![0.0; m];
     let mut buf = vec![Complex64::new(0.0, 0.0); m];
-    let mut count = 0usize;
-    for set in &sets {
-        for line in set.lines() {
-            let line = &line[..n];
+    for pair in lines.chunks(2) {
+        buf.iter_mut().for_each(|c| *c = Complex64::new(0.0, 0.0));
+        for (j, line) in pair.iter().enumerate() {
             let mean = line.iter().sum::<f64>() / n as f64;
-            buf.iter_mut().for_each(|c| *c = Complex64::new(0.0, 0.0));
-            for (b, z) in buf.iter_mut().zip(line) {
-                b.re = z - mean;
+            for (b, z) in buf.iter_mut().zip(line.iter()) {
+                if j == 0 {
+                    b.re = z - mean;
+                } else {
+                    b.im = z - mean;
+                }
             }
-            fwd.process(&mut buf);
-            buf.iter_mut()
-                .for_each(|c| *c = Complex64::new(c.norm_sqr(), 0.0));
-            inv.process(&mut buf);
-            for (a, c) in acc.iter_mut().zip(&buf) {
-                *a += c.re / (m as f64 * n as f64);
+        }
+        fwd.process(&mut buf);
+        if pair.len() == 2 {
+            for (k, p) in power.iter_mut().enumerate() {
+                *p += 0.5 * (buf[k].norm_sqr() + buf[(m - k) % m].norm_sqr());
             }
-            count += 1;
+        } else {
+            for (p, c) in power.iter_mut().zip(&buf) {
+                *p += c.norm_sqr();
+            }
         }
     }
-    acc.iter_mut().for_each(|a| *a /= count.max(1) as f64);
+    for (b, p) in buf.iter_mut().zip(&power) {
+        *b = Complex64::new(*p, 0.0);
+    }
+    inv.process(&mut buf);
+    let scale = m as f64 * n as f64 * lines.len().max(1) as f64;
+    let acc = buf[..n].iter().map(|c| c.re / scale).collect();
     (acc, dx)
 }
 
@@ -670,22 +689,27 @@ mod tests {
         ];
         let st2 = BatchStats::new("b", &mixed, st.tilt.clone(), &[]);
         assert_eq!(st2.autocorrelation_length_um, Some(got));
-        // Reference: the mean of direct sums over all lines against the FFT route.
-        let (c, _) = mean_autocovariance(&sets);
-        for d in [0, 1, 7, 30] {
-            let all = lines
-                .iter()
-                .map(|l| {
-                    let m = l.iter().sum::<f64>() / n as f64;
-                    (0..n - d).map(|k| (l[k] - m) * (l[k + d] - m)).sum::<f64>() / n as f64
-                })
-                .sum::<f64>()
-                / 64.0;
-            assert!(
-                (c[d] - all).abs() < 1e-9 * all.abs().max(1e-3),
-                "lag {d}: {} vs {all}",
-                c[d]
-            );
+        // Reference: the mean of direct sums over all lines against the FFT route, for an
+        // even and an odd number of lines (two lines share a transform; the last one of an
+        // odd count has its own).
+        for used in [64, 63, 1] {
+            let some = [ProfileSet::new("ar", 0.0, "b", dx, &lines[..used]).unwrap()];
+            let (c, _) = mean_autocovariance(&some);
+            for d in [0, 1, 7, 30, n - 1] {
+                let all = lines[..used]
+                    .iter()
+                    .map(|l| {
+                        let m = l.iter().sum::<f64>() / n as f64;
+                        (0..n - d).map(|k| (l[k] - m) * (l[k + d] - m)).sum::<f64>() / n as f64
+                    })
+                    .sum::<f64>()
+                    / used as f64;
+                assert!(
+                    (c[d] - all).abs() < 1e-9 * c[0],
+                    "{used} lines, lag {d}: {} vs {all}",
+                    c[d]
+                );
+            }
         }
     }
 
