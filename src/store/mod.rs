@@ -840,7 +840,7 @@ mod connect_tests {
         ) else {
             // CI starts that server (.ci/pg-cluster start-tls); there a missing one is a fault.
             assert!(
-                std::env::var_os("GONIO_CI").is_none(),
+                !std::env::var("GONIO_CI").is_ok_and(|v| !v.is_empty() && v != "0"),
                 "GONIO_CI is set but GONIO_TEST_POSTGRES_TLS_URL / _CA are not"
             );
             eprintln!("GONIO_TEST_POSTGRES_TLS_URL / _CA are unset: the TLS test is skipped");

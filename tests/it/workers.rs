@@ -169,15 +169,9 @@ impl Api {
     }
 
     async fn get(&self, path: &str) -> Value {
-        let r = self
-            .http
-            .get(format!("{}{path}", self.base))
-            .header("x-api-key", KEY)
-            .send()
-            .await
-            .unwrap();
-        assert!(r.status().is_success(), "GET {path}: {}", r.status());
-        r.json().await.unwrap()
+        let (status, body) = self.status(path).await;
+        assert!(status.is_success(), "GET {path}: {status} {body}");
+        body
     }
     async fn post(&self, path: &str, body: Value) -> Value {
         let r = self
