@@ -203,9 +203,12 @@ impl Store {
         Ok(out)
     }
 
-    /// The stored profile sets of the given batches, one per file, for the predictor.
+    /// The stored profile sets of `batch_ids`, in upload order. The rows are fetched on the
+    /// async runtime, but their heights (a few MB of little-endian f64 per file) are decoded on
+    /// a blocking thread: done on the runtime's own threads, that work stalled the status
+    /// requests that shared those threads while a prediction started (`gonio bench load`).
     pub async fn afm_profile_sets(&self, batch_ids: &[i64]) -> Result<Vec<ProfileSet>> {
-        let mut sets = Vec::new();
+        let mut stored = Vec::new();
         for &bid in batch_ids {
             let batch_name: String = db::query("SELECT name FROM afm_batches WHERE id = ?")
                 .bind(bid)
@@ -224,32 +227,67 @@ impl Store {
             .await
             .map_err(StoreError::db("load profiles"))?;
             for r in rows {
-                let points: i64 = r.get("points");
-                let blob: Vec<u8> = r.get("heights");
-                let heights: Vec<f64> = blob
-                    .chunks_exact(8)
-                    .map(|c| f64::from_le_bytes(c.try_into().expect("8-byte chunk")))
-                    .collect();
-                let lines: Vec<Vec<f64>> = heights
-                    .chunks(points.max(1) as usize)
-                    .map(<[f64]>::to_vec)
-                    .collect();
-                let label: String = r.get("file_name");
-                let az: f64 = r.get("azimuth_deg");
-                let set = ProfileSet::new(
-                    label.clone(),
-                    az.to_radians(),
-                    batch_name.clone(),
-                    r.get("dx_um"),
-                    &lines,
-                )
-                .map_err(|e| {
-                    StoreError::Conflict(format!("stored profiles of {label} are unusable: {e}"))
-                })?;
-                sets.push(set);
+                stored.push(StoredProfiles {
+                    label: r.get("file_name"),
+                    azimuth_deg: r.get("azimuth_deg"),
+                    batch: batch_name.clone(),
+                    dx_um: r.get("dx_um"),
+                    points: r.get("points"),
+                    heights: r.get("heights"),
+                });
             }
         }
-        Ok(sets)
+        tokio::task::spawn_blocking(move || {
+            stored.into_iter().map(StoredProfiles::decode).collect()
+        })
+        .await
+        .map_err(|e| StoreError::Conflict(format!("decoding stored profiles failed: {e}")))?
+    }
+}
+
+/// One `afm_profiles` row as fetched: the heights still the stored blob.
+struct StoredProfiles {
+    label: String,
+    azimuth_deg: f64,
+    batch: String,
+    dx_um: f64,
+    points: i64,
+    heights: Vec<u8>,
+}
+
+impl StoredProfiles {
+    /// The profile set: the blob read as little-endian f64 straight into the set's one
+    /// row-major buffer (`points` per line). A blob that is not whole lines of 8-byte values is
+    /// refused naming the file.
+    fn decode(self) -> Result<ProfileSet> {
+        let unusable = |why: String| {
+            StoreError::Conflict(format!(
+                "stored profiles of {} are unusable: {why}",
+                self.label
+            ))
+        };
+        if !self.heights.len().is_multiple_of(8) {
+            return Err(unusable(format!(
+                "the heights blob holds {} bytes, not whole 8-byte values",
+                self.heights.len()
+            )));
+        }
+        let points = usize::try_from(self.points)
+            .map_err(|_| unusable(format!("{} points per line", self.points)))?;
+        let heights: Vec<f64> = self
+            .heights
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().expect("8-byte chunk")))
+            .collect();
+        ProfileSet::from_rows(
+            self.label.clone(),
+            self.azimuth_deg.to_radians(),
+            self.batch.clone(),
+            self.dx_um,
+            points,
+            heights,
+        )
+        .map_err(|e| unusable(e.to_string()))
     }
 }
 
