@@ -89,6 +89,9 @@ pub struct WorkersConfig {
     pub compute: usize,
     pub compute_threads: usize,
     pub compute_nice: i32,
+    /// Time slice the threads that answer HTTP ask of the scheduler, us (0: the kernel's
+    /// default); see `service::compute::request_slice`.
+    pub http_slice_us: u64,
     pub max_attempts: u32,
     pub retry_backoff_s: f64,
     /// How long a claimed compute job stays its worker's without a heartbeat, s.
@@ -263,6 +266,16 @@ impl Config {
             return bad(
                 "workers.compute_nice",
                 format!("{} is not a niceness in 0..=19", self.workers.compute_nice),
+            );
+        }
+        if self.workers.http_slice_us != 0 && !(100..=100_000).contains(&self.workers.http_slice_us)
+        {
+            return bad(
+                "workers.http_slice_us",
+                format!(
+                    "{} us is outside the scheduler's 100..=100000 us (or 0 for its default)",
+                    self.workers.http_slice_us
+                ),
             );
         }
         if self.workers.max_attempts == 0 {

@@ -48,8 +48,12 @@ pub fn load_config(args: &ServeArgs) -> anyhow::Result<Config> {
 
 pub fn run(args: ServeArgs) -> anyhow::Result<ExitCode> {
     let cfg = load_config(&args)?;
+    let slice_us = cfg.workers.http_slice_us;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
+        // Every runtime thread (the HTTP workers and the blocking pool) asks for a short
+        // scheduler slice, so a request that wakes one preempts a compute thread at once.
+        .on_thread_start(move || crate::service::compute::request_slice(slice_us))
         .build()
         .context("cannot start the async runtime")?;
     runtime.block_on(async move {

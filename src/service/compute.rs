@@ -73,30 +73,124 @@ impl ComputePool {
     }
 }
 
-/// Lowers the calling thread's scheduling priority: `nice` (per thread on Linux, where
-/// `setpriority(PRIO_PROCESS, tid)` addresses one task) and `SCHED_BATCH`. Failing is not an
-/// error (a container may forbid it); it is logged, and the pool still bounds the threads.
+/// Lowers the calling thread's scheduling priority: `nice` and `SCHED_BATCH`, with the
+/// kernel's default time slice (a thread inherits its creator's slice, and a pool created from
+/// an HTTP thread must not keep [`request_slice`]'s short one; `sched_setscheduler` would keep
+/// it, so this is one `sched_setattr`). Per thread on Linux. Failing is not an error (a
+/// container may forbid it); it is logged, and the pool still bounds the threads.
 fn lower_priority(nice: i32) {
     if nice <= 0 {
         return;
     }
     #[cfg(target_os = "linux")]
     {
-        let tid = nix::unistd::gettid().as_raw();
-        // SAFETY: plain syscalls on the calling thread's own id, no memory passed but the
-        // zeroed sched_param that SCHED_BATCH requires.
-        unsafe {
-            let param = libc::sched_param { sched_priority: 0 };
-            if libc::sched_setscheduler(tid, libc::SCHED_BATCH, &param) != 0 {
-                tracing::warn!(error = %std::io::Error::last_os_error(), "compute thread: SCHED_BATCH refused");
-            }
-            // Never raise priority: an already nicer service keeps its own niceness.
-            let target = thread_nice().map_or(nice, |cur| cur.max(nice)).min(19);
-            if libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, target) != 0 {
-                tracing::warn!(error = %std::io::Error::last_os_error(), target, "compute thread: nice refused");
-            }
+        // Never raise priority: an already nicer service keeps its own niceness.
+        let target = thread_nice().map_or(nice, |cur| cur.max(nice)).min(19);
+        if let Err(e) = set_sched(libc::SCHED_BATCH, target, 0) {
+            tracing::warn!(error = %e, target, "compute thread: SCHED_BATCH and nice refused");
         }
     }
+}
+
+/// `sched_setattr(2)` on the calling thread: a fair-class `policy` (`SCHED_OTHER` or
+/// `SCHED_BATCH`), niceness `nice` and time slice `slice_ns` (0: the kernel's default;
+/// Linux 6.12+ honours it, older kernels ignore it).
+#[cfg(target_os = "linux")]
+fn set_sched(policy: libc::c_int, nice: i32, slice_ns: u64) -> std::io::Result<()> {
+    /// `struct sched_attr`, SCHED_ATTR_SIZE_VER0 (48 bytes), from `linux/sched/types.h`.
+    #[repr(C)]
+    struct SchedAttr {
+        size: u32,
+        sched_policy: u32,
+        sched_flags: u64,
+        sched_nice: i32,
+        sched_priority: u32,
+        sched_runtime: u64,
+        sched_deadline: u64,
+        sched_period: u64,
+    }
+    let attr = SchedAttr {
+        size: std::mem::size_of::<SchedAttr>() as u32,
+        sched_policy: policy as u32,
+        sched_flags: 0,
+        sched_nice: nice,
+        sched_priority: 0,
+        sched_runtime: slice_ns,
+        sched_deadline: 0,
+        sched_period: 0,
+    };
+    // SAFETY: sched_setattr(2) on the calling thread (pid 0) reads `attr`, a valid sched_attr
+    // of the size it declares, and writes nothing.
+    let rc = unsafe {
+        libc::syscall(
+            libc::SYS_sched_setattr,
+            0 as libc::pid_t,
+            &attr as *const SchedAttr,
+            0 as libc::c_uint,
+        )
+    };
+    if rc != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(())
+}
+
+/// Asks the scheduler for a time slice of `us` microseconds for the calling thread (0: leave
+/// it as it is). Called on every thread of the HTTP runtime; threads they create inherit it.
+///
+/// Why: Linux's fair scheduler (EEVDF, 6.6 and later) lets a running task keep its core until
+/// its slice is used ("run to parity"), so a status request whose thread wakes while both
+/// cores compute waited up to a compute thread's slice — the ~10 ms p99 tail of paced clients
+/// in `gonio bench load`, even with the compute pool at a lower priority. Since 6.12 a task
+/// may ask for a shorter slice (`sched_runtime` under `SCHED_OTHER`), which gives it an earlier
+/// deadline and limits how long the running task is protected, so the HTTP thread preempts at
+/// wake-up. Older kernels ignore the field. Failing is logged, never an error. The thread's
+/// policy and niceness stay as they are.
+pub fn request_slice(us: u64) {
+    if us == 0 {
+        return;
+    }
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: sched_getscheduler on the calling thread.
+        let policy = unsafe { libc::sched_getscheduler(0) };
+        let policy = if policy == libc::SCHED_BATCH {
+            policy
+        } else {
+            libc::SCHED_OTHER
+        };
+        let nice = thread_nice().unwrap_or(0);
+        if let Err(e) = set_sched(policy, nice, us.saturating_mul(1000)) {
+            tracing::warn!(error = %e, us, "HTTP thread: shorter scheduler slice refused");
+        }
+    }
+}
+
+/// The calling thread's scheduler slice in microseconds as the kernel reports it
+/// (`sched_getattr`; Linux, `None` elsewhere or on error). For tests and the benchmark.
+pub fn thread_slice_us() -> Option<u64> {
+    #[cfg(target_os = "linux")]
+    {
+        let mut buf = [0u64; 7];
+        // SAFETY: sched_getattr(2) on the calling thread writes at most `size` (56) bytes into
+        // `buf`, which holds 56.
+        let rc = unsafe {
+            libc::syscall(
+                libc::SYS_sched_getattr,
+                0 as libc::pid_t,
+                buf.as_mut_ptr(),
+                std::mem::size_of_val(&buf) as libc::c_uint,
+                0 as libc::c_uint,
+            )
+        };
+        if rc != 0 {
+            return None;
+        }
+        // sched_runtime is the fourth u64 (after size/policy, flags, nice/priority).
+        Some(buf[3] / 1000)
+    }
+    #[cfg(not(target_os = "linux"))]
+    None
 }
 
 /// The calling thread's niceness (Linux; `None` elsewhere or on error). For tests and the
@@ -472,6 +566,52 @@ mod tests {
     use super::*;
     use rayon::prelude::*;
 
+    /// The kernel's (major, minor) version from uname, for features that depend on it.
+    #[cfg(target_os = "linux")]
+    fn kernel_version() -> (u32, u32) {
+        let r = std::fs::read_to_string("/proc/sys/kernel/osrelease").unwrap();
+        let mut it = r.split(|c: char| !c.is_ascii_digit());
+        let major = it.next().and_then(|x| x.parse().ok()).unwrap_or(0);
+        let minor = it.next().and_then(|x| x.parse().ok()).unwrap_or(0);
+        (major, minor)
+    }
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn a_thread_gets_the_slice_it_asks_for_and_keeps_its_niceness() {
+        if kernel_version() < (6, 12) {
+            eprintln!(
+                "skipped: custom fair-scheduler slices need Linux 6.12 ({:?} here)",
+                kernel_version()
+            );
+            return;
+        }
+        std::thread::spawn(|| {
+            let before = thread_slice_us().unwrap();
+            // Lower this thread's priority first (always allowed), then ask for a slice:
+            // sched_setattr must carry the niceness through, not reset it to 0.
+            let tid = nix::unistd::gettid().as_raw();
+            // SAFETY: setpriority on the calling thread's own id.
+            assert_eq!(
+                unsafe { libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, 3) },
+                0
+            );
+            request_slice(250);
+            assert_eq!(thread_slice_us(), Some(250), "slice before: {before} us");
+            assert_eq!(thread_nice(), Some(3));
+            // 0 leaves the slice as it is.
+            request_slice(0);
+            assert_eq!(thread_slice_us(), Some(250));
+            // Threads inherit the slice, but a compute pool's threads (SCHED_BATCH) go back
+            // to the kernel's default: only the HTTP side asks to preempt.
+            let pool = ComputePool::new(1, 7).unwrap();
+            let inside = pool.install(thread_slice_us).unwrap();
+            assert_eq!(inside, before, "compute thread slice");
+        })
+        .join()
+        .unwrap();
+    }
+
     #[test]
     fn the_pool_is_bounded_and_its_threads_run_at_lower_priority() {
         let pool = ComputePool::new(2, 7).unwrap();
@@ -499,6 +639,10 @@ mod tests {
             assert_eq!(inside, base.max(7), "pool thread niceness");
             // The caller's own priority is untouched.
             assert_eq!(thread_nice().unwrap(), base);
+            // SAFETY: sched_getscheduler on the calling thread.
+            let policy = pool.install(|| unsafe { libc::sched_getscheduler(0) });
+            assert_eq!(policy, libc::SCHED_BATCH, "pool thread policy");
+            assert_eq!(unsafe { libc::sched_getscheduler(0) }, libc::SCHED_OTHER);
         }
     }
 }

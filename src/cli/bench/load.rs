@@ -143,17 +143,27 @@ fn synthetic_gsf(b: &LoadBench, path: &Path) -> anyhow::Result<Vec<u8>> {
 /// Latency figures of one phase.
 struct Phase {
     latencies: Vec<Duration>,
+    /// The same latencies split by endpoint ([`PATHS`] order), each sorted.
+    by_path: [Vec<Duration>; 2],
     seconds: f64,
     errors: usize,
 }
 
+/// The two status endpoints the clients alternate.
+const PATHS: [&str; 2] = ["/api/v1/jobs?limit=20", "/api/v1/instrument"];
+
+/// Quantile `q` of sorted latencies, ms.
+fn quantile(sorted: &[Duration], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i].as_secs_f64() * 1e3
+}
+
 impl Phase {
     fn q(&self, q: f64) -> f64 {
-        if self.latencies.is_empty() {
-            return f64::NAN;
-        }
-        let i = ((self.latencies.len() - 1) as f64 * q).round() as usize;
-        self.latencies[i].as_secs_f64() * 1e3
+        quantile(&self.latencies, q)
     }
     fn over(&self, ms: f64) -> usize {
         self.latencies
@@ -177,6 +187,7 @@ async fn hammer(
         tasks.push(tokio::spawn(async move {
             let mut conn = Conn::new(addr, KEY);
             let (mut lat, mut errors) = (Vec::new(), 0usize);
+            let mut by_path: [Vec<Duration>; 2] = [Vec::new(), Vec::new()];
             // Paced: one request per tick of this client's share of the rate. A late tick
             // fires at once (burst) and its latency counts from when it was due, so a stall
             // is charged to every request it delayed (no coordinated omission).
@@ -187,22 +198,23 @@ async fn hammer(
             });
             let mut i = c;
             while !stop.load(Ordering::Relaxed) {
-                let path = if i % 2 == 0 {
-                    "/api/v1/jobs?limit=20"
-                } else {
-                    "/api/v1/instrument"
-                };
+                let which = i % 2;
+                let path = PATHS[which];
                 i += 1;
                 let t0 = match &mut ticks {
                     Some(t) => t.tick().await.into_std(),
                     None => Instant::now(),
                 };
                 match conn.get(path).await {
-                    Ok(r) if r.status == 200 => lat.push(t0.elapsed()),
+                    Ok(r) if r.status == 200 => {
+                        let d = t0.elapsed();
+                        lat.push(d);
+                        by_path[which].push(d);
+                    }
                     _ => errors += 1,
                 }
             }
-            (lat, errors)
+            (lat, by_path, errors)
         }));
     }
     let t0 = Instant::now();
@@ -210,16 +222,23 @@ async fn hammer(
     stop.store(true, Ordering::Relaxed);
     let mut phase = Phase {
         latencies: Vec::new(),
+        by_path: [Vec::new(), Vec::new()],
         seconds: 0.0,
         errors: 0,
     };
     for t in tasks {
-        let (lat, errors) = t.await?;
+        let (lat, by_path, errors) = t.await?;
         phase.latencies.extend(lat);
+        for (all, one) in phase.by_path.iter_mut().zip(by_path) {
+            all.extend(one);
+        }
         phase.errors += errors;
     }
     phase.seconds = t0.elapsed().as_secs_f64();
     phase.latencies.sort();
+    for l in &mut phase.by_path {
+        l.sort();
+    }
     Ok(phase)
 }
 
@@ -451,6 +470,15 @@ fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode
     row("p50", &|p| format!("{:.2} ms", p.q(0.5)));
     row("p99", &|p| format!("{:.2} ms", p.q(0.99)));
     row("max", &|p| format!("{:.2} ms", p.q(1.0)));
+    for (k, path) in PATHS.iter().enumerate() {
+        row(&format!("p99 / max of `GET {path}`"), &|p| {
+            format!(
+                "{:.2} / {:.2} ms",
+                quantile(&p.by_path[k], 0.99),
+                quantile(&p.by_path[k], 1.0)
+            )
+        });
+    }
     row("requests over 50 ms", &|p| p.over(50.0).to_string());
     println!(
         "| prediction, physics only, in-process on rayon's global pool (median of {}) | {global_s:.3} s | | |",
