@@ -59,8 +59,11 @@ pub fn pooled_macf(parts: &[(&[Complex64], usize, usize, bool)]) -> Vec<Complex6
 }
 
 /// The coherent plateau `c = |E[m]|²` of a MACF, estimated as the mean of `Re r` over lags well
-/// beyond its decay (thesis §8.4; PHYSICS.md §4). Kept only if it stands above the tail's own
-/// scatter, so rough surfaces, whose tail is noise around 0, get c = 0, and if the tail is flat.
+/// beyond its decay (thesis §8.4; PHYSICS.md §4). Kept only if it stands above the standard
+/// error of that mean (the tail's scatter over √(independent tail values), the tail's own
+/// correlation counted), so rough surfaces, whose tail is noise around 0, get c = 0, and if the
+/// tail is flat. Comparing with the scatter of single lags instead rejected real plateaus of
+/// c ≈ e^{−6} on a few hundred 40-um lines (the mean of ~200 lags is ~4× surer than one lag).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Plateau {
     /// Accepted plateau (0 if not detected).
@@ -70,12 +73,17 @@ pub struct Plateau {
     pub tail_mean: f64,
     pub tail_std: f64,
     pub tail_drift: f64,
+    /// Standard error of `tail_mean`: `tail_std · √(τ / n)` over the n tail lags, τ their
+    /// integrated autocorrelation (lags) from the residuals about the line.
+    pub tail_se: f64,
+    /// Whether the tail is flat: its drift within 10 % of its mean or within its noise.
+    pub flat: bool,
     /// Tail lags used, [from, to) in samples.
     pub tail: (usize, usize),
 }
 
-/// A plateau counts only if its mean exceeds this many standard deviations of the tail.
-const PLATEAU_SIGMAS: f64 = 3.0;
+/// A plateau counts only if its mean exceeds this many standard errors of the tail mean.
+pub const PLATEAU_SIGMAS: f64 = 3.0;
 /// ... and if it changes by less than this fraction of itself across the tail (a MACF still
 /// decaying slowly there is not a plateau: the window is too short for it).
 const PLATEAU_MAX_DRIFT: f64 = 0.1;
@@ -111,10 +119,12 @@ impl Plateau {
             .sum::<f64>()
             / n;
         let std = var.sqrt();
+        let residual = |i: usize| tail[i].re - mean - slope * (i as f64 - xm);
+        let se = std * (integrated_autocorrelation(tail.len(), var, residual) / n).sqrt();
         // Noise alone tilts the fitted line too; only a drift well above the scatter counts.
         let flat =
             drift.abs() <= PLATEAU_MAX_DRIFT * mean || drift.abs() <= PLATEAU_DRIFT_SIGMAS * std;
-        let c = if mean > 0.0 && mean > PLATEAU_SIGMAS * std && flat {
+        let c = if mean > 0.0 && mean > PLATEAU_SIGMAS * se && flat {
             mean.min(1.0)
         } else {
             0.0
@@ -124,9 +134,33 @@ impl Plateau {
             tail_mean: mean,
             tail_std: std,
             tail_drift: drift,
+            tail_se: se,
+            flat,
             tail: (from, to),
         }
     }
+}
+
+/// Integrated autocorrelation `τ = 1 + 2 Σ_{j≥1} ρ(j)` (in samples, within [1, n]) of the `n`
+/// values `x(i)` of mean 0 and variance `var`, summed in adjacent pairs while a pair stays
+/// positive (Geyer's initial positive sequence): the factor by which correlation inflates the
+/// variance of their mean over `var / n`.
+fn integrated_autocorrelation(n: usize, var: f64, x: impl Fn(usize) -> f64) -> f64 {
+    if n < 4 || var <= 0.0 {
+        return 1.0;
+    }
+    let rho = |j: usize| (0..n - j).map(|i| x(i) * x(i + j)).sum::<f64>() / (n as f64 * var);
+    let mut tau = 1.0;
+    let mut j = 1;
+    while j + 1 < n / 2 {
+        let pair = rho(j) + rho(j + 1);
+        if pair <= 0.0 {
+            break;
+        }
+        tau += 2.0 * pair;
+        j += 2;
+    }
+    tau.clamp(1.0, n as f64)
 }
 
 /// First lag `d ≥ 1` below `limit` with `|r(d) − c| > |r(d−1) − c|`, if any.

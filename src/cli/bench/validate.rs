@@ -143,9 +143,35 @@ fn maps_of(case: &Case, s: &Sizes) -> anyhow::Result<Vec<Heightfield>> {
     Ok(maps)
 }
 
+/// What the simulated AFM adds to a map's rows.
+#[derive(Clone, Copy, Debug)]
+struct ScanEffects {
+    /// Tip radius, um.
+    tip_radius: f64,
+    /// Height noise, um.
+    noise: f64,
+    /// Inter-line drift, um.
+    drift: f64,
+    /// One head tilt per batch, removed again as uploads remove it.
+    tilt: bool,
+}
+
+/// The bench's simulator settings.
+const BENCH_EFFECTS: ScanEffects = ScanEffects {
+    tip_radius: 0.01,
+    noise: 0.001,
+    drift: 0.05,
+    tilt: true,
+};
+
 /// The simulated AFM batches of every map: one along x, one along y (each its own head tilt,
-/// removed again per batch).
-fn scan_all(maps: &[Heightfield], s: &Sizes, seed: u64) -> anyhow::Result<Vec<ProfileSet>> {
+/// removed again per batch, when `effects.tilt`).
+fn scan_all(
+    maps: &[Heightfield],
+    s: &Sizes,
+    seed: u64,
+    effects: ScanEffects,
+) -> anyhow::Result<Vec<ProfileSet>> {
     let mut sets = Vec::new();
     for (m, map) in maps.iter().enumerate() {
         for (k, along_y) in [false, true].into_iter().enumerate() {
@@ -155,13 +181,13 @@ fn scan_all(maps: &[Heightfield], s: &Sizes, seed: u64) -> anyhow::Result<Vec<Pr
                 step: 1,
                 line_step: 16,
                 along_y,
-                tip_radius: 0.01,
-                noise: 0.001,
-                drift: 0.05,
-                tilt: if along_y {
-                    [-0.0015, 0.002]
-                } else {
-                    [0.002, 0.001]
+                tip_radius: effects.tip_radius,
+                noise: effects.noise,
+                drift: effects.drift,
+                tilt: match (effects.tilt, along_y) {
+                    (false, _) => [0.0, 0.0],
+                    (true, true) => [-0.0015, 0.002],
+                    (true, false) => [0.002, 0.001],
                 },
             };
             let batch = afm.batch(map, s.scans, seed + 10 * m as u64 + k as u64)?;
@@ -180,7 +206,9 @@ fn scan_all(maps: &[Heightfield], s: &Sizes, seed: u64) -> anyhow::Result<Vec<Pr
             // (`afm::batch::remove_tilt`, one slope per batch): left in, a 0.2 % slope turns the
             // phase by 2k hz · slope · x along each line and moves the coherent spike off the
             // specular angle, which the 2D truth (one plane removed per map) does not see.
-            remove_tilt(&mut scans);
+            if effects.tilt {
+                remove_tilt(&mut scans);
+            }
             sets.extend(scans);
         }
     }
@@ -270,7 +298,7 @@ pub fn run(b: ValidateBench) -> anyhow::Result<ExitCode> {
     for case in CASES {
         let t0 = Instant::now();
         let maps = maps_of(case, &s).with_context(|| format!("{}: making the maps", case.name))?;
-        let sets = scan_all(&maps, &s, case.seed * 7)
+        let sets = scan_all(&maps, &s, case.seed * 7, BENCH_EFFECTS)
             .with_context(|| format!("{}: scanning the maps", case.name))?;
         let made = t0.elapsed().as_secs_f64();
         let t0 = Instant::now();
@@ -427,4 +455,81 @@ fn summary_md(
         let _ = writeln!(md, "- 2D truth of {case}: {windows} windows, {t:.1} s");
     }
     md
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn map_scanned_lines_keep_the_maps_coherent_level() {
+        // Issue #12, the bisection: rows cut straight from two 1024² gauss-iso maps (no tip,
+        // noise, drift or tilt), then with every effect of the bench's simulator. The MACF
+        // route's coherent fraction at specular must be found (it was 0: the plateau test
+        // compared the tail mean with single-lag scatter) and stand near the maps' own
+        // |mean e^{iqz}|² (averaged over the maps, as the MACF pools |·|² within a map), within
+        // about 3 standard errors of the pooled tail mean (~1e-3 on 2 × 512 lines of 40 um);
+        // the simulator's effects must not move it (per-line offsets cancel in the MACF).
+        let s = Sizes {
+            maps: 2,
+            n: 1024,
+            d: 0.078125,
+            line_points: 512,
+            scans: 8,
+        };
+        let maps = maps_of(&CASES[0], &s).unwrap();
+        let theta_v = THETA_V_DEG.to_radians();
+        let hz = crate::physics::geometry::InPlane::new(theta_v, -theta_v)
+            .half
+            .hz;
+        let q = 4.0 * std::f64::consts::PI / WAVELENGTH * hz;
+        let own = maps
+            .iter()
+            .map(|map| {
+                let z = map.z();
+                let (mut re, mut im) = (0.0, 0.0);
+                for v in z {
+                    let (sn, cs) = (q * v).sin_cos();
+                    re += cs;
+                    im += sn;
+                }
+                (re * re + im * im) / (z.len() * z.len()) as f64
+            })
+            .sum::<f64>()
+            / maps.len() as f64;
+        let req = PredictRequest {
+            method: Method::Macf,
+            theta_v,
+            theta_l: vec![-theta_v],
+            wavelength: WAVELENGTH,
+            index: INDEX,
+            azimuths: vec![0.0],
+            interpolation: Default::default(),
+            accuracy: Default::default(),
+            microfacet: Default::default(),
+        };
+        // The bench's scans with the simulator's effects off, then on.
+        let c = |effects| {
+            let sets = scan_all(&maps, &s, 7 * 7101, effects).unwrap();
+            physics::predict(&sets, &req).unwrap().report.hz[0].coherent_fraction
+        };
+        let off = ScanEffects {
+            tip_radius: 0.0,
+            noise: 0.0,
+            drift: 0.0,
+            tilt: false,
+        };
+        let rows = c(off);
+        let scanned = c(BENCH_EFFECTS);
+        eprintln!("own {own:.5} rows {rows:.5} scanned {scanned:.5}");
+        assert!(rows > 0.0, "no plateau on rows cut from the maps");
+        assert!(
+            (rows - own).abs() < 3e-3,
+            "rows {rows} vs the maps' own {own}"
+        );
+        assert!(
+            (scanned / rows - 1.0).abs() < 0.05,
+            "scanned {scanned} vs rows {rows}"
+        );
+    }
 }

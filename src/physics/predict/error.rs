@@ -404,60 +404,76 @@ pub(crate) fn estimate(
                 .into(),
         });
     }
-    // A plateau rejected by the plateau test (its mean below 3 tail standard deviations) was
-    // left out (c = 0). Its level is still measured by the tail mean, whose standard error is
-    // the tail scatter over √(independent tail values) (tail ≈ L/4 lags, correlated over about
-    // one cut): where that mean stands 4 standard errors above 0 a coherent term of that level
-    // is probably real, and its specular term is counted here. On rough surfaces the tail mean
-    // is noise about 0 and nothing is counted.
+    // A plateau rejected by the plateau test (its tail mean below 3 standard errors of that
+    // mean, `Plateau::tail_se`) was left out (c = 0). The tail mean is still the unbiased
+    // estimate of the level left out (the unbiased MACF tends to c = |E m|² at long lags).
+    // Where the groups' line-weighted tail mean, pooled as c is, stands 2 standard errors
+    // above 0 the level is probably real and the specular term at it is what leaving it out
+    // costs: a plateau of c ≈ e^{−5} on 128 lines of 40 um sits there and is most of the error
+    // at specular. Below, the tail is noise about 0 (counting it anyway put a spike of one
+    // standard error, ~1e-3 × W², into the estimate of every rough surface, g ≥ 20, several
+    // times their actual error), and the level is taken from the kept plateaus instead.
     let hidden: Vec<f64> = inp
         .main
         .hz_reports
         .iter()
-        .enumerate()
-        .map(|(hi, h)| {
+        .zip(&inp.main.tail_se)
+        .map(|(h, se)| {
             if h.coherent_fraction > 0.0 {
                 return 0.0;
             }
-            h.slices
+            let lines: f64 = h.slices.iter().map(|sl| sl.lines as f64).sum();
+            let level = h
+                .slices
                 .iter()
-                .zip(stages.groups)
-                .enumerate()
-                .map(|(gi, (sl, g))| {
-                    let points = g
-                        .members
-                        .iter()
-                        .map(|&(si, _)| stages.sets[si].points())
-                        .min()
-                        .unwrap_or(1);
-                    let n_tail = (points as f64 / 4.0).max(1.0);
-                    let cut = inp.main.cuts[hi][gi].max(1) as f64;
-                    let se = sl.tail_std * (cut / n_tail).min(1.0).sqrt();
-                    if sl.tail_mean > 4.0 * se {
-                        sl.tail_mean
-                    } else {
-                        0.0
-                    }
-                })
-                .fold(0.0, f64::max)
+                .map(|sl| sl.tail_mean * sl.lines as f64)
+                .sum::<f64>()
+                / lines.max(1.0);
+            let se = h
+                .slices
+                .iter()
+                .zip(se)
+                .map(|(sl, se)| (se * sl.lines as f64).powi(2))
+                .sum::<f64>()
+                .sqrt()
+                / lines.max(1.0);
+            if level > 2.0 * se {
+                return level.min(1.0);
+            }
+            // Below, the level the nearest kept plateau at a lower hz implies for Gaussian
+            // heights, c(hz) = e^{−(2k hz σ)²} = c₁^{(hz/hz₁)²} (PHYSICS.md §4, unitless):
+            // what a plateau too noisy to measure most probably was. Rough surfaces
+            // keep no plateau at any hz and count nothing.
+            inp.main
+                .hz_reports
+                .iter()
+                .filter(|k| k.coherent_fraction > 0.0 && k.hz < h.hz)
+                .max_by(|a, b| a.hz.total_cmp(&b.hz))
+                .map_or(0.0, |k| k.coherent_fraction.powf((h.hz / k.hz).powi(2)))
         })
         .collect();
     if hidden.iter().any(|&c| c > 0.0) && peak > 0.0 {
-        let (mut sum, mut n) = (0.0, 0usize);
-        for g in &stages.geometry.angles {
+        // Over the peak of the curves with the spike put back, as an actual error is taken
+        // over the truth's peak, which carries it: the diffuse peak alone can be several
+        // times lower.
+        let (mut sum, mut n, mut peak_with) = (0.0, 0usize, peak);
+        for (i, g) in stages.geometry.angles.iter().enumerate() {
             let c = hidden[stages.geometry.hz_index(g.half.hz)];
             let u = g.frequency(stages.k);
-            for &phi in stages.azimuths {
+            for (a, &phi) in stages.azimuths.iter().enumerate() {
                 let [ux, uy] = crate::physics::geometry::on_sample(u, phi);
                 let p = crate::physics::truth::coherent_window(c, stages.window, ux, uy);
-                sum += assemble::reflectance(g, stages.index, p).powi(2);
+                let spike = assemble::reflectance(g, stages.index, p);
+                let with = inp.curves.get(a).and_then(|cv| cv.intensity.get(i));
+                peak_with = peak_with.max(with.map_or(0.0, |v| v + spike));
+                sum += spike.powi(2);
                 n += 1;
             }
         }
         est.discretisation.push(DiscretisationPart {
             what: "coherent_term".into(),
-            error: (sum / n.max(1) as f64).sqrt() / peak,
-            method: "the specular term of a rejected plateau whose tail mean stands 4 standard errors above 0, left out".into(),
+            error: (sum / n.max(1) as f64).sqrt() / peak_with,
+            method: "the specular term of each rejected plateau, at its tail mean where that stands 2 standard errors above 0, else at the level the nearest kept plateau at a lower hz implies for Gaussian heights; over the peak with it".into(),
         });
     }
     let disc: f64 = est.discretisation.iter().map(|p| p.error * p.error).sum();

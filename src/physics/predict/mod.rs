@@ -601,18 +601,27 @@ fn left_out(inp: &LeftOutInputs<'_>) -> Vec<LeftOut> {
             saved_s: None,
         });
     }
-    let tail_limit = inp
+    // Rejected plateaus (c = 0 at an hz): their largest tail mean and its standard error.
+    let rejected: Vec<(f64, f64)> = inp
         .macf
         .hz_reports
         .iter()
-        .flat_map(|h| h.slices.iter())
-        .map(|sl| sl.tail_mean.max(0.0))
-        .fold(0.0, f64::max);
-    if inp.macf.coherent.iter().all(|&c| c == 0.0) {
+        .zip(&inp.macf.tail_se)
+        .filter(|(h, _)| h.coherent_fraction == 0.0)
+        .flat_map(|(h, se)| h.slices.iter().zip(se).map(|(sl, &se)| (sl.tail_mean, se)))
+        .collect();
+    let rejected_hz = inp.macf.coherent.iter().filter(|&&c| c == 0.0).count();
+    if rejected_hz > 0 {
+        let (tail_mean, se) = rejected
+            .iter()
+            .copied()
+            .max_by(|a, b| a.0.total_cmp(&b.0))
+            .unwrap_or((0.0, 0.0));
         out.push(LeftOut {
             what: "coherent_term".into(),
             detail: format!(
-                "no coherent plateau stands above the MACF tail noise at any hz (largest tail mean {tail_limit:.1e}): the specular term is left out"
+                "at {rejected_hz} of {} hz no coherent plateau stands 3 standard errors above 0 (largest tail mean {tail_mean:.1e}, standard error {se:.1e}): the specular term there is left out",
+                inp.n_hz
             ),
             error: part("coherent_term"),
             saved_s: None,
@@ -826,5 +835,135 @@ mod tests {
             .sqrt();
         eprintln!("small rough case: NRMSE {:.4}", rms / peak);
         assert!(rms / peak < 0.05, "NRMSE {}", rms / peak);
+    }
+
+    /// `|mean over every sample of e^{−iqz}|²`: the lines' own coherent fraction at `q`, an
+    /// estimate of |E m|² independent of the MACF (no per-line offsets in synthetic lines; its
+    /// bias, about (1 − c) × correlation length / total length, is far below the test's
+    /// tolerances).
+    fn grand_coherent_fraction(lines: &[Vec<f64>], q: f64) -> f64 {
+        let (mut re, mut im, mut n) = (0.0, 0.0, 0usize);
+        for z in lines.iter().flatten() {
+            let (s, c) = (q * z).sin_cos();
+            re += c;
+            im -= s;
+            n += 1;
+        }
+        (re * re + im * im) / (n * n) as f64
+    }
+
+    #[test]
+    fn a_weak_coherent_plateau_is_kept_at_its_level() {
+        // Issue #12: Gaussian lines as the validation bench scans them (40 um, σ = 0.1 um,
+        // T = 1.5 um), g ≈ 5.2 at specular, c = e^{−g} ≈ 0.005. The tail of ~200 lags is a
+        // far surer estimate than any one lag: the plateau test used to compare the tail mean
+        // with the scatter of single lags (~0.003 here) and rejected it.
+        let (sigma, t, points, length) = (0.1, 1.5, 512, 40.0);
+        let lines = synth::gaussian_profiles(sigma, t, 2048, points, length, 12);
+        let set = ProfileSet::new("g", 0.0, "b", length / points as f64, &lines).unwrap();
+        let req = request(&[-24.6]);
+        let p = predict(&[set], &req).unwrap();
+        let h = &p.report.hz[0];
+        let g = truth::roughness_g(sigma, h.hz, 0.5);
+        let q = 4.0 * std::f64::consts::PI / 0.5 * h.hz;
+        let own = grand_coherent_fraction(&lines, q);
+        let sl = &h.slices[0];
+        eprintln!(
+            "c {:.5} e^-g {:.5} own {own:.5} tail std {:.5}",
+            h.coherent_fraction,
+            (-g).exp(),
+            sl.tail_std
+        );
+        assert!(h.coherent_fraction > 0.0, "plateau rejected: {sl:?}");
+        assert!(
+            sl.tail_std * 3.0 > h.coherent_fraction,
+            "this case must be one the single-lag test rejected: {sl:?}"
+        );
+        // Within 25 % of the lines' own level (~2.5 standard errors of the tail mean at 2048
+        // lines) and within 40 % of e^{−g} (the sample's σ moves c by −2g δσ/σ too).
+        assert!(
+            (h.coherent_fraction / own - 1.0).abs() < 0.25,
+            "c {} vs the lines' own {own}",
+            h.coherent_fraction
+        );
+        assert!(
+            (h.coherent_fraction / (-g).exp() - 1.0).abs() < 0.4,
+            "c {} vs e^-g {}",
+            h.coherent_fraction,
+            (-g).exp()
+        );
+        assert!(p.report.left_out.iter().all(|l| l.what != "coherent_term"));
+    }
+
+    #[test]
+    fn a_rejected_plateau_is_counted_at_its_size() {
+        // Issue #9: gauss-g5 lines (σ = 0.098 um, T = 1.5 um, 40 um) in batches of 128 down to
+        // 32 lines: c = e^{−g} ≈ 0.006 falls below 3 standard errors of the tail mean in some
+        // (the 128 lines of `gonio bench accuracy --quick`: tail mean 0.0023) and is left out. Wherever it is, the error part `coherent_term` must
+        // be of the size of the specular term left out, which the Beckmann series gives (flux
+        // with the window's coherent term minus without); it used to count only tails 4
+        // standard errors above 0, i.e. none of the rejected ones, and said 0.04 % against 7.9 %.
+        let (sigma, t, points, length) = (0.098, 1.5, 2048, 40.0);
+        let all = synth::gaussian_profiles(sigma, t, 128, points, length, 9001);
+        let deg = [
+            -40.0, -30.0, -26.0, -25.0, -24.6, -24.0, -23.0, -20.0, -10.0,
+        ];
+        let req = request(&deg);
+        let mut rejected = 0;
+        for n in [128, 64, 32] {
+            let set = ProfileSet::new("g", 0.0, "b", length / points as f64, &all[..n]).unwrap();
+            let p = predict(&[set], &req).unwrap();
+            let spec = p
+                .report
+                .hz
+                .iter()
+                .find(|h| h.theta_l_deg.contains(&-24.6))
+                .unwrap();
+            let part = p
+                .report
+                .error
+                .discretisation
+                .iter()
+                .find(|d| d.what == "coherent_term");
+            eprintln!(
+                "{n} lines: c {:.2e} tail mean {:.2e} part {:?}",
+                spec.coherent_fraction,
+                spec.slices[0].tail_mean,
+                part.map(|d| d.error)
+            );
+            if spec.coherent_fraction > 0.0 {
+                continue;
+            }
+            rejected += 1;
+            let flux = |tl: f64, w: f64| {
+                truth::beckmann_flux(sigma, t, req.theta_v, tl, 0.5, req.index, w)
+            };
+            let peak = p
+                .theta_l
+                .iter()
+                .map(|&tl| flux(tl, length))
+                .fold(0.0, f64::max);
+            let left = p
+                .theta_l
+                .iter()
+                .map(|&tl| (flux(tl, length) - flux(tl, 0.0)).powi(2))
+                .sum::<f64>()
+                / p.theta_l.len() as f64;
+            let want = left.sqrt() / peak;
+            let part = part.expect("no coherent_term part").error;
+            eprintln!("  coherent_term part {part:.4} vs the series' {want:.4}");
+            assert!(
+                part > want / 3.0 && part < want * 3.0,
+                "{n} lines: coherent_term part {part} vs the series' left-out spike {want}"
+            );
+            let note = p
+                .report
+                .left_out
+                .iter()
+                .find(|l| l.what == "coherent_term")
+                .unwrap();
+            assert!(note.detail.contains("standard error"), "{}", note.detail);
+        }
+        assert!(rejected > 0, "no batch left the plateau out");
     }
 }
