@@ -3,7 +3,9 @@
 //! Flow: per azimuth group and `hz`, the raw autocorrelation sums of every set
 //! ([`super::mpsd::Mpsd1d::autocorrelation_sums`]) are pooled into the unbiased 1D MACF
 //! `r(d) = Σ A(d) / Σ N (L − d)` (= IFFT(p)/dx/Λ(d) for one set, so r(0) = 1 exactly) by
-//! [`pooled_macf`]; [`Plateau::estimate`] finds the coherent level `c = |E[m]|²` from the tail;
+//! [`pooled_macf`]; [`Plateau::estimate`] measures the tail, [`coherent_levels`] decides the
+//! coherent level `c = |E[m]|²` of every hz from the tails (pooled over directions, kept in a
+//! run from the lowest hz);
 //! [`bandlimit`] finds the first lag where `|r − c|` increases (§8.4.2); [`DiffuseSlice`] keeps
 //! `r − c` up to there. [`Macf2d`] assembles the slices into the 2D diffuse MACF, revolving
 //! `Re r` when a single azimuth was measured (isotropic surface), otherwise by one of two
@@ -64,6 +66,8 @@ pub fn pooled_macf(parts: &[(&[Complex64], usize, usize, bool)]) -> Vec<Complex6
 /// correlation counted), so rough surfaces, whose tail is noise around 0, get c = 0, and if the
 /// tail is flat. Comparing with the scatter of single lags instead rejected real plateaus of
 /// c ≈ e^{−6} on a few hundred 40-um lines (the mean of ~200 lags is ~4× surer than one lag).
+/// That is the verdict on this one MACF alone; the routes pool the directions and test the hz
+/// of a request in order ([`coherent_levels`]), and use `c` as that decision set it.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Plateau {
     /// Accepted plateau (0 if not detected).
@@ -161,6 +165,81 @@ fn integrated_autocorrelation(n: usize, var: f64, x: impl Fn(usize) -> f64) -> f
         j += 2;
     }
     tau.clamp(1.0, n as f64)
+}
+
+/// One hz's tail level pooled over the profile directions: the line-weighted mean of the
+/// directions' flat tail means and its standard error (`√Σ w² se²` over `Σ w`, the
+/// directions' lines being independent). Unitless, as `r`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TailLevel {
+    pub mean: f64,
+    pub se: f64,
+}
+
+impl TailLevel {
+    /// From every direction's tail at one hz with its line count; `None` when no tail is flat
+    /// (a MACF still decaying across its tail says nothing about its plateau).
+    pub fn pooled(tails: &[(Plateau, usize)]) -> Option<TailLevel> {
+        let (mut sum, mut var, mut weight) = (0.0, 0.0, 0.0);
+        for (p, lines) in tails {
+            if p.flat {
+                let w = *lines as f64;
+                sum += w * p.tail_mean;
+                var += (w * p.tail_se).powi(2);
+                weight += w;
+            }
+        }
+        (weight > 0.0).then(|| TailLevel {
+            mean: sum / weight,
+            se: var.sqrt() / weight,
+        })
+    }
+}
+
+/// The coherent fraction `c(hz) = |E[m]|²` of every hz, `m = e^{−2ik hz z}` (thesis Eq. 3.23;
+/// PHYSICS.md §4), from each hz's pooled tail level (`levels[i]` at `hz[i]`): the one decision
+/// both routes take. One level per hz for every profile direction, since E[m] does not depend
+/// on it (deciding per direction kept the plateau along x and dropped it along y when it sat
+/// near the threshold, issue #12). A level is kept if it stands [`PLATEAU_SIGMAS`] standard
+/// errors above 0 *and* every lower hz with a flat tail kept its own ([`run_from_lowest_hz`]).
+///
+/// Why the run: a request tests the plateau at every one of its distinct hz (141 for a
+/// 0.5° sweep), and on a rough surface every one of those hypotheses "c = 0" is true. Tested
+/// one by one at 3 standard errors, a few nearly independent stretches of hz (tails at hz
+/// further apart than ~1/(2kσ) share little) each get a chance to pass by noise, and the
+/// standard error of a ~15-effective-sample tail is itself uncertain; a g ≈ 60 Gaussian kept a
+/// spurious plateau in one of 12 realizations that way (63 % NRMSE). But c(hz) is the squared
+/// modulus of the heights' characteristic function at q = 2k hz, e^{−(2kσ hz)²} = e^{−g} for
+/// Gaussian heights: it falls with hz, so the hypotheses come in a natural order, most
+/// likely false (a real plateau) first. Testing them in that order, each at the single-test
+/// level, and stopping at the first one not passed is the fixed-sequence procedure (Maurer,
+/// Hothorn & Lehmacher 1995): a false plateau anywhere needs the first true "c = 0" in the
+/// order to pass, so the chance of any over the whole request stays that of one test (no
+/// Bonferroni division by the number of hz, which would raise 3 to ~3.8 standard errors for
+/// 141 hz and lose the weak real plateaus of issue #12). A surface whose c is not monotone
+/// in hz (a two-level grating's |cos(qa)|²) loses its plateaus past the first zero of c; the
+/// `coherent_term` error part counts what that leaves out.
+pub fn coherent_levels(hz: &[f64], levels: &[Option<TailLevel>]) -> Vec<f64> {
+    run_from_lowest_hz(hz, levels, PLATEAU_SIGMAS)
+}
+
+/// The tail means (clamped to 1) of the hz, taken in increasing hz, whose pooled level stands
+/// `sigmas` standard errors above 0, up to the first hz with a flat tail whose level does not;
+/// 0 there and at every higher hz, and at hz without a flat tail (which neither pass nor stop
+/// the run). `hz[i]` belongs to `levels[i]`; any order.
+pub fn run_from_lowest_hz(hz: &[f64], levels: &[Option<TailLevel>], sigmas: f64) -> Vec<f64> {
+    let mut order: Vec<usize> = (0..hz.len().min(levels.len())).collect();
+    order.sort_by(|&a, &b| hz[a].total_cmp(&hz[b]));
+    let mut out = vec![0.0; hz.len()];
+    for i in order {
+        let Some(l) = levels[i] else { continue };
+        if l.mean > 0.0 && l.mean > sigmas * l.se {
+            out[i] = l.mean.min(1.0);
+        } else {
+            break;
+        }
+    }
+    out
 }
 
 /// First lag `d ≥ 1` below `limit` with `|r(d) − c| > |r(d−1) − c|`, if any.

@@ -3,12 +3,13 @@
 //! fixed seeds. Sizes follow the specification (1024 lines × 4096 points over 80 um) where the
 //! accuracy claim is about them; smaller elsewhere to keep CI fast.
 
-use gonio::physics::macf::pooled_macf;
+use gonio::physics::macf::{Plateau, TailLevel, coherent_levels, pooled_macf};
 use gonio::physics::mpsd::{self, Plans};
 use gonio::physics::synth::{self, Acf};
 use gonio::physics::truth;
 use gonio::physics::{Method, PredictRequest, Prediction, ProfileSet, predict};
 use num_complex::Complex64;
+use rayon::prelude::*;
 
 const THETA_V_DEG: f64 = 24.6;
 const AL: Complex64 = Complex64::new(0.8126, 6.0481);
@@ -1093,4 +1094,143 @@ fn bandlimit_part_against_the_bias_over_realizations() {
             "{acf:?}: bandlimit part no longer mostly the scatter of the extra lags: {m:?}"
         );
     }
+}
+
+// ---- the coherent plateau decision against realizations with a known level ----
+
+/// The distinct hz of `theta_l` (rad) at θv = 24.6°, ascending.
+fn distinct_hz(theta_l: &[f64]) -> Vec<f64> {
+    let tv = THETA_V_DEG.to_radians();
+    let mut hz: Vec<f64> = theta_l
+        .iter()
+        .map(|&tl| gonio::physics::geometry::InPlane::new(tv, tl).half.hz)
+        .collect();
+    hz.sort_by(f64::total_cmp);
+    hz.dedup();
+    hz
+}
+
+/// Every hz's tail of the pooled unbiased MACF of `set` (one profile direction), as the routes
+/// measure it (λ = 0.5 um): `Plateau::estimate` of r over lags 0..L.
+fn tails_at(set: &ProfileSet, hz: &[f64]) -> Vec<Plateau> {
+    let k = 2.0 * std::f64::consts::PI / 0.5;
+    let mut plans = Plans::new();
+    hz.iter()
+        .map(|&h| {
+            let p = mpsd::mpsd_1d(set, k, h);
+            let ifft = plans.inverse(p.fft_len());
+            let sums = p.autocorrelation_sums(ifft.as_ref(), &mut Vec::new());
+            let r = pooled_macf(&[(&sums[..set.points()], set.len(), set.points(), false)]);
+            Plateau::estimate(&r)
+        })
+        .collect()
+}
+
+/// The guard against false plateaus (`macf::coherent_levels`): on 32 independent rough
+/// Gaussian realizations (σ = 0.339 um, T = 4 um, 128 lines × 2048 points over 40 um, the
+/// surfaces of `jackknife_matches_the_spread_over_realizations`; g = 36–77 over the 0.5°
+/// sweep, so the true c ≤ e^{−36}: any kept plateau is false) no plateau is kept. At 3
+/// standard errors one test passes by chance with probability 1.35e-3 when its standard
+/// error is right, and the run from the lowest hz makes the whole sweep one such test:
+/// 0.04 false plateaus expected over the 32, so at most one is allowed (P(≥ 2) ≈ 1e-3). That
+/// the standard error is right is checked too, on its own: the tail means at the lowest hz
+/// over the realizations, in standard errors, must scatter about 0 with a standard deviation
+/// near 1 (from 32 values it is known to about ±13 %; 0.7–1.4 allowed).
+#[test]
+fn rough_realizations_keep_no_coherent_plateau() {
+    let (sigma, t, lines, points, length) = (0.339, 4.0, 128, 2048, 40.0);
+    let hz = distinct_hz(&sweep());
+    let runs: Vec<(usize, f64, f64, usize)> = (0..32u64)
+        .into_par_iter()
+        .map(|i| {
+            let z = synth::profiles(Acf::Gaussian, sigma, t, lines, points, length, 8100 + i);
+            let set = ProfileSet::new("r", 0.0, "b", length / points as f64, &z).unwrap();
+            let tails = tails_at(&set, &hz);
+            let levels: Vec<Option<TailLevel>> = tails
+                .iter()
+                .map(|p| TailLevel::pooled(&[(*p, lines)]))
+                .collect();
+            let kept = coherent_levels(&hz, &levels)
+                .iter()
+                .filter(|&&c| c > 0.0)
+                .count();
+            let zs: Vec<f64> = tails.iter().map(|p| p.tail_mean / p.tail_se).collect();
+            let z_max = zs.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            // What testing every hz on its own at 3 standard errors would have kept.
+            let alone = (tails.iter().zip(&zs))
+                .filter(|(p, z)| p.flat && **z > 3.0)
+                .count();
+            (kept, zs[0], z_max, alone)
+        })
+        .collect();
+    let false_plateaus = runs.iter().filter(|r| r.0 > 0).count();
+    let alone = runs.iter().filter(|r| r.3 > 0).count();
+    let z0: Vec<f64> = runs.iter().map(|r| r.1).collect();
+    let n = z0.len() as f64;
+    let mean = z0.iter().sum::<f64>() / n;
+    let sd = (z0.iter().map(|z| (z - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
+    eprintln!(
+        "{} hz: realizations with a kept plateau {false_plateaus} of {}, with one hz alone 3 standard errors up {alone}; lowest-hz z mean {mean:.2} sd {sd:.2}; largest z per realization {:?}",
+        hz.len(),
+        runs.len(),
+        runs.iter()
+            .map(|r| (r.2 * 100.0).round() / 100.0)
+            .collect::<Vec<_>>()
+    );
+    assert!(false_plateaus <= 1, "{false_plateaus} false plateaus");
+    assert!((0.7..=1.4).contains(&sd), "lowest-hz z scatter {sd}");
+    assert!(mean.abs() < 3.0 * sd / n.sqrt(), "lowest-hz z mean {mean}");
+}
+
+/// The guard keeps the weak real plateau of issue #12: Gaussian lines as the validation bench
+/// scans them (σ = 0.1 um, T = 1.5 um, 512 points over 40 um, 1024 lines: one bench direction
+/// of two maps), over the bench's sweep θl = −56°..1° (g = 3.4–5.7, c = e^{−g} = 0.033–0.0032).
+/// Every hz up to specular (g = 5.22, e^{−g} = 0.0054) must keep its plateau (a run cut short
+/// by the guard would lose it), and there c must agree with e^{−g} within 3 of its standard
+/// errors, widened by twice what the sample's own σ (known to ~0.5 % from ~27000 correlation
+/// lengths) moves e^{−g} by (2g δσ/σ).
+#[test]
+fn a_weak_plateau_is_kept_over_a_sweep_at_its_level() {
+    let (sigma, t, lines, points, length) = (0.1, 1.5, 1024, 512, 40.0);
+    // The bench's whole degrees, and the specular angle itself.
+    let theta_l: Vec<f64> = (-56..=1)
+        .map(|d| d as f64)
+        .chain([-THETA_V_DEG])
+        .map(f64::to_radians)
+        .collect();
+    let hz = distinct_hz(&theta_l);
+    let z = synth::profiles(Acf::Gaussian, sigma, t, lines, points, length, 8300);
+    let set = ProfileSet::new("g", 0.0, "b", length / points as f64, &z).unwrap();
+    let tails = tails_at(&set, &hz);
+    let levels: Vec<Option<TailLevel>> = tails
+        .iter()
+        .map(|p| TailLevel::pooled(&[(*p, lines)]))
+        .collect();
+    let c = coherent_levels(&hz, &levels);
+    let tv = THETA_V_DEG.to_radians();
+    let spec = gonio::physics::geometry::InPlane::new(tv, -tv).half.hz;
+    for (i, &h) in hz.iter().enumerate() {
+        let g = truth::roughness_g(sigma, h, 0.5);
+        let l = levels[i].unwrap_or(TailLevel { mean: 0.0, se: 0.0 });
+        eprintln!(
+            "hz {h:.4} g {g:.2} e^-g {:.5} c {:.5} tail mean {:.5} se {:.5}",
+            (-g).exp(),
+            c[i],
+            l.mean,
+            l.se
+        );
+        if h <= spec + 1e-12 {
+            assert!(c[i] > 0.0, "hz {h} (g {g}): plateau rejected, {l:?}");
+        }
+    }
+    let i = hz.iter().position(|&h| (h - spec).abs() < 1e-12).unwrap();
+    let g = truth::roughness_g(sigma, spec, 0.5);
+    let want = (-g).exp();
+    let se = levels[i].unwrap().se;
+    let allowed = 3.0 * se + want * 2.0 * g * 0.01;
+    assert!(
+        (c[i] - want).abs() < allowed,
+        "c {} at specular vs e^-g {want} (allowed {allowed})",
+        c[i]
+    );
 }

@@ -3,8 +3,10 @@
 //!
 //! Flow per group (sets whose azimuths agree modulo π) and fit hz: 1D MPSDs of every set
 //! ([`crate::physics::mpsd`], Eq. 4.4) → raw autocorrelation sums over all lags → pooled
-//! unbiased MACF r(d) ([`crate::physics::macf::pooled_macf`]) → coherent plateau c and default
-//! bandlimit ([`crate::physics::macf`], §8.4.2) → the input projection
+//! unbiased MACF r(d) ([`crate::physics::macf::pooled_macf`]) → coherent plateau c, decided over
+//! every fit hz and group at once exactly as the MACF route decides it
+//! ([`crate::physics::macf::coherent_levels`]), and default bandlimit ([`crate::physics::macf`],
+//! §8.4.2) → the input projection
 //! `p(ω_n) = dx Σ_{|d|<L} w(d) (r(d) − c) e^{−iω_n d}` at `ω_n = 2πn/W`, n = −N..N−1, with
 //! `w = Λ_W` (raw: exactly the periodogram of Eq. 4.4 with the coherent spike `c W sinc²`
 //! removed) or `w = Λ_W · taper` (bandlimited inputs, §8.5.2). The same `w` goes to the
@@ -16,7 +18,7 @@
 use super::MicrofacetError;
 use super::projection::LagWindow;
 use crate::physics::ProfileSet;
-use crate::physics::macf::{Plateau, bandlimit, pooled_macf};
+use crate::physics::macf::{Plateau, TailLevel, bandlimit, coherent_levels, pooled_macf};
 use crate::physics::mpsd::{PhaseSampling, Plans, Workspace, fft_len_for, mpsd_1d_with};
 use num_complex::Complex64;
 use rayon::prelude::*;
@@ -183,7 +185,8 @@ pub fn slices(
     let jobs: Vec<(usize, usize)> = (0..hz_values.len())
         .flat_map(|h| (0..groups.len()).map(move |g| (h, g)))
         .collect();
-    jobs.par_iter()
+    let macfs: Vec<(Vec<Complex64>, PhaseSampling)> = jobs
+        .par_iter()
         .map(|&(hi, gi)| {
             let g = &groups[gi];
             let parts: Vec<(&[Complex64], usize, usize, bool)> = g
@@ -198,7 +201,6 @@ pub fn slices(
                     )
                 })
                 .collect();
-            let r = pooled_macf(&parts);
             let phase = g.members.iter().map(|&(si, _)| spectrum(si, hi).1).fold(
                 PhaseSampling::default(),
                 |a, b| PhaseSampling {
@@ -206,16 +208,48 @@ pub fn slices(
                     fraction_above_half_pi: a.fraction_above_half_pi.max(b.fraction_above_half_pi),
                 },
             );
-            slice(g, gi, &r, hz_values[hi], bins_half, bandlimited, phase)
+            (pooled_macf(&parts), phase)
+        })
+        .collect();
+    // The coherent level of each fit hz as the MACF route decides it: the groups' tails pooled,
+    // kept in a run from the lowest hz (`macf::coherent_levels`), so both routes agree on
+    // which plateaus are real.
+    let tails: Vec<Plateau> = macfs.iter().map(|(r, _)| Plateau::estimate(r)).collect();
+    let levels: Vec<Option<TailLevel>> = (0..hz_values.len())
+        .map(|hi| {
+            let at: Vec<(Plateau, usize)> = (0..groups.len())
+                .map(|gi| (tails[hi * groups.len() + gi], groups[gi].lines))
+                .collect();
+            TailLevel::pooled(&at)
+        })
+        .collect();
+    let coherent = coherent_levels(hz_values, &levels);
+    jobs.par_iter()
+        .zip(&macfs)
+        .map(|(&(hi, gi), (r, phase))| {
+            slice(
+                &groups[gi],
+                gi,
+                r,
+                coherent[hi],
+                hz_values[hi],
+                bins_half,
+                bandlimited,
+                *phase,
+            )
         })
         .collect()
 }
 
-/// One slice from the group's pooled unbiased MACF `r` (lags 0..L).
+/// One slice from the group's pooled unbiased MACF `r` (lags 0..L) and the hz's coherent
+/// level `c`.
+// The slice's inputs, each independent; a struct would only rename them.
+#[allow(clippy::too_many_arguments)]
 fn slice(
     g: &Group,
     gi: usize,
     r: &[Complex64],
+    c: f64,
     hz: f64,
     bins_half: usize,
     bandlimited: bool,
@@ -224,8 +258,6 @@ fn slice(
     let points = r.len();
     let dx = g.dx;
     let w = points as f64 * dx;
-    let plateau = Plateau::estimate(r);
-    let c = plateau.c;
     let Some(cut) = bandlimit(r, c) else {
         return Err(MicrofacetError::WindowTooShort {
             azimuth_deg: g.beta.to_degrees(),

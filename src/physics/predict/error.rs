@@ -404,52 +404,39 @@ pub(crate) fn estimate(
                 .into(),
         });
     }
-    // A plateau rejected by the plateau test (its tail mean below 3 standard errors of that
-    // mean, `Plateau::tail_se`) was left out (c = 0). The tail mean is still the unbiased
-    // estimate of the level left out (the unbiased MACF tends to c = |E m|² at long lags).
-    // Where the groups' line-weighted tail mean, pooled as c is, stands 2 standard errors
-    // above 0 the level is probably real and the specular term at it is what leaving it out
-    // costs: a plateau of c ≈ e^{−5} on 128 lines of 40 um sits there and is most of the error
-    // at specular. Below, the tail is noise about 0 (counting it anyway put a spike of one
-    // standard error, ~1e-3 × W², into the estimate of every rough surface, g ≥ 20, several
-    // times their actual error), and the level is taken from the kept plateaus instead.
+    // A plateau the decision left out (c = 0 at an hz, `macf::coherent_levels`) is still
+    // measured by its pooled tail mean, the unbiased estimate of the level left out (the
+    // unbiased MACF tends to c = |E m|² at long lags). Where that level is probably real, the
+    // specular term at it is what leaving it out costs: a plateau of c ≈ e^{−5} on 128 lines of
+    // 40 um sits below 3 standard errors and is most of the error at specular. "Probably real"
+    // is the same run from the lowest hz as the decision's, at 2 standard errors instead of 3
+    // (an error estimate had better count a spike that may be there): taken hz by hz, some of
+    // the ~100 tails of a rough surface (g ≥ 20, noise about 0) stand 2 standard errors up by
+    // chance, and a spike of ~1e-3 × W² there is several times their actual error. Past the
+    // run, the level is the one the nearest kept plateau at a lower hz implies for Gaussian
+    // heights, c(hz) = e^{−(2k hz σ)²} = c₁^{(hz/hz₁)²} (thesis Eq. 3.23, PHYSICS.md §4;
+    // unitless): what a plateau too noisy to measure most probably was. Rough surfaces keep
+    // no plateau and count nothing.
+    let hz: Vec<f64> = inp.main.hz_reports.iter().map(|h| h.hz).collect();
+    let probable = crate::physics::macf::run_from_lowest_hz(&hz, &inp.main.levels, 2.0);
     let hidden: Vec<f64> = inp
         .main
         .hz_reports
         .iter()
-        .zip(&inp.main.tail_se)
-        .map(|(h, se)| {
+        .zip(&probable)
+        .map(|(h, &probable)| {
             if h.coherent_fraction > 0.0 {
-                return 0.0;
+                0.0
+            } else if probable > 0.0 {
+                probable
+            } else {
+                inp.main
+                    .hz_reports
+                    .iter()
+                    .filter(|k| k.coherent_fraction > 0.0 && k.hz < h.hz)
+                    .max_by(|a, b| a.hz.total_cmp(&b.hz))
+                    .map_or(0.0, |k| k.coherent_fraction.powf((h.hz / k.hz).powi(2)))
             }
-            let lines: f64 = h.slices.iter().map(|sl| sl.lines as f64).sum();
-            let level = h
-                .slices
-                .iter()
-                .map(|sl| sl.tail_mean * sl.lines as f64)
-                .sum::<f64>()
-                / lines.max(1.0);
-            let se = h
-                .slices
-                .iter()
-                .zip(se)
-                .map(|(sl, se)| (se * sl.lines as f64).powi(2))
-                .sum::<f64>()
-                .sqrt()
-                / lines.max(1.0);
-            if level > 2.0 * se {
-                return level.min(1.0);
-            }
-            // Below, the level the nearest kept plateau at a lower hz implies for Gaussian
-            // heights, c(hz) = e^{−(2k hz σ)²} = c₁^{(hz/hz₁)²} (PHYSICS.md §4, unitless):
-            // what a plateau too noisy to measure most probably was. Rough surfaces
-            // keep no plateau at any hz and count nothing.
-            inp.main
-                .hz_reports
-                .iter()
-                .filter(|k| k.coherent_fraction > 0.0 && k.hz < h.hz)
-                .max_by(|a, b| a.hz.total_cmp(&b.hz))
-                .map_or(0.0, |k| k.coherent_fraction.powf((h.hz / k.hz).powi(2)))
         })
         .collect();
     if hidden.iter().any(|&c| c > 0.0) && peak > 0.0 {
@@ -473,7 +460,7 @@ pub(crate) fn estimate(
         est.discretisation.push(DiscretisationPart {
             what: "coherent_term".into(),
             error: (sum / n.max(1) as f64).sqrt() / peak_with,
-            method: "the specular term of each rejected plateau, at its tail mean where that stands 2 standard errors above 0, else at the level the nearest kept plateau at a lower hz implies for Gaussian heights; over the peak with it".into(),
+            method: "the specular term of each rejected plateau, at its tail mean in the run from the lowest hz of levels 2 standard errors above 0, else at the level the nearest kept plateau at a lower hz implies for Gaussian heights; over the peak with it".into(),
         });
     }
     let disc: f64 = est.discretisation.iter().map(|p| p.error * p.error).sum();

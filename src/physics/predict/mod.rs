@@ -52,6 +52,7 @@ pub use request::{HZ_MIN, Method, PhysicsError, PredictRequest};
 pub use sampling::MpsdSampling;
 
 use super::ProfileSet;
+use crate::physics::macf::TailLevel;
 use crate::physics::mpsd::fft_len_at_least;
 use error::{EstimateInputs, Stages};
 use slices::{CutRule, Pooled};
@@ -601,27 +602,32 @@ fn left_out(inp: &LeftOutInputs<'_>) -> Vec<LeftOut> {
             saved_s: None,
         });
     }
-    // Rejected plateaus (c = 0 at an hz): their largest tail mean and its standard error.
-    let rejected: Vec<(f64, f64)> = inp
-        .macf
-        .hz_reports
-        .iter()
-        .zip(&inp.macf.tail_se)
+    // Rejected plateaus (c = 0 at an hz): their largest pooled tail mean and its standard
+    // error, and where the run of kept plateaus from the lowest hz stopped.
+    let rejected: Vec<(f64, TailLevel)> = (inp.macf.hz_reports.iter())
+        .zip(&inp.macf.levels)
         .filter(|(h, _)| h.coherent_fraction == 0.0)
-        .flat_map(|(h, se)| h.slices.iter().zip(se).map(|(sl, &se)| (sl.tail_mean, se)))
+        .filter_map(|(h, l)| l.map(|l| (h.hz, l)))
         .collect();
     let rejected_hz = inp.macf.coherent.iter().filter(|&&c| c == 0.0).count();
     if rejected_hz > 0 {
-        let (tail_mean, se) = rejected
+        let largest = rejected
             .iter()
-            .copied()
-            .max_by(|a, b| a.0.total_cmp(&b.0))
-            .unwrap_or((0.0, 0.0));
+            .map(|&(_, l)| l)
+            .max_by(|a, b| a.mean.total_cmp(&b.mean))
+            .unwrap_or(TailLevel { mean: 0.0, se: 0.0 });
+        let stop = rejected
+            .iter()
+            .map(|&(hz, _)| hz)
+            .min_by(f64::total_cmp)
+            .map_or(String::new(), |hz| {
+                format!(", the run stopped at hz {hz:.4}")
+            });
         out.push(LeftOut {
             what: "coherent_term".into(),
             detail: format!(
-                "at {rejected_hz} of {} hz no coherent plateau stands 3 standard errors above 0 (largest tail mean {tail_mean:.1e}, standard error {se:.1e}): the specular term there is left out",
-                inp.n_hz
+                "at {rejected_hz} of {} hz no coherent plateau was kept: kept are only levels 3 standard errors above 0 in a run from the lowest hz (largest rejected tail mean {:.1e}, standard error {:.1e}{stop}); the specular term there is left out",
+                inp.n_hz, largest.mean, largest.se
             ),
             error: part("coherent_term"),
             saved_s: None,

@@ -11,7 +11,7 @@ use super::request::PhysicsError;
 use super::sampling::Spectra;
 use crate::physics::ProfileSet;
 use crate::physics::macf::{
-    DiffuseSlice, Interpolation, Macf2d, PLATEAU_SIGMAS, Plateau, bandlimit,
+    DiffuseSlice, Interpolation, Macf2d, Plateau, TailLevel, bandlimit, coherent_levels,
 };
 use crate::physics::mpsd::PhaseSampling;
 use num_complex::Complex64;
@@ -103,9 +103,9 @@ pub(crate) struct MacfSlices {
     /// `[hz][group]`: the cut (samples of the unit lag stride) and plateau used.
     pub cuts: Vec<Vec<usize>>,
     pub plateaus: Vec<Vec<f64>>,
-    /// `[hz][group]`: the standard error of the tail mean behind each plateau
-    /// ([`Plateau::tail_se`]), what the plateau test compared it with.
-    pub tail_se: Vec<Vec<f64>>,
+    /// Per hz: the groups' flat tails pooled ([`TailLevel::pooled`]), what the plateau
+    /// decision ([`crate::physics::macf::coherent_levels`]) saw; `None` where no tail is flat.
+    pub levels: Vec<Option<TailLevel>>,
     pub hz_reports: Vec<HzReport>,
     /// `[hz][group]`: each slice's place in the sub-sample cusp model and its fit, if any
     /// ([`cusp`]).
@@ -255,44 +255,57 @@ pub(crate) fn macf_slices(
     let mut hz_reports = Vec::with_capacity(n_hz);
     let mut coherent = Vec::with_capacity(n_hz);
     let (mut cuts, mut plateaus) = (Vec::with_capacity(n_hz), Vec::with_capacity(n_hz));
-    let mut tail_se = Vec::with_capacity(n_hz);
     let mut cusps = Vec::with_capacity(n_hz);
+    // The pooled sums cover lags up to half the shortest line (+1): r is extended to the full
+    // lag range it stands for so Plateau/bandlimit see L/2 as the limit.
+    let points_of = |g: &Group| {
+        g.members
+            .iter()
+            .map(|&(si, _)| sets[si].points())
+            .min()
+            .unwrap_or(0)
+    };
+    let macf_of = |hi: usize, gi: usize| {
+        let mut r = r_all[hi][gi].clone();
+        r.truncate(points_of(&groups[gi]) / 2 + 1);
+        r
+    };
+    // Every (hz, group) tail first: the coherent level of an hz is decided over all hz at once
+    // (`macf::coherent_levels`, a run from the lowest hz).
+    let tails: Vec<Vec<(Plateau, usize)>> = (0..n_hz)
+        .map(|hi| {
+            (groups.iter().enumerate())
+                .map(|(gi, g)| {
+                    let r = macf_of(hi, gi);
+                    (Plateau::estimate(&pad_to(&r, points_of(g))), g.lines)
+                })
+                .collect()
+        })
+        .collect();
+    let levels: Vec<Option<TailLevel>> = tails.iter().map(|t| TailLevel::pooled(t)).collect();
+    let c_all: Option<Vec<f64>> = match rule {
+        CutRule::Fixed(..) => None,
+        // Jackknife replicates: the level where the full data kept one, re-estimated.
+        CutRule::FixedCuts(m) => Some(
+            (0..n_hz)
+                .map(|hi| match levels[hi] {
+                    Some(l) if m.coherent[hi] > 0.0 => l.mean.clamp(0.0, 1.0),
+                    _ => 0.0,
+                })
+                .collect(),
+        ),
+        CutRule::Auto(_) => Some(coherent_levels(&geometry.hz_values, &levels)),
+    };
     for (hi, &hz) in geometry.hz_values.iter().enumerate() {
         let mut slices = Vec::with_capacity(groups.len());
         let mut slice_reports = Vec::with_capacity(groups.len());
         let (mut hz_cuts, mut hz_plateaus) = (Vec::new(), Vec::new());
-        let mut hz_se = Vec::with_capacity(groups.len());
         let mut hz_cusps = Vec::with_capacity(groups.len());
         let mut c_weighted = 0.0;
-        // Every group's MACF and its tail statistics, then one coherent level for the hz.
-        let mut rs = Vec::with_capacity(groups.len());
-        let mut tails = Vec::with_capacity(groups.len());
+        let c_hz = c_all.as_ref().map(|c| c[hi]);
         for (gi, g) in groups.iter().enumerate() {
-            // The pooled sums cover lags up to half the shortest line (+1): extend r to the
-            // full lag range it stands for so Plateau/bandlimit see L/2 as the limit.
-            let points = g
-                .members
-                .iter()
-                .map(|&(si, _)| sets[si].points())
-                .min()
-                .unwrap_or(0);
-            let mut r = r_all[hi][gi].clone();
-            r.truncate(points / 2 + 1);
-            tails.push(Plateau::estimate(&pad_to(&r, points)));
-            rs.push((r, points));
-        }
-        let c_hz = match rule {
-            CutRule::Fixed(..) => None,
-            CutRule::FixedCuts(m) => Some(if m.coherent[hi] > 0.0 {
-                pooled_level(&tails, groups).0.clamp(0.0, 1.0)
-            } else {
-                0.0
-            }),
-            CutRule::Auto(_) => Some(pooled_plateau(&tails, groups)),
-        };
-        for (gi, g) in groups.iter().enumerate() {
-            let (r, points) = &rs[gi];
-            let (r, points) = (r.clone(), *points);
+            let (r, points) = (macf_of(hi, gi), points_of(g));
+            let tail = tails[hi][gi].0;
             let too_short = || PhysicsError::WindowTooShort {
                 azimuth_deg: g.beta.to_degrees(),
                 theta_l_deg: geometry
@@ -307,7 +320,7 @@ pub(crate) fn macf_slices(
                 CutRule::Fixed(m, factor) => {
                     let p = Plateau {
                         c: m.plateaus[hi][gi],
-                        ..tails[gi]
+                        ..tail
                     };
                     let cut = ((m.cuts[hi][gi] as f64 * factor).round() as usize).max(1);
                     (p, cut)
@@ -315,7 +328,7 @@ pub(crate) fn macf_slices(
                 CutRule::FixedCuts(m) => (
                     Plateau {
                         c: c_hz.unwrap_or(0.0),
-                        ..tails[gi]
+                        ..tail
                     },
                     m.cuts[hi][gi],
                 ),
@@ -323,7 +336,7 @@ pub(crate) fn macf_slices(
                     let full = pad_to(&r, points);
                     let plateau = Plateau {
                         c: c_hz.unwrap_or(0.0),
-                        ..tails[gi]
+                        ..tail
                     };
                     let auto = bandlimit(&full, plateau.c);
                     let cut = match (bl, auto) {
@@ -371,7 +384,6 @@ pub(crate) fn macf_slices(
             c_weighted += plateau.c * g.lines as f64;
             hz_cuts.push(cut);
             hz_plateaus.push(plateau.c);
-            hz_se.push(plateau.tail_se);
             slice_reports.push(SliceReport {
                 azimuth_deg: g.beta.to_degrees(),
                 lines: g.lines,
@@ -389,7 +401,6 @@ pub(crate) fn macf_slices(
         coherent.push(c);
         cuts.push(hz_cuts);
         plateaus.push(hz_plateaus);
-        tail_se.push(hz_se);
         cusps.push(hz_cusps);
         macfs.push(Macf2d::with_interpolation(slices, interpolation));
         hz_reports.push(HzReport {
@@ -404,45 +415,10 @@ pub(crate) fn macf_slices(
         coherent,
         cuts,
         plateaus,
-        tail_se,
+        levels,
         hz_reports,
         cusps,
     })
-}
-
-/// The line-weighted mean of the groups' tail means over the groups whose tail is flat, and its
-/// standard error (`√Σ w² se²` over `Σ w`, the groups' lines being independent); (0, 0) when
-/// no tail is flat.
-fn pooled_level(tails: &[Plateau], groups: &[Group]) -> (f64, f64) {
-    let (mut sum, mut var, mut weight) = (0.0, 0.0, 0.0);
-    for (p, g) in tails.iter().zip(groups) {
-        if p.flat {
-            let w = g.lines as f64;
-            sum += w * p.tail_mean;
-            var += (w * p.tail_se).powi(2);
-            weight += w;
-        }
-    }
-    if weight > 0.0 {
-        (sum / weight, var.sqrt() / weight)
-    } else {
-        (0.0, 0.0)
-    }
-}
-
-/// The coherent fraction `c = |E[m]|²` of one hz (thesis §8.4): one level for every profile
-/// direction, since `E[m]` does not depend on it. The groups' flat tails are pooled
-/// ([`pooled_level`]) and the level is kept only if it stands [`PLATEAU_SIGMAS`] standard
-/// errors above 0. Deciding per group, as before, kept the plateau in one direction and set
-/// the other's to 0 when the level sat near the threshold (issue #12: c ≈ 0.005 on 512 lines
-/// per direction came out as half that, line-weighted).
-fn pooled_plateau(tails: &[Plateau], groups: &[Group]) -> f64 {
-    let (mean, se) = pooled_level(tails, groups);
-    if mean > 0.0 && mean > PLATEAU_SIGMAS * se {
-        mean.min(1.0)
-    } else {
-        0.0
-    }
 }
 
 /// `r` extended with zeros to `len` lags, so lag-range rules (L/2, L/4, …) apply to the full
