@@ -10,7 +10,9 @@ use super::report::{HzReport, SliceReport, format_number};
 use super::request::PhysicsError;
 use super::sampling::Spectra;
 use crate::physics::ProfileSet;
-use crate::physics::macf::{DiffuseSlice, Interpolation, Macf2d, Plateau, bandlimit};
+use crate::physics::macf::{
+    DiffuseSlice, Interpolation, Macf2d, Plateau, TailLevel, bandlimit, coherent_levels,
+};
 use crate::physics::mpsd::PhaseSampling;
 use num_complex::Complex64;
 use std::f64::consts::{PI, TAU};
@@ -101,6 +103,9 @@ pub(crate) struct MacfSlices {
     /// `[hz][group]`: the cut (samples of the unit lag stride) and plateau used.
     pub cuts: Vec<Vec<usize>>,
     pub plateaus: Vec<Vec<f64>>,
+    /// Per hz: the groups' flat tails pooled ([`TailLevel::pooled`]), what the plateau
+    /// decision ([`crate::physics::macf::coherent_levels`]) saw; `None` where no tail is flat.
+    pub levels: Vec<Option<TailLevel>>,
     pub hz_reports: Vec<HzReport>,
     /// `[hz][group]`: each slice's place in the sub-sample cusp model and its fit, if any
     /// ([`cusp`]).
@@ -251,23 +256,56 @@ pub(crate) fn macf_slices(
     let mut coherent = Vec::with_capacity(n_hz);
     let (mut cuts, mut plateaus) = (Vec::with_capacity(n_hz), Vec::with_capacity(n_hz));
     let mut cusps = Vec::with_capacity(n_hz);
+    // The pooled sums cover lags up to half the shortest line (+1): r is extended to the full
+    // lag range it stands for so Plateau/bandlimit see L/2 as the limit.
+    let points_of = |g: &Group| {
+        g.members
+            .iter()
+            .map(|&(si, _)| sets[si].points())
+            .min()
+            .unwrap_or(0)
+    };
+    let macf_of = |hi: usize, gi: usize| {
+        let mut r = r_all[hi][gi].clone();
+        r.truncate(points_of(&groups[gi]) / 2 + 1);
+        r
+    };
+    // Every (hz, group) tail first: the coherent level of an hz is decided over all hz at once
+    // (`macf::coherent_levels`, a run from the lowest hz).
+    let tails: Vec<Vec<(Plateau, usize)>> = (0..n_hz)
+        .map(|hi| {
+            (groups.iter().enumerate())
+                .map(|(gi, g)| {
+                    let r = macf_of(hi, gi);
+                    (Plateau::estimate(&pad_to(&r, points_of(g))), g.lines)
+                })
+                .collect()
+        })
+        .collect();
+    let levels: Vec<Option<TailLevel>> = tails.iter().map(|t| TailLevel::pooled(t)).collect();
+    let c_all: Option<Vec<f64>> = match rule {
+        CutRule::Fixed(..) => None,
+        // Jackknife replicates: the level where the full data kept one, re-estimated.
+        CutRule::FixedCuts(m) => Some(
+            (0..n_hz)
+                .map(|hi| match levels[hi] {
+                    Some(l) if m.coherent[hi] > 0.0 => l.mean.clamp(0.0, 1.0),
+                    _ => 0.0,
+                })
+                .collect(),
+        ),
+        CutRule::Auto(_) => Some(coherent_levels(&geometry.hz_values, &levels)),
+    };
     for (hi, &hz) in geometry.hz_values.iter().enumerate() {
         let mut slices = Vec::with_capacity(groups.len());
         let mut slice_reports = Vec::with_capacity(groups.len());
         let (mut hz_cuts, mut hz_plateaus) = (Vec::new(), Vec::new());
         let mut hz_cusps = Vec::with_capacity(groups.len());
         let mut c_weighted = 0.0;
+        let c_hz = c_all.as_ref().map(|c| c[hi]);
         for (gi, g) in groups.iter().enumerate() {
-            // The pooled sums cover lags up to half the shortest line (+1): extend r to the
-            // full lag range it stands for so Plateau/bandlimit see L/2 as the limit.
-            let points = g
-                .members
-                .iter()
-                .map(|&(si, _)| sets[si].points())
-                .min()
-                .unwrap_or(0);
-            let mut r = r_all[hi][gi].clone();
-            r.truncate(points / 2 + 1);
+            let (r, points) = (macf_of(hi, gi), points_of(g));
+            let tail = tails[hi][gi].0;
             let too_short = || PhysicsError::WindowTooShort {
                 azimuth_deg: g.beta.to_degrees(),
                 theta_l_deg: geometry
@@ -282,23 +320,24 @@ pub(crate) fn macf_slices(
                 CutRule::Fixed(m, factor) => {
                     let p = Plateau {
                         c: m.plateaus[hi][gi],
-                        ..Plateau::estimate(&pad_to(&r, points))
+                        ..tail
                     };
                     let cut = ((m.cuts[hi][gi] as f64 * factor).round() as usize).max(1);
                     (p, cut)
                 }
-                CutRule::FixedCuts(m) => {
-                    let p = Plateau::estimate(&pad_to(&r, points));
-                    let c = if m.plateaus[hi][gi] > 0.0 {
-                        p.tail_mean.clamp(0.0, 1.0)
-                    } else {
-                        0.0
-                    };
-                    (Plateau { c, ..p }, m.cuts[hi][gi])
-                }
+                CutRule::FixedCuts(m) => (
+                    Plateau {
+                        c: c_hz.unwrap_or(0.0),
+                        ..tail
+                    },
+                    m.cuts[hi][gi],
+                ),
                 CutRule::Auto(bl) => {
                     let full = pad_to(&r, points);
-                    let plateau = Plateau::estimate(&full);
+                    let plateau = Plateau {
+                        c: c_hz.unwrap_or(0.0),
+                        ..tail
+                    };
                     let auto = bandlimit(&full, plateau.c);
                     let cut = match (bl, auto) {
                         (Bandlimit::Um(v), _) => ((v / g.dx).round() as usize).max(1),
@@ -376,6 +415,7 @@ pub(crate) fn macf_slices(
         coherent,
         cuts,
         plateaus,
+        levels,
         hz_reports,
         cusps,
     })
