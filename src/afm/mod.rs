@@ -29,6 +29,7 @@ pub mod gsf;
 pub mod gwy;
 pub mod ibw;
 pub mod jpk;
+pub mod lext;
 pub mod map;
 pub mod mdt;
 pub mod mi;
@@ -155,6 +156,9 @@ pub fn read_bytes(file_name: &str, bytes: &[u8]) -> Result<Scan, AfmError> {
     }
     let scan_angle_deg =
         scan_angle_deg(format, bytes).map_err(|m| AfmError::malformed(file_name, format, m))?;
+    if let Some(note) = scale_note(format, bytes) {
+        tracing::warn!(file = file_name, %format, "{note}");
+    }
     Ok(Scan {
         format,
         file: file_name.to_string(),
@@ -176,6 +180,16 @@ pub fn scan_angle_deg(format: Format, bytes: &[u8]) -> Result<Option<f64>, Malfo
         _ => None,
     };
     Ok(deg)
+}
+
+/// What the readers of `format` disagree on for these `bytes`, when it matters: for Olympus
+/// LEXT a calibration that Gwyddion would not apply ([`lext::scale_note`]). `read_bytes` logs
+/// it as a warning and `gonio inspect` prints it.
+pub fn scale_note(format: Format, bytes: &[u8]) -> Option<String> {
+    match format {
+        Format::OlympusLext => lext::scale_note(bytes).ok().flatten(),
+        _ => None,
+    }
 }
 
 /// Parses `bytes` as `format`, without detection.
@@ -203,6 +217,7 @@ pub fn parse_as(format: Format, bytes: &[u8]) -> Result<Vec<Channel>, Malformed>
         Format::MolecularImaging => mi::parse(bytes)?,
         Format::NtMdt => mdt::parse(bytes)?,
         Format::KeyenceVk4 => vk4::parse(bytes)?,
+        Format::OlympusLext => lext::parse(bytes)?,
     };
     for c in &channels {
         check_channel(c)?;
@@ -282,6 +297,7 @@ pub fn detect(file_name: &str, bytes: &[u8]) -> Option<Format> {
         (Format::DektakOpdx, opdx::detect),
         (Format::WykoOpd, opd::detect),
         (Format::Jpk, jpk::detect),
+        (Format::OlympusLext, lext::detect),
         // A header without a magic number: tried after every format that has one.
         (Format::SensofarPlu, plu::detect),
     ];
@@ -328,6 +344,7 @@ mod tests {
             (plu::tests::file(), Format::SensofarPlu),
             (plux::tests::file(), Format::SensofarPlux),
             (jpk::tests::file(), Format::Jpk),
+            (lext::tests::file(), Format::OlympusLext),
         ];
         for (bytes, format) in cases {
             assert_eq!(detect("scan.txt", &bytes), Some(format), "{format}");

@@ -44,11 +44,12 @@ pub enum Format {
     NtMdt,
     SensofarPlux,
     KeyenceVk4,
+    OlympusLext,
 }
 
 impl Format {
     /// Every format, in the order detection tries them.
-    pub const ALL: [Format; 22] = [
+    pub const ALL: [Format; 23] = [
         Format::GwyddionSimpleField,
         Format::GwyddionNative,
         Format::X3p,
@@ -66,6 +67,7 @@ impl Format {
         Format::SensofarPlu,
         Format::SensofarPlux,
         Format::Jpk,
+        Format::OlympusLext,
         Format::IgorBinaryWave,
         Format::NanoScope,
         Format::NanosurfNid,
@@ -218,6 +220,12 @@ impl Format {
                     &["vk4"],
                     "magic `VK4_` and a zero file type",
                     "SurfaceTopography 1.27.1 (VKReader) live in CI on a file built to Gwyddion's keyence description (tests/peer/built/built.vk4); no redistributable real file found",
+                ),
+                Format::OlympusLext => (
+                    "Olympus LEXT",
+                    &["lext"],
+                    "TIFF whose first ImageDescription is the `<TiffTagDescData>` XML",
+                    "SurfaceTopography 1.27.1 (LEXTReader) live in CI on a file built to Gwyddion's lextfile description with Exif calibration factors not 1 (tests/peer/built/built.lext); no redistributable real file found; colour, thumbnail and INVALID mask not read",
                 ),
                 Format::NtMdt => (
                     "NT-MDT MDT (scanned frames)",

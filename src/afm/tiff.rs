@@ -1,6 +1,7 @@
-//! A bounds-checked reader of TIFF directories (IFDs), for the TIFF-based formats (JPK): every
-//! directory of the chain with its entries, tag values as numbers or text, and the strips of
-//! an uncompressed image. Loops in the chain and absurd entry counts are refused.
+//! A bounds-checked reader of TIFF directories (IFDs), for the TIFF-based formats (JPK, Olympus
+//! LEXT): every directory of the chain with its entries, sub-directories such as the Exif IFD,
+//! tag values as numbers or text, and the strips of an uncompressed image. Loops in the chain
+//! and absurd entry counts are refused.
 
 use super::bin::{Bytes, Num};
 use super::error::{Location, Malformed};
@@ -34,6 +35,25 @@ fn type_size(kind: u16) -> Option<usize> {
     })
 }
 
+/// The entries of the directory at `at` and the offset of the next one (0 at the end).
+fn directory(b: Bytes<'_>, at: usize) -> Result<(Vec<Entry>, usize), Malformed> {
+    let n = b.u16(at)? as usize;
+    // Check the whole directory is present before reading it.
+    b.slice(at + 2, 12 * n + 4, "TIFF directory")?;
+    let entries = (0..n)
+        .map(|k| {
+            let e = at + 2 + 12 * k;
+            Ok(Entry {
+                tag: b.u16(e)?,
+                kind: b.u16(e + 2)?,
+                count: b.u32(e + 4)?,
+                field: e + 8,
+            })
+        })
+        .collect::<Result<Vec<_>, Malformed>>()?;
+    Ok((entries, b.u32(at + 2 + 12 * n)? as usize))
+}
+
 impl<'a> Tiff<'a> {
     /// Reads the header and the whole chain of directories.
     pub fn read(bytes: &'a [u8]) -> Result<Self, Malformed> {
@@ -57,22 +77,9 @@ impl<'a> Tiff<'a> {
             if !seen.insert(next) || ifds.len() >= MAX_IFDS {
                 return Err(Malformed::at_offset(next, "the directory chain loops"));
             }
-            let n = b.u16(next)? as usize;
-            // Check the whole directory is present before reading it.
-            b.slice(next + 2, 12 * n + 4, "TIFF directory")?;
-            let entries = (0..n)
-                .map(|k| {
-                    let e = next + 2 + 12 * k;
-                    Ok(Entry {
-                        tag: b.u16(e)?,
-                        kind: b.u16(e + 2)?,
-                        count: b.u32(e + 4)?,
-                        field: e + 8,
-                    })
-                })
-                .collect::<Result<Vec<_>, Malformed>>()?;
+            let (entries, after) = directory(b, next)?;
             ifds.push(entries);
-            next = b.u32(next + 2 + 12 * n)? as usize;
+            next = after;
         }
         Ok(Tiff { b, ifds })
     }
@@ -160,6 +167,22 @@ impl<'a> Tiff<'a> {
         let s = self.b.slice(at, len, "TIFF text")?;
         let s = s.split(|&c| c == 0).next().unwrap_or(&[]);
         Ok(s.iter().map(|&c| c as char).collect())
+    }
+
+    /// The entries of the sub-directory (an Exif IFD, say) whose offset tag `pointer` of
+    /// directory `ifd` holds; `None` without that tag.
+    pub fn sub_directory(&self, ifd: usize, pointer: u16) -> Result<Option<Vec<Entry>>, Malformed> {
+        let Some(e) = self.find(ifd, pointer) else {
+            return Ok(None);
+        };
+        let at = self.numbers(e)?.first().copied().unwrap_or(0.0);
+        if !(at >= 8.0 && at < self.b.data.len() as f64) {
+            return Err(Malformed::new(
+                Location::Member(format!("TIFF tag {pointer}")),
+                format!("sub-directory offset {at} lies outside the file"),
+            ));
+        }
+        Ok(Some(directory(self.b, at as usize)?.0))
     }
 
     /// The entry `tag` of directory `ifd`.

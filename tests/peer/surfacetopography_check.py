@@ -2,8 +2,9 @@
 """Independent check of gonio's readers for formats without a redistributable real file.
 
 Builds the small files the Rust unit tests build (`src/afm/mdt.rs`, `nid.rs` (EZD),
-`plux.rs`, `vk4.rs`) from the same format descriptions, but with its own code, writes them
-into the folder given as the argument (`built.mdt`, `built.ezd`, `built.plux`, `built.vk4`),
+`plux.rs`, `vk4.rs`, `lext.rs`) from the same format descriptions, but with its own code,
+writes them into the folder given as the argument (`built.mdt`, `built.ezd`, `built.plux`,
+`built.vk4`, `built.lext`),
 then reads each with SurfaceTopography (PyPI, checked with 1.27.1) and prints, one JSON object
 a line, what that reader makes of each channel: `file`, `reader`, `channel`, `nb_grid_pts`,
 `physical_sizes`, `unit` and `rows`, the heights as a list of lines (`rows[j][i]` is
@@ -116,6 +117,97 @@ def vk4():
     return bytes(b)
 
 
+def tiff(pages):
+    """A little-endian TIFF: per page its strip, then each tag value longer than 4 bytes (in tag
+    order, padded to an even length), then its directory; a page's `exif` tags go into a
+    sub-directory written before the page's own, which tag 34665 points at."""
+    out = bytearray(b"II*\0\0\0\0\0")
+    sizes = {2: 1, 3: 2, 4: 4, 7: 1}
+    fmt = {3: "<H", 4: "<I"}
+
+    def directory(tags, extra):
+        """Writes the values that do not fit, then the directory; returns its offset and where
+        its next-directory pointer is."""
+        entries = []
+        for tag, kind, value in sorted(tags + extra):
+            if kind in fmt:
+                raw = b"".join(struct.pack(fmt[kind], v) for v in value)
+                count = len(value)
+            else:
+                raw = value
+                count = len(value) // sizes[kind]
+            if len(raw) > 4:
+                at = len(out)
+                out.extend(raw + b"\0" * (len(raw) % 2))
+                raw = struct.pack("<I", at)
+            entries.append(struct.pack("<HHI", tag, kind, count) + raw.ljust(4, b"\0"))
+        at = len(out)
+        out.extend(struct.pack("<H", len(entries)) + b"".join(entries))
+        out.extend(b"\0\0\0\0")
+        return at, len(out) - 4
+
+    link = 4
+    for p in pages:
+        strip = len(out)
+        out.extend(p["data"] + b"\0" * (len(p["data"]) % 2))
+        extra = [(273, 4, [strip]), (279, 4, [len(p["data"])])]
+        if "exif" in p:
+            exif, _ = directory(p["exif"], [])
+            extra.append((34665, 4, [exif]))
+        at, next_link = directory(p["tags"], extra)
+        out[link : link + 4] = struct.pack("<I", at)
+        link = next_link
+    return bytes(out)
+
+
+def lext():
+    """Olympus LEXT: page 0 the 16-bit laser intensity carrying the `TiffTagDescData` XML and
+    an Exif directory whose DeviceSettingDescription is the `ExifTagDescData` XML; page 1
+    `HEIGHT`, 16-bit counts; page 2 `COLOR`, an RGB picture. Pixels 0.5 x 0.25 um, 10 nm per
+    height count, MakerCalibrationValue X, Y, Z = 1000000, 999000, 1010000 (millionths)."""
+    desc = (
+        '<?xml version="1.0" encoding="UTF-8"?><TiffTagDescData version="1.0">'
+        "<HeightInfo><HeightDataPerPixelX>500000</HeightDataPerPixelX>"
+        "<HeightDataPerPixelY>250000</HeightDataPerPixelY>"
+        "<HeightDataPerPixelZ>10000</HeightDataPerPixelZ>"
+        "<HeightDataUnitX>2</HeightDataUnitX><HeightDataUnitY>2</HeightDataUnitY>"
+        "<HeightDataUnitZ>2</HeightDataUnitZ></HeightInfo>"
+        "<IntensityInfo><IntensityDataPerPixelX>500000</IntensityDataPerPixelX>"
+        "<IntensityDataPerPixelY>250000</IntensityDataPerPixelY>"
+        "<IntensityDataPerPixelZ>1</IntensityDataPerPixelZ></IntensityInfo>"
+        "</TiffTagDescData>"
+    )
+    exif = (
+        '<?xml version="1.0" encoding="UTF-8"?><ExifTagDescData version="1.0">'
+        "<ImageCommonSettingsInfo><MakerCalibrationValueX>1000000</MakerCalibrationValueX>"
+        "<MakerCalibrationValueY>999000</MakerCalibrationValueY>"
+        "<MakerCalibrationValueZ>1010000</MakerCalibrationValueZ>"
+        "</ImageCommonSettingsInfo></ExifTagDescData>"
+    )
+
+    def page(description, bits, samples, values):
+        photometric = 2 if samples == 3 else 1
+        tags = [
+            (256, 4, [3]),
+            (257, 4, [2]),
+            (258, 3, [bits] * samples),
+            (259, 3, [1]),
+            (262, 3, [photometric]),
+            (270, 2, description.encode() + b"\0"),
+            (277, 3, [samples]),
+            (278, 4, [2]),
+        ]
+        data = b"".join(struct.pack("<H" if bits == 16 else "<B", v) for v in values)
+        return {"tags": tags, "data": data}
+
+    intensity = page(desc, 16, 1, [0, 100, 200, 4095, 1000, 2])
+    # ASCII, not the Exif standard's UNDEFINED: SurfaceTopography 1.27.1 drops byte values.
+    intensity["exif"] = [(0xA40B, 2, exif.encode() + b"\0")]
+    height = page("HEIGHT", 16, 1, [0, 1, 300, 1000, 60000, 65535])
+    color = page("COLOR", 8, 3, list(range(18)))
+    return tiff([intensity, height, color])
+
+
 def channels(path, reader):
     """One JSON-ready dict per channel SurfaceTopography reads from `path`."""
     out = []
@@ -149,7 +241,13 @@ if __name__ == "__main__":
 
     if st_version != "1.27.1":
         print(f"warning: SurfaceTopography {st_version}, checked with 1.27.1", file=sys.stderr)
-    for name, build in [("built.mdt", mdt), ("built.ezd", ezd), ("built.plux", plux), ("built.vk4", vk4)]:
+    for name, build in [
+        ("built.mdt", mdt),
+        ("built.ezd", ezd),
+        ("built.plux", plux),
+        ("built.vk4", vk4),
+        ("built.lext", lext),
+    ]:
         path = os.path.join(sys.argv[1], name)
         with open(path, "wb") as f:
             f.write(build())
