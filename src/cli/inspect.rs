@@ -1,8 +1,10 @@
 //! `gonio inspect FILE... [--json]`: for each file, the detected format and, per channel, its
 //! name, unit, grid, physical size, statistics and count of missing (NaN) points, plus which
 //! channel `predict` and uploads take as heights by default and why, and the scan angle the
-//! file records (the azimuth `predict` and uploads take when none is given). `gonio formats`
-//! lists the formats this reads.
+//! file records (the azimuth `predict` and uploads take when none is given). Where the
+//! independent readers of a format would scale this file differently (an Olympus LEXT
+//! calibration Gwyddion ignores), the table says so in a `note:` line, and with `--json` it is
+//! a warning on stderr. `gonio formats` lists the formats this reads.
 //!
 //! Figures are in the channel's own unit: for a height channel the physical size is given in
 //! the height unit too (as SurfaceTopography reports it); for other channels (phase, volts)
@@ -104,7 +106,13 @@ pub fn run(args: InspectArgs) -> anyhow::Result<ExitCode> {
                 continue;
             }
         };
+        let note = std::fs::read(path)
+            .ok()
+            .and_then(|b| afm::scale_note(scan.format, &b));
         if args.json {
+            if let Some(n) = &note {
+                eprintln!("warning: {}: {n}", scan.file);
+            }
             docs.push(to_json(&scan));
             continue;
         }
@@ -112,6 +120,9 @@ pub fn run(args: InspectArgs) -> anyhow::Result<ExitCode> {
             result = writeln!(out);
         }
         result = result.and_then(|()| write_report(&scan, false, selector.as_ref(), &mut out));
+        if let Some(n) = &note {
+            result = result.and_then(|()| writeln!(out, "note: {n}"));
+        }
         if result.is_err() {
             break;
         }

@@ -810,7 +810,7 @@ fn formats_lists_every_reader_with_its_reference() {
 #[test]
 fn formats_lists_the_readers_checked_on_built_files_only() {
     let infos: Vec<afm::FormatInfo> = afm::Format::ALL.iter().map(|f| f.info()).collect();
-    for ext in ["mdt", "ezd", "plux", "vk4"] {
+    for ext in ["mdt", "ezd", "plux", "vk4", "lext"] {
         let i = infos
             .iter()
             .find(|i| i.extensions.contains(&ext))
@@ -821,10 +821,8 @@ fn formats_lists_the_readers_checked_on_built_files_only() {
             i.checked_against
         );
     }
-    // Not read yet: no reader may claim these.
-    for ext in ["lext", "datx"] {
-        assert!(infos.iter().all(|i| !i.extensions.contains(&ext)), ".{ext}");
-    }
+    // Not read: no reader may claim it.
+    assert!(infos.iter().all(|i| !i.extensions.contains(&"datx")));
 }
 
 #[test]
@@ -866,6 +864,60 @@ fn inspect_lists_several_files_and_counts_missing_points() {
     let table = String::from_utf8_lossy(&out.stdout);
     assert!(table.contains("(2 missing points)"), "{table}");
     assert!(String::from_utf8_lossy(&out.stderr).contains("missing.spm"));
+}
+
+/// `gonio inspect` on the built LEXT (tests/peer/built/built.lext, Exif calibration X, Y, Z =
+/// 1000000, 999000, 1010000 millionths): the height channel is chosen by its name, the sizes
+/// are the calibrated ones (3 × 0.5 µm × 1.0, 2 × 0.25 µm × 0.999), and the table and stderr
+/// say that Gwyddion, which ignores the calibration, would give heights 1/1.01 of these.
+#[test]
+fn inspect_says_where_the_lext_readers_differ() {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/peer/built/built.lext");
+    let run = |json: bool| {
+        let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_gonio"));
+        cmd.arg("inspect");
+        if json {
+            cmd.arg("--json");
+        }
+        let out = cmd.arg(&path).output().expect("run gonio");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        (
+            String::from_utf8(out.stdout).unwrap(),
+            String::from_utf8(out.stderr).unwrap(),
+        )
+    };
+    let (table, _) = run(false);
+    assert!(table.contains(": Olympus LEXT"), "{table}");
+    assert!(
+        table.contains("heights: channel 0 `Height` (default: topography channel)"),
+        "{table}"
+    );
+    assert!(
+        table.contains("3 x 2 points  1.5 x 0.4995 \u{b5}m"),
+        "{table}"
+    );
+    let note = table
+        .lines()
+        .find(|l| l.starts_with("note: "))
+        .expect(&table);
+    assert!(
+        note.contains("1010000") && note.contains("0.9900990099"),
+        "{note}"
+    );
+    let (doc, err) = run(true);
+    let v: Value = serde_json::from_str(&doc).unwrap();
+    assert_eq!(v["channels"][0]["name"], "Height");
+    assert_eq!(v["channels"][1]["name"], "Intensity");
+    // Beside the log's own WARN line (whose format is the subscriber's).
+    assert!(
+        err.lines()
+            .any(|l| l.starts_with("warning: ") && l.contains("0.9900990099")),
+        "{err}"
+    );
 }
 
 /// NaN from a file never reaches the physics: a profile set refuses the line, the batch step
@@ -1152,7 +1204,7 @@ fn zip_members(bytes: &[u8]) -> Vec<(String, Vec<u8>)> {
 }
 
 /// The live SurfaceTopography peer for the formats without a redistributable real file
-/// (NT-MDT, easyScan EZD, Sensofar PLUx, Keyence VK4). `tests/peer/surfacetopography_check.py`
+/// (NT-MDT, easyScan EZD, Sensofar PLUx, Keyence VK4, Olympus LEXT). `tests/peer/surfacetopography_check.py`
 /// builds the files with its own code into a fresh folder and prints, per channel, what
 /// SurfaceTopography reads. The files must be those of `tests/peer/built/` (which the unit
 /// tests' builders reproduce byte for byte; the PLUx zip member for member, as two zip writers
@@ -1206,6 +1258,14 @@ fn surfacetopography_reads_the_built_files_as_gonio_does() {
             "VKReader",
             "Default",
             Format::KeyenceVk4,
+            "Height",
+        ),
+        // Its Exif calibration is not 1: SurfaceTopography applies it, as gonio does.
+        (
+            "built.lext",
+            "LEXTReader",
+            "default",
+            Format::OlympusLext,
             "Height",
         ),
     ];
