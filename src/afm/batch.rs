@@ -7,6 +7,7 @@
 //! surfaces rougher than the scan window it removes real roughness (§5.3.3).
 
 use crate::physics::ProfileSet;
+use rayon::prelude::*;
 use serde::Serialize;
 
 /// How the batch tilt was estimated.
@@ -61,6 +62,49 @@ impl TiltEstimate {
     }
 }
 
+/// Whether to spread per-line work over threads: only when already running on a rayon pool
+/// (the service's `ComputePool`, or rayon's pool that the CLI's prediction runs on, which
+/// `gonio predict` enters to read its files). Elsewhere, e.g. an upload prepared on a blocking
+/// thread, the work stays on the calling thread, so nothing here starts a pool of its own.
+fn on_a_pool() -> bool {
+    rayon::current_thread_index().is_some()
+}
+
+/// `f` of each line of `set`, in line order, in parallel when [`on_a_pool`].
+fn per_line<T: Send>(set: &ProfileSet, f: impl Fn(&[f64]) -> T + Sync + Send) -> Vec<T> {
+    if on_a_pool() {
+        set.par_lines().map(f).collect()
+    } else {
+        set.lines().map(f).collect()
+    }
+}
+
+/// [`per_line`] with the lines mutable.
+fn per_line_mut<T: Send>(
+    set: &mut ProfileSet,
+    f: impl Fn(&mut [f64]) -> T + Sync + Send,
+) -> Vec<T> {
+    if on_a_pool() {
+        set.par_lines_mut().map(f).collect()
+    } else {
+        set.lines_mut().map(f).collect()
+    }
+}
+
+/// `f` of each `size`-long chunk of `items` (the last may be shorter), in order, in parallel
+/// when [`on_a_pool`].
+fn per_chunk<I: Sync, T: Send>(
+    items: &[I],
+    size: usize,
+    f: impl Fn(&[I]) -> T + Sync + Send,
+) -> Vec<T> {
+    if on_a_pool() {
+        items.par_chunks(size).map(f).collect()
+    } else {
+        items.chunks(size).map(f).collect()
+    }
+}
+
 /// Per-line sums of the least-squares fit with a free offset per line:
 /// `S = Σ (x − x̄)²` (um²) and `C = Σ (x − x̄)(z − z̄)` (um²), x along the line.
 fn line_moments(line: &[f64], dx: f64) -> (f64, f64) {
@@ -88,8 +132,10 @@ pub fn remove_tilt(sets: &mut [ProfileSet]) -> TiltEstimate {
     for set in sets.iter() {
         let a = [set.azimuth.cos(), set.azimuth.sin()];
         let (mut s_set, mut c_set) = (0.0, 0.0);
-        for line in set.lines() {
-            let (s, c) = line_moments(line, set.dx());
+        // Per line on the pool, summed in line order: the same sums as one sequential loop.
+        let dx = set.dx();
+        let moments = per_line(set, |l| line_moments(l, dx));
+        for (s, c) in moments {
             s_set += s;
             c_set += c;
             lines += 1;
@@ -138,13 +184,17 @@ pub fn remove_tilt(sets: &mut [ProfileSet]) -> TiltEstimate {
         let slope = gradient[0] * set.azimuth.cos() + gradient[1] * set.azimuth.sin();
         let dx = set.dx();
         let xbar = (set.points() as f64 - 1.0) / 2.0 * dx;
-        for line in set.lines_mut() {
+        let points = set.points();
+        let line_sq = per_line_mut(set, |line| {
             for (k, z) in line.iter_mut().enumerate() {
                 *z -= slope * (k as f64 * dx - xbar);
             }
             let zbar = line.iter().sum::<f64>() / line.len() as f64;
-            sq += line.iter().map(|z| (z - zbar) * (z - zbar)).sum::<f64>();
-            count += line.len();
+            line.iter().map(|z| (z - zbar) * (z - zbar)).sum::<f64>()
+        });
+        for q in line_sq {
+            sq += q;
+            count += points;
         }
         slopes.push(slope);
     }
@@ -209,24 +259,59 @@ pub fn screen(heights_um: &[f64], nx: usize) -> Screened {
     Screened { lines, rejected }
 }
 
+/// What one pass over a row finds: whether it holds a NaN or infinite height, and the least
+/// and greatest of its finite heights (±∞ if it has none).
+#[derive(Clone, Copy, Debug)]
+struct RowSummary {
+    non_finite: bool,
+    lo: f64,
+    hi: f64,
+}
+
+fn row_summary(row: &[f64]) -> RowSummary {
+    let mut s = RowSummary {
+        non_finite: false,
+        lo: f64::INFINITY,
+        hi: f64::NEG_INFINITY,
+    };
+    for &v in row {
+        if v.is_finite() {
+            s.lo = s.lo.min(v);
+            s.hi = s.hi.max(v);
+        } else {
+            s.non_finite = true;
+        }
+    }
+    s
+}
+
 /// The rejected rows of a height map (um, `nx` per row), in row order, with the reason: NaN or
 /// infinite heights, a constant row (the tip was not tracking), or clipping at the scan's
 /// extreme value.
+///
+/// One pass per row (on the current rayon pool) finds its finite extremes; the scan's extremes
+/// are theirs, a finite row is constant when its extremes are equal, and only a row reaching
+/// the scan's extreme is read again to count the points sitting there.
 fn screen_rows(heights_um: &[f64], nx: usize) -> Vec<(usize, RejectReason)> {
-    let rows = heights_um.chunks_exact(nx.max(1));
-    let finite = heights_um.iter().copied().filter(|v| v.is_finite());
-    let (lo, hi) = finite.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
-        (a.min(v), b.max(v))
-    });
+    // Whole rows only, as `chunks_exact` would give them.
+    let whole = heights_um.len() / nx.max(1) * nx.max(1);
+    let summaries = per_chunk(&heights_um[..whole], nx.max(1), row_summary);
+    let lo = summaries.iter().fold(f64::INFINITY, |a, s| a.min(s.lo));
+    let hi = summaries.iter().fold(f64::NEG_INFINITY, |a, s| a.max(s.hi));
+    let clipped_at = |row: &[f64], extreme: f64| {
+        row.iter().filter(|&&v| v == extreme).count() >= clip_threshold(nx)
+    };
     let mut rejected = Vec::new();
-    for (j, row) in rows.enumerate() {
-        let reason = if row.iter().any(|v| !v.is_finite()) {
+    for (j, (s, row)) in summaries
+        .iter()
+        .zip(heights_um.chunks_exact(nx.max(1)))
+        .enumerate()
+    {
+        let reason = if s.non_finite {
             Some(RejectReason::NonFinite)
-        } else if row.iter().all(|&v| v == row[0]) {
+        } else if s.lo == s.hi {
             Some(RejectReason::Constant)
-        } else if row.iter().filter(|&&v| v == hi).count() >= clip_threshold(nx)
-            || row.iter().filter(|&&v| v == lo).count() >= clip_threshold(nx)
-        {
+        } else if (s.hi == hi && clipped_at(row, hi)) || (s.lo == lo && clipped_at(row, lo)) {
             Some(RejectReason::Clipped)
         } else {
             None
@@ -271,6 +356,8 @@ pub struct BatchStats {
 /// b in the imaginary part: `|Z_k|² + |Z_{m−k}|² = 2(|A_k|² + |B_k|²)`), so a batch of L lines
 /// costs L/2 + 1 transforms instead of 2L.
 fn mean_autocovariance(sets: &[ProfileSet]) -> (Vec<f64>, f64) {
+    /// Lines per block of the parallel sum (even, so pairs never straddle two blocks).
+    const ACF_BLOCK_LINES: usize = 32;
     use rustfft::{FftPlanner, num_complex::Complex64};
     let Some(dx) = sets.first().map(ProfileSet::dx) else {
         return (Vec::new(), 1.0);
@@ -291,34 +378,48 @@ fn mean_autocovariance(sets: &[ProfileSet]) -> (Vec<f64>, f64) {
         .flat_map(|s| s.lines())
         .map(|l| &l[..n])
         .collect();
-    let mut power = vec![0.0; m];
-    let mut buf = vec![Complex64::new(0.0, 0.0); m];
-    for pair in lines.chunks(2) {
-        buf.iter_mut().for_each(|c| *c = Complex64::new(0.0, 0.0));
-        for (j, line) in pair.iter().enumerate() {
-            let mean = line.iter().sum::<f64>() / n as f64;
-            for (b, z) in buf.iter_mut().zip(line.iter()) {
-                if j == 0 {
-                    b.re = z - mean;
-                } else {
-                    b.im = z - mean;
+    // Blocks of lines on the current rayon pool, each summing its own power spectrum; the
+    // blocks' sums are added in block order, so the result does not depend on the threads.
+    let block_power = |block: &[&[f64]]| {
+        let mut power = vec![0.0; m];
+        let mut buf = vec![Complex64::new(0.0, 0.0); m];
+        let mut scratch = vec![Complex64::new(0.0, 0.0); fwd.get_inplace_scratch_len()];
+        for pair in block.chunks(2) {
+            buf.iter_mut().for_each(|c| *c = Complex64::new(0.0, 0.0));
+            for (j, line) in pair.iter().enumerate() {
+                let mean = line.iter().sum::<f64>() / n as f64;
+                for (b, z) in buf.iter_mut().zip(line.iter()) {
+                    if j == 0 {
+                        b.re = z - mean;
+                    } else {
+                        b.im = z - mean;
+                    }
+                }
+            }
+            fwd.process_with_scratch(&mut buf, &mut scratch);
+            if pair.len() == 2 {
+                // Z_0 pairs with itself, Z_k with Z_(m−k).
+                power[0] += buf[0].norm_sqr();
+                for (k, p) in power.iter_mut().enumerate().skip(1) {
+                    *p += 0.5 * (buf[k].norm_sqr() + buf[m - k].norm_sqr());
+                }
+            } else {
+                for (p, c) in power.iter_mut().zip(&buf) {
+                    *p += c.norm_sqr();
                 }
             }
         }
-        fwd.process(&mut buf);
-        if pair.len() == 2 {
-            for (k, p) in power.iter_mut().enumerate() {
-                *p += 0.5 * (buf[k].norm_sqr() + buf[(m - k) % m].norm_sqr());
-            }
-        } else {
-            for (p, c) in power.iter_mut().zip(&buf) {
-                *p += c.norm_sqr();
-            }
+        power
+    };
+    let blocks = per_chunk(&lines, ACF_BLOCK_LINES, block_power);
+    let mut power = vec![0.0; m];
+    for block in &blocks {
+        for (p, q) in power.iter_mut().zip(block) {
+            *p += q;
         }
     }
-    for (b, p) in buf.iter_mut().zip(&power) {
-        *b = Complex64::new(*p, 0.0);
-    }
+    drop(blocks);
+    let mut buf: Vec<Complex64> = power.iter().map(|&p| Complex64::new(p, 0.0)).collect();
     inv.process(&mut buf);
     let scale = m as f64 * n as f64 * lines.len().max(1) as f64;
     let acc = buf[..n].iter().map(|c| c.re / scale).collect();
@@ -338,6 +439,21 @@ fn one_over_e_length(c: &[f64], dx: f64) -> Option<f64> {
     })
 }
 
+/// What [`finish_batch_with`] computes of a batch's [`BatchStats`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Detail {
+    /// Every figure, as uploads record them.
+    Full,
+    /// Every figure but the autocorrelation length: it costs an FFT pass over every line and
+    /// only a report shows it, so a run that writes no report skips it.
+    /// `autocorrelation_length_um` is then `None` and `autocorrelation_definition` says why.
+    WithoutAutocorrelation,
+}
+
+/// [`BatchStats::autocorrelation_definition`] when [`Detail::WithoutAutocorrelation`] left it out.
+pub const AUTOCORRELATION_NOT_COMPUTED: &str =
+    "not computed: the run asked for no report (left out to save an FFT pass over every line)";
+
 impl BatchStats {
     /// Statistics of `sets` (already tilt-corrected by `tilt`) with the rejections of their
     /// screening, `labels[k]` naming the scan of `screenings[k]`.
@@ -347,12 +463,29 @@ impl BatchStats {
         tilt: TiltEstimate,
         screenings: &[(String, &Screened)],
     ) -> Self {
+        Self::with_detail(batch, sets, tilt, screenings, Detail::Full)
+    }
+
+    /// [`BatchStats::new`] computing only what `detail` asks for.
+    pub fn with_detail(
+        batch: &str,
+        sets: &[ProfileSet],
+        tilt: TiltEstimate,
+        screenings: &[(String, &Screened)],
+        detail: Detail,
+    ) -> Self {
         let lines: usize = sets.iter().map(ProfileSet::len).sum();
         let (mut sq, mut pts) = (0.0, 0usize);
-        for line in sets.iter().flat_map(ProfileSet::lines) {
-            let mean = line.iter().sum::<f64>() / line.len() as f64;
-            sq += line.iter().map(|z| (z - mean) * (z - mean)).sum::<f64>();
-            pts += line.len();
+        for set in sets {
+            // Per line on the pool, summed in line order as one sequential loop would.
+            let line_sq = per_line(set, |line| {
+                let mean = line.iter().sum::<f64>() / line.len() as f64;
+                line.iter().map(|z| (z - mean) * (z - mean)).sum::<f64>()
+            });
+            for q in line_sq {
+                sq += q;
+                pts += set.points();
+            }
         }
         let mut rejected: Vec<Rejected> = Vec::new();
         let mut n_rejected = 0;
@@ -378,7 +511,16 @@ impl BatchStats {
         }
         rejected.sort_by_key(|r| r.reason);
         let total = lines + n_rejected;
-        let (acf, dx) = mean_autocovariance(sets);
+        let (autocorrelation_length_um, autocorrelation_definition) = match detail {
+            Detail::Full => {
+                let (acf, dx) = mean_autocovariance(sets);
+                (
+                    one_over_e_length(&acf, dx),
+                    "1/e lag of the mean over lines of the biased autocovariance (1/N) sum z_n z_(n+d) of each mean-removed, tilt-corrected line",
+                )
+            }
+            Detail::WithoutAutocorrelation => (None, AUTOCORRELATION_NOT_COMPUTED),
+        };
         BatchStats {
             batch: batch.to_string(),
             lines,
@@ -389,8 +531,8 @@ impl BatchStats {
                 0.0
             },
             tilt,
-            autocorrelation_length_um: one_over_e_length(&acf, dx),
-            autocorrelation_definition: "1/e lag of the mean over lines of the biased autocovariance (1/N) sum z_n z_(n+d) of each mean-removed, tilt-corrected line",
+            autocorrelation_length_um,
+            autocorrelation_definition,
             rejected_fraction: if total > 0 {
                 n_rejected as f64 / total as f64
             } else {
@@ -428,9 +570,44 @@ pub struct ScreenedScan {
 /// converted heights rather than copying them line by line. Fails if the units are not
 /// lengths or no line survives.
 pub fn screen_scan(batch: &str, input: &BatchInput<'_>) -> Result<ScreenedScan, super::AfmError> {
-    let mut heights = input.channel.heights_um()?;
+    let heights = input.channel.heights_um()?;
     let dx = input.channel.dx_um()?;
-    let nx = input.channel.nx.max(1);
+    screen_heights(
+        batch,
+        input.label.clone(),
+        input.azimuth_rad,
+        dx,
+        input.channel.nx,
+        heights,
+    )
+}
+
+/// [`screen_scan`] of a channel the caller gives up: its values are converted to um and
+/// screened in their own buffer, which becomes the profile set's, so a file's heights are
+/// held once ([`super::Channel::into_heights_um`]).
+pub fn screen_channel(
+    batch: &str,
+    label: String,
+    azimuth_rad: f64,
+    channel: super::Channel,
+) -> Result<ScreenedScan, super::AfmError> {
+    let dx = channel.dx_um()?;
+    let nx = channel.nx;
+    let heights = channel.into_heights_um()?;
+    screen_heights(batch, label, azimuth_rad, dx, nx, heights)
+}
+
+/// The common part of [`screen_scan`] and [`screen_channel`]: screens the rows of `heights`
+/// (um, `nx` per row), keeps the surviving rows in place and builds the profile set on them.
+fn screen_heights(
+    batch: &str,
+    label: String,
+    azimuth_rad: f64,
+    dx: f64,
+    nx: usize,
+    mut heights: Vec<f64>,
+) -> Result<ScreenedScan, super::AfmError> {
+    let nx = nx.max(1);
     let rejected = screen_rows(&heights, nx);
     if !rejected.is_empty() {
         // Keep the surviving rows in place, in order.
@@ -449,20 +626,18 @@ pub fn screen_scan(batch: &str, input: &BatchInput<'_>) -> Result<ScreenedScan, 
         heights.truncate(keep * nx);
     }
     heights.truncate(heights.len() / nx * nx);
-    let set = ProfileSet::from_rows(
-        input.label.clone(),
-        input.azimuth_rad,
-        batch,
-        dx,
-        nx,
-        heights,
-    )?;
+    let set = ProfileSet::from_rows(label, azimuth_rad, batch, dx, nx, heights)?;
     Ok(ScreenedScan { set, rejected })
 }
 
 /// The second half of [`prepare`]: removes the batch's one tilt from the screened scans and
 /// computes the statistics, `labels` naming each scan for the rejection examples.
 pub fn finish_batch(batch: &str, scans: Vec<ScreenedScan>) -> Batch {
+    finish_batch_with(batch, scans, Detail::Full)
+}
+
+/// [`finish_batch`] computing the statistics `detail` asks for.
+pub fn finish_batch_with(batch: &str, scans: Vec<ScreenedScan>, detail: Detail) -> Batch {
     let mut sets = Vec::with_capacity(scans.len());
     let mut screenings = Vec::with_capacity(scans.len());
     for s in scans {
@@ -477,18 +652,19 @@ pub fn finish_batch(batch: &str, scans: Vec<ScreenedScan>) -> Batch {
     }
     let tilt = remove_tilt(&mut sets);
     let refs: Vec<(String, &Screened)> = screenings.iter().map(|(l, s)| (l.clone(), s)).collect();
-    let stats = BatchStats::new(batch, &sets, tilt, &refs);
+    let stats = BatchStats::with_detail(batch, &sets, tilt, &refs, detail);
     Batch { sets, stats }
 }
 
 /// Screens every scan's lines, builds the profile sets, removes the batch's one tilt and
 /// computes its statistics: the one preparation of AFM files, for uploads and `gonio predict`
 /// alike. Fails if a scan's units are not lengths or no line survives.
+///
+/// On a rayon pool the scans are screened in parallel; the first failing input (in input
+/// order) gives the error, as a sequential loop would.
 pub fn prepare(batch: &str, inputs: &[BatchInput<'_>]) -> Result<Batch, super::AfmError> {
-    let scans = inputs
-        .iter()
-        .map(|input| screen_scan(batch, input))
-        .collect::<Result<Vec<_>, _>>()?;
+    let scans = per_chunk(inputs, 1, |input| screen_scan(batch, &input[0]));
+    let scans = scans.into_iter().collect::<Result<Vec<_>, _>>()?;
     Ok(finish_batch(batch, scans))
 }
 
@@ -711,6 +887,216 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// The screening as first written, one pass per question: the reference for the one-pass
+    /// [`screen_rows`].
+    fn reference_screen_rows(heights_um: &[f64], nx: usize) -> Vec<(usize, RejectReason)> {
+        let finite = heights_um.iter().copied().filter(|v| v.is_finite());
+        let (lo, hi) = finite.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+            (a.min(v), b.max(v))
+        });
+        let mut rejected = Vec::new();
+        for (j, row) in heights_um.chunks_exact(nx.max(1)).enumerate() {
+            let reason = if row.iter().any(|v| !v.is_finite()) {
+                Some(RejectReason::NonFinite)
+            } else if row.iter().all(|&v| v == row[0]) {
+                Some(RejectReason::Constant)
+            } else if row.iter().filter(|&&v| v == hi).count() >= clip_threshold(nx)
+                || row.iter().filter(|&&v| v == lo).count() >= clip_threshold(nx)
+            {
+                Some(RejectReason::Clipped)
+            } else {
+                None
+            };
+            if let Some(r) = reason {
+                rejected.push((j, r));
+            }
+        }
+        rejected
+    }
+
+    #[test]
+    fn one_pass_screening_matches_the_reference() {
+        let mut rng = ChaCha8Rng::seed_from_u64(21);
+        for (case, nx) in [(0, 50), (1, 300), (2, 7), (3, 1)].into_iter() {
+            for trial in 0..40 {
+                let rows = 30;
+                // Few distinct levels, so ties with the scan's extremes happen by chance too.
+                let mut h: Vec<f64> = (0..rows * nx)
+                    .map(|_| f64::from(rng.random_range(-20i32..20)) * 0.125)
+                    .collect();
+                for _ in 0..rng.random_range(0..8) {
+                    let row = rng.random_range(0..rows);
+                    let cells = &mut h[row * nx..(row + 1) * nx];
+                    match rng.random_range(0..7) {
+                        0 => cells[rng.random_range(0..nx)] = f64::NAN,
+                        1 => cells[rng.random_range(0..nx)] = f64::NEG_INFINITY,
+                        2 => cells.fill(rng.random_range(-3.0..3.0)),
+                        3 => cells.iter_mut().take(4).for_each(|v| *v = 1e3),
+                        4 => cells.iter_mut().take(2).for_each(|v| *v = -1e3),
+                        // A line of signed zeros: constant under `==`.
+                        5 => cells
+                            .iter_mut()
+                            .enumerate()
+                            .for_each(|(k, v)| *v = if k % 2 == 0 { 0.0 } else { -0.0 }),
+                        _ => cells.iter_mut().for_each(|v| *v = f64::INFINITY),
+                    }
+                }
+                assert_eq!(
+                    screen_rows(&h, nx),
+                    reference_screen_rows(&h, nx),
+                    "case {case} trial {trial}"
+                );
+            }
+        }
+        // A map whose only finite values sit in a row that also holds a NaN.
+        let h = [
+            f64::NAN,
+            1.0,
+            2.0,
+            3.0,
+            f64::NAN,
+            f64::NAN,
+            f64::NAN,
+            f64::NAN,
+        ];
+        assert_eq!(screen_rows(&h, 4), reference_screen_rows(&h, 4));
+    }
+
+    /// Several scans of one batch, some rows masked or clipped, heights in nm.
+    fn batch_channels() -> Vec<crate::afm::Channel> {
+        (0..4u64)
+            .map(|f| {
+                let (ny, nx) = (37 + f as usize, 96);
+                let mut data: Vec<f64> = tilted(0.004, ny, nx, 0.05, 30 + f)
+                    .concat()
+                    .iter()
+                    .map(|v| v * 1e3)
+                    .collect();
+                data[(f as usize + 2) * nx + 5] = f64::NAN;
+                let top = data.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                data[nx * 11..nx * 11 + 3].fill(top + 1.0);
+                crate::afm::Channel {
+                    name: "Height".into(),
+                    unit: "nm".into(),
+                    nx,
+                    ny,
+                    size_x: nx as f64 * 0.05,
+                    size_y: 1.0,
+                    xy_unit: "um".into(),
+                    data,
+                }
+            })
+            .collect()
+    }
+
+    fn inputs(channels: &[crate::afm::Channel]) -> Vec<BatchInput<'_>> {
+        channels
+            .iter()
+            .enumerate()
+            .map(|(k, c)| BatchInput {
+                label: format!("s{k}.gsf"),
+                azimuth_rad: 0.25,
+                channel: c,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_parallel_batch_is_the_sequential_one() {
+        let channels = batch_channels();
+        // Off a pool (the test's own thread) every step runs sequentially; on a pool of three
+        // the scans, rows and lines are spread over the threads.
+        let one = prepare("b", &inputs(&channels)).unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        let three = pool.install(|| prepare("b", &inputs(&channels)).unwrap());
+        assert_eq!(one.sets, three.sets);
+        assert_eq!(one.stats, three.stats);
+        // Owned channels (converted in their own buffer) screen to the same sets.
+        for (k, c) in channels.iter().enumerate() {
+            let owned = screen_channel("b", format!("s{k}.gsf"), 0.25, c.clone()).unwrap();
+            let borrowed = screen_scan("b", &inputs(&channels)[k]).unwrap();
+            assert_eq!(
+                (owned.set, owned.rejected),
+                (borrowed.set, borrowed.rejected)
+            );
+        }
+        // Against plain sequential loops over the screened lines: one slope from summed moments
+        // (and the full least squares), the ramp removed line by line, the rms summed in order.
+        let mut lines = Vec::new();
+        for c in &channels {
+            let h = c.heights_um().unwrap();
+            let bad = reference_screen_rows(&h, c.nx);
+            for (j, row) in h.chunks_exact(c.nx).enumerate() {
+                if !bad.iter().any(|b| b.0 == j) {
+                    lines.push(row.to_vec());
+                }
+            }
+        }
+        assert_eq!(lines.len(), one.stats.lines);
+        assert_eq!(one.stats.lines_total - one.stats.lines, 8);
+        let dx = one.sets[0].dx();
+        let (mut s_sum, mut c_sum) = (0.0, 0.0);
+        for l in &lines {
+            let (s, c) = line_moments(l, dx);
+            s_sum += s;
+            c_sum += c;
+        }
+        let slope = one.stats.tilt.slopes[0];
+        assert!(
+            (slope - c_sum / s_sum).abs() < 1e-12 * slope.abs(),
+            "{slope} vs {}",
+            c_sum / s_sum
+        );
+        let full = reference_slope(&lines, dx);
+        assert!(
+            (slope - full).abs() < 1e-10 * full.abs(),
+            "{slope} vs {full}"
+        );
+        assert!((slope - 0.004).abs() < 1e-4);
+        // With that slope, the heights and the rms are bit for bit those of sequential loops.
+        let xbar = (96.0 - 1.0) / 2.0 * dx;
+        let mut sq = 0.0;
+        let got: Vec<&[f64]> = one.sets.iter().flat_map(ProfileSet::lines).collect();
+        for (l, g) in lines.iter_mut().zip(got) {
+            for (k, z) in l.iter_mut().enumerate() {
+                *z -= slope * (k as f64 * dx - xbar);
+            }
+            assert_eq!(l.as_slice(), g);
+            let m = l.iter().sum::<f64>() / l.len() as f64;
+            sq += l.iter().map(|z| (z - m) * (z - m)).sum::<f64>();
+        }
+        let rms = (sq / (lines.len() * 96) as f64).sqrt();
+        assert_eq!(one.stats.rms_height_um, rms);
+        assert_eq!(one.stats.tilt.residual_rms_um, rms);
+    }
+
+    #[test]
+    fn statistics_without_autocorrelation_differ_only_there() {
+        let channels = batch_channels();
+        let scans = |c: &[crate::afm::Channel]| {
+            inputs(c)
+                .iter()
+                .map(|i| screen_scan("b", i).unwrap())
+                .collect::<Vec<_>>()
+        };
+        let full = finish_batch("b", scans(&channels));
+        let lean = finish_batch_with("b", scans(&channels), Detail::WithoutAutocorrelation);
+        assert_eq!(full.sets, lean.sets);
+        assert!(full.stats.autocorrelation_length_um.is_some());
+        assert_eq!(lean.stats.autocorrelation_length_um, None);
+        assert_eq!(
+            lean.stats.autocorrelation_definition,
+            AUTOCORRELATION_NOT_COMPUTED
+        );
+        let mut restored = lean.stats.clone();
+        restored.autocorrelation_length_um = full.stats.autocorrelation_length_um;
+        restored.autocorrelation_definition = full.stats.autocorrelation_definition;
+        assert_eq!(restored, full.stats);
     }
 
     #[test]

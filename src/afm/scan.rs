@@ -301,6 +301,20 @@ impl Channel {
         Ok(self.data.iter().map(|v| v * f).collect())
     }
 
+    /// [`Channel::heights_um`] without the copy: the values are scaled to micrometres in
+    /// their own buffer (bitwise the same numbers), which is returned.
+    pub fn into_heights_um(self) -> Result<Vec<f64>, AfmError> {
+        let f = units::um_per(&self.unit).ok_or_else(|| AfmError::NotALength {
+            channel: self.name.clone(),
+            unit: self.unit.clone(),
+        })?;
+        let mut data = self.data;
+        if f != 1.0 {
+            data.iter_mut().for_each(|v| *v *= f);
+        }
+        Ok(data)
+    }
+
     /// Sample spacing along x in micrometres; an error if the lateral unit is not a length.
     pub fn dx_um(&self) -> Result<f64, AfmError> {
         let f = units::um_per(&self.xy_unit).ok_or_else(|| AfmError::LateralNotALength {
@@ -553,6 +567,16 @@ impl Scan {
     /// The height channel: the one selected, or by default the topography channel.
     pub fn height_channel(&self, selector: Option<&ChannelSelector>) -> Result<&Channel, AfmError> {
         Ok(self.choose_height_channel(selector)?.channel)
+    }
+
+    /// [`Scan::height_channel`] taken out of the scan, so its values can become the profiles'
+    /// buffer without a copy; the other channels are dropped.
+    pub fn into_height_channel(
+        mut self,
+        selector: Option<&ChannelSelector>,
+    ) -> Result<Channel, AfmError> {
+        let index = self.choose_height_channel(selector)?.index;
+        Ok(self.channels.swap_remove(index))
     }
 
     /// Like [`Scan::height_channel`], also saying which channel and why.

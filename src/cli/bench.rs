@@ -30,7 +30,7 @@ mod soak;
 mod validate;
 mod workers;
 
-use super::predict::{InputSpec, load, parse_sweep};
+use super::predict::{InputSpec, load_with, parse_sweep};
 use crate::afm::{self, Channel};
 use crate::physics::mpsd::{Plans, fft_len_for};
 use crate::physics::{self, Method, PredictRequest, synth};
@@ -200,7 +200,13 @@ fn run_gonio(
         // Peak RSS counts from here: the files on disk are not in memory yet.
         let _ = std::fs::write("/proc/self/clear_refs", "5");
         let t0 = Instant::now();
-        let (sets, _) = load(&inputs, None, &super::predict::TermProgress::new())?;
+        // As `gonio predict` without `--report` loads: no autocorrelation length.
+        let (sets, _) = load_with(
+            &inputs,
+            None,
+            &super::predict::TermProgress::new(),
+            afm::batch::Detail::WithoutAutocorrelation,
+        )?;
         let read_tilt_s = t0.elapsed().as_secs_f64();
         let prediction = physics::predict(&sets, &req)?;
         let total_s = t0.elapsed().as_secs_f64();

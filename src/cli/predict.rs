@@ -432,37 +432,101 @@ fn describe(azimuth: &afm::Azimuth) -> String {
 /// (`afm::batch::screen_scan` per file: channel, line screening; then
 /// `afm::batch::finish_batch`: one tilt per batch, statistics). A file's batch depends on its
 /// resolved azimuth, which for an input without `@DEG` is only known once the file is read, so
-/// every file is screened first (in input order) and the batches are formed after. Each scan
-/// is dropped once its lines are taken, so at most one file's raw data is held beside the
-/// profile sets. Returns the sets (in input order) and what was done per batch.
+/// every file is screened first and the batches are formed after. The files are read and
+/// screened in parallel on the current rayon pool (the service's compute pool when it runs
+/// there); each file's height channel becomes its profile set's buffer
+/// (`afm::batch::screen_channel`) and the rest of the scan is dropped, so besides the profile
+/// sets only the files in flight (one per thread) hold raw data. Messages and the first error
+/// come in input order, as from a sequential loop. Returns the sets (in input order) and what
+/// was done per batch, with every statistic ([`load_with`] may leave some out).
 pub(crate) fn load(
     inputs: &[InputSpec],
     channel: Option<&ChannelSelector>,
     progress: &TermProgress,
 ) -> anyhow::Result<(Vec<ProfileSet>, Vec<BatchReport>)> {
+    load_with(inputs, channel, progress, afm::batch::Detail::Full)
+}
+
+/// [`load`] computing the batch statistics `detail` asks for: a run that writes no report
+/// needs no autocorrelation length.
+pub(crate) fn load_with(
+    inputs: &[InputSpec],
+    channel: Option<&ChannelSelector>,
+    progress: &TermProgress,
+    detail: afm::batch::Detail,
+) -> anyhow::Result<(Vec<ProfileSet>, Vec<BatchReport>)> {
+    if rayon::current_thread_index().is_some() {
+        load_on_pool(inputs, channel, progress, detail)
+    } else {
+        // Called from the CLI's main thread: read on rayon's global pool, the one the
+        // prediction then runs on, so the per-file and per-line work is spread over its
+        // threads (`afm::batch` stays on the calling thread off a pool).
+        rayon::scope(|_| load_on_pool(inputs, channel, progress, detail))
+    }
+}
+
+/// [`load_with`] on the current rayon pool.
+fn load_on_pool(
+    inputs: &[InputSpec],
+    channel: Option<&ChannelSelector>,
+    progress: &TermProgress,
+    detail: afm::batch::Detail,
+) -> anyhow::Result<(Vec<ProfileSet>, Vec<BatchReport>)> {
     use physics::Progress;
-    let mut by_batch: BTreeMap<String, Vec<usize>> = BTreeMap::new();
-    let mut screened = Vec::with_capacity(inputs.len());
-    let mut azimuths = Vec::with_capacity(inputs.len());
-    for (i, input) in inputs.iter().enumerate() {
-        progress.update("reading files", i, inputs.len());
+    use rayon::prelude::*;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    /// One file read and screened, with what its log line needs.
+    struct Read {
+        name: String,
+        format: afm::Format,
+        channel_name: String,
+        azimuth: afm::Azimuth,
+        batch: String,
+        screened: afm::batch::ScreenedScan,
+    }
+    let done = AtomicUsize::new(0);
+    let read_one = |input: &InputSpec| -> anyhow::Result<Read> {
         let name = input.path.display().to_string();
         let scan = afm::open(&input.path).with_context(|| format!("reading {name}"))?;
         let azimuth = afm::Azimuth::resolve(input.azimuth_deg, scan.scan_angle_deg);
         let batch = input.batch_for(&azimuth);
+        let format = scan.format;
         let ch = scan
-            .height_channel(channel)
+            .into_height_channel(channel)
             .with_context(|| format!("{name}: choosing the height channel"))?;
-        let s = afm::batch::screen_scan(
-            &batch,
-            &afm::batch::BatchInput {
-                label: name.clone(),
-                azimuth_rad: azimuth.deg.to_radians(),
-                channel: ch,
-            },
-        )
-        .with_context(|| format!("{name}: channel `{}`", ch.name))?;
-        progress.clear();
+        let channel_name = ch.name.clone();
+        let screened =
+            afm::batch::screen_channel(&batch, name.clone(), azimuth.deg.to_radians(), ch)
+                .with_context(|| format!("{name}: channel `{channel_name}`"))?;
+        progress.update(
+            "reading files",
+            done.fetch_add(1, Ordering::Relaxed) + 1,
+            inputs.len(),
+        );
+        Ok(Read {
+            name,
+            format,
+            channel_name,
+            azimuth,
+            batch,
+            screened,
+        })
+    };
+    progress.update("reading files", 0, inputs.len());
+    let read: Vec<anyhow::Result<Read>> = inputs.par_iter().map(read_one).collect();
+    progress.clear();
+    let mut by_batch: BTreeMap<String, Vec<usize>> = BTreeMap::new();
+    let mut screened = Vec::with_capacity(inputs.len());
+    let mut azimuths = Vec::with_capacity(inputs.len());
+    for (i, r) in read.into_iter().enumerate() {
+        let Read {
+            name,
+            format,
+            channel_name,
+            azimuth,
+            batch,
+            screened: s,
+        } = r?;
         if let Some(file_deg) = azimuth.disagreement() {
             eprintln!(
                 "warning: {name}: azimuth {}° from FILE@DEG disagrees with the file's scan angle {file_deg}°; using {}°",
@@ -471,9 +535,7 @@ pub(crate) fn load(
         }
         let set = &s.set;
         eprintln!(
-            "read {name}: {}, channel `{}`, {} lines × {} points, dx = {:.4} um, {}, batch {:?}{}",
-            scan.format,
-            ch.name,
+            "read {name}: {format}, channel `{channel_name}`, {} lines × {} points, dx = {:.4} um, {}, batch {:?}{}",
             set.len(),
             set.points(),
             set.dx(),
@@ -501,7 +563,7 @@ pub(crate) fn load(
             .iter()
             .map(|&i| screened[i].take().expect("each input is in one batch"))
             .collect();
-        let prepared = afm::batch::finish_batch(&batch, scans);
+        let prepared = afm::batch::finish_batch_with(&batch, scans, detail);
         let tilt = prepared.stats.tilt.clone();
         let description = tilt.describe();
         eprintln!("batch {batch:?}: {description}");
@@ -596,7 +658,14 @@ pub fn run(args: PredictArgs) -> anyhow::Result<ExitCode> {
 
     let progress = TermProgress::new();
     let t0 = std::time::Instant::now();
-    let (sets, batches) = load(&inputs, channel.as_ref(), &progress)?;
+    // The batch statistics go only into the report; without one the autocorrelation
+    // length is not computed.
+    let detail = if args.report.is_some() {
+        afm::batch::Detail::Full
+    } else {
+        afm::batch::Detail::WithoutAutocorrelation
+    };
+    let (sets, batches) = load_with(&inputs, channel.as_ref(), &progress, detail)?;
     let read_and_tilt = t0.elapsed().as_secs_f64();
     let req = PredictRequest {
         method,
@@ -840,6 +909,97 @@ mod tests {
             none.text,
             "azimuth default 0°, the file records no scan angle"
         );
+    }
+
+    /// Several files read in parallel (a 3-thread pool, files owning their buffers) give the
+    /// same profile sets and batch statistics, bit for bit, as the one-file-at-a-time path
+    /// (`afm::open`, the borrowed `screen_scan` that copies the heights, `finish_batch` per
+    /// batch); and of two unreadable files the first in input order is the error.
+    #[test]
+    fn parallel_reading_gives_the_sequential_batches() {
+        use crate::physics::synth;
+        let dir = tempfile::tempdir().unwrap();
+        let (rows, points, length) = (24, 128, 10.0);
+        let mut specs = Vec::new();
+        for f in 0..5u64 {
+            let mut z = synth::gaussian_profiles(0.05, 0.8, rows, points, length, 40 + f);
+            synth::add_drift(&mut z, 0.1, 50 + f);
+            synth::add_tilt(&mut z, 0.003, length / points as f64);
+            // Heights in nm (so the conversion to um scales them); file 1 has a masked point,
+            // file 3 a row clipped at the scan's maximum.
+            let mut data: Vec<f64> = z.concat().iter().map(|v| v * 1000.0).collect();
+            if f == 1 {
+                data[5 * points + 7] = f64::NAN;
+            }
+            if f == 3 {
+                let top = data.iter().cloned().fold(f64::NEG_INFINITY, f64::max) + 1.0;
+                data[9 * points..9 * points + 4].fill(top);
+            }
+            let ch = afm::Channel {
+                name: "Height".into(),
+                unit: "nm".into(),
+                nx: points,
+                ny: rows,
+                size_x: length,
+                size_y: 2.0,
+                xy_unit: "um".into(),
+                data,
+            };
+            let path = dir.path().join(format!("s{f}.gsf"));
+            afm::gsf::save(&path, &ch).unwrap();
+            // Files 0–2 at azimuth 0 (one batch), 3–4 in a batch of their own at 90°.
+            let az = if f < 3 { "@0" } else { "@90:other" };
+            specs.push(format!("{}{az}", path.display()));
+        }
+        let files = inputs(&specs);
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        let (sets, reports) = pool
+            .install(|| load(&files, None, &TermProgress::new()))
+            .unwrap();
+        // The sequential reference.
+        let mut by_batch: BTreeMap<String, Vec<usize>> = BTreeMap::new();
+        let mut scans = Vec::new();
+        for (i, input) in files.iter().enumerate() {
+            let name = input.path.display().to_string();
+            let scan = afm::open(&input.path).unwrap();
+            let azimuth = afm::Azimuth::resolve(input.azimuth_deg, scan.scan_angle_deg);
+            let batch = input.batch_for(&azimuth);
+            let input = afm::batch::BatchInput {
+                label: name,
+                azimuth_rad: azimuth.deg.to_radians(),
+                channel: scan.height_channel(None).unwrap(),
+            };
+            scans.push(Some(afm::batch::screen_scan(&batch, &input).unwrap()));
+            by_batch.entry(batch).or_default().push(i);
+        }
+        assert_eq!(reports.len(), 2);
+        for ((batch, idx), report) in by_batch.into_iter().zip(&reports) {
+            let want = afm::batch::finish_batch(
+                &batch,
+                idx.iter().map(|&i| scans[i].take().unwrap()).collect(),
+            );
+            assert_eq!(report.batch, batch);
+            assert_eq!(report.stats, want.stats);
+            for (&i, set) in idx.iter().zip(&want.sets) {
+                assert_eq!(&sets[i], set);
+            }
+        }
+        assert_eq!(reports[0].stats.lines_total, 3 * rows);
+        assert_eq!(reports[0].stats.lines, 3 * rows - 1);
+        assert_eq!(reports[1].stats.lines, 2 * rows - 1);
+        // Errors: the first unreadable file in input order is named.
+        let bad = inputs(&[
+            specs[0].clone(),
+            dir.path().join("missing-a.gsf").display().to_string(),
+            dir.path().join("missing-b.gsf").display().to_string(),
+        ]);
+        let e = pool
+            .install(|| load(&bad, None, &TermProgress::new()))
+            .unwrap_err();
+        assert!(format!("{e:#}").contains("missing-a.gsf"), "{e:#}");
     }
 
     #[test]

@@ -191,6 +191,17 @@ impl ProfileSet {
     pub fn lines_mut(&mut self) -> impl ExactSizeIterator<Item = &mut [f64]> {
         self.heights.chunks_exact_mut(self.points)
     }
+    /// All lines in order, for per-line work on the current rayon pool (`collect` keeps the
+    /// order, so sums over the collected per-line values can run in line order).
+    pub fn par_lines(&self) -> rayon::slice::ChunksExact<'_, f64> {
+        use rayon::slice::ParallelSlice;
+        self.heights.par_chunks_exact(self.points)
+    }
+    /// Mutable [`ProfileSet::par_lines`] for preprocessing; the shape cannot change.
+    pub fn par_lines_mut(&mut self) -> rayon::slice::ChunksExactMut<'_, f64> {
+        use rayon::slice::ParallelSliceMut;
+        self.heights.par_chunks_exact_mut(self.points)
+    }
 }
 
 #[cfg(test)]
