@@ -48,6 +48,7 @@ pub fn load_config(args: &ServeArgs) -> anyhow::Result<Config> {
 
 pub fn run(args: ServeArgs) -> anyhow::Result<ExitCode> {
     let cfg = load_config(&args)?;
+    let kept = crate::service::compute::keep_freed_memory();
     let slice_us = cfg.workers.http_slice_us;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -57,6 +58,9 @@ pub fn run(args: ServeArgs) -> anyhow::Result<ExitCode> {
         .build()
         .context("cannot start the async runtime")?;
     runtime.block_on(async move {
+        if kept {
+            tracing::debug!("allocator: freed memory kept for reuse (service::compute::keep_freed_memory)");
+        }
         let data_dir = cfg.data_dir.clone();
         let simulated = cfg.motor.is_sim();
         let srv = server::start(cfg)

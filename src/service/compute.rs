@@ -166,6 +166,44 @@ pub fn request_slice(us: u64) {
     }
 }
 
+/// Makes glibc's allocator keep freed memory for reuse instead of handing it back to the
+/// kernel: no `mmap` for blocks under 1 GiB, no trimming of the heap top below 4 GiB, and
+/// the heap grown 256 MiB at a time. Called once at the start of `gonio serve`.
+///
+/// Why: a prediction allocates and frees buffers of megabytes (the stored heights, per-hz
+/// spectra, FFT scratch). By default glibc maps each of those afresh and unmaps it on free,
+/// so every prediction faults its pages in again (zeroed by the kernel) and every unmap
+/// takes the process's address-space lock and shoots down the other cores' TLBs; an HTTP
+/// thread that allocates or faults meanwhile waits. In `gonio bench load` (paced, 1000 req/s)
+/// that churn, not the scheduler, was most of the status requests' p99 under compute. The
+/// price is that the process's resident memory stays at the peak of its largest prediction
+/// until it exits. A deployment that sets glibc's own knobs (`MALLOC_MMAP_THRESHOLD_`,
+/// `MALLOC_TRIM_THRESHOLD_`, `MALLOC_TOP_PAD_` or `GLIBC_TUNABLES`) keeps them: then nothing
+/// is changed here. Returns whether the settings were applied.
+pub fn keep_freed_memory() -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        let own = [
+            "MALLOC_MMAP_THRESHOLD_",
+            "MALLOC_TRIM_THRESHOLD_",
+            "MALLOC_TOP_PAD_",
+            "GLIBC_TUNABLES",
+        ];
+        if own.iter().any(|k| std::env::var_os(k).is_some()) {
+            return false;
+        }
+        // SAFETY: mallopt only sets the allocator's parameters; called before other threads
+        // allocate concurrently (at start-up), though glibc locks it anyway.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30) == 1
+                && libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX) == 1
+                && libc::mallopt(libc::M_TOP_PAD, 256 << 20) == 1
+        }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    false
+}
+
 /// The calling thread's scheduler slice in microseconds as the kernel reports it
 /// (`sched_getattr`; Linux, `None` elsewhere or on error). For tests and the benchmark.
 pub fn thread_slice_us() -> Option<u64> {

@@ -59,6 +59,12 @@ pub struct LoadBench {
     /// The gonio binary to run as the daemon (default: this one).
     #[arg(long)]
     pub binary: Option<PathBuf>,
+    /// Scheduler slice for the bench's own client threads, us (0: the kernel's default). The
+    /// clients share the cores with the daemon's compute pool, so their own wake-ups are part
+    /// of every latency; the daemon's HTTP threads ask for `workers.http_slice_us`. Setting
+    /// both tells the client's share of a tail from the server's.
+    #[arg(long, default_value_t = 0, value_name = "US")]
+    pub client_slice_us: u64,
 }
 
 const KEY: &str = "bench-load-key-5f1e2d3c";
@@ -302,9 +308,11 @@ fn service_phases(
             label.join(" ")
         }
     );
+    let client_slice = b.client_slice_us;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(b.clients.max(1))
         .enable_all()
+        .on_thread_start(move || crate::service::compute::request_slice(client_slice))
         .build()?;
     rt.block_on(async {
         let mut conn = Conn::new(addr, KEY);
@@ -387,6 +395,12 @@ pub fn run(b: LoadBench) -> anyhow::Result<ExitCode> {
     {
         bail!("--rate: must be a positive number of requests per second, got {r}");
     }
+    if b.client_slice_us != 0 && !(100..=100_000).contains(&b.client_slice_us) {
+        bail!(
+            "--client-slice-us: {} us is outside the scheduler's 100..=100000 us (or 0 for its default)",
+            b.client_slice_us
+        );
+    }
     let theta_l = parse_sweep(&b.theta_l)?;
     let dir = std::env::temp_dir().join(format!("gonio-bench-load-{}", std::process::id()));
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -443,11 +457,15 @@ fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode
     println!("| quantity | idle | under compute | under compute, pool at normal priority |");
     println!("|---|---|---|---|");
     println!(
-        "| setup | {cores} cores, {} clients {}, {} s per phase | {} lines × {} points, {} angles | same |",
+        "| setup | {cores} cores, {} clients {}{}, {} s per phase | {} lines × {} points, {} angles | same |",
         b.clients,
         match b.rate {
             Some(r) => format!("paced at {r} req/s together"),
             None => "closed loop".to_string(),
+        },
+        match b.client_slice_us {
+            0 => String::new(),
+            us => format!(", client threads at a {us} us slice"),
         },
         b.seconds,
         b.lines,
