@@ -268,7 +268,8 @@ impl Config {
                 format!("{} is not a niceness in 0..=19", self.workers.compute_nice),
             );
         }
-        if self.workers.http_slice_us != 0 && !(100..=100_000).contains(&self.workers.http_slice_us)
+        if self.workers.http_slice_us != 0
+            && !crate::service::compute::SLICE_US_RANGE.contains(&self.workers.http_slice_us)
         {
             return bad(
                 "workers.http_slice_us",

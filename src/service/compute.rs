@@ -135,13 +135,17 @@ fn set_sched(policy: libc::c_int, nice: i32, slice_ns: u64) -> std::io::Result<(
     Ok(())
 }
 
+/// The time slices, us, the kernel accepts for a fair-class thread (0 means its default).
+pub const SLICE_US_RANGE: std::ops::RangeInclusive<u64> = 100..=100_000;
+
 /// Asks the scheduler for a time slice of `us` microseconds for the calling thread (0: leave
 /// it as it is). Called on every thread of the HTTP runtime; threads they create inherit it.
 ///
 /// Why: Linux's fair scheduler (EEVDF, 6.6 and later) lets a running task keep its core until
 /// its slice is used ("run to parity"), so a status request whose thread wakes while both
-/// cores compute waited up to a compute thread's slice — the ~10 ms p99 tail of paced clients
-/// in `gonio bench load`, even with the compute pool at a lower priority. Since 6.12 a task
+/// cores compute could wait up to a compute thread's slice (part of the paced clients' p99
+/// tail in `gonio bench load`; most of the rest was allocator churn, [`keep_freed_memory`]).
+/// Since 6.12 a task
 /// may ask for a shorter slice (`sched_runtime` under `SCHED_OTHER`), which gives it an earlier
 /// deadline and limits how long the running task is protected, so the HTTP thread preempts at
 /// wake-up. Older kernels ignore the field. Failing is logged, never an error. The thread's
@@ -167,8 +171,8 @@ pub fn request_slice(us: u64) {
 }
 
 /// Makes glibc's allocator keep freed memory for reuse instead of handing it back to the
-/// kernel: no `mmap` for blocks under 1 GiB, no trimming of the heap top below 4 GiB, and
-/// the heap grown 256 MiB at a time. Called once at the start of `gonio serve`.
+/// kernel: no `mmap` for blocks under 1 GiB, no trimming of the heap top below 2 GiB
+/// (`i32::MAX`, the largest value `mallopt` takes), and the heap grown 256 MiB at a time. Called once at the start of `gonio serve`.
 ///
 /// Why: a prediction allocates and frees buffers of megabytes (the stored heights, per-hz
 /// spectra, FFT scratch). By default glibc maps each of those afresh and unmaps it on free,

@@ -395,7 +395,9 @@ pub fn run(b: LoadBench) -> anyhow::Result<ExitCode> {
     {
         bail!("--rate: must be a positive number of requests per second, got {r}");
     }
-    if b.client_slice_us != 0 && !(100..=100_000).contains(&b.client_slice_us) {
+    if b.client_slice_us != 0
+        && !crate::service::compute::SLICE_US_RANGE.contains(&b.client_slice_us)
+    {
         bail!(
             "--client-slice-us: {} us is outside the scheduler's 100..=100000 us (or 0 for its default)",
             b.client_slice_us
