@@ -416,6 +416,82 @@ async fn sample_upload_sweep_predict_plot_and_calibrate_over_http() {
         .unwrap();
 }
 
+/// Every response says how long the server took (`Server-Timing: app;dur=<ms>`), which can
+/// be no longer than the client waited for it, and `/metrics` has the request-duration
+/// histogram: as many requests counted as responses, cumulative buckets, a sum no larger than
+/// the client's own waits.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn responses_carry_their_server_time_and_metrics_have_its_histogram() {
+    let dir = tempfile::tempdir().unwrap();
+    let (srv, api) = start(dir.path()).await;
+    let mut waited = 0.0;
+    for (i, path) in [
+        "/api/v1/jobs?limit=5",
+        "/api/v1/instrument",
+        "/api/v1/samples",
+        "/api/v1/nowhere",
+    ]
+    .iter()
+    .cycle()
+    .take(20)
+    .enumerate()
+    {
+        let t0 = std::time::Instant::now();
+        let r = api.get(path).await;
+        let status = r.status();
+        let header = r.headers()["server-timing"].to_str().unwrap().to_string();
+        let _ = r.bytes().await.unwrap();
+        let client_ms = t0.elapsed().as_secs_f64() * 1e3;
+        waited += client_ms;
+        let dur: f64 = header
+            .strip_prefix("app;dur=")
+            .unwrap_or_else(|| panic!("request {i} {path}: Server-Timing {header:?}"))
+            .parse()
+            .unwrap();
+        assert!(
+            (0.0..=client_ms).contains(&dur),
+            "{path} ({status}): server says {dur} ms, the client waited {client_ms} ms"
+        );
+    }
+    let text = api.get("/metrics").await.text().await.unwrap();
+    let value = |name: &str| -> f64 {
+        text.lines()
+            .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.parse().ok())
+            .unwrap_or_else(|| panic!("{name} not in /metrics:\n{text}"))
+    };
+    let responses: f64 = ["2xx", "3xx", "4xx", "5xx"]
+        .iter()
+        .map(|c| value(&format!("gonio_http_responses_total{{class=\"{c}\"}}")))
+        .sum();
+    let count = value("gonio_http_request_duration_seconds_count");
+    assert!(
+        count >= 20.0 && count == responses,
+        "count {count}, responses {responses}"
+    );
+    assert_eq!(
+        value("gonio_http_request_duration_seconds_bucket{le=\"+Inf\"}"),
+        count
+    );
+    let buckets: Vec<f64> = text
+        .lines()
+        .filter(|l| l.starts_with("gonio_http_request_duration_seconds_bucket"))
+        .map(|l| l.rsplit(' ').next().unwrap().parse().unwrap())
+        .collect();
+    assert_eq!(buckets.len(), 12, "11 bounds and +Inf");
+    assert!(
+        buckets.windows(2).all(|w| w[0] <= w[1]),
+        "cumulative: {buckets:?}"
+    );
+    let sum = value("gonio_http_request_duration_seconds_sum");
+    assert!(
+        sum > 0.0 && sum * 1e3 <= waited,
+        "sum {sum} s, the client waited {waited} ms"
+    );
+    timeout(Duration::from_secs(30), srv.shutdown())
+        .await
+        .expect("server stops");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn cors_answers_only_the_configured_origins() {
     let dir = tempfile::tempdir().unwrap();

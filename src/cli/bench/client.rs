@@ -16,6 +16,8 @@ pub struct Conn {
 pub struct Reply {
     pub status: u16,
     pub body: Vec<u8>,
+    /// The server's own handling time, ms, from its `Server-Timing: app;dur=…` header.
+    pub server_ms: Option<f64>,
 }
 
 impl Reply {
@@ -110,7 +112,7 @@ impl Conn {
             .nth(1)
             .and_then(|c| c.parse().ok())
             .with_context(|| format!("bad status line {line:?}"))?;
-        let (mut length, mut chunked, mut close) = (None, false, false);
+        let (mut length, mut chunked, mut close, mut server_ms) = (None, false, false, None);
         loop {
             line.clear();
             s.read_line(&mut line).await?;
@@ -124,6 +126,12 @@ impl Conn {
                     "content-length" => length = v.parse::<usize>().ok(),
                     "transfer-encoding" => chunked = v.eq_ignore_ascii_case("chunked"),
                     "connection" => close = v.eq_ignore_ascii_case("close"),
+                    "server-timing" => {
+                        server_ms = v
+                            .split(',')
+                            .find_map(|m| m.trim().strip_prefix("app;dur="))
+                            .and_then(|d| d.parse().ok())
+                    }
                     _ => {}
                 }
             }
@@ -154,7 +162,11 @@ impl Conn {
         if close {
             self.stream = None;
         }
-        Ok(Reply { status, body: out })
+        Ok(Reply {
+            status,
+            body: out,
+            server_ms,
+        })
     }
 }
 

@@ -153,7 +153,20 @@ struct Phase {
     by_path: [Vec<Duration>; 2],
     seconds: f64,
     errors: usize,
+    /// Each request's latency in three hops, sorted each: how late the client sent it (due →
+    /// written: the client task's own wake-up, or, paced, its previous request on the same
+    /// connection still out; 0 closed loop), the server's handling
+    /// (`Server-Timing`), and the rest of the round trip (loopback, the server's socket
+    /// wake-up before the router and its write after, the client's wake-up on the answer).
+    hops: [Vec<Duration>; 3],
 }
+
+/// The hops of [`Phase::hops`], as the table names them.
+const HOPS: [&str; 3] = [
+    "wait before sending (the client's wake-up, or its previous request still out)",
+    "server's handling (`Server-Timing`)",
+    "rest of the round trip (loopback, wake-ups)",
+];
 
 /// The two status endpoints the clients alternate.
 const PATHS: [&str; 2] = ["/api/v1/jobs?limit=20", "/api/v1/instrument"];
@@ -194,6 +207,7 @@ async fn hammer(
             let mut conn = Conn::new(addr, KEY);
             let (mut lat, mut errors) = (Vec::new(), 0usize);
             let mut by_path: [Vec<Duration>; 2] = [Vec::new(), Vec::new()];
+            let mut hops: [Vec<Duration>; 3] = [Vec::new(), Vec::new(), Vec::new()];
             // Paced: one request per tick of this client's share of the rate. A late tick
             // fires at once (burst) and its latency counts from when it was due, so a stall
             // is charged to every request it delayed (no coordinated omission).
@@ -211,16 +225,22 @@ async fn hammer(
                     Some(t) => t.tick().await.into_std(),
                     None => Instant::now(),
                 };
+                let sent = Instant::now();
                 match conn.get(path).await {
                     Ok(r) if r.status == 200 => {
                         let d = t0.elapsed();
                         lat.push(d);
                         by_path[which].push(d);
+                        let trip = sent.elapsed();
+                        let server = Duration::from_secs_f64(r.server_ms.unwrap_or(0.0) / 1e3);
+                        hops[0].push(sent.saturating_duration_since(t0));
+                        hops[1].push(server);
+                        hops[2].push(trip.saturating_sub(server));
                     }
                     _ => errors += 1,
                 }
             }
-            (lat, by_path, errors)
+            (lat, by_path, hops, errors)
         }));
     }
     let t0 = Instant::now();
@@ -231,18 +251,22 @@ async fn hammer(
         by_path: [Vec::new(), Vec::new()],
         seconds: 0.0,
         errors: 0,
+        hops: [Vec::new(), Vec::new(), Vec::new()],
     };
     for t in tasks {
-        let (lat, by_path, errors) = t.await?;
+        let (lat, by_path, hops, errors) = t.await?;
         phase.latencies.extend(lat);
         for (all, one) in phase.by_path.iter_mut().zip(by_path) {
+            all.extend(one);
+        }
+        for (all, one) in phase.hops.iter_mut().zip(hops) {
             all.extend(one);
         }
         phase.errors += errors;
     }
     phase.seconds = t0.elapsed().as_secs_f64();
     phase.latencies.sort();
-    for l in &mut phase.by_path {
+    for l in phase.by_path.iter_mut().chain(phase.hops.iter_mut()) {
         l.sort();
     }
     Ok(phase)
@@ -496,6 +520,15 @@ fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode
                 "{:.2} / {:.2} ms",
                 quantile(&p.by_path[k], 0.99),
                 quantile(&p.by_path[k], 1.0)
+            )
+        });
+    }
+    for (k, hop) in HOPS.iter().enumerate() {
+        row(&format!("p99 / max of the {hop}"), &|p| {
+            format!(
+                "{:.2} / {:.2} ms",
+                quantile(&p.hops[k], 0.99),
+                quantile(&p.hops[k], 1.0)
             )
         });
     }
