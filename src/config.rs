@@ -89,6 +89,9 @@ pub struct WorkersConfig {
     pub compute: usize,
     pub compute_threads: usize,
     pub compute_nice: i32,
+    /// Scheduling class of the compute pool's threads (Linux): `SCHED_BATCH` at
+    /// `compute_nice`, or `SCHED_IDLE`; see `service::compute::ComputePolicy`.
+    pub compute_policy: crate::service::compute::ComputePolicy,
     /// Time slice the threads that answer HTTP ask of the scheduler, us (0: the kernel's
     /// default); see `service::compute::request_slice`.
     pub http_slice_us: u64,
@@ -486,6 +489,27 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("soft_limits_deg"), "{err}");
+    }
+
+    /// The compute pool's scheduling class: batch by default, "idle" from the environment,
+    /// anything else refused with the key and the variants it could have been.
+    #[test]
+    fn the_compute_policy_is_batch_by_default_and_idle_on_request() {
+        use crate::service::compute::ComputePolicy;
+        assert_eq!(
+            Config::default().workers.compute_policy,
+            ComputePolicy::Batch
+        );
+        let (cfg, _) =
+            Config::load(None, env(&[("GONIO_WORKERS__COMPUTE_POLICY", "idle")])).unwrap();
+        assert_eq!(cfg.workers.compute_policy, ComputePolicy::Idle);
+        let err = Config::load(None, env(&[("GONIO_WORKERS__COMPUTE_POLICY", "realtime")]))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("compute_policy") && err.contains("realtime") && err.contains("idle"),
+            "{err}"
+        );
     }
 
     /// Every `[database]` key has a default, so each can be set from the environment; the

@@ -43,10 +43,32 @@ impl std::fmt::Debug for ComputePool {
     }
 }
 
+/// The scheduling class of the compute pool's threads (Linux; `workers.compute_policy`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ComputePolicy {
+    /// `SCHED_BATCH` at the pool's niceness (none at niceness 0): CPU-bound, never preempting
+    /// others on wake-up, and at nice 10 weighted about 1/9 of a normal thread, so a
+    /// prediction still gets a share of a core that other work keeps busy.
+    #[default]
+    Batch,
+    /// `SCHED_IDLE`: the weakest fair-class weight, and any normal thread that wakes preempts
+    /// it at once (the kernel checks this before anything else at wake-up), so a status
+    /// request never waits for a compute thread to yield; the niceness is then irrelevant.
+    /// The price: while other normal work keeps a core busy, the prediction gets almost none
+    /// of it.
+    Idle,
+}
+
 impl ComputePool {
     /// A pool of `threads` threads (0: one per available core) at niceness `nice` (0: the
-    /// service's own priority; 1–19 lower). `threads` bounds the cores a prediction may use.
-    pub fn new(threads: usize, nice: i32) -> Result<ComputePool, rayon::ThreadPoolBuildError> {
+    /// service's own priority; 1–19 lower) and scheduling class `policy`. `threads` bounds
+    /// the cores a prediction may use.
+    pub fn new(
+        threads: usize,
+        nice: i32,
+        policy: ComputePolicy,
+    ) -> Result<ComputePool, rayon::ThreadPoolBuildError> {
         let threads = if threads == 0 {
             std::thread::available_parallelism().map_or(1, |n| n.get())
         } else {
@@ -55,7 +77,7 @@ impl ComputePool {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .thread_name(|i| format!("gonio-compute-{i}"))
-            .start_handler(move |_| lower_priority(nice))
+            .start_handler(move |_| lower_priority(nice, policy))
             .build()?;
         Ok(ComputePool {
             pool: Arc::new(pool),
@@ -73,27 +95,37 @@ impl ComputePool {
     }
 }
 
-/// Lowers the calling thread's scheduling priority: `nice` and `SCHED_BATCH`, with the
-/// kernel's default time slice (a thread inherits its creator's slice, and a pool created from
-/// an HTTP thread must not keep [`request_slice`]'s short one; `sched_setscheduler` would keep
-/// it, so this is one `sched_setattr`). Per thread on Linux. Failing is not an error (a
-/// container may forbid it); it is logged, and the pool still bounds the threads.
-fn lower_priority(nice: i32) {
-    if nice <= 0 {
+/// Lowers the calling thread's scheduling priority: `nice` and `SCHED_BATCH` (nothing at
+/// niceness 0), or `SCHED_IDLE`, with the kernel's default time slice (a thread inherits its
+/// creator's slice, and a pool created from an HTTP thread must not keep [`request_slice`]'s
+/// short one; `sched_setscheduler` would keep it, so this is one `sched_setattr`). Per thread
+/// on Linux. Failing is not an error (a container may forbid it); it is logged, and the pool
+/// still bounds the threads.
+fn lower_priority(nice: i32, policy: ComputePolicy) {
+    if nice <= 0 && policy == ComputePolicy::Batch {
         return;
     }
     #[cfg(target_os = "linux")]
     {
         // Never raise priority: an already nicer service keeps its own niceness.
         let target = thread_nice().map_or(nice, |cur| cur.max(nice)).min(19);
-        if let Err(e) = set_sched(libc::SCHED_BATCH, target, 0) {
-            tracing::warn!(error = %e, target, "compute thread: SCHED_BATCH and nice refused");
+        let result = match policy {
+            ComputePolicy::Batch => set_sched(libc::SCHED_BATCH, target, 0),
+            // The kernel resets the slice only when it sets a normal or batch policy (for
+            // SCHED_IDLE it keeps the inherited one; a test caught it), so reset it first.
+            ComputePolicy::Idle => set_sched(libc::SCHED_BATCH, target, 0)
+                .and_then(|()| set_sched(libc::SCHED_IDLE, target, 0)),
+        };
+        if let Err(e) = result {
+            tracing::warn!(error = %e, target, ?policy, "compute thread: lower priority refused");
         }
     }
+    #[cfg(not(target_os = "linux"))]
+    let _ = (nice, policy);
 }
 
-/// `sched_setattr(2)` on the calling thread: a fair-class `policy` (`SCHED_OTHER` or
-/// `SCHED_BATCH`), niceness `nice` and time slice `slice_ns` (0: the kernel's default;
+/// `sched_setattr(2)` on the calling thread: a fair-class `policy` (`SCHED_OTHER`,
+/// `SCHED_BATCH` or `SCHED_IDLE`), niceness `nice` and time slice `slice_ns` (0: the kernel's default;
 /// Linux 6.12+ honours it, older kernels ignore it).
 #[cfg(target_os = "linux")]
 fn set_sched(policy: libc::c_int, nice: i32, slice_ns: u64) -> std::io::Result<()> {
@@ -646,7 +678,7 @@ mod tests {
             assert_eq!(thread_slice_us(), Some(250));
             // Threads inherit the slice, but a compute pool's threads (SCHED_BATCH) go back
             // to the kernel's default: only the HTTP side asks to preempt.
-            let pool = ComputePool::new(1, 7).unwrap();
+            let pool = ComputePool::new(1, 7, ComputePolicy::Batch).unwrap();
             let inside = pool.install(thread_slice_us).unwrap();
             assert_eq!(inside, before, "compute thread slice");
         })
@@ -656,7 +688,7 @@ mod tests {
 
     #[test]
     fn the_pool_is_bounded_and_its_threads_run_at_lower_priority() {
-        let pool = ComputePool::new(2, 7).unwrap();
+        let pool = ComputePool::new(2, 7, ComputePolicy::Batch).unwrap();
         assert_eq!(pool.threads(), 2);
         // par_iter inside install runs on the pool's threads, not rayon's global pool.
         let names: std::collections::BTreeSet<String> = pool.install(|| {
@@ -686,5 +718,27 @@ mod tests {
             assert_eq!(policy, libc::SCHED_BATCH, "pool thread policy");
             assert_eq!(unsafe { libc::sched_getscheduler(0) }, libc::SCHED_OTHER);
         }
+    }
+
+    #[test]
+    #[cfg(target_os = "linux")]
+    fn an_idle_pool_runs_sched_idle_with_the_default_slice_and_leaves_the_caller_alone() {
+        std::thread::spawn(|| {
+            let before = thread_slice_us().unwrap();
+            // A short slice on the creating thread must not reach the pool.
+            request_slice(300);
+            let pool = ComputePool::new(1, 0, ComputePolicy::Idle).unwrap();
+            // SAFETY: sched_getscheduler on the calling thread.
+            let policy = pool.install(|| unsafe { libc::sched_getscheduler(0) });
+            assert_eq!(policy, libc::SCHED_IDLE, "pool thread policy");
+            assert_eq!(pool.install(thread_slice_us).unwrap(), before, "pool slice");
+            assert_eq!(unsafe { libc::sched_getscheduler(0) }, libc::SCHED_OTHER);
+            // And at niceness 0 a batch pool is left at the caller's class.
+            let plain = ComputePool::new(1, 0, ComputePolicy::Batch).unwrap();
+            let policy = plain.install(|| unsafe { libc::sched_getscheduler(0) });
+            assert_eq!(policy, libc::SCHED_OTHER, "batch pool at nice 0");
+        })
+        .join()
+        .unwrap();
     }
 }

@@ -61,10 +61,15 @@ pub async fn start(config: Config) -> Result<Running, StartError> {
     let instruments = rig::open(&config.rig_settings()).await?;
     let service = Service::new(config.clone(), store, instruments);
     service.recover().await?;
-    let pool = ComputePool::new(config.workers.compute_threads, config.workers.compute_nice)?;
+    let pool = ComputePool::new(
+        config.workers.compute_threads,
+        config.workers.compute_nice,
+        config.workers.compute_policy,
+    )?;
     tracing::info!(
         threads = pool.threads(),
         nice = config.workers.compute_nice,
+        policy = ?config.workers.compute_policy,
         "compute pool"
     );
     let (shutdown, shutdown_rx) = watch::channel(false);
@@ -107,7 +112,11 @@ pub async fn start_worker(config: Config) -> Result<Running, StartError> {
     let config = Arc::new(config);
     let store = Store::connect(&config.database_url, &config.data_dir, &config.database).await?;
     let service = Service::new(config.clone(), store, Instruments::absent());
-    let pool = ComputePool::new(config.workers.compute_threads, config.workers.compute_nice)?;
+    let pool = ComputePool::new(
+        config.workers.compute_threads,
+        config.workers.compute_nice,
+        config.workers.compute_policy,
+    )?;
     tracing::info!(
         threads = pool.threads(),
         slots = config.workers.compute,

@@ -7,13 +7,15 @@
 //! `GET /api/v1/instrument` from `--clients` client tasks (one keep-alive connection each) for
 //! `--seconds`, first idle, then while predictions run back to back. All of that twice: with
 //! the compute pool as configured, and with the same pool at normal priority
-//! (`workers.compute_nice = 0`, the scheduling predictions had before the priority change), so
+//! (`workers.compute_nice = 0`, `compute_policy = "batch"`: the scheduling predictions had
+//! before the priority change), so
 //! the prediction's slowdown is measured under the same HTTP load. Reports p50 / p99 / max
 //! latency and throughput and the predictions' own times (job started → finished), as a
 //! Markdown table for BENCHMARKS.md.
 //!
-//! The children inherit the environment, so `GONIO_WORKERS__COMPUTE_NICE=…` or
-//! `GONIO_WORKERS__COMPUTE_THREADS=…` change the configured pool without rebuilding.
+//! The children inherit the environment, so `GONIO_WORKERS__COMPUTE_NICE=…`,
+//! `GONIO_WORKERS__COMPUTE_POLICY=idle` or `GONIO_WORKERS__COMPUTE_THREADS=…` change the
+//! configured pool without rebuilding.
 
 use super::client::{Conn, multipart};
 use crate::afm::{self, Channel};
@@ -476,7 +478,10 @@ fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode
     // has the same one thread per core), under the same HTTP load, so the slowdown the target
     // bounds is the change's own and not the load's.
     let new = service_phases(b, &binary, &dir.join("data"), &gsf, theta_l, &[])?;
-    let nice0 = [("GONIO_WORKERS__COMPUTE_NICE", "0".to_string())];
+    let nice0 = [
+        ("GONIO_WORKERS__COMPUTE_NICE", "0".to_string()),
+        ("GONIO_WORKERS__COMPUTE_POLICY", "batch".to_string()),
+    ];
     let reference = service_phases(b, &binary, &dir.join("data-nice0"), &gsf, theta_l, &nice0)?;
 
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
