@@ -86,6 +86,18 @@ impl Drop for Daemon {
     }
 }
 
+/// A `/proc/<pid>/status` memory line in KiB (`VmRSS`: resident now; `VmHWM`: the peak).
+pub fn proc_status_kib(pid: u32, key: &str) -> anyhow::Result<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .with_context(|| format!("reading /proc/{pid}/status"))?;
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix(key)?.strip_prefix(':'))
+        .and_then(|v| v.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .with_context(|| format!("no {key} in /proc/{pid}/status"))
+}
+
 /// Starts `binary serve --sim` on a free loopback port with `data_dir`, the key `key` and the
 /// extra environment `env` (configuration overrides); returns once it prints its address
 /// (bounded: 120 s). The one way the benches start a daemon.
@@ -310,6 +322,10 @@ struct ServiceFigures {
     loaded: Phase,
     /// Job times of the predictions run during the loaded phase, s.
     times: Vec<f64>,
+    /// The daemon's resident memory after its first prediction, after the middle one and the
+    /// last one of the loaded phase, and its peak, KiB (a freed prediction's memory is kept for
+    /// reuse, `service::compute::keep_freed_memory`: this says whether it levels off).
+    rss_kib: (u64, u64, u64, u64),
 }
 
 /// Starts a daemon with `env`, uploads `gsf`, times one prediction with no load, then hammers
@@ -371,6 +387,7 @@ fn service_phases(
         }
         let service_idle_s = predict_once(&mut conn, sample, theta_l).await?;
         eprintln!("service prediction, no HTTP load: {service_idle_s:.3} s");
+        let rss_first = proc_status_kib(daemon.child.id(), "VmRSS")?;
 
         eprintln!("phase 1: {} clients, idle, {} s", b.clients, b.seconds);
         let idle = hammer(addr, b.clients, b.seconds, b.rate).await?;
@@ -380,28 +397,37 @@ fn service_phases(
             b.clients, b.seconds
         );
         let busy = Arc::new(AtomicBool::new(true));
+        let pid = daemon.child.id();
         let driver = {
             let busy = busy.clone();
             let theta_l = theta_l.to_vec();
             tokio::spawn(async move {
                 let mut conn = Conn::new(addr, KEY);
-                let mut times = Vec::new();
+                let (mut times, mut rss) = (Vec::new(), Vec::new());
                 while busy.load(Ordering::Relaxed) {
                     times.push(predict_once(&mut conn, sample, &theta_l).await?);
+                    rss.push(proc_status_kib(pid, "VmRSS")?);
                 }
-                anyhow::Ok(times)
+                anyhow::Ok((times, rss))
             })
         };
         // Let the first prediction start before measuring.
         tokio::time::sleep(Duration::from_millis(300)).await;
         let loaded = hammer(addr, b.clients, b.seconds, b.rate).await?;
         busy.store(false, Ordering::Relaxed);
-        let times = driver.await??;
+        let (times, rss) = driver.await??;
+        let rss_kib = (
+            rss_first,
+            rss.get(rss.len() / 2).copied().unwrap_or(rss_first),
+            rss.last().copied().unwrap_or(rss_first),
+            proc_status_kib(pid, "VmHWM")?,
+        );
         Ok(ServiceFigures {
             service_idle_s,
             idle,
             loaded,
             times,
+            rss_kib,
         })
     })
 }
@@ -548,6 +574,22 @@ fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode
         new.service_idle_s,
         new.times.len(),
         reference.times.len()
+    );
+    let mib = |f: &ServiceFigures| {
+        let (first, mid, end, peak) = f.rss_kib;
+        format!(
+            "{:.0} → {:.0} → {:.0} MiB over {} more, peak {:.0} MiB",
+            first as f64 / 1024.0,
+            mid as f64 / 1024.0,
+            end as f64 / 1024.0,
+            f.times.len(),
+            peak as f64 / 1024.0
+        )
+    };
+    println!(
+        "| daemon resident memory: after its first prediction → the middle → the last one under load | | {} | {} |",
+        mib(&new),
+        mib(&reference)
     );
     let slowdown = new_s / ref_s - 1.0;
     println!(
