@@ -35,6 +35,10 @@
 //!    MACF route's `c W² sinc² sinc²`).
 //! 6. *Reflectance*: Eq. 4.6 (`assemble::reflectance`, G = 1), per part.
 //!
+//! [`kirchhoff2d_leave_one_map_out`] also returns, for each map in turn, the curves steps 4–6
+//! give from the other maps' windows (mean field and `c` included), reusing step 3's
+//! transforms: the delete-one-map estimates of a jackknife over maps (`gonio bench validate`).
+//!
 //! What the estimate converges to is the expected periodogram of one `Wx × Wy` window, the
 //! quantity the MACF route reports for its window, smoothed over the disk (a relative bias of
 //! about `r²/(4 σ_u²)` at a lobe of width σ_u; r, the disk radius in rad/um, is reported).
@@ -239,6 +243,175 @@ pub fn kirchhoff2d(
     req: &PredictRequest,
     opt: &Kirchhoff2dOptions,
 ) -> Result<Kirchhoff2dPrediction, Kirchhoff2dError> {
+    estimate(maps, req, opt, false).map(|(p, _)| p)
+}
+
+/// [`kirchhoff2d`] and, for each map in turn, the curves the other maps alone give.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LeaveOneMapOut {
+    /// The estimate from every map, exactly as [`kirchhoff2d`] returns it.
+    pub full: Kirchhoff2dPrediction,
+    /// `without[i]`: the curves (one per azimuth, on `full.theta_l`) from every window of the
+    /// maps other than map `i`, mean field and coherent part included, as [`kirchhoff2d`]
+    /// would return them for those maps alone.
+    pub without: Vec<Vec<Kirchhoff2dCurve>>,
+}
+
+/// [`kirchhoff2d`] with the delete-one-map estimates a jackknife over maps needs: the maps are
+/// the independent realizations (windows of one map share its large-scale structure and its
+/// plane), so a standard error of anything computed from the curves is taken over maps. The
+/// per-window transforms are made once and only the window averages (mean field, coherent
+/// part, diffuse mean) are redone per left-out map, so this costs about what [`kirchhoff2d`]
+/// costs. At least two maps must hold complete windows.
+pub fn kirchhoff2d_leave_one_map_out(
+    maps: &[Heightfield],
+    req: &PredictRequest,
+    opt: &Kirchhoff2dOptions,
+) -> Result<LeaveOneMapOut, Kirchhoff2dError> {
+    let (full, without) = estimate(maps, req, opt, true)?;
+    Ok(LeaveOneMapOut { full, without })
+}
+
+/// The window averages of step 3–5 at one hz over the windows `keep` selects: per target the
+/// diffuse mean and its standard error (NaN with one window), and the coherent fraction `c`.
+struct HzEstimate {
+    diffuse: Vec<f64>,
+    diffuse_se: Vec<f64>,
+    c: f64,
+}
+
+fn hz_estimate(
+    per_window: &[WindowSums],
+    keep: &[bool],
+    targets: &[Target],
+    n_pts: f64,
+    scale: f64,
+) -> HzEstimate {
+    let used = || {
+        per_window
+            .iter()
+            .zip(keep)
+            .filter(|(_, k)| **k)
+            .map(|(w, _)| w)
+    };
+    let nw = used().count() as f64;
+    // Mean field and its scatter across windows.
+    let means: Vec<Complex64> = used().map(|w| w.f0 / n_pts).collect();
+    let m_bar = means.iter().sum::<Complex64>() / nw;
+    let c = if means.len() > 1 {
+        let s2 = means.iter().map(|m| (m - m_bar).norm_sqr()).sum::<f64>() / (nw - 1.0);
+        (m_bar.norm_sqr() - s2 / nw).max(0.0)
+    } else {
+        m_bar.norm_sqr()
+    };
+    let mut diffuse = Vec::with_capacity(targets.len());
+    let mut diffuse_se = Vec::with_capacity(targets.len());
+    for (ti, t) in targets.iter().enumerate() {
+        let cells = (t.cells.len() + usize::from(t.has_zero)) as f64;
+        let est: Vec<f64> = used()
+            .map(|w| {
+                let zero = if t.has_zero {
+                    (w.f0 - m_bar * n_pts).norm_sqr()
+                } else {
+                    0.0
+                };
+                (w.sums[ti] + zero) * scale / cells
+            })
+            .collect();
+        let mean = est.iter().sum::<f64>() / nw;
+        diffuse.push(mean);
+        diffuse_se.push(if est.len() > 1 {
+            let var = est.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / (nw - 1.0);
+            (var / nw).sqrt()
+        } else {
+            f64::NAN
+        });
+    }
+    HzEstimate {
+        diffuse,
+        diffuse_se,
+        c,
+    }
+}
+
+/// Per-slot (angle × azimuth) parts of one estimate.
+struct Parts {
+    diffuse: Vec<f64>,
+    diffuse_se: Vec<f64>,
+    coherent: Vec<f64>,
+}
+
+impl Parts {
+    fn new(slots: usize) -> Self {
+        Parts {
+            diffuse: vec![0.0; slots],
+            diffuse_se: vec![f64::NAN; slots],
+            coherent: vec![0.0; slots],
+        }
+    }
+
+    /// One hz's estimate written into its targets' slots.
+    fn put(
+        &mut self,
+        e: &HzEstimate,
+        targets: &[Target],
+        naz: usize,
+        nw: [usize; 2],
+        d: [f64; 2],
+        scale: f64,
+    ) {
+        for (ti, t) in targets.iter().enumerate() {
+            let slot = t.angle * naz + t.azimuth;
+            self.diffuse[slot] = e.diffuse[ti];
+            self.diffuse_se[slot] = e.diffuse_se[ti];
+            self.coherent[slot] =
+                e.c * dirichlet2(t.u[0], nw[0], d[0]) * dirichlet2(t.u[1], nw[1], d[1]) * scale;
+        }
+    }
+
+    /// Eq. 4.6 per part; `intensity_std` only when the estimate had more than one window.
+    fn curves(
+        &self,
+        kept: &[InPlane],
+        req: &PredictRequest,
+        with_std: bool,
+    ) -> Vec<Kirchhoff2dCurve> {
+        let naz = req.azimuths.len();
+        req.azimuths
+            .iter()
+            .enumerate()
+            .map(|(ai, &azimuth)| {
+                let mut curve = Kirchhoff2dCurve {
+                    azimuth,
+                    intensity: Vec::with_capacity(kept.len()),
+                    diffuse: Vec::with_capacity(kept.len()),
+                    coherent: Vec::with_capacity(kept.len()),
+                    intensity_std: with_std.then(|| Vec::with_capacity(kept.len())),
+                };
+                for (gi, g) in kept.iter().enumerate() {
+                    let slot = gi * naz + ai;
+                    let d = reflectance(g, req.index, self.diffuse[slot]);
+                    let c = reflectance(g, req.index, self.coherent[slot]);
+                    curve.diffuse.push(d);
+                    curve.coherent.push(c);
+                    curve.intensity.push(d + c);
+                    if let Some(std) = &mut curve.intensity_std {
+                        std.push(reflectance(g, req.index, self.diffuse_se[slot]));
+                    }
+                }
+                curve
+            })
+            .collect()
+    }
+}
+
+/// [`kirchhoff2d`]'s body; with `leave_out`, also the curves without each map in turn.
+fn estimate(
+    maps: &[Heightfield],
+    req: &PredictRequest,
+    opt: &Kirchhoff2dOptions,
+    leave_out: bool,
+) -> Result<(Kirchhoff2dPrediction, Vec<Vec<Kirchhoff2dCurve>>), Kirchhoff2dError> {
     let t_start = Instant::now();
     request::validate(req)?;
     let (nwx, nwy) = check_maps(maps, opt)?;
@@ -340,11 +513,32 @@ pub fn kirchhoff2d(
     let n_pts = (nwx * nwy) as f64;
     // P = |dx dy Σ|²/(Wx Wy) = |Σ|² dx dy / n.
     let scale = dx * dy / n_pts;
-    let nw = windows.len() as f64;
     let naz = req.azimuths.len();
-    let mut diffuse = vec![0.0; kept.len() * naz];
-    let mut diffuse_se = vec![f64::NAN; kept.len() * naz];
-    let mut coherent = vec![0.0; kept.len() * naz];
+    let mut parts = Parts::new(kept.len() * naz);
+    let all = vec![true; windows.len()];
+    // Per left-out map: which windows remain (maps without windows leave all of them).
+    let subsets: Vec<Vec<bool>> = if leave_out {
+        let with_windows = (0..maps.len())
+            .filter(|&mi| windows.iter().any(|w| w.map == mi))
+            .count();
+        if with_windows < 2 {
+            return Err(Kirchhoff2dError::BadOption {
+                field: "maps",
+                why: format!(
+                    "leaving one map out needs at least two maps with complete windows, got {with_windows}"
+                ),
+            });
+        }
+        (0..maps.len())
+            .map(|mi| windows.iter().map(|w| w.map != mi).collect())
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let mut parts_without: Vec<Parts> = subsets
+        .iter()
+        .map(|_| Parts::new(kept.len() * naz))
+        .collect();
     let mut hz_reports = Vec::with_capacity(hz_values.len());
     for &hz in &hz_values {
         let q = 2.0 * k * hz;
@@ -378,36 +572,12 @@ pub fn kirchhoff2d(
                 |(buf, tbuf), w| window_sums(&fields[w.map], w, q, &plans, &targets, buf, tbuf),
             )
             .collect();
-        // Mean field and its scatter across windows.
-        let means: Vec<Complex64> = per_window.iter().map(|w| w.f0 / n_pts).collect();
-        let m_bar = means.iter().sum::<Complex64>() / nw;
-        let c = if windows.len() > 1 {
-            let s2 = means.iter().map(|m| (m - m_bar).norm_sqr()).sum::<f64>() / (nw - 1.0);
-            (m_bar.norm_sqr() - s2 / nw).max(0.0)
-        } else {
-            m_bar.norm_sqr()
-        };
-        for (ti, t) in targets.iter().enumerate() {
-            let cells = (t.cells.len() + usize::from(t.has_zero)) as f64;
-            let est: Vec<f64> = per_window
-                .iter()
-                .map(|w| {
-                    let zero = if t.has_zero {
-                        (w.f0 - m_bar * n_pts).norm_sqr()
-                    } else {
-                        0.0
-                    };
-                    (w.sums[ti] + zero) * scale / cells
-                })
-                .collect();
-            let mean = est.iter().sum::<f64>() / nw;
-            let slot = t.angle * naz + t.azimuth;
-            diffuse[slot] = mean;
-            if windows.len() > 1 {
-                let var = est.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / (nw - 1.0);
-                diffuse_se[slot] = (var / nw).sqrt();
-            }
-            coherent[slot] = c * dirichlet2(t.u[0], nwx, dx) * dirichlet2(t.u[1], nwy, dy) * scale;
+        let (nw, d) = ([nwx, nwy], [dx, dy]);
+        let e = hz_estimate(&per_window, &all, &targets, n_pts, scale);
+        parts.put(&e, &targets, naz, nw, d, scale);
+        for (keep, p) in subsets.iter().zip(&mut parts_without) {
+            let e = hz_estimate(&per_window, keep, &targets, n_pts, scale);
+            p.put(&e, &targets, naz, nw, d, scale);
         }
         let (max_phase_step, fraction_above_half_pi) = phase_sampling(&fields, &windows, &plans, q);
         hz_reports.push(Kirchhoff2dHz {
@@ -417,7 +587,7 @@ pub fn kirchhoff2d(
                 .filter(|g| g.half.hz == hz)
                 .map(|g| g.theta_l.to_degrees())
                 .collect(),
-            coherent_fraction: c,
+            coherent_fraction: e.c,
             max_phase_step,
             fraction_above_half_pi,
         });
@@ -426,31 +596,11 @@ pub fn kirchhoff2d(
     phase_warnings(&hz_reports, &mut warnings);
 
     // 6. Eq. 4.6 per part.
-    let curves = req
-        .azimuths
+    let curves = parts.curves(&kept, req, windows.len() > 1);
+    let without = subsets
         .iter()
-        .enumerate()
-        .map(|(ai, &azimuth)| {
-            let mut curve = Kirchhoff2dCurve {
-                azimuth,
-                intensity: Vec::with_capacity(kept.len()),
-                diffuse: Vec::with_capacity(kept.len()),
-                coherent: Vec::with_capacity(kept.len()),
-                intensity_std: (windows.len() > 1).then(|| Vec::with_capacity(kept.len())),
-            };
-            for (gi, g) in kept.iter().enumerate() {
-                let slot = gi * naz + ai;
-                let d = reflectance(g, req.index, diffuse[slot]);
-                let c = reflectance(g, req.index, coherent[slot]);
-                curve.diffuse.push(d);
-                curve.coherent.push(c);
-                curve.intensity.push(d + c);
-                if let Some(std) = &mut curve.intensity_std {
-                    std.push(reflectance(g, req.index, diffuse_se[slot]));
-                }
-            }
-            curve
-        })
+        .zip(&parts_without)
+        .map(|(keep, p)| p.curves(&kept, req, keep.iter().filter(|k| **k).count() > 1))
         .collect();
     let report = Kirchhoff2dReport {
         method: "kirchhoff2d",
@@ -472,11 +622,14 @@ pub fn kirchhoff2d(
             total_s: t_start.elapsed().as_secs_f64(),
         },
     };
-    Ok(Kirchhoff2dPrediction {
-        theta_l: kept.iter().map(|g| g.theta_l).collect(),
-        curves,
-        report,
-    })
+    Ok((
+        Kirchhoff2dPrediction {
+            theta_l: kept.iter().map(|g| g.theta_l).collect(),
+            curves,
+            report,
+        },
+        without,
+    ))
 }
 
 impl Kirchhoff2dPrediction {
@@ -1230,5 +1383,73 @@ mod tests {
             (width_ratio - 1.0).abs() <= 0.05,
             "RMS width ratio {width_ratio}"
         );
+    }
+
+    #[test]
+    fn leaving_a_map_out_gives_what_the_other_maps_alone_give() {
+        // The jackknife's delete-one curves reuse the per-window transforms of the full run;
+        // the slow reference is a fresh `kirchhoff2d` on the other maps only (its own planes,
+        // windows, mean field and coherent part). One map has a missing point, so a masked
+        // window is in play; angles include exact specular (the zero cell and the coherent
+        // part) and two azimuths.
+        let spec = RandomSurface {
+            acf: Acf::Gaussian,
+            sigma: 0.05,
+            tx: 0.4,
+            ty: 0.6,
+            angle: 0.0,
+        };
+        let mut maps: Vec<Heightfield> = (0..3)
+            .map(|i| random_surface(&format!("m{i}"), &spec, 48, 48, 0.1, 0.1, 40 + i).unwrap())
+            .collect();
+        let mut z = maps[1].z().to_vec();
+        z[5 * 48 + 30] = f64::NAN;
+        maps[1] = Heightfield::new("m1", 48, 48, 0.1, 0.1, z).unwrap();
+        let req = request(&[-40.0, -24.6, -10.0], &[0.0, 90.0]);
+        let opt = Kirchhoff2dOptions {
+            window_um: Some(1.6),
+            ..Default::default()
+        };
+        let loo = kirchhoff2d_leave_one_map_out(&maps, &req, &opt).unwrap();
+        let plain = kirchhoff2d(&maps, &req, &opt).unwrap();
+        assert_eq!(
+            (&loo.full.theta_l, &loo.full.curves),
+            (&plain.theta_l, &plain.curves)
+        );
+        assert_eq!(loo.without.len(), 3);
+        let close = |a: &[f64], b: &[f64], what: &str| {
+            assert_eq!(a.len(), b.len());
+            for (x, y) in a.iter().zip(b) {
+                assert!(
+                    (x - y).abs() <= 1e-12 * y.abs().max(1e-300),
+                    "{what}: {x} vs {y}"
+                );
+            }
+        };
+        for i in 0..3 {
+            let others: Vec<Heightfield> = (0..3)
+                .filter(|&j| j != i)
+                .map(|j| maps[j].clone())
+                .collect();
+            let fresh = kirchhoff2d(&others, &req, &opt).unwrap();
+            assert_eq!(fresh.theta_l, loo.full.theta_l);
+            for (a, b) in loo.without[i].iter().zip(&fresh.curves) {
+                close(&a.intensity, &b.intensity, "intensity");
+                close(&a.diffuse, &b.diffuse, "diffuse");
+                close(&a.coherent, &b.coherent, "coherent");
+                close(
+                    a.intensity_std.as_ref().unwrap(),
+                    b.intensity_std.as_ref().unwrap(),
+                    "intensity_std",
+                );
+            }
+            // The left-out map changes the estimate (the test is not comparing a copy).
+            assert!(loo.without[i][0].intensity != loo.full.curves[0].intensity);
+        }
+        // One map cannot be left out.
+        assert!(matches!(
+            kirchhoff2d_leave_one_map_out(&maps[..1], &req, &opt),
+            Err(Kirchhoff2dError::BadOption { field: "maps", .. })
+        ));
     }
 }
