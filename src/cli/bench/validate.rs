@@ -10,15 +10,29 @@
 //! the scans are long, so both estimate the same expected periodogram of one window.
 //!
 //! Scores per case, route and azimuth: NRMSE against the truth's peak with G = 1 (both sides
-//! are absolute, um²), and after one least-squares scale per route common to all cases (what a
-//! calibration G would absorb; ideally 1); the truth's own noise (RMS of the 2D route's
-//! standard error over the truth's peak) says how much of the NRMSE is the truth's. Writes
-//! `DIR/validate.csv` and `DIR/summary.md`. Seeds are fixed; lengths in um, angles in degrees.
+//! are absolute, um²), and after one least-squares scale per route common to all cases run
+//! (what a calibration G would absorb; ideally 1); the truth's own noise (RMS of the 2D route's
+//! standard error over the truth's peak) says how much of the NRMSE is the truth's.
+//!
+//! **Paired statistics.** The scans are taken from the same maps the truth is computed on, so
+//! each map's realization (where its flakes lie, its low-frequency heights, its mean field) is
+//! in both curves and largely cancels in their difference; the truth's noise alone (or the two
+//! sides' noises added as if independent) overstates how far apart the routes can be by
+//! chance. The maps are the independent units, so the standard errors come from a delete-one-
+//! map jackknife of the *paired* comparison: both the route (its prediction from the other
+//! maps' scans) and the truth (from the other maps' windows,
+//! [`kirchhoff2d_leave_one_map_out`]) leave out the same map, and the NRMSE is recomputed from
+//! the two (see [`paired`]). The table gives the pooled NRMSE ± that standard error, the paired
+//! noise (the NRMSE a route equal to the truth in expectation would show), and whether the
+//! issue's 2 % target is met at one-sided 95 % (Student t on maps − 1 degrees of freedom).
+//! Writes `DIR/validate.csv`, `DIR/curves.csv` (per angle: both curves, their coherent parts
+//! and the paired standard error of the difference) and `DIR/summary.md`. Seeds are fixed;
+//! lengths in um, angles in degrees.
 
 use super::{INDEX, THETA_V_DEG, WAVELENGTH};
 use crate::afm::batch::remove_tilt;
 use crate::cli::predict::parse_sweep;
-use crate::physics::kirchhoff2d::{Kirchhoff2dOptions, kirchhoff2d};
+use crate::physics::kirchhoff2d::{Kirchhoff2dOptions, kirchhoff2d_leave_one_map_out};
 use crate::physics::synth::{Acf, AfmSimulator, FlakePaint, RandomSurface, random_surfaces};
 use crate::physics::{self, Heightfield, Method, PredictRequest, ProfileSet};
 use anyhow::Context;
@@ -39,7 +53,56 @@ pub struct ValidateBench {
     /// Light angles FROM:TO:STEP, degrees (each angle is one hz of the 2D route).
     #[arg(long, default_value = "-56:6:1", allow_hyphen_values = true)]
     pub theta_l: String,
+    /// Cases to run, comma-separated names as in the table (gauss-iso, gauss-aniso-2:1,
+    /// exponential, flakes-3deg, flakes-6deg); all by default.
+    #[arg(long)]
+    pub cases: Option<String>,
+    /// Maps per case (4, with --quick 2, by default); at least 2, as the ± column comes from
+    /// the spread over maps. Each map adds 16 windows to the 2D truth and 2 × 16 scans
+    /// (2 × 8 with --quick) to the 1D routes.
+    #[arg(long)]
+    pub maps: Option<usize>,
 }
+
+/// The cases `--cases` names, in the order given; an unknown or repeated name is an error
+/// naming the option.
+fn parse_cases(list: Option<&str>) -> anyhow::Result<Vec<&'static Case>> {
+    let Some(list) = list else {
+        return Ok(CASES.iter().collect());
+    };
+    let known = || CASES.iter().map(|c| c.name).collect::<Vec<_>>().join(", ");
+    let mut out: Vec<&'static Case> = Vec::new();
+    for name in list.split(',').map(str::trim) {
+        if name.is_empty() {
+            anyhow::bail!("--cases: empty case name in {list:?} (known: {})", known());
+        }
+        let Some(case) = CASES.iter().find(|c| c.name == name) else {
+            anyhow::bail!("--cases: unknown case {name:?} (known: {})", known());
+        };
+        if out.iter().any(|c| c.name == name) {
+            anyhow::bail!("--cases: {name:?} is named twice");
+        }
+        out.push(case);
+    }
+    Ok(out)
+}
+
+/// `--maps`, checked: the jackknife needs two maps at least, and a run should stay in memory.
+fn parse_maps(maps: Option<usize>, quick: bool) -> anyhow::Result<usize> {
+    match maps {
+        None => Ok(if quick { 2 } else { 4 }),
+        Some(n) if n < 2 => anyhow::bail!(
+            "--maps {n}: at least 2 maps are needed (the ± column is a jackknife over maps)"
+        ),
+        Some(n) if n > MAX_MAPS => anyhow::bail!(
+            "--maps {n}: at most {MAX_MAPS} (each 2048² map and its copy in the 2D route take 64 MiB)"
+        ),
+        Some(n) => Ok(n),
+    }
+}
+
+/// Most maps per case `--maps` accepts.
+const MAX_MAPS: usize = 64;
 
 /// What a case's maps are made of.
 #[derive(Clone, Copy, Debug)]
@@ -164,16 +227,17 @@ const BENCH_EFFECTS: ScanEffects = ScanEffects {
     tilt: true,
 };
 
-/// The simulated AFM batches of every map: one along x, one along y (each its own head tilt,
-/// removed again per batch, when `effects.tilt`).
+/// The simulated AFM batches of every map, per map: one along x, one along y (each its own
+/// head tilt, removed again per batch, when `effects.tilt`).
 fn scan_all(
     maps: &[Heightfield],
     s: &Sizes,
     seed: u64,
     effects: ScanEffects,
-) -> anyhow::Result<Vec<ProfileSet>> {
-    let mut sets = Vec::new();
+) -> anyhow::Result<Vec<Vec<ProfileSet>>> {
+    let mut per_map = Vec::with_capacity(maps.len());
     for (m, map) in maps.iter().enumerate() {
+        let mut sets = Vec::new();
         for (k, along_y) in [false, true].into_iter().enumerate() {
             let afm = AfmSimulator {
                 points: s.line_points,
@@ -211,26 +275,144 @@ fn scan_all(
             }
             sets.extend(scans);
         }
+        per_map.push(sets);
     }
-    Ok(sets)
+    Ok(per_map)
 }
+
+/// A route's curve and the truth's on the same angles, from all maps and with each map left
+/// out in turn (`got_without[i]`, `want_without[i]`: map `i` left out on both sides).
+pub struct PairedCurves {
+    pub got: Vec<f64>,
+    pub want: Vec<f64>,
+    pub got_without: Vec<Vec<f64>>,
+    pub want_without: Vec<Vec<f64>>,
+}
+
+/// A paired score: the NRMSE of `scale · got` against `want` over the truth's peak, with its
+/// delete-one-map jackknife.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Paired {
+    /// From all maps.
+    pub nrmse: f64,
+    /// Jackknife standard error of `nrmse`.
+    pub se: f64,
+    /// RMS over angles of the jackknife standard error of the difference `scale·got − want`,
+    /// over the truth's peak: the NRMSE that chance alone gives a route equal to the truth in
+    /// expectation.
+    pub noise: f64,
+    /// The same with the two sides' jackknife errors added as if independent (unpaired):
+    /// what the noise would be if the shared realization did not cancel.
+    pub unpaired_noise: f64,
+    /// `√max(MS_J, 0)`: the mean square (NRMSE²) with the jackknife's bias correction, which
+    /// takes out the noise's own contribution to it (exact for a mean square of means).
+    pub debiased: f64,
+    /// One-sided bounds on the true NRMSE at the confidence of `t`: `√max(MS_J ± t·se(MS), 0)`.
+    pub upper: f64,
+    pub lower: f64,
+}
+
+/// Delete-one jackknife: standard error `√((n−1)/n Σ (θ_i − θ̄)²)` and the bias-corrected
+/// estimate `n θ̂ − (n−1) θ̄` (Efron & Tibshirani, ch. 10–11).
+fn jackknife(full: f64, without: &[f64]) -> (f64, f64) {
+    let n = without.len() as f64;
+    let mean = without.iter().sum::<f64>() / n;
+    let ss = without.iter().map(|t| (t - mean).powi(2)).sum::<f64>();
+    (((n - 1.0) / n * ss).sqrt(), n * full - (n - 1.0) * mean)
+}
+
+/// The paired score of one curve pair (see the module docs). `scale_without[i]` is the scale
+/// refitted with map `i` left out (the common scale is a statistic of the maps too); `t` the
+/// one-sided quantile of the stated confidence.
+pub fn paired(c: &PairedCurves, scale: f64, scale_without: &[f64], t: f64) -> Paired {
+    let n = c.got_without.len();
+    assert!(n >= 2 && c.want_without.len() == n && scale_without.len() == n);
+    let nrmse = rms_over_peak(&c.got, &c.want, scale);
+    let without: Vec<f64> = (0..n)
+        .map(|i| rms_over_peak(&c.got_without[i], &c.want_without[i], scale_without[i]))
+        .collect();
+    let (se, _) = jackknife(nrmse, &without);
+    let ms_without: Vec<f64> = without.iter().map(|x| x * x).collect();
+    let (se_ms, ms_j) = jackknife(nrmse * nrmse, &ms_without);
+    // Per angle: the difference's jackknife error (paired) and each side's (unpaired).
+    let peak = c.want.iter().cloned().fold(0.0, f64::max);
+    let (mut paired_var, mut unpaired_var) = (0.0, 0.0);
+    for k in 0..c.want.len() {
+        let side = |v: &[Vec<f64>], s: &[f64]| -> Vec<f64> {
+            v.iter().zip(s).map(|(x, s)| s * x[k]).collect()
+        };
+        let g = side(&c.got_without, scale_without);
+        let w = side(&c.want_without, &vec![1.0; n]);
+        let d: Vec<f64> = g.iter().zip(&w).map(|(a, b)| a - b).collect();
+        let (se_d, _) = jackknife(scale * c.got[k] - c.want[k], &d);
+        let (se_g, _) = jackknife(scale * c.got[k], &g);
+        let (se_w, _) = jackknife(c.want[k], &w);
+        paired_var += se_d * se_d;
+        unpaired_var += se_g * se_g + se_w * se_w;
+    }
+    let na = c.want.len() as f64;
+    let root = |x: f64| x.max(0.0).sqrt();
+    Paired {
+        nrmse,
+        se,
+        noise: (paired_var / na).sqrt() / peak,
+        unpaired_noise: (unpaired_var / na).sqrt() / peak,
+        debiased: root(ms_j),
+        upper: root(ms_j + t * se_ms),
+        lower: root(ms_j - t * se_ms),
+    }
+}
+
+/// One-sided 95 % quantile of Student's t with `dof` degrees of freedom: the table for 1–30
+/// (Abramowitz & Stegun, Table 26.10), then the Cornish–Fisher expansion about z = 1.6449
+/// (A&S 26.7.5, error below 1e-4 past 30).
+pub fn t95(dof: usize) -> f64 {
+    const TABLE: [f64; 30] = [
+        6.3138, 2.9200, 2.3534, 2.1318, 2.0150, 1.9432, 1.8946, 1.8595, 1.8331, 1.8125, 1.7959,
+        1.7823, 1.7709, 1.7613, 1.7531, 1.7459, 1.7396, 1.7341, 1.7291, 1.7247, 1.7207, 1.7171,
+        1.7139, 1.7109, 1.7081, 1.7056, 1.7033, 1.7011, 1.6991, 1.6973,
+    ];
+    assert!(dof >= 1);
+    if dof <= 30 {
+        return TABLE[dof - 1];
+    }
+    let (z, v) = (1.644_853_626_951_472_2_f64, dof as f64);
+    let g1 = (z.powi(3) + z) / 4.0;
+    let g2 = (5.0 * z.powi(5) + 16.0 * z.powi(3) + 3.0 * z) / 96.0;
+    let g3 = (3.0 * z.powi(7) + 19.0 * z.powi(5) + 17.0 * z.powi(3) - 15.0 * z) / 384.0;
+    z + g1 / v + g2 / (v * v) + g3 / (v * v * v)
+}
+
+/// What the 2 % target says of a paired score: met when the upper bound is within it, not
+/// met when the lower bound is past it, otherwise not decidable at this area.
+pub fn verdict(p: &Paired, target: f64) -> &'static str {
+    if p.upper <= target {
+        "met"
+    } else if p.lower > target {
+        "not met"
+    } else {
+        "undecided"
+    }
+}
+
+/// The issue's target: NRMSE ≤ 2 % for the better route on flake surfaces.
+const TARGET: f64 = 0.02;
 
 /// One scored curve.
 pub struct Row {
     pub case: String,
     pub route: &'static str,
     pub azimuth_deg: f64,
-    /// NRMSE against the truth's peak with G = 1.
-    pub nrmse: f64,
-    /// NRMSE after the route's common scale.
-    pub nrmse_scaled: f64,
+    /// Paired score with G = 1.
+    pub g1: Paired,
+    /// Paired score after the route's common scale.
+    pub scaled: Paired,
     /// |error| at the truth's peak angle over the peak, G = 1.
     pub peak_error: f64,
-    /// RMS standard error of the truth over its peak.
+    /// RMS standard error of the truth over its peak (the 2D route's window spread).
     pub truth_noise: f64,
     pub wall_s: f64,
-    got: Vec<f64>,
-    want: Vec<f64>,
+    curves: PairedCurves,
 }
 
 fn rms_over_peak(got: &[f64], want: &[f64], scale: f64) -> f64 {
@@ -246,11 +428,11 @@ fn rms_over_peak(got: &[f64], want: &[f64], scale: f64) -> f64 {
 
 /// Relative-error weights: the least-squares scale `Σ g w / Σ g²` over curves each normalised
 /// by its truth's peak, so that bright cases do not decide it alone.
-fn common_scale(rows: &[&Row]) -> f64 {
+fn common_scale<'a>(curves: impl Iterator<Item = (&'a [f64], &'a [f64])>) -> f64 {
     let (mut num, mut den) = (0.0, 0.0);
-    for r in rows {
-        let peak = r.want.iter().cloned().fold(0.0, f64::max);
-        for (g, w) in r.got.iter().zip(&r.want) {
+    for (got, want) in curves {
+        let peak = want.iter().cloned().fold(0.0, f64::max);
+        for (g, w) in got.iter().zip(want) {
             num += g * w / (peak * peak);
             den += g * g / (peak * peak);
         }
@@ -258,12 +440,42 @@ fn common_scale(rows: &[&Row]) -> f64 {
     if den > 0.0 { num / den } else { 1.0 }
 }
 
+/// The route's and the truth's values on the angles both kept (both routes keep the angles
+/// the 2D route kept, or fewer), paired by angle: (route, truth, truth's std, θl in rad).
+fn on_shared_angles(
+    p_theta: &[f64],
+    got: &[f64],
+    t_theta: &[f64],
+    want: &[f64],
+    want_std: Option<&Vec<f64>>,
+) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
+    let (mut g, mut w, mut s, mut th) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for (i, tl) in p_theta.iter().enumerate() {
+        if let Some(j) = t_theta.iter().position(|t| (t - tl).abs() < 1e-12) {
+            g.push(got[i]);
+            w.push(want[j]);
+            s.push(want_std.map_or(0.0, |v| v[j]));
+            th.push(*tl);
+        }
+    }
+    (g, w, s, th)
+}
+
+/// Per-angle lines of `curves.csv` for one row.
+struct AngleLines {
+    theta_l: Vec<f64>,
+    got_coherent: Vec<f64>,
+    want_coherent: Vec<f64>,
+}
+
 pub fn run(b: ValidateBench) -> anyhow::Result<ExitCode> {
     let theta_l_deg = parse_sweep(&b.theta_l)?;
+    let cases = parse_cases(b.cases.as_deref())?;
+    let maps = parse_maps(b.maps, b.quick)?;
     // 0.078125 um spacing resolves 2k h_xy up to π/dx = 40 rad/um, past every swept angle.
     let s = if b.quick {
         Sizes {
-            maps: 2,
+            maps,
             n: 1024,
             d: 0.078125,
             line_points: 512,
@@ -271,13 +483,14 @@ pub fn run(b: ValidateBench) -> anyhow::Result<ExitCode> {
         }
     } else {
         Sizes {
-            maps: 4,
+            maps,
             n: 2048,
             d: 0.078125,
             line_points: 512,
             scans: 16,
         }
     };
+    let t = t95(s.maps - 1);
     let window = s.line_points as f64 * s.d;
     std::fs::create_dir_all(&b.out).with_context(|| format!("creating {}", b.out.display()))?;
     let azimuths = vec![0.0, std::f64::consts::FRAC_PI_2];
@@ -294,11 +507,12 @@ pub fn run(b: ValidateBench) -> anyhow::Result<ExitCode> {
     };
     let t_all = Instant::now();
     let mut rows: Vec<Row> = Vec::new();
+    let mut angle_lines: Vec<AngleLines> = Vec::new();
     let mut truth_s = Vec::new();
-    for case in CASES {
+    for case in &cases {
         let t0 = Instant::now();
         let maps = maps_of(case, &s).with_context(|| format!("{}: making the maps", case.name))?;
-        let sets = scan_all(&maps, &s, case.seed * 7, BENCH_EFFECTS)
+        let per_map = scan_all(&maps, &s, case.seed * 7, BENCH_EFFECTS)
             .with_context(|| format!("{}: scanning the maps", case.name))?;
         let made = t0.elapsed().as_secs_f64();
         let t0 = Instant::now();
@@ -306,18 +520,20 @@ pub fn run(b: ValidateBench) -> anyhow::Result<ExitCode> {
             window_um: Some(window),
             ..Default::default()
         };
-        let truth = kirchhoff2d(&maps, &request(Method::Macf), &opt)
+        let truth = kirchhoff2d_leave_one_map_out(&maps, &request(Method::Macf), &opt)
             .with_context(|| format!("{}: the 2D route", case.name))?;
         drop(maps);
         let t_truth = t0.elapsed().as_secs_f64();
-        truth_s.push((case.name, truth.report.windows, t_truth));
+        let windows = truth.full.report.windows;
+        truth_s.push((case.name, windows, t_truth));
         eprintln!(
-            "{:<16} maps and scans {made:.1} s; 2D truth {} windows of {window:.1} um in {t_truth:.1} s",
-            case.name, truth.report.windows
+            "{:<16} maps and scans {made:.1} s; 2D truth {windows} windows of {window:.1} um, and each map left out, in {t_truth:.1} s",
+            case.name
         );
+        let all: Vec<ProfileSet> = per_map.iter().flatten().cloned().collect();
         for (route, method) in [("macf", Method::Macf), ("microfacet", Method::Microfacet)] {
             let t0 = Instant::now();
-            let p = match physics::predict(&sets, &request(method)) {
+            let p = match physics::predict(&all, &request(method)) {
                 Ok(p) => p,
                 Err(e) => {
                     eprintln!("{} {route}: {e}", case.name);
@@ -325,69 +541,139 @@ pub fn run(b: ValidateBench) -> anyhow::Result<ExitCode> {
                 }
             };
             let wall = t0.elapsed().as_secs_f64();
+            // The same route on the scans of every map but one, each map in turn.
+            let t0 = Instant::now();
+            let mut without = Vec::with_capacity(s.maps);
+            for i in 0..s.maps {
+                let sets: Vec<ProfileSet> = per_map
+                    .iter()
+                    .enumerate()
+                    .filter(|(m, _)| *m != i)
+                    .flat_map(|(_, v)| v.iter().cloned())
+                    .collect();
+                without.push(physics::predict(&sets, &request(method)).with_context(|| {
+                    format!("{} {route}: the prediction without map {i}", case.name)
+                })?);
+            }
+            let wall_jack = t0.elapsed().as_secs_f64();
             for (ci, curve) in p.curves.iter().enumerate() {
-                // Both routes keep the angles the 2D route kept, or fewer: pair by angle.
-                let tc = &truth.curves[ci];
-                let (mut got, mut want, mut noise) = (Vec::new(), Vec::new(), Vec::new());
-                for (i, tl) in p.theta_l.iter().enumerate() {
-                    if let Some(j) = truth.theta_l.iter().position(|t| (t - tl).abs() < 1e-12) {
-                        got.push(curve.intensity[i]);
-                        want.push(tc.intensity[j]);
-                        noise.push(tc.intensity_std.as_ref().map_or(0.0, |s| s[j]));
-                    }
+                let tc = &truth.full.curves[ci];
+                let (got, want, noise, theta) = on_shared_angles(
+                    &p.theta_l,
+                    &curve.intensity,
+                    &truth.full.theta_l,
+                    &tc.intensity,
+                    tc.intensity_std.as_ref(),
+                );
+                let (mut got_without, mut want_without) = (Vec::new(), Vec::new());
+                for (i, (pw, tw)) in without.iter().zip(&truth.without).enumerate() {
+                    let (g, w, _, th) = on_shared_angles(
+                        &pw.theta_l,
+                        &pw.curves[ci].intensity,
+                        &truth.full.theta_l,
+                        &tw[ci].intensity,
+                        None,
+                    );
+                    anyhow::ensure!(
+                        th == theta,
+                        "{} {route}: without map {i} the route kept other angles than with it",
+                        case.name
+                    );
+                    got_without.push(g);
+                    want_without.push(w);
                 }
+                let pick = |v: &[f64], th: &[f64], of: &[f64]| -> Vec<f64> {
+                    th.iter()
+                        .map(|x| v[of.iter().position(|t| t == x).unwrap_or(0)])
+                        .collect()
+                };
+                angle_lines.push(AngleLines {
+                    got_coherent: pick(&curve.coherent, &theta, &p.theta_l),
+                    want_coherent: pick(&tc.coherent, &theta, &truth.full.theta_l),
+                    theta_l: theta,
+                });
                 let peak = want.iter().cloned().fold(0.0, f64::max);
                 let imax = (0..want.len())
                     .max_by(|&a, &b| want[a].total_cmp(&want[b]))
                     .unwrap_or(0);
+                let curves = PairedCurves {
+                    got,
+                    want,
+                    got_without,
+                    want_without,
+                };
+                let ones = vec![1.0; s.maps];
+                let g1 = paired(&curves, 1.0, &ones, t);
                 let row = Row {
                     case: case.name.into(),
                     route,
                     azimuth_deg: curve.azimuth.to_degrees(),
-                    nrmse: rms_over_peak(&got, &want, 1.0),
-                    nrmse_scaled: f64::NAN,
-                    peak_error: (got[imax] - want[imax]).abs() / peak,
+                    g1,
+                    scaled: g1,
+                    peak_error: (curves.got[imax] - curves.want[imax]).abs() / peak,
                     truth_noise: (noise.iter().map(|s| s * s).sum::<f64>() / noise.len() as f64)
                         .sqrt()
                         / peak,
                     wall_s: wall,
-                    got,
-                    want,
+                    curves,
                 };
                 eprintln!(
-                    "{:<16} {:<10} φ {:>4.0}° NRMSE {:.4} (truth noise {:.4}) peak {:.4} {:.2} s",
+                    "{:<16} {:<10} φ {:>4.0}° NRMSE {:.4} ± {:.4} (paired noise {:.4}, unpaired {:.4}, truth noise {:.4}) peak {:.4} {:.2} s + {:.1} s without each map",
                     row.case,
                     row.route,
                     row.azimuth_deg,
-                    row.nrmse,
+                    g1.nrmse,
+                    g1.se,
+                    g1.noise,
+                    g1.unpaired_noise,
                     row.truth_noise,
                     row.peak_error,
-                    row.wall_s
+                    row.wall_s,
+                    wall_jack
                 );
                 rows.push(row);
             }
         }
     }
+    // One scale per route over all cases run, refitted with each map left out (map i of every
+    // case: the cases' maps are independent, so this is still a delete-one jackknife).
     let mut scales = Vec::new();
     for route in ["macf", "microfacet"] {
-        let of: Vec<&Row> = rows.iter().filter(|r| r.route == route).collect();
-        let g = common_scale(&of);
-        scales.push((route, g));
+        let of = || rows.iter().filter(|r| r.route == route);
+        let g = common_scale(of().map(|r| (&r.curves.got[..], &r.curves.want[..])));
+        let g_without: Vec<f64> = (0..s.maps)
+            .map(|i| {
+                common_scale(
+                    of().map(|r| (&r.curves.got_without[i][..], &r.curves.want_without[i][..])),
+                )
+            })
+            .collect();
+        let (g_se, _) = jackknife(g, &g_without);
+        scales.push((route, g, g_se));
         for r in rows.iter_mut().filter(|r| r.route == route) {
-            r.nrmse_scaled = rms_over_peak(&r.got, &r.want, g);
+            r.scaled = paired(&r.curves, g, &g_without, t);
         }
     }
-    let mut csv =
-        String::from("case,route,azimuth_deg,nrmse,nrmse_scaled,peak_error,truth_noise,wall_s\n");
+    let mut csv = String::from(
+        "case,route,azimuth_deg,nrmse,nrmse_se,paired_noise,unpaired_noise,nrmse_debiased,nrmse_upper95,nrmse_lower95,target_2pct,nrmse_scaled,nrmse_scaled_se,peak_error,truth_noise,wall_s\n",
+    );
     for r in &rows {
         let _ = writeln!(
             csv,
-            "{},{},{},{:.6},{:.6},{:.6},{:.6},{:.3}",
+            "{},{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{},{:.6},{:.6},{:.6},{:.6},{:.3}",
             r.case,
             r.route,
             r.azimuth_deg,
-            r.nrmse,
-            r.nrmse_scaled,
+            r.g1.nrmse,
+            r.g1.se,
+            r.g1.noise,
+            r.g1.unpaired_noise,
+            r.g1.debiased,
+            r.g1.upper,
+            r.g1.lower,
+            verdict(&r.g1, TARGET),
+            r.scaled.nrmse,
+            r.scaled.se,
             r.peak_error,
             r.truth_noise,
             r.wall_s
@@ -395,23 +681,60 @@ pub fn run(b: ValidateBench) -> anyhow::Result<ExitCode> {
     }
     let csv_path = b.out.join("validate.csv");
     std::fs::write(&csv_path, csv).with_context(|| format!("writing {}", csv_path.display()))?;
+    let curves_path = b.out.join("curves.csv");
+    std::fs::write(&curves_path, curves_csv(&rows, &angle_lines))
+        .with_context(|| format!("writing {}", curves_path.display()))?;
     let md = summary_md(&rows, &scales, &truth_s, &s, window, &b);
     let md_path = b.out.join("summary.md");
     std::fs::write(&md_path, &md).with_context(|| format!("writing {}", md_path.display()))?;
     print!("{md}");
     eprintln!(
-        "{} curves in {:.1} s; wrote {} and {}",
+        "{} curves in {:.1} s; wrote {}, {} and {}",
         rows.len(),
         t_all.elapsed().as_secs_f64(),
         csv_path.display(),
+        curves_path.display(),
         md_path.display()
     );
     Ok(ExitCode::SUCCESS)
 }
 
+/// Per angle: both curves, their coherent parts, the truth's window spread and the paired
+/// jackknife error of the difference (G = 1), for finding where a route and the truth part.
+fn curves_csv(rows: &[Row], lines: &[AngleLines]) -> String {
+    let mut csv = String::from(
+        "case,route,azimuth_deg,theta_l_deg,route_intensity,route_coherent,truth_intensity,truth_coherent,diff,diff_se\n",
+    );
+    for (r, a) in rows.iter().zip(lines) {
+        let c = &r.curves;
+        let n = c.got_without.len();
+        for k in 0..c.want.len() {
+            let d: Vec<f64> = (0..n)
+                .map(|i| c.got_without[i][k] - c.want_without[i][k])
+                .collect();
+            let (se, _) = jackknife(c.got[k] - c.want[k], &d);
+            let _ = writeln!(
+                csv,
+                "{},{},{},{:.4},{:.6e},{:.6e},{:.6e},{:.6e},{:.6e},{:.6e}",
+                r.case,
+                r.route,
+                r.azimuth_deg,
+                a.theta_l[k].to_degrees(),
+                c.got[k],
+                a.got_coherent[k],
+                c.want[k],
+                a.want_coherent[k],
+                c.got[k] - c.want[k],
+                se
+            );
+        }
+    }
+    csv
+}
+
 fn summary_md(
     rows: &[Row],
-    scales: &[(&str, f64)],
+    scales: &[(&str, f64, f64)],
     truth: &[(&str, usize, f64)],
     s: &Sizes,
     window: f64,
@@ -432,27 +755,76 @@ fn summary_md(
         d = s.d,
         side = s.n as f64 * s.d,
     );
-    md.push_str("| case | route | φ | NRMSE (G = 1) | NRMSE (common scale) | peak error | truth noise | route s |\n|---|---|---|---|---|---|---|---|\n");
+    let _ = writeln!(
+        md,
+        "± is the delete-one-map jackknife of the paired comparison ({} maps); \"paired noise\" \
+         is the NRMSE chance alone gives a route equal to the truth in expectation (unpaired: \
+         the two sides' errors added as if independent); \"95 % upper\" bounds the true NRMSE \
+         (bias-corrected mean square + t·se, t = {:.3} on {} degrees of freedom); \"≤ 2 %\" is \
+         met when that bound is within 2 %, not met when the lower bound is past it.\n",
+        s.maps,
+        t95(s.maps - 1),
+        s.maps - 1
+    );
+    md.push_str("| case | route | φ | NRMSE (G = 1) | paired noise | unpaired noise | 95 % upper | ≤ 2 % | NRMSE (common scale) | peak error | truth noise | route s |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
         let _ = writeln!(
             md,
-            "| {} | {} | {:.0}° | {:.2} % | {:.2} % | {:.2} % | {:.2} % | {:.2} |",
+            "| {} | {} | {:.0}° | {:.2} ± {:.2} % | {:.2} % | {:.2} % | {:.2} % | {} | {:.2} ± {:.2} % | {:.2} % | {:.2} % | {:.2} |",
             r.case,
             r.route,
             r.azimuth_deg,
-            100.0 * r.nrmse,
-            100.0 * r.nrmse_scaled,
+            100.0 * r.g1.nrmse,
+            100.0 * r.g1.se,
+            100.0 * r.g1.noise,
+            100.0 * r.g1.unpaired_noise,
+            100.0 * r.g1.upper,
+            verdict(&r.g1, TARGET),
+            100.0 * r.scaled.nrmse,
+            100.0 * r.scaled.se,
             100.0 * r.peak_error,
             100.0 * r.truth_noise,
             r.wall_s
         );
     }
     md.push('\n');
-    for (route, g) in scales {
-        let _ = writeln!(md, "- common scale of the {route} route: {g:.4}");
+    for (route, g, se) in scales {
+        let _ = writeln!(
+            md,
+            "- common scale of the {route} route over the cases run: {g:.4} ± {se:.4}"
+        );
     }
     for (case, windows, t) in truth {
-        let _ = writeln!(md, "- 2D truth of {case}: {windows} windows, {t:.1} s");
+        let _ = writeln!(
+            md,
+            "- 2D truth of {case}: {windows} windows, and each map left out, {t:.1} s"
+        );
+    }
+    // The target per flake case and azimuth: the better route's verdict.
+    let mut flake_cases: Vec<&str> = Vec::new();
+    for r in rows.iter().filter(|r| r.case.starts_with("flakes")) {
+        if !flake_cases.contains(&r.case.as_str()) {
+            flake_cases.push(&r.case);
+        }
+    }
+    for case in flake_cases {
+        for az in [0.0, 90.0] {
+            let best = rows
+                .iter()
+                .filter(|r| r.case == case && (r.azimuth_deg - az).abs() < 1e-6)
+                .min_by(|a, b| a.g1.nrmse.total_cmp(&b.g1.nrmse));
+            if let Some(r) = best {
+                let _ = writeln!(
+                    md,
+                    "- 2 % target, {case} at φ = {az:.0}°: better route {}, {:.2} ± {:.2} %, upper bound {:.2} %: {}",
+                    r.route,
+                    100.0 * r.g1.nrmse,
+                    100.0 * r.g1.se,
+                    100.0 * r.g1.upper,
+                    verdict(&r.g1, TARGET)
+                );
+            }
+        }
     }
     md
 }
@@ -460,6 +832,187 @@ fn summary_md(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Monte Carlo of the paired score where everything is known: `n` maps, per map a curve
+    /// `truth_i = f + S_i + ε_i` and `route_i = f + b + S_i + e_i` over K angles, with `S_i` a
+    /// large realization part shared by both sides (as the scans and the windows of one map
+    /// share it) and `e`, `ε` each side's own noise; pooled curves are means over maps, the
+    /// delete-one curves means over the others. The peak `f = 1` at one angle carries no noise
+    /// (the other angles stay below 0.7), so the normalisation is exact. Known: the pooled
+    /// difference has variance `(σ_e² + σ_ε²)/n` per angle whatever `S` is, true MS =
+    /// mean b², and the raw MS is high by the mean of that variance.
+    fn monte_carlo(b_rms: f64, reps: usize, seed: u64) -> (Vec<Paired>, f64, f64, f64) {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, StandardNormal};
+        let (n, k, k0) = (8usize, 25usize, 12usize);
+        let f: Vec<f64> = (0..k)
+            .map(|j| {
+                if j == k0 {
+                    1.0
+                } else {
+                    0.7 / (1.0 + ((j as f64 - k0 as f64) / 4.0).powi(2))
+                }
+            })
+            .collect();
+        // A bias shape with RMS b_rms over the angles, zero at the peak.
+        let shape: Vec<f64> = (0..k)
+            .map(|j| if j == k0 { 0.0 } else { (j as f64 * 0.7).sin() })
+            .collect();
+        let shape_rms = (shape.iter().map(|x| x * x).sum::<f64>() / k as f64).sqrt();
+        let bias: Vec<f64> = shape.iter().map(|x| b_rms * x / shape_rms).collect();
+        let (sig_s, sig_e, sig_t) = (0.10, 0.03, 0.03);
+        let mask = |j: usize| if j == k0 { 0.0 } else { 1.0 };
+        let var_d = (sig_e * sig_e + sig_t * sig_t) / n as f64 * (k - 1) as f64 / k as f64;
+        let var_u = (sig_e * sig_e + sig_t * sig_t + 2.0 * sig_s * sig_s) / n as f64
+            * (k - 1) as f64
+            / k as f64;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut g = || -> f64 { StandardNormal.sample(&mut rng) };
+        let t = t95(n - 1);
+        let mut out = Vec::with_capacity(reps);
+        for _ in 0..reps {
+            let mut route = vec![vec![0.0; k]; n];
+            let mut truth = vec![vec![0.0; k]; n];
+            for i in 0..n {
+                for j in 0..k {
+                    let shared = sig_s * g() * mask(j);
+                    truth[i][j] = f[j] + shared + sig_t * g() * mask(j);
+                    route[i][j] = f[j] + bias[j] + shared + sig_e * g() * mask(j);
+                }
+            }
+            let mean_of = |v: &[Vec<f64>], skip: Option<usize>| -> Vec<f64> {
+                let used: Vec<&Vec<f64>> =
+                    (0..n).filter(|&i| Some(i) != skip).map(|i| &v[i]).collect();
+                (0..k)
+                    .map(|j| used.iter().map(|c| c[j]).sum::<f64>() / used.len() as f64)
+                    .collect()
+            };
+            let c = PairedCurves {
+                got: mean_of(&route, None),
+                want: mean_of(&truth, None),
+                got_without: (0..n).map(|i| mean_of(&route, Some(i))).collect(),
+                want_without: (0..n).map(|i| mean_of(&truth, Some(i))).collect(),
+            };
+            out.push(paired(&c, 1.0, &vec![1.0; n], t));
+        }
+        (out, var_d, var_u, b_rms * b_rms)
+    }
+
+    #[test]
+    fn paired_jackknife_sees_only_the_unshared_noise_and_removes_its_bias() {
+        let reps = 4000;
+        let (ps, var_d, var_u, ms_true) = monte_carlo(0.03, reps, 12);
+        let mean = |f: &dyn Fn(&Paired) -> f64| ps.iter().map(f).sum::<f64>() / reps as f64;
+        // The paired noise estimates the pooled difference's own variance (not the shared
+        // part's: that is 22× larger here), the unpaired one adds the shared part twice.
+        let noise2 = mean(&|p| p.noise * p.noise);
+        let unpaired2 = mean(&|p| p.unpaired_noise * p.unpaired_noise);
+        eprintln!(
+            "noise² {noise2:.3e} (known {var_d:.3e}), unpaired² {unpaired2:.3e} (known {var_u:.3e})"
+        );
+        assert!((noise2 / var_d - 1.0).abs() < 0.04, "{noise2} vs {var_d}");
+        assert!(
+            (unpaired2 / var_u - 1.0).abs() < 0.04,
+            "{unpaired2} vs {var_u}"
+        );
+        // The raw mean square is high by that variance; the jackknife's correction removes it.
+        let ms_raw = mean(&|p| p.nrmse * p.nrmse);
+        let ms_j = mean(&|p| p.debiased * p.debiased);
+        eprintln!("MS raw {ms_raw:.3e}, debiased {ms_j:.3e}, true {ms_true:.3e}");
+        assert!((ms_raw / (ms_true + var_d) - 1.0).abs() < 0.03, "{ms_raw}");
+        assert!(ms_raw / ms_true > 1.2);
+        assert!((ms_j / ms_true - 1.0).abs() < 0.04, "{ms_j} vs {ms_true}");
+        // The jackknife standard error of the NRMSE against its actual spread over the
+        // replicates (the slow reference).
+        let m = mean(&|p| p.nrmse);
+        let var = ps.iter().map(|p| (p.nrmse - m).powi(2)).sum::<f64>() / (reps - 1) as f64;
+        let se2 = mean(&|p| p.se * p.se);
+        eprintln!("NRMSE {m:.4}: spread² {var:.3e}, mean jackknife se² {se2:.3e}");
+        assert!((se2 / var - 1.0).abs() < 0.2, "{se2} vs {var}");
+    }
+
+    #[test]
+    fn the_2pct_verdict_holds_its_confidence() {
+        // True NRMSE exactly at the target: "met" must be rare (nominal 5 %, one-sided);
+        // at half the target it should be the usual outcome, and "not met" at twice it.
+        let count = |b: f64, what: &str| {
+            let (ps, ..) = monte_carlo(b, 2000, 34);
+            ps.iter().filter(|p| verdict(p, TARGET) == what).count() as f64 / ps.len() as f64
+        };
+        let at = count(0.02, "met");
+        let half = count(0.01, "met");
+        let twice = count(0.04, "not met");
+        let wrong = count(0.01, "not met");
+        eprintln!(
+            "P(met | 2 %) {at:.3}, P(met | 1 %) {half:.3}, P(not met | 4 %) {twice:.3}, P(not met | 1 %) {wrong:.3}"
+        );
+        assert!(at <= 0.07, "{at}");
+        assert!(half >= 0.5, "{half}");
+        assert!(twice >= 0.5, "{twice}");
+        assert!(wrong <= 0.01, "{wrong}");
+    }
+
+    #[test]
+    fn t95_matches_the_integrated_t_density() {
+        // ∫₀^t f_ν = 0.45 by Simpson's rule on the density with its constant from
+        // Γ((ν+1)/2)/Γ(ν/2) (r₁ = 1/√π, r₂ = √π/2, r_{ν+2} = r_ν (ν+1)/ν).
+        // r[ν % 2] holds r_ν for the current parity.
+        let mut r = [
+            std::f64::consts::PI.sqrt() / 2.0,
+            1.0 / std::f64::consts::PI.sqrt(),
+        ];
+        for nu in 1..=120usize {
+            if nu > 2 {
+                let prev = r[nu % 2];
+                r[nu % 2] = prev * (nu - 1) as f64 / (nu - 2) as f64;
+            }
+            let v = nu as f64;
+            let c = r[nu % 2] / (v * std::f64::consts::PI).sqrt();
+            let dens = |x: f64| c * (1.0 + x * x / v).powf(-(v + 1.0) / 2.0);
+            let t = t95(nu);
+            let m = 4000;
+            let h = t / m as f64;
+            let sum: f64 = (0..=m)
+                .map(|i| {
+                    let w = if i == 0 || i == m {
+                        1.0
+                    } else if i % 2 == 1 {
+                        4.0
+                    } else {
+                        2.0
+                    };
+                    w * dens(i as f64 * h)
+                })
+                .sum();
+            let p = sum * h / 3.0;
+            assert!((p - 0.45).abs() < 1e-4, "ν = {nu}: P(0 < T < {t}) = {p}");
+        }
+    }
+
+    #[test]
+    fn cases_and_maps_options_are_checked() {
+        let two = parse_cases(Some("flakes-3deg, flakes-6deg")).unwrap();
+        assert_eq!(
+            two.iter().map(|c| c.name).collect::<Vec<_>>(),
+            ["flakes-3deg", "flakes-6deg"]
+        );
+        assert_eq!(parse_cases(None).unwrap().len(), CASES.len());
+        for (bad, says) in [
+            ("flakes-9deg", "unknown case \"flakes-9deg\""),
+            ("gauss-iso,gauss-iso", "named twice"),
+            ("gauss-iso,", "empty case name"),
+        ] {
+            let e = parse_cases(Some(bad)).unwrap_err().to_string();
+            assert!(e.starts_with("--cases") && e.contains(says), "{e}");
+        }
+        assert_eq!(parse_maps(None, false).unwrap(), 4);
+        assert_eq!(parse_maps(None, true).unwrap(), 2);
+        assert_eq!(parse_maps(Some(16), false).unwrap(), 16);
+        for bad in [0, 1, MAX_MAPS + 1] {
+            let e = parse_maps(Some(bad), false).unwrap_err().to_string();
+            assert!(e.starts_with(&format!("--maps {bad}:")), "{e}");
+        }
+    }
 
     #[test]
     fn map_scanned_lines_keep_the_maps_coherent_level() {
@@ -510,7 +1063,11 @@ mod tests {
         };
         // The bench's scans with the simulator's effects off, then on.
         let c = |effects| {
-            let sets = scan_all(&maps, &s, 7 * 7101, effects).unwrap();
+            let sets: Vec<ProfileSet> = scan_all(&maps, &s, 7 * 7101, effects)
+                .unwrap()
+                .into_iter()
+                .flatten()
+                .collect();
             physics::predict(&sets, &req).unwrap().report.hz[0].coherent_fraction
         };
         let off = ScanEffects {
