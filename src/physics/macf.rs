@@ -3,9 +3,11 @@
 //! Flow: per azimuth group and `hz`, the raw autocorrelation sums of every set
 //! ([`super::mpsd::Mpsd1d::autocorrelation_sums`]) are pooled into the unbiased 1D MACF
 //! `r(d) = Σ A(d) / Σ N (L − d)` (= IFFT(p)/dx/Λ(d) for one set, so r(0) = 1 exactly) by
-//! [`pooled_macf`]; [`Plateau::estimate`] measures the tail, [`coherent_levels`] decides the
-//! coherent level `c = |E[m]|²` of every hz from the tails (pooled over directions, kept in a
-//! run from the lowest hz);
+//! [`pooled_macf`]; [`Plateau::estimate`] measures the tail, [`TailLevel::pooled`] pools the
+//! directions' tails into one level per hz with a block-jackknife standard error (the tail
+//! means with each block of lines left out, [`left_out_tail_means`]), and [`coherent_levels`]
+//! decides the coherent level `c = |E[m]|²` of every hz from those levels (kept in a run from
+//! the lowest hz);
 //! [`bandlimit`] finds the first lag where `|r − c|` increases (§8.4.2); [`DiffuseSlice`] keeps
 //! `r − c` up to there. [`Macf2d`] assembles the slices into the 2D diffuse MACF, revolving
 //! `Re r` when a single azimuth was measured (isotropic surface), otherwise by one of two
@@ -66,8 +68,10 @@ pub fn pooled_macf(parts: &[(&[Complex64], usize, usize, bool)]) -> Vec<Complex6
 /// correlation counted), so rough surfaces, whose tail is noise around 0, get c = 0, and if the
 /// tail is flat. Comparing with the scatter of single lags instead rejected real plateaus of
 /// c ≈ e^{−6} on a few hundred 40-um lines (the mean of ~200 lags is ~4× surer than one lag).
-/// That is the verdict on this one MACF alone; the routes pool the directions and test the hz
-/// of a request in order ([`coherent_levels`]), and use `c` as that decision set it.
+/// That is the verdict on this one MACF alone, with the standard error it can give by itself;
+/// the routes pool the directions with a block jackknife of the tail mean where the lines form
+/// enough blocks ([`TailLevel::pooled`]), test the hz of a request in order
+/// ([`coherent_levels`]), and use `c` as that decision set it.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Plateau {
     /// Accepted plateau (0 if not detected).
@@ -77,8 +81,12 @@ pub struct Plateau {
     pub tail_mean: f64,
     pub tail_std: f64,
     pub tail_drift: f64,
-    /// Standard error of `tail_mean`: `tail_std · √(τ / n)` over the n tail lags, τ their
-    /// integrated autocorrelation (lags) from the residuals about the line.
+    /// Standard error of `tail_mean` from this MACF alone: `tail_std · √(τ / n)` over the n
+    /// tail lags, τ their integrated autocorrelation (lags) from the residuals about the line.
+    /// Too small by ~1.7× on the ~20-effective-value tails of rough surfaces (τ from strongly
+    /// correlated lags is biased low, and the residuals about a fitted line understate the
+    /// scatter of the mean): the fallback of [`TailLevel::pooled`] when the lines form too few
+    /// blocks for the jackknife.
     pub tail_se: f64,
     /// Whether the tail is flat: its drift within 10 % of its mean or within its noise.
     pub flat: bool,
@@ -167,33 +175,143 @@ fn integrated_autocorrelation(n: usize, var: f64, x: impl Fn(usize) -> f64) -> f
     tau.clamp(1.0, n as f64)
 }
 
+/// One set's autocorrelation sums over a tail's lags, for [`left_out_tail_means`]: `total[i]`
+/// is the raw sum `A(from + i)` over all its lines ([`super::mpsd::block_sums`]), `blocks` the
+/// same sums of each block of its lines (contiguous line ranges, summing to `total`) with the
+/// block's line count; `lines` N and `points` L as in [`pooled_macf`]. Only the real parts
+/// count, the same for a set measured reversed (its sums enter conjugated).
+#[derive(Clone, Debug, PartialEq)]
+pub struct TailSums {
+    pub total: Vec<Complex64>,
+    pub lines: usize,
+    pub points: usize,
+    pub blocks: Vec<(Vec<Complex64>, usize)>,
+}
+
+/// The tail mean of one direction's pooled MACF (the sets sharing its lags, `sets`) with each
+/// block of lines left out in turn, in the order of the sets and their blocks: the mean of
+/// `Re r₍₋b₎(d)` over the lags `from..from + n` (n the length of the sums), where
+/// `r₍₋b₎(d) = (Σ A(d) − A_b(d)) / (Σ N (L − d) − n_b (L_b − d))` is the unbiased MACF of
+/// [`pooled_macf`] without block b's lines. The tail mean is linear in the sums, so each
+/// replicate costs one pass over the tail lags, no transform. Unitless, as `r`. A block holding
+/// every line of the direction leaves nothing to average and is skipped.
+pub fn left_out_tail_means(from: usize, sets: &[TailSums]) -> Vec<f64> {
+    let n = sets.iter().map(|s| s.total.len()).min().unwrap_or(0);
+    let den = |d: usize| -> f64 {
+        sets.iter()
+            .map(|s| (s.lines * s.points.saturating_sub(d)) as f64)
+            .sum()
+    };
+    let num: Vec<f64> = (0..n)
+        .map(|i| sets.iter().map(|s| s.total[i].re).sum())
+        .collect();
+    let dens: Vec<f64> = (0..n).map(|i| den(from + i)).collect();
+    let mut out = Vec::new();
+    for s in sets {
+        for (sums, lines) in &s.blocks {
+            let mut total = 0.0;
+            let mut usable = n > 0;
+            for i in 0..n {
+                let d = dens[i] - (lines * s.points.saturating_sub(from + i)) as f64;
+                if d <= 0.0 {
+                    usable = false;
+                    break;
+                }
+                total += (num[i] - sums[i].re) / d;
+            }
+            if usable {
+                out.push(total / n as f64);
+            }
+        }
+    }
+    out
+}
+
+/// One profile direction's share of an hz's tail level ([`TailLevel::pooled`]): its tail, its
+/// line count, and its tail mean with each block of its lines left out in turn
+/// ([`left_out_tail_means`]; empty when its lines were not split into blocks).
+#[derive(Clone, Debug, PartialEq)]
+pub struct DirectionTail {
+    pub plateau: Plateau,
+    pub lines: usize,
+    pub left_out: Vec<f64>,
+}
+
+/// Fewest blocks of lines, over the flat directions of an hz (at least 2 in each), for the
+/// jackknife standard error of [`TailLevel::pooled`]; with fewer the standard error is that of
+/// [`Plateau::tail_se`]. With B blocks the jackknife variance has ~B − 1 degrees of freedom:
+/// at 7 the standard error itself scatters by ~27 %, and the pipeline's default of 16 blocks
+/// (`accuracy.error_blocks`) gives 15.
+pub const MIN_JACKKNIFE_BLOCKS: usize = 8;
+
 /// One hz's tail level pooled over the profile directions: the line-weighted mean of the
-/// directions' flat tail means and its standard error (`√Σ w² se²` over `Σ w`, the
-/// directions' lines being independent). Unitless, as `r`.
+/// directions' flat tail means and its standard error, `√Σ w² se²` over `Σ w` (the directions'
+/// lines being independent). Unitless, as `r`.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TailLevel {
     pub mean: f64,
     pub se: f64,
+    /// Blocks of lines behind `se` (the jackknife), or 0 where too few blocks left it to the
+    /// tails' own standard errors ([`Plateau::tail_se`]).
+    pub blocks: usize,
+    /// The tails' own standard errors pooled the same way, whatever the blocks: smaller than
+    /// `se` on rough surfaces (~1.7×), a liberal bar for the error estimate's screen of
+    /// plateaus that may be there (`predict::error`).
+    pub se_tau: f64,
 }
 
 impl TailLevel {
-    /// From every direction's tail at one hz with its line count; `None` when no tail is flat
-    /// (a MACF still decaying across its tail says nothing about its plateau).
-    pub fn pooled(tails: &[(Plateau, usize)]) -> Option<TailLevel> {
-        let (mut sum, mut var, mut weight) = (0.0, 0.0, 0.0);
-        for (p, lines) in tails {
-            if p.flat {
-                let w = *lines as f64;
-                sum += w * p.tail_mean;
-                var += (w * p.tail_se).powi(2);
-                weight += w;
-            }
+    /// From every direction's tail at one hz; `None` when no tail is flat (a MACF still
+    /// decaying across its tail says nothing about its plateau).
+    ///
+    /// Each direction's standard error is the delete-one-block jackknife of its tail mean over
+    /// contiguous blocks of its lines, `se² = (B − 1)/B Σ_b (m₍₋b₎ − m̄)²` over its B
+    /// left-out tail means m₍₋b₎ (blocks of nearly equal size, as the pipeline lays them out):
+    /// calibrated by construction, since the lines, not the strongly correlated lags of one
+    /// tail, are the independent units, and correlation between neighbouring lines of one map
+    /// stays inside a block. The τ-based [`Plateau::tail_se`] it replaces measured ~1.7× too
+    /// small on rough surfaces (issue #12), which made the nominal 0.13 % test at 3 standard
+    /// errors a ~4 % one. When the flat directions hold fewer than [`MIN_JACKKNIFE_BLOCKS`]
+    /// blocks in all, or one of them fewer than 2, every direction's `tail_se` is used instead.
+    pub fn pooled(tails: &[DirectionTail]) -> Option<TailLevel> {
+        let flat: Vec<&DirectionTail> = tails.iter().filter(|t| t.plateau.flat).collect();
+        let weight: f64 = flat.iter().map(|t| t.lines as f64).sum();
+        if weight <= 0.0 {
+            return None;
         }
-        (weight > 0.0).then(|| TailLevel {
-            mean: sum / weight,
+        let mean = flat
+            .iter()
+            .map(|t| t.lines as f64 * t.plateau.tail_mean)
+            .sum::<f64>()
+            / weight;
+        let blocks: usize = flat.iter().map(|t| t.left_out.len()).sum();
+        let jackknife =
+            blocks >= MIN_JACKKNIFE_BLOCKS && flat.iter().all(|t| t.left_out.len() >= 2);
+        let var_tau: f64 = flat
+            .iter()
+            .map(|t| (t.lines as f64 * t.plateau.tail_se).powi(2))
+            .sum();
+        let var: f64 = if jackknife {
+            flat.iter()
+                .map(|t| (t.lines as f64).powi(2) * jackknife_variance(&t.left_out))
+                .sum()
+        } else {
+            var_tau
+        };
+        Some(TailLevel {
+            mean,
             se: var.sqrt() / weight,
+            blocks: if jackknife { blocks } else { 0 },
+            se_tau: var_tau.sqrt() / weight,
         })
     }
+}
+
+/// Delete-one-block jackknife variance `(B − 1)/B Σ_b (θ_b − θ̄)²` of the B replicates θ_b.
+fn jackknife_variance(replicates: &[f64]) -> f64 {
+    let b = replicates.len() as f64;
+    let mean = replicates.iter().sum::<f64>() / b;
+    (b - 1.0) / b * replicates.iter().map(|t| (t - mean).powi(2)).sum::<f64>()
 }
 
 /// The coherent fraction `c(hz) = |E[m]|²` of every hz, `m = e^{−2ik hz z}` (thesis Eq. 3.23;
@@ -1105,6 +1223,172 @@ mod tests {
             .map(|i| c((-(i as f64) / 10.0).exp() + noise(i) - 5e-4))
             .collect();
         assert_eq!(Plateau::estimate(&rough).c, 0.0);
+    }
+
+    /// A small deterministic generator in [−0.5, 0.5).
+    fn sequence(seed: u64) -> impl FnMut() -> f64 {
+        let mut state = seed;
+        move || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        }
+    }
+
+    #[test]
+    fn left_out_tail_means_match_the_macf_recomputed_without_each_block() {
+        // Two sets of one direction (different lengths, one reversed), in 3 and 2 blocks of
+        // arbitrary sums: each replicate against `pooled_macf` of the sums with that block
+        // subtracted and its lines removed (the slow, obviously correct way).
+        let mut rnd = sequence(3);
+        let mut make = |points: usize, lines: &[usize]| -> Vec<Vec<Complex64>> {
+            lines
+                .iter()
+                .map(|&n| {
+                    (0..points)
+                        .map(|d| {
+                            let scale = (n * (points - d)) as f64;
+                            Complex64::new(scale * (0.1 + rnd()), scale * rnd())
+                        })
+                        .collect()
+                })
+                .collect()
+        };
+        let (la, lb) = (64, 48);
+        let (na, nb) = ([3, 4, 3], [5, 5]);
+        let (a, b) = (make(la, &na), make(lb, &nb));
+        let sum = |blocks: &[Vec<Complex64>]| -> Vec<Complex64> {
+            (0..blocks[0].len())
+                .map(|d| blocks.iter().map(|x| x[d]).sum())
+                .collect()
+        };
+        let (ta, tb) = (sum(&a), sum(&b));
+        let (from, to) = (6, 24);
+        let tail = |v: &[Complex64]| v[from..to].to_vec();
+        let sets = [
+            TailSums {
+                total: tail(&ta),
+                lines: 10,
+                points: la,
+                blocks: a.iter().zip(na).map(|(x, n)| (tail(x), n)).collect(),
+            },
+            TailSums {
+                total: tail(&tb),
+                lines: 10,
+                points: lb,
+                blocks: b.iter().zip(nb).map(|(x, n)| (tail(x), n)).collect(),
+            },
+        ];
+        let got = left_out_tail_means(from, &sets);
+        assert_eq!(got.len(), 5);
+        let conj = |v: &[Complex64]| v.iter().map(|x| x.conj()).collect::<Vec<_>>();
+        let minus = |t: &[Complex64], x: &[Complex64]| {
+            t.iter().zip(x).map(|(t, x)| t - x).collect::<Vec<_>>()
+        };
+        let mut want = Vec::new();
+        for (i, x) in a.iter().enumerate() {
+            let rest = minus(&ta, x);
+            let r = pooled_macf(&[(&rest, 10 - na[i], la, false), (&conj(&tb), 10, lb, true)]);
+            want.push(r[from..to].iter().map(|v| v.re).sum::<f64>() / (to - from) as f64);
+        }
+        for (i, x) in b.iter().enumerate() {
+            let rest = conj(&minus(&tb, x));
+            let r = pooled_macf(&[(&ta, 10, la, false), (&rest, 10 - nb[i], lb, true)]);
+            want.push(r[from..to].iter().map(|v| v.re).sum::<f64>() / (to - from) as f64);
+        }
+        for (g, w) in got.iter().zip(&want) {
+            assert!((g - w).abs() < 1e-12, "{got:?} vs {want:?}");
+        }
+        // A block with every line of the direction leaves nothing: skipped.
+        let alone = [TailSums {
+            total: tail(&ta),
+            lines: 10,
+            points: la,
+            blocks: vec![(tail(&ta), 10)],
+        }];
+        assert!(left_out_tail_means(from, &alone).is_empty());
+    }
+
+    #[test]
+    fn the_pooled_level_jackknifes_block_means_and_falls_back_to_tau() {
+        // Blocks of equal size whose lines all have r(d) = x_b over the tail: the tail mean is
+        // linear, so the jackknife standard error must be exactly the textbook one of a mean of
+        // B values, s_x / √B (s_x their sample standard deviation).
+        let mut rnd = sequence(11);
+        let (points, n_b, from, to) = (200, 4, 25, 100);
+        let direction = |xs: &[f64]| -> DirectionTail {
+            let lines = n_b * xs.len();
+            let block = |x: f64| -> Vec<Complex64> {
+                (from..to)
+                    .map(|d| Complex64::new(x * (n_b * (points - d)) as f64, 0.0))
+                    .collect()
+            };
+            let blocks: Vec<(Vec<Complex64>, usize)> =
+                xs.iter().map(|&x| (block(x), n_b)).collect();
+            let total = (0..to - from)
+                .map(|i| blocks.iter().map(|b| b.0[i]).sum())
+                .collect();
+            let left_out = left_out_tail_means(
+                from,
+                &[TailSums {
+                    total,
+                    lines,
+                    points,
+                    blocks,
+                }],
+            );
+            let mean = xs.iter().sum::<f64>() / xs.len() as f64;
+            DirectionTail {
+                plateau: Plateau {
+                    c: 0.0,
+                    tail_mean: mean,
+                    tail_std: 0.01,
+                    tail_drift: 0.0,
+                    tail_se: 0.123,
+                    flat: true,
+                    tail: (from, to),
+                },
+                lines,
+                left_out,
+            }
+        };
+        let textbook = |xs: &[f64]| {
+            let b = xs.len() as f64;
+            let m = xs.iter().sum::<f64>() / b;
+            (xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (b - 1.0) / b).sqrt()
+        };
+        let xs: Vec<f64> = (0..16).map(|_| 0.01 * rnd()).collect();
+        let one = direction(&xs);
+        let level = TailLevel::pooled(std::slice::from_ref(&one)).unwrap();
+        assert_eq!((level.blocks, level.se_tau), (16, 0.123));
+        assert!((level.mean - one.plateau.tail_mean).abs() < 1e-15);
+        assert!((level.se / textbook(&xs) - 1.0).abs() < 1e-9, "{level:?}");
+        // Two directions (12 and 6 blocks): line-weighted mean, errors added in quadrature.
+        let ys: Vec<f64> = (0..6).map(|_| 0.02 * rnd()).collect();
+        let two = [direction(&xs[..12]), direction(&ys)];
+        let level = TailLevel::pooled(&two).unwrap();
+        let (w1, w2) = (48.0, 24.0);
+        let want =
+            ((w1 * textbook(&xs[..12])).powi(2) + (w2 * textbook(&ys)).powi(2)).sqrt() / (w1 + w2);
+        assert_eq!(level.blocks, 18);
+        assert!((level.se / want - 1.0).abs() < 1e-9, "{level:?} vs {want}");
+        // A direction that is not flat takes no part.
+        let mut bent = two.clone();
+        bent[1].plateau.flat = false;
+        let level = TailLevel::pooled(&bent).unwrap();
+        assert!((level.se / textbook(&xs[..12]) - 1.0).abs() < 1e-9);
+        // Fewer than MIN_JACKKNIFE_BLOCKS blocks in all, or a direction with one: τ's errors.
+        let few = direction(&xs[..7]);
+        let level = TailLevel::pooled(std::slice::from_ref(&few)).unwrap();
+        assert_eq!((level.blocks, level.se), (0, 0.123));
+        let mut single = two.clone();
+        single[1].left_out.truncate(1);
+        let level = TailLevel::pooled(&single).unwrap();
+        assert_eq!(level.blocks, 0);
+        assert!((level.se - (w1 * w1 + w2 * w2).sqrt() * 0.123 / (w1 + w2)).abs() < 1e-15);
+        bent[0].plateau.flat = false;
+        assert_eq!(TailLevel::pooled(&bent), None);
     }
 
     #[test]

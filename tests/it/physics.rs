@@ -3,7 +3,9 @@
 //! fixed seeds. Sizes follow the specification (1024 lines × 4096 points over 80 um) where the
 //! accuracy claim is about them; smaller elsewhere to keep CI fast.
 
-use gonio::physics::macf::{Plateau, TailLevel, coherent_levels, pooled_macf};
+use gonio::physics::macf::{
+    DirectionTail, Plateau, TailLevel, TailSums, coherent_levels, left_out_tail_means, pooled_macf,
+};
 use gonio::physics::mpsd::{self, Plans};
 use gonio::physics::synth::{self, Acf};
 use gonio::physics::truth;
@@ -1110,41 +1112,99 @@ fn distinct_hz(theta_l: &[f64]) -> Vec<f64> {
     hz
 }
 
+/// Contiguous blocks of lines the routes split the lines into for the jackknife (their default
+/// `accuracy.error_blocks`; a single set gets all of them).
+const BLOCKS: usize = 16;
+
 /// Every hz's tail of the pooled unbiased MACF of `set` (one profile direction), as the routes
-/// measure it (λ = 0.5 um): `Plateau::estimate` of r over lags 0..L.
-fn tails_at(set: &ProfileSet, hz: &[f64]) -> Vec<Plateau> {
+/// measure it (λ = 0.5 um): the autocorrelation sums of [`BLOCKS`] contiguous blocks of lines
+/// (`mpsd::block_sums`), `Plateau::estimate` of r over lags 0..L from their total, and the tail
+/// means with each block left out (`left_out_tail_means`), for `TailLevel::pooled`.
+fn tails_at(set: &ProfileSet, hz: &[f64]) -> Vec<DirectionTail> {
     let k = 2.0 * std::f64::consts::PI / 0.5;
+    let (n, points) = (set.len(), set.points());
+    let len = mpsd::fft_len_for(points);
     let mut plans = Plans::new();
-    hz.iter()
-        .map(|&h| {
-            let p = mpsd::mpsd_1d(set, k, h);
-            let ifft = plans.inverse(p.fft_len());
-            let sums = p.autocorrelation_sums(ifft.as_ref(), &mut Vec::new());
-            let r = pooled_macf(&[(&sums[..set.points()], set.len(), set.points(), false)]);
-            Plateau::estimate(&r)
+    let forward = mpsd::Forward::F64(plans.forward(len));
+    let inverse = plans.inverse(len);
+    let ranges: Vec<std::ops::Range<usize>> = (0..BLOCKS)
+        .map(|b| b * n / BLOCKS..(b + 1) * n / BLOCKS)
+        .collect();
+    hz.par_iter()
+        .map_init(mpsd::Workspace::default, |ws, &h| {
+            let blocks: Vec<Vec<Complex64>> = ranges
+                .iter()
+                .map(|r| {
+                    let a = 2.0 * k * h;
+                    mpsd::block_sums(set, r.clone(), a, &forward, inverse.as_ref(), points, ws).0
+                })
+                .collect();
+            let total: Vec<Complex64> = (0..points)
+                .map(|d| blocks.iter().map(|b| b[d]).sum())
+                .collect();
+            let plateau = Plateau::estimate(&pooled_macf(&[(&total, n, points, false)]));
+            let (from, to) = plateau.tail;
+            let sums = TailSums {
+                total: total[from..to].to_vec(),
+                lines: n,
+                points,
+                blocks: (blocks.iter().zip(&ranges))
+                    .map(|(b, r)| (b[from..to].to_vec(), r.len()))
+                    .collect(),
+            };
+            DirectionTail {
+                plateau,
+                lines: n,
+                left_out: left_out_tail_means(from, &[sums]),
+            }
         })
         .collect()
 }
 
-/// The guard against false plateaus (`macf::coherent_levels`): on 32 independent rough
-/// Gaussian realizations (σ = 0.339 um, T = 4 um, 128 lines × 2048 points over 40 um, the
-/// surfaces of `jackknife_matches_the_spread_over_realizations`; g = 36–77 over the 0.5°
-/// sweep, so the true c ≤ e^{−36}: any kept plateau is false) no plateau is kept. At 3
-/// standard errors one test passes by chance with probability 1.35e-3 when its standard
-/// error is right, and the run from the lowest hz makes the whole sweep one such test:
-/// 0.04 false plateaus expected over the 32 if that standard error were right. It is not
-/// quite: the tail means at the lowest hz over the realizations, in standard errors, scatter
-/// about 0 with a standard deviation of 1.7 (measured 2026-12-24; from 32 values known to
-/// ±13 %), i.e. the tail's standard error (Geyer's τ from ~20 effective values, residuals about
-/// a fitted line) is ~1.7× too small, and one test passes by chance with probability ~4 %, not
-/// 0.13 %: ~1.3 false plateaus expected over the 32 with the run, against one per hz stretch
-/// without it. At most one is allowed (0 measured), and the scatter must stay below 2 (a
-/// worse standard error would make the run's one test a coin toss) and about 0.
+/// Mean and sample standard deviation.
+fn mean_sd(v: &[f64]) -> (f64, f64) {
+    let n = v.len() as f64;
+    let mean = v.iter().sum::<f64>() / n;
+    let sd = (v.iter().map(|z| (z - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
+    (mean, sd)
+}
+
+/// The standard error of the tail level is calibrated, and the guard against false plateaus
+/// (`macf::coherent_levels`) holds at its nominal level: 32 independent rough Gaussian
+/// realizations (σ = 0.339 um, T = 4 um, 128 lines × 2048 points over 40 um, the surfaces of
+/// `jackknife_matches_the_spread_over_realizations`; g = 36–77 over the 0.5° sweep, so the true
+/// c ≤ e^{−36} ≈ 0: the tail mean's truth is 0 and any kept plateau is false).
+///
+/// Calibration: z = tail mean / standard error at the lowest hz, one per realization
+/// (independent). With a right standard error z has mean 0 and standard deviation 1 — exactly
+/// 1 for a normal z, √(15/13) = 1.074 for the Student t₁₅ that a jackknife variance with
+/// 16 − 1 degrees of freedom makes of it. The sample standard deviation s of 32 draws has
+/// 31 s²/σ² distributed as χ²₃₁, whose 0.5 % and 99.5 % quantiles (14.46, 55.0) put s within
+/// [0.683 σ, 1.332 σ] with 99 % probability: the band [0.68, 1.43] spans σ from 1 to 1.074.
+/// The τ-based standard error it replaces gave s = 1.71 on these seeds (measured 2026-12-24;
+/// below 1.43 with probability ~3 % if that were its true scatter). The mean must lie within
+/// 3 s/√32 of 0.
+///
+/// False plateaus: the run from the lowest hz makes the whole sweep one test at 3 standard
+/// errors, passed by chance with probability 0.13 % (normal) to 0.45 % (t₁₅): 0.04–0.14
+/// expected over the 32; at most 1 is allowed (2 or more has probability < 1 % at 0.14).
 #[test]
 fn rough_realizations_keep_no_coherent_plateau() {
     let (sigma, t, lines, points, length) = (0.339, 4.0, 128, 2048, 40.0);
     let hz = distinct_hz(&sweep());
-    let runs: Vec<(usize, f64, f64, usize)> = (0..32u64)
+    struct Run {
+        /// Kept hz with the jackknife standard error, and with τ's (the former one).
+        kept: usize,
+        kept_tau: usize,
+        /// z at the lowest hz, both ways.
+        z: f64,
+        z_tau: f64,
+        /// Largest z over the hz, and the hz 3 standard errors up on their own.
+        z_max: f64,
+        alone: usize,
+        blocks: usize,
+    }
+    let runs: Vec<Run> = (0..32u64)
         .into_par_iter()
         .map(|i| {
             let z = synth::profiles(Acf::Gaussian, sigma, t, lines, points, length, 8100 + i);
@@ -1152,37 +1212,72 @@ fn rough_realizations_keep_no_coherent_plateau() {
             let tails = tails_at(&set, &hz);
             let levels: Vec<Option<TailLevel>> = tails
                 .iter()
-                .map(|p| TailLevel::pooled(&[(*p, lines)]))
+                .map(|d| TailLevel::pooled(std::slice::from_ref(d)))
                 .collect();
-            let kept = coherent_levels(&hz, &levels)
+            let tau: Vec<Option<TailLevel>> = tails
                 .iter()
-                .filter(|&&c| c > 0.0)
-                .count();
-            let zs: Vec<f64> = tails.iter().map(|p| p.tail_mean / p.tail_se).collect();
-            let z_max = zs.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-            // What testing every hz on its own at 3 standard errors would have kept.
-            let alone = (tails.iter().zip(&zs))
-                .filter(|(p, z)| p.flat && **z > 3.0)
-                .count();
-            (kept, zs[0], z_max, alone)
+                .map(|d| {
+                    let alone = DirectionTail {
+                        left_out: Vec::new(),
+                        ..d.clone()
+                    };
+                    TailLevel::pooled(&[alone])
+                })
+                .collect();
+            let kept = |l: &[Option<TailLevel>]| {
+                coherent_levels(&hz, l).iter().filter(|&&c| c > 0.0).count()
+            };
+            // z of every tail, flat or not (a tail that is not flat takes no part in the
+            // decision, but its mean and standard error are still a draw to calibrate on).
+            let zs: Vec<f64> = tails
+                .iter()
+                .map(|d| {
+                    let flat = DirectionTail {
+                        plateau: Plateau {
+                            flat: true,
+                            ..d.plateau
+                        },
+                        ..d.clone()
+                    };
+                    let l = TailLevel::pooled(&[flat]).unwrap();
+                    assert_eq!(l.blocks, BLOCKS, "the standard error from the jackknife");
+                    d.plateau.tail_mean / l.se
+                })
+                .collect();
+            Run {
+                kept: kept(&levels),
+                kept_tau: kept(&tau),
+                z: zs[0],
+                z_tau: tails[0].plateau.tail_mean / tails[0].plateau.tail_se,
+                z_max: zs.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
+                alone: (tails.iter().zip(&zs))
+                    .filter(|(d, z)| d.plateau.flat && **z > 3.0)
+                    .count(),
+                blocks: levels.iter().flatten().map(|l| l.blocks).min().unwrap_or(0),
+            }
         })
         .collect();
-    let false_plateaus = runs.iter().filter(|r| r.0 > 0).count();
-    let alone = runs.iter().filter(|r| r.3 > 0).count();
-    let z0: Vec<f64> = runs.iter().map(|r| r.1).collect();
-    let n = z0.len() as f64;
-    let mean = z0.iter().sum::<f64>() / n;
-    let sd = (z0.iter().map(|z| (z - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
+    let count = |f: &dyn Fn(&Run) -> bool| runs.iter().filter(|r| f(r)).count();
+    let false_plateaus = count(&|r| r.kept > 0);
+    let (mean, sd) = mean_sd(&runs.iter().map(|r| r.z).collect::<Vec<_>>());
+    let (mean_tau, sd_tau) = mean_sd(&runs.iter().map(|r| r.z_tau).collect::<Vec<_>>());
     eprintln!(
-        "{} hz: realizations with a kept plateau {false_plateaus} of {}, with one hz alone 3 standard errors up {alone}; lowest-hz z mean {mean:.2} sd {sd:.2}; largest z per realization {:?}",
+        "{} hz, {} realizations: lowest-hz z mean {mean:.2} sd {sd:.2} with the jackknife, mean {mean_tau:.2} sd {sd_tau:.2} with τ; realizations with a kept plateau {false_plateaus} (τ: {}), with one hz alone 3 standard errors up {}; largest z per realization {:?}",
         hz.len(),
         runs.len(),
+        count(&|r| r.kept_tau > 0),
+        count(&|r| r.alone > 0),
         runs.iter()
-            .map(|r| (r.2 * 100.0).round() / 100.0)
+            .map(|r| (r.z_max * 100.0).round() / 100.0)
             .collect::<Vec<_>>()
     );
+    assert!(
+        runs.iter().all(|r| r.blocks == BLOCKS),
+        "every level from the jackknife"
+    );
     assert!(false_plateaus <= 1, "{false_plateaus} false plateaus");
-    assert!(sd < 2.0, "lowest-hz z scatter {sd}");
+    assert!((0.68..=1.43).contains(&sd), "lowest-hz z scatter {sd}");
+    let n = runs.len() as f64;
     assert!(mean.abs() < 3.0 * sd / n.sqrt(), "lowest-hz z mean {mean}");
 }
 
@@ -1208,14 +1303,20 @@ fn a_weak_plateau_is_kept_over_a_sweep_at_its_level() {
     let tails = tails_at(&set, &hz);
     let levels: Vec<Option<TailLevel>> = tails
         .iter()
-        .map(|p| TailLevel::pooled(&[(*p, lines)]))
+        .map(|d| TailLevel::pooled(std::slice::from_ref(d)))
         .collect();
+    assert!(levels.iter().all(|l| l.is_some_and(|l| l.blocks == BLOCKS)));
     let c = coherent_levels(&hz, &levels);
     let tv = THETA_V_DEG.to_radians();
     let spec = gonio::physics::geometry::InPlane::new(tv, -tv).half.hz;
     for (i, &h) in hz.iter().enumerate() {
         let g = truth::roughness_g(sigma, h, 0.5);
-        let l = levels[i].unwrap_or(TailLevel { mean: 0.0, se: 0.0 });
+        let l = levels[i].unwrap_or(TailLevel {
+            mean: 0.0,
+            se: 0.0,
+            blocks: 0,
+            se_tau: 0.0,
+        });
         eprintln!(
             "hz {h:.4} g {g:.2} e^-g {:.5} c {:.5} tail mean {:.5} se {:.5}",
             (-g).exp(),

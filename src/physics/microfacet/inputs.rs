@@ -2,10 +2,11 @@
 //! thesis's bins, and the automatic r_max (§7.3). Lengths in um, frequencies in rad/um.
 //!
 //! Flow per group (sets whose azimuths agree modulo π) and fit hz: 1D MPSDs of every set
-//! ([`crate::physics::mpsd`], Eq. 4.4) → raw autocorrelation sums over all lags → pooled
-//! unbiased MACF r(d) ([`crate::physics::macf::pooled_macf`]) → coherent plateau c, decided over
-//! every fit hz and group at once exactly as the MACF route decides it
-//! ([`crate::physics::macf::coherent_levels`]), and default bandlimit ([`crate::physics::macf`],
+//! ([`crate::physics::mpsd`], Eq. 4.4) → raw autocorrelation sums over all lags, per block of
+//! lines → pooled unbiased MACF r(d) ([`crate::physics::macf::pooled_macf`]) → coherent plateau
+//! c, decided over every fit hz and group at once exactly as the MACF route decides it (tail
+//! levels with a jackknife over the blocks, [`crate::physics::macf::TailLevel::pooled`];
+//! [`crate::physics::macf::coherent_levels`]), and default bandlimit ([`crate::physics::macf`],
 //! §8.4.2) → the input projection
 //! `p(ω_n) = dx Σ_{|d|<L} w(d) (r(d) − c) e^{−iω_n d}` at `ω_n = 2πn/W`, n = −N..N−1, with
 //! `w = Λ_W` (raw: exactly the periodogram of Eq. 4.4 with the coherent spike `c W sinc²`
@@ -18,8 +19,13 @@
 use super::MicrofacetError;
 use super::projection::LagWindow;
 use crate::physics::ProfileSet;
-use crate::physics::macf::{Plateau, TailLevel, bandlimit, coherent_levels, pooled_macf};
-use crate::physics::mpsd::{PhaseSampling, Plans, Workspace, fft_len_for, mpsd_1d_with};
+use crate::physics::macf::{
+    DirectionTail, Plateau, TailLevel, TailSums, bandlimit, coherent_levels, left_out_tail_means,
+    pooled_macf,
+};
+use crate::physics::mpsd::{Forward, PhaseSampling, Plans, Workspace, block_sums, fft_len_for};
+use crate::physics::predict::accuracy::DEFAULT_ERROR_BLOCKS;
+use crate::physics::predict::sampling::block_layout;
 use num_complex::Complex64;
 use rayon::prelude::*;
 use rustfft::FftPlanner;
@@ -155,11 +161,16 @@ pub fn slices(
     bins_half: usize,
     bandlimited: bool,
 ) -> Result<Vec<Slice>, MicrofacetError> {
-    // 1D MPSDs and autocorrelation sums of every (set, hz), both cores.
+    // Autocorrelation sums of every (set, hz), per contiguous block of lines as the MACF route
+    // keeps them (`predict::sampling::block_layout`, its default count), both cores: the
+    // blocks give the jackknife standard error of the tail levels. Each line is transformed
+    // once as before; a block costs one more inverse transform per (set, hz), B − 1 in all
+    // beside the N line transforms.
+    let blocks = block_layout(sets, DEFAULT_ERROR_BLOCKS);
     let mut plans = Plans::new();
-    let forward: Vec<_> = sets
+    let forward: Vec<Forward> = sets
         .iter()
-        .map(|s| plans.forward(fft_len_for(s.points())))
+        .map(|s| Forward::F64(plans.forward(fft_len_for(s.points()))))
         .collect();
     let inverse: Vec<_> = sets
         .iter()
@@ -168,18 +179,39 @@ pub fn slices(
     let tasks: Vec<(usize, usize)> = (0..sets.len())
         .flat_map(|s| (0..hz_values.len()).map(move |h| (s, h)))
         .collect();
-    let spectra: Vec<(Vec<Complex64>, PhaseSampling)> = tasks
+    let a = 2.0 * k;
+    // Per (set, hz): the sums of all lines, of each block, and the phase sampling.
+    type SetSums = (Vec<Complex64>, Vec<Vec<Complex64>>, PhaseSampling);
+    let spectra: Vec<SetSums> = tasks
         .par_iter()
-        .map_init(
-            || (Workspace::default(), Vec::new()),
-            |(ws, scratch), &(si, hi)| {
-                let p = mpsd_1d_with(&sets[si], k, hz_values[hi], forward[si].as_ref(), ws);
-                (
-                    p.autocorrelation_sums(inverse[si].as_ref(), scratch),
-                    p.phase,
-                )
-            },
-        )
+        .map_init(Workspace::default, |ws, &(si, hi)| {
+            let set = &sets[si];
+            let mut phase = PhaseSampling::default();
+            let mut above = 0.0;
+            let mut total = vec![Complex64::new(0.0, 0.0); set.points()];
+            let per_block: Vec<Vec<Complex64>> = blocks[si]
+                .iter()
+                .map(|range| {
+                    let (mut sums, p) = block_sums(
+                        set,
+                        range.clone(),
+                        a * hz_values[hi],
+                        &forward[si],
+                        inverse[si].as_ref(),
+                        set.points(),
+                        ws,
+                    );
+                    phase.max_step = phase.max_step.max(p.max_step);
+                    above += p.fraction_above_half_pi * range.len() as f64;
+                    total.iter_mut().zip(&sums).for_each(|(x, y)| *x += y);
+                    // A tail ends by half the line: the blocks keep no more.
+                    sums.truncate(set.points() / 2 + 1);
+                    sums
+                })
+                .collect();
+            phase.fraction_above_half_pi = above / set.len() as f64;
+            (total, per_block, phase)
+        })
         .collect();
     let spectrum = |si: usize, hi: usize| &spectra[si * hz_values.len() + hi];
     let jobs: Vec<(usize, usize)> = (0..hz_values.len())
@@ -201,7 +233,7 @@ pub fn slices(
                     )
                 })
                 .collect();
-            let phase = g.members.iter().map(|&(si, _)| spectrum(si, hi).1).fold(
+            let phase = g.members.iter().map(|&(si, _)| spectrum(si, hi).2).fold(
                 PhaseSampling::default(),
                 |a, b| PhaseSampling {
                     max_step: a.max_step.max(b.max_step),
@@ -211,17 +243,42 @@ pub fn slices(
             (pooled_macf(&parts), phase)
         })
         .collect();
-    // The coherent level of each fit hz as the MACF route decides it: the groups' tails pooled,
-    // kept in a run from the lowest hz (`macf::coherent_levels`), so both routes agree on
-    // which plateaus are real.
-    let tails: Vec<Plateau> = macfs.iter().map(|(r, _)| Plateau::estimate(r)).collect();
-    let levels: Vec<Option<TailLevel>> = (0..hz_values.len())
-        .map(|hi| {
-            let at: Vec<(Plateau, usize)> = (0..groups.len())
-                .map(|gi| (tails[hi * groups.len() + gi], groups[gi].lines))
+    // The coherent level of each fit hz as the MACF route decides it: the groups' tails pooled
+    // with the jackknife over the blocks of lines, kept in a run from the lowest hz
+    // (`macf::coherent_levels`), so both routes agree on which plateaus are real.
+    let tails: Vec<DirectionTail> = jobs
+        .par_iter()
+        .zip(&macfs)
+        .map(|(&(hi, gi), (r, _))| {
+            let g = &groups[gi];
+            let plateau = Plateau::estimate(r);
+            let (from, to) = plateau.tail;
+            let parts: Vec<TailSums> = g
+                .members
+                .iter()
+                .map(|&(si, _)| {
+                    let (total, per_block, _) = spectrum(si, hi);
+                    TailSums {
+                        total: total[from..to].to_vec(),
+                        lines: sets[si].len(),
+                        points: sets[si].points(),
+                        blocks: per_block
+                            .iter()
+                            .zip(&blocks[si])
+                            .map(|(b, range)| (b[from..to].to_vec(), range.len()))
+                            .collect(),
+                    }
+                })
                 .collect();
-            TailLevel::pooled(&at)
+            DirectionTail {
+                plateau,
+                lines: g.lines,
+                left_out: left_out_tail_means(from, &parts),
+            }
         })
+        .collect();
+    let levels: Vec<Option<TailLevel>> = (0..hz_values.len())
+        .map(|hi| TailLevel::pooled(&tails[hi * groups.len()..(hi + 1) * groups.len()]))
         .collect();
     let coherent = coherent_levels(hz_values, &levels);
     jobs.par_iter()
@@ -434,6 +491,69 @@ mod tests {
             if w(m1) < w(m2) { b = m2 } else { a = m1 }
         }
         w((a + b) / 2.0)
+    }
+
+    #[test]
+    fn the_fit_keeps_the_plateaus_the_macf_route_keeps() {
+        // gauss-g5 lines (σ = 0.098 um, T = 1.5 um, 40 um) in two directions, 96 and 64 lines:
+        // c = e^{−g} ≈ 0.004–0.03 over the angles, near the threshold at the higher hz. Both
+        // routes take one decision (block-jackknife levels, run from the lowest hz): the same
+        // coherent level at every hz, some kept and some not.
+        use crate::physics::predict::{Accuracy, Method, PredictRequest, predict};
+        use crate::physics::synth;
+        let (sigma, t, points, length) = (0.098, 1.5, 1024, 40.0);
+        let dx = length / points as f64;
+        let make = |az: f64, lines: usize, seed: u64| {
+            let z = synth::gaussian_profiles(sigma, t, lines, points, length, seed);
+            ProfileSet::new(format!("g{seed}"), az, "b", dx, &z).unwrap()
+        };
+        let sets = vec![
+            make(0.0, 96, 9101),
+            make(std::f64::consts::FRAC_PI_2, 64, 9102),
+        ];
+        let req = PredictRequest {
+            method: Method::Macf,
+            theta_v: 24.6_f64.to_radians(),
+            theta_l: [
+                -56.0_f64, -50.0, -44.0, -38.0, -32.0, -26.0, -24.6, -20.0, -14.0, -8.0, -2.0,
+            ]
+            .iter()
+            .map(|d| d.to_radians())
+            .collect(),
+            wavelength: 0.5,
+            index: Complex64::new(0.8126, 6.0481),
+            azimuths: vec![0.0],
+            interpolation: Default::default(),
+            accuracy: Accuracy::exact(),
+            microfacet: Default::default(),
+        };
+        let p = predict(&sets, &req).unwrap();
+        let hz: Vec<f64> = p.report.hz.iter().map(|h| h.hz).collect();
+        let groups = group(&sets).unwrap();
+        let k = TAU / 0.5;
+        let fit = slices(&sets, &groups, k, &hz, 64, false).unwrap();
+        let (mut kept, mut rejected) = (0, 0);
+        for h in &p.report.hz {
+            let mine: Vec<&Slice> = fit.iter().filter(|s| s.hz == h.hz).collect();
+            assert_eq!(mine.len(), 2);
+            for s in mine {
+                assert!(
+                    (s.coherent - h.coherent_fraction).abs()
+                        <= 1e-9 * h.coherent_fraction.max(1e-3),
+                    "hz {}: fit c {} vs macf c {}",
+                    h.hz,
+                    s.coherent,
+                    h.coherent_fraction
+                );
+            }
+            if h.coherent_fraction > 0.0 {
+                kept += 1
+            } else {
+                rejected += 1
+            }
+        }
+        eprintln!("{kept} hz kept, {rejected} rejected");
+        assert!(kept > 0 && rejected > 0, "{kept} kept, {rejected} rejected");
     }
 
     #[test]

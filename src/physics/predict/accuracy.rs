@@ -93,6 +93,9 @@ pub struct Accuracy {
     /// Every shortcut off; the other knobs are ignored except `error_blocks`.
     pub exact: bool,
     /// Blocks of lines for the jackknife error estimate (0: no statistical error estimate).
+    /// The plateau decision jackknifes its tail levels over the same blocks (over the default
+    /// count when this is 0; with fewer than `macf::MIN_JACKKNIFE_BLOCKS` it uses the tails'
+    /// own standard errors).
     pub error_blocks: usize,
 }
 

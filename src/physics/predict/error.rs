@@ -417,8 +417,32 @@ pub(crate) fn estimate(
     // heights, c(hz) = e^{−(2k hz σ)²} = c₁^{(hz/hz₁)²} (thesis Eq. 3.23, PHYSICS.md §4;
     // unitless): what a plateau too noisy to measure most probably was. Rough surfaces keep
     // no plateau and count nothing.
+    // The screen's standard error is the tails' own (τ), not the decision's jackknife: ~1.7×
+    // smaller on rough surfaces, so 2 of them are ~1.2 calibrated ones, the bar this screen
+    // was measured at (`a_rejected_plateau_is_counted_at_its_size`; rough surfaces of the
+    // accuracy bench count nothing); at 2 jackknife standard errors the plateau of 128 gauss-g5
+    // lines went uncounted (part 0 against the series' 31 %).
     let hz: Vec<f64> = inp.main.hz_reports.iter().map(|h| h.hz).collect();
-    let probable = crate::physics::macf::run_from_lowest_hz(&hz, &inp.main.levels, 2.0);
+    let screen: Vec<Option<crate::physics::macf::TailLevel>> = (inp.main.levels.iter())
+        .map(|l| l.map(|l| crate::physics::macf::TailLevel { se: l.se_tau, ..l }))
+        .collect();
+    let probable = crate::physics::macf::run_from_lowest_hz(&hz, &screen, 2.0);
+    // Past the screen's run, the anchor is the nearest lower hz whose plateau was kept or
+    // passed the screen (the decision's calibrated standard error keeps fewer plateaus than
+    // the screen passes: anchoring on kept ones alone lost the 128 gauss-g5 lines' spike).
+    let known: Vec<(f64, f64)> = (inp.main.hz_reports.iter())
+        .zip(&probable)
+        .map(|(h, &p)| {
+            (
+                h.hz,
+                if h.coherent_fraction > 0.0 {
+                    h.coherent_fraction
+                } else {
+                    p
+                },
+            )
+        })
+        .collect();
     let hidden: Vec<f64> = inp
         .main
         .hz_reports
@@ -430,12 +454,11 @@ pub(crate) fn estimate(
             } else if probable > 0.0 {
                 probable
             } else {
-                inp.main
-                    .hz_reports
+                known
                     .iter()
-                    .filter(|k| k.coherent_fraction > 0.0 && k.hz < h.hz)
-                    .max_by(|a, b| a.hz.total_cmp(&b.hz))
-                    .map_or(0.0, |k| k.coherent_fraction.powf((h.hz / k.hz).powi(2)))
+                    .filter(|&&(hz, c)| c > 0.0 && hz < h.hz)
+                    .max_by(|a, b| a.0.total_cmp(&b.0))
+                    .map_or(0.0, |&(hz, c)| c.powf((h.hz / hz).powi(2)))
             }
         })
         .collect();

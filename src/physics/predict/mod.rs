@@ -341,7 +341,18 @@ fn run_macf(
     let analysed = analysed_sets(sets, lines, stride)?;
     let sets_a: &[ProfileSet] = &analysed;
     let groups = slices::group_by_azimuth(sets_a)?;
-    let blocks = sampling::block_layout(sets_a, acc.error_blocks.max(1));
+    // Blocks of lines for the jackknife of the error estimate and of the plateau decision's
+    // tail levels (`macf::TailLevel::pooled`): with the error estimate off, the default count
+    // still, so that switching it off does not change which plateaus are kept (the blocks
+    // cost one inverse transform each per (set, hz) beside the line transforms).
+    let blocks = sampling::block_layout(
+        sets_a,
+        if acc.error_blocks >= 2 {
+            acc.error_blocks
+        } else {
+            accuracy::DEFAULT_ERROR_BLOCKS
+        },
+    );
     let fft_len = sets_a
         .iter()
         .map(|s| fft_len_at_least((acc.padding * s.points() as f64).ceil() as usize))
@@ -615,7 +626,17 @@ fn left_out(inp: &LeftOutInputs<'_>) -> Vec<LeftOut> {
             .iter()
             .map(|&(_, l)| l)
             .max_by(|a, b| a.mean.total_cmp(&b.mean))
-            .unwrap_or(TailLevel { mean: 0.0, se: 0.0 });
+            .unwrap_or(TailLevel {
+                mean: 0.0,
+                se: 0.0,
+                blocks: 0,
+                se_tau: 0.0,
+            });
+        let se_from = if largest.blocks > 0 {
+            format!("jackknife over {} blocks of lines", largest.blocks)
+        } else {
+            "from the tail's own correlation: too few blocks of lines for a jackknife".into()
+        };
         let stop = rejected
             .iter()
             .map(|&(hz, _)| hz)
@@ -626,7 +647,7 @@ fn left_out(inp: &LeftOutInputs<'_>) -> Vec<LeftOut> {
         out.push(LeftOut {
             what: "coherent_term".into(),
             detail: format!(
-                "at {rejected_hz} of {} hz no coherent plateau was kept: kept are only levels 3 standard errors above 0 in a run from the lowest hz (largest rejected tail mean {:.1e}, standard error {:.1e}{stop}); the specular term there is left out",
+                "at {rejected_hz} of {} hz no coherent plateau was kept: kept are only levels 3 standard errors above 0 in a run from the lowest hz (largest rejected tail mean {:.1e}, standard error {:.1e}, {se_from}{stop}); the specular term there is left out",
                 inp.n_hz, largest.mean, largest.se
             ),
             error: part("coherent_term"),

@@ -308,26 +308,55 @@ impl Spectra {
         }
     }
 
-    fn combine<'a>(&self, hz: usize, at: impl Fn(usize) -> &'a [Complex64]) -> Vec<Complex64> {
+    /// The sums at the `hz`-th distinct hz over the lags `lags` (all kept lags when `None`),
+    /// from the sums `at(node)` of every transformed node.
+    fn combine<'a>(
+        &self,
+        hz: usize,
+        lags: Option<Range<usize>>,
+        at: impl Fn(usize) -> &'a [Complex64],
+    ) -> Vec<Complex64> {
         let terms = &self.coeff[hz];
-        let mut out = at(terms[0].0)
+        let part = |j: usize| {
+            let v = at(j);
+            match &lags {
+                Some(r) => &v[r.start.min(v.len())..r.end.min(v.len())],
+                None => v,
+            }
+        };
+        let mut out = part(terms[0].0)
             .iter()
             .map(|v| v * terms[0].1)
             .collect::<Vec<_>>();
         for &(j, c) in &terms[1..] {
-            out.iter_mut().zip(at(j)).for_each(|(o, v)| *o += v * c);
+            out.iter_mut().zip(part(j)).for_each(|(o, v)| *o += v * c);
         }
         out
     }
 
     /// Autocorrelation sums of every line of set `set` at the `hz`-th distinct hz.
     pub fn total(&self, set: usize, hz: usize) -> Vec<Complex64> {
-        self.combine(hz, |j| &self.totals[set][j])
+        self.combine(hz, None, |j| &self.totals[set][j])
     }
 
     /// The sums of block `block` of set `set` alone at the `hz`-th distinct hz.
     pub fn block(&self, set: usize, hz: usize, block: usize) -> Vec<Complex64> {
-        self.combine(hz, |j| &self.nodes[set][j][block])
+        self.combine(hz, None, |j| &self.nodes[set][j][block])
+    }
+
+    /// [`Spectra::total`] and every [`Spectra::block`] of set `set` over the lags `lags` only
+    /// (a tail: interpolating just those in hz costs that fraction of the whole).
+    pub fn tail_sums(
+        &self,
+        set: usize,
+        hz: usize,
+        lags: Range<usize>,
+    ) -> (Vec<Complex64>, Vec<Vec<Complex64>>) {
+        let total = self.combine(hz, Some(lags.clone()), |j| &self.totals[set][j]);
+        let blocks = (0..self.blocks[set].len())
+            .map(|b| self.combine(hz, Some(lags.clone()), |j| &self.nodes[set][j][b]))
+            .collect();
+        (total, blocks)
     }
 
     /// Phase sampling of set `set` at the `hz`-th distinct hz.

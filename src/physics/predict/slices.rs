@@ -11,10 +11,12 @@ use super::request::PhysicsError;
 use super::sampling::Spectra;
 use crate::physics::ProfileSet;
 use crate::physics::macf::{
-    DiffuseSlice, Interpolation, Macf2d, Plateau, TailLevel, bandlimit, coherent_levels,
+    DiffuseSlice, DirectionTail, Interpolation, Macf2d, Plateau, TailLevel, TailSums, bandlimit,
+    coherent_levels, left_out_tail_means,
 };
 use crate::physics::mpsd::PhaseSampling;
 use num_complex::Complex64;
+use rayon::prelude::*;
 use std::f64::consts::{PI, TAU};
 
 /// Azimuths closer than this (rad, modulo π) are one group: the same profile direction.
@@ -103,8 +105,9 @@ pub(crate) struct MacfSlices {
     /// `[hz][group]`: the cut (samples of the unit lag stride) and plateau used.
     pub cuts: Vec<Vec<usize>>,
     pub plateaus: Vec<Vec<f64>>,
-    /// Per hz: the groups' flat tails pooled ([`TailLevel::pooled`]), what the plateau
-    /// decision ([`crate::physics::macf::coherent_levels`]) saw; `None` where no tail is flat.
+    /// Per hz: the groups' flat tails pooled ([`TailLevel::pooled`], the standard error a
+    /// jackknife over the blocks of lines in the main run), what the plateau decision
+    /// ([`crate::physics::macf::coherent_levels`]) saw; `None` where no tail is flat.
     pub levels: Vec<Option<TailLevel>>,
     pub hz_reports: Vec<HzReport>,
     /// `[hz][group]`: each slice's place in the sub-sample cusp model and its fit, if any
@@ -271,13 +274,28 @@ pub(crate) fn macf_slices(
         r
     };
     // Every (hz, group) tail first: the coherent level of an hz is decided over all hz at once
-    // (`macf::coherent_levels`, a run from the lowest hz).
-    let tails: Vec<Vec<(Plateau, usize)>> = (0..n_hz)
+    // (`macf::coherent_levels`, a run from the lowest hz). On the full data (rule `Auto`) each
+    // tail also carries its means with every block of lines left out, for the jackknife
+    // standard error of the level (`TailLevel::pooled`); replicates and fixed plateaus use
+    // the level alone.
+    let jackknife = matches!(rule, CutRule::Auto(_));
+    let tails: Vec<Vec<DirectionTail>> = (0..n_hz)
+        .into_par_iter()
         .map(|hi| {
             (groups.iter().enumerate())
                 .map(|(gi, g)| {
                     let r = macf_of(hi, gi);
-                    (Plateau::estimate(&pad_to(&r, points_of(g))), g.lines)
+                    let plateau = Plateau::estimate(&pad_to(&r, points_of(g)));
+                    let left_out = if jackknife {
+                        tail_replicates(sets, g, spectra, hi, plateau.tail)
+                    } else {
+                        Vec::new()
+                    };
+                    DirectionTail {
+                        plateau,
+                        lines: g.lines,
+                        left_out,
+                    }
                 })
                 .collect()
         })
@@ -305,7 +323,7 @@ pub(crate) fn macf_slices(
         let c_hz = c_all.as_ref().map(|c| c[hi]);
         for (gi, g) in groups.iter().enumerate() {
             let (r, points) = (macf_of(hi, gi), points_of(g));
-            let tail = tails[hi][gi].0;
+            let tail = tails[hi][gi].plateau;
             let too_short = || PhysicsError::WindowTooShort {
                 azimuth_deg: g.beta.to_degrees(),
                 theta_l_deg: geometry
@@ -421,6 +439,37 @@ pub(crate) fn macf_slices(
     })
 }
 
+/// The tail mean of group `g`'s pooled MACF at the `hz`-th distinct hz over the lags `tail`,
+/// with each block of its sets' lines left out in turn ([`left_out_tail_means`]), from the
+/// stage-2 sums of the tail lags alone: per (hz, group) one pass over B blocks × the tail's
+/// lags (× the Chebyshev nodes when hz is interpolated), no transform.
+fn tail_replicates(
+    sets: &[ProfileSet],
+    g: &Group,
+    spectra: &Spectra,
+    hz: usize,
+    tail: (usize, usize),
+) -> Vec<f64> {
+    let parts: Vec<TailSums> = g
+        .members
+        .iter()
+        .map(|&(si, _)| {
+            let (total, blocks) = spectra.tail_sums(si, hz, tail.0..tail.1);
+            TailSums {
+                total,
+                lines: sets[si].len(),
+                points: sets[si].points(),
+                blocks: blocks
+                    .into_iter()
+                    .zip(&spectra.blocks[si])
+                    .map(|(b, range)| (b, range.len()))
+                    .collect(),
+            }
+        })
+        .collect();
+    left_out_tail_means(tail.0, &parts)
+}
+
 /// `r` extended with zeros to `len` lags, so lag-range rules (L/2, L/4, …) apply to the full
 /// line length while only the first half was computed.
 fn pad_to(r: &[Complex64], len: usize) -> Vec<Complex64> {
@@ -483,6 +532,123 @@ mod tests {
     use crate::physics::ProfileSet;
     use crate::physics::predict::tests::request;
     use crate::physics::predict::{PhysicsError, predict};
+
+    /// The route's tail levels (the fast path: the tail lags of every block interpolated in
+    /// hz, `left_out_tail_means`) against the slow, obviously correct jackknife: every
+    /// leave-one-block-out MACF formed whole by `Pooled::macfs`, its tail mean over the main
+    /// run's tail lags, per direction `(B − 1)/B Σ (m_b − m̄)²`, the flat directions added in
+    /// quadrature with their line weights. Two directions, one of them measured by two sets
+    /// (one reversed, of another length), hz interpolated at Chebyshev nodes.
+    #[test]
+    fn the_tail_level_standard_error_is_the_jackknife_of_the_replicate_macfs() {
+        use super::super::NoProgress;
+        use super::super::accuracy::Bandlimit;
+        use super::super::angles::Geometry;
+        use super::super::sampling::{SamplingOptions, block_layout, set_spectra};
+        use super::{CutRule, Pooled, group_by_azimuth, macf_slices, pad_to};
+        use crate::physics::macf::{Interpolation, Plateau};
+        use crate::physics::synth;
+        use num_complex::Complex64;
+        // σ = 0.08 um, T = 1 um, λ = 0.5 um: g ≈ 2.4–3.3 over the hz, a plateau of c ≈ 0.04–0.09.
+        let set = |label: &str, az: f64, lines: usize, points: usize, seed: u64| {
+            let length = points as f64 * 0.0625;
+            let z = synth::gaussian_profiles(0.08, 1.0, lines, points, length, seed);
+            ProfileSet::new(label, az, "b", 0.0625, &z).unwrap()
+        };
+        let sets = vec![
+            set("a", 0.0, 64, 256, 41),
+            set("b", std::f64::consts::PI, 32, 240, 42),
+            set("c", std::f64::consts::FRAC_PI_2, 48, 256, 43),
+        ];
+        let k = std::f64::consts::TAU / 0.5;
+        let hz: Vec<f64> = (0..40).map(|i| 0.78 + 0.004 * i as f64).collect();
+        let geometry = Geometry {
+            angles: Vec::new(),
+            hz_values: hz.clone(),
+        };
+        let groups = group_by_azimuth(&sets).unwrap();
+        assert_eq!(groups.len(), 2);
+        let opts = SamplingOptions {
+            hz_tolerance: Some(1e-10),
+            padding: 2.0,
+            f32: false,
+        };
+        for total in [16, 1] {
+            let blocks = block_layout(&sets, total);
+            let spectra = set_spectra(&sets, k, &hz, &blocks, &opts, &NoProgress);
+            assert_eq!(spectra.sampling.scheme, "chebyshev");
+            let pooled = Pooled::new(&groups, hz.len(), &spectra);
+            let r = pooled.macfs(&sets, &groups, &spectra, None);
+            let main = macf_slices(
+                &sets,
+                &groups,
+                &geometry,
+                &r,
+                &spectra,
+                CutRule::Auto(Bandlimit::Auto),
+                1,
+                Interpolation::Auto,
+            )
+            .unwrap();
+            let points = |g: &super::Group| {
+                g.members
+                    .iter()
+                    .map(|&(si, _)| sets[si].points())
+                    .min()
+                    .unwrap()
+            };
+            let tail = |r: &[Complex64], g: &super::Group| {
+                let mut r = r.to_vec();
+                r.truncate(points(g) / 2 + 1);
+                Plateau::estimate(&pad_to(&r, points(g)))
+            };
+            let replicates: Vec<(usize, Vec<Vec<Vec<Complex64>>>)> = (0..sets.len())
+                .flat_map(|si| (0..blocks[si].len()).map(move |b| (si, b)))
+                .map(|(si, b)| (si, pooled.macfs(&sets, &groups, &spectra, Some((si, b)))))
+                .collect();
+            let n_blocks: usize = blocks.iter().map(Vec::len).sum();
+            for hi in 0..hz.len() {
+                let (mut var, mut weight, mut sum) = (0.0, 0.0, 0.0);
+                for (gi, g) in groups.iter().enumerate() {
+                    let p = tail(&r[hi][gi], g);
+                    assert!(p.flat, "hz {}: the tails of this surface are flat", hz[hi]);
+                    let mean_over = |v: &[Complex64]| {
+                        v[p.tail.0..p.tail.1].iter().map(|x| x.re).sum::<f64>()
+                            / (p.tail.1 - p.tail.0) as f64
+                    };
+                    let m: Vec<f64> = (replicates.iter())
+                        .filter(|(si, _)| g.members.iter().any(|&(s, _)| s == *si))
+                        .map(|(_, rep)| mean_over(&rep[hi][gi]))
+                        .collect();
+                    let b = m.len() as f64;
+                    let mbar = m.iter().sum::<f64>() / b;
+                    let var_g = if n_blocks >= 8 {
+                        (b - 1.0) / b * m.iter().map(|x| (x - mbar).powi(2)).sum::<f64>()
+                    } else {
+                        p.tail_se.powi(2)
+                    };
+                    let w = g.lines as f64;
+                    var += w * w * var_g;
+                    sum += w * p.tail_mean;
+                    weight += w;
+                }
+                let level = main.levels[hi].expect("flat tails give a level");
+                let want = var.sqrt() / weight;
+                assert!(
+                    (level.mean - sum / weight).abs() < 1e-12,
+                    "hz {}: {level:?}",
+                    hz[hi]
+                );
+                assert!(
+                    (level.se / want - 1.0).abs() < 1e-6,
+                    "{total} blocks, hz {}: se {} vs the slow jackknife {want}",
+                    hz[hi],
+                    level.se
+                );
+                assert_eq!(level.blocks, if n_blocks >= 8 { n_blocks } else { 0 });
+            }
+        }
+    }
 
     #[test]
     fn a_plateau_drifting_within_its_noise_is_warned() {
