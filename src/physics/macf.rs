@@ -211,13 +211,13 @@ pub fn left_out_tail_means(from: usize, sets: &[TailSums]) -> Vec<f64> {
         for (sums, lines) in &s.blocks {
             let mut total = 0.0;
             let mut usable = n > 0;
-            for i in 0..n {
-                let d = dens[i] - (lines * s.points.saturating_sub(from + i)) as f64;
+            for (i, ((num, den), sum)) in num.iter().zip(&dens).zip(sums).enumerate() {
+                let d = den - (lines * s.points.saturating_sub(from + i)) as f64;
                 if d <= 0.0 {
                     usable = false;
                     break;
                 }
-                total += (num[i] - sums[i].re) / d;
+                total += (num - sum.re) / d;
             }
             if usable {
                 out.push(total / n as f64);
