@@ -206,55 +206,73 @@ impl Phase {
     }
 }
 
-/// `clients` tasks, each on its own connection, alternate the two status GETs until `stop`.
+/// `clients` clients, each on its own connection and its own OS thread (a current-thread
+/// runtime of its own), alternate the two status GETs until `stop`.
+///
+/// Paced, a client sleeps with `std::thread::sleep` (nanosleep: tens of microseconds late)
+/// until each request is due; tokio's timer has a millisecond's granularity, which alone made
+/// the idle p50 1.2–1.8 ms paced against 0.3 ms closed loop. A late request goes at once
+/// (burst) and its latency counts from when it was due, so a stall is charged to every
+/// request it delayed (no coordinated omission).
 async fn hammer(
     addr: SocketAddr,
     clients: usize,
     seconds: f64,
     rate: Option<f64>,
+    slice_us: u64,
 ) -> anyhow::Result<Phase> {
     let stop = Arc::new(AtomicBool::new(false));
     let mut tasks = Vec::new();
     for c in 0..clients {
         let stop = stop.clone();
-        tasks.push(tokio::spawn(async move {
-            let mut conn = Conn::new(addr, KEY);
-            let (mut lat, mut errors) = (Vec::new(), 0usize);
-            let mut by_path: [Vec<Duration>; 2] = [Vec::new(), Vec::new()];
-            let mut hops: [Vec<Duration>; 3] = [Vec::new(), Vec::new(), Vec::new()];
-            // Paced: one request per tick of this client's share of the rate. A late tick
-            // fires at once (burst) and its latency counts from when it was due, so a stall
-            // is charged to every request it delayed (no coordinated omission).
-            let mut ticks = rate.map(|r| {
-                let mut t = tokio::time::interval(Duration::from_secs_f64(clients as f64 / r));
-                t.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
-                t
-            });
-            let mut i = c;
-            while !stop.load(Ordering::Relaxed) {
-                let which = i % 2;
-                let path = PATHS[which];
-                i += 1;
-                let t0 = match &mut ticks {
-                    Some(t) => t.tick().await.into_std(),
-                    None => Instant::now(),
-                };
-                let sent = Instant::now();
-                match conn.get(path).await {
-                    Ok(r) if r.status == 200 => {
-                        let d = t0.elapsed();
-                        lat.push(d);
-                        by_path[which].push(d);
-                        let trip = sent.elapsed();
-                        let server = Duration::from_secs_f64(r.server_ms.unwrap_or(0.0) / 1e3);
-                        hops[0].push(sent.saturating_duration_since(t0));
-                        hops[1].push(server);
-                        hops[2].push(trip.saturating_sub(server));
+        let interval = rate.map(|r| Duration::from_secs_f64(clients as f64 / r));
+        tasks.push(std::thread::spawn(move || {
+            crate::service::compute::request_slice(slice_us);
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()?;
+            rt.block_on(async move {
+                let mut conn = Conn::new(addr, KEY);
+                let (mut lat, mut errors) = (Vec::new(), 0usize);
+                let mut by_path: [Vec<Duration>; 2] = [Vec::new(), Vec::new()];
+                let mut hops: [Vec<Duration>; 3] = [Vec::new(), Vec::new(), Vec::new()];
+                let begin = Instant::now();
+                let mut i = c;
+                let mut n = 0u32;
+                while !stop.load(Ordering::Relaxed) {
+                    let which = i % 2;
+                    let path = PATHS[which];
+                    i += 1;
+                    let t0 = match interval {
+                        Some(dt) => {
+                            let due = begin + dt * n;
+                            n += 1;
+                            let now = Instant::now();
+                            if due > now {
+                                std::thread::sleep(due - now);
+                            }
+                            due
+                        }
+                        None => Instant::now(),
+                    };
+                    let sent = Instant::now();
+                    match conn.get(path).await {
+                        Ok(r) if r.status == 200 => {
+                            let d = t0.elapsed();
+                            lat.push(d);
+                            by_path[which].push(d);
+                            let trip = sent.elapsed();
+                            let server =
+                                Duration::from_secs_f64(r.server_ms.unwrap_or(0.0) / 1e3);
+                            hops[0].push(sent.saturating_duration_since(t0));
+                            hops[1].push(server);
+                            hops[2].push(trip.saturating_sub(server));
+                        }
+                        _ => errors += 1,
                     }
-                    _ => errors += 1,
                 }
-            }
-            (lat, by_path, hops, errors)
+                anyhow::Ok((lat, by_path, hops, errors))
+            })
         }));
     }
     let t0 = Instant::now();
@@ -268,7 +286,9 @@ async fn hammer(
         hops: [Vec::new(), Vec::new(), Vec::new()],
     };
     for t in tasks {
-        let (lat, by_path, hops, errors) = t.await?;
+        let joined = tokio::task::spawn_blocking(move || t.join()).await?;
+        let (lat, by_path, hops, errors) =
+            joined.map_err(|_| anyhow::anyhow!("a client thread panicked"))??;
         phase.latencies.extend(lat);
         for (all, one) in phase.by_path.iter_mut().zip(by_path) {
             all.extend(one);
@@ -390,7 +410,7 @@ fn service_phases(
         let rss_first = proc_status_kib(daemon.child.id(), "VmRSS")?;
 
         eprintln!("phase 1: {} clients, idle, {} s", b.clients, b.seconds);
-        let idle = hammer(addr, b.clients, b.seconds, b.rate).await?;
+        let idle = hammer(addr, b.clients, b.seconds, b.rate, client_slice).await?;
 
         eprintln!(
             "phase 2: {} clients while predictions run, {} s",
@@ -413,7 +433,7 @@ fn service_phases(
         };
         // Let the first prediction start before measuring.
         tokio::time::sleep(Duration::from_millis(300)).await;
-        let loaded = hammer(addr, b.clients, b.seconds, b.rate).await?;
+        let loaded = hammer(addr, b.clients, b.seconds, b.rate, client_slice).await?;
         busy.store(false, Ordering::Relaxed);
         let (times, rss) = driver.await??;
         let rss_kib = (
