@@ -262,8 +262,7 @@ async fn hammer(
                             lat.push(d);
                             by_path[which].push(d);
                             let trip = sent.elapsed();
-                            let server =
-                                Duration::from_secs_f64(r.server_ms.unwrap_or(0.0) / 1e3);
+                            let server = Duration::from_secs_f64(r.server_ms.unwrap_or(0.0) / 1e3);
                             hops[0].push(sent.saturating_duration_since(t0));
                             hops[1].push(server);
                             hops[2].push(trip.saturating_sub(server));
