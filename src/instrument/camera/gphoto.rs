@@ -504,4 +504,141 @@ mod tests {
             "1/100"
         );
     }
+
+    // The Directory Browse test below: a simulated camera at specular (θl = −θv) on a lobe with
+    // a diffuse floor writes the frames that libgphoto2 then lists and downloads.
+    use crate::instrument::camera::hdr::{self, HdrOptions, Roi};
+    use crate::instrument::camera::sim::{SimCamera, SimCameraConfig};
+    use crate::instrument::camera::{CameraBackend, CameraConfig, CameraHandle, RawFrame};
+    use std::sync::Arc;
+    use std::time::Duration;
+
+    const THETA_V: f64 = 24.6;
+
+    fn sim_at_specular(seed: u64) -> SimCamera {
+        let cfg = SimCameraConfig {
+            seed,
+            ..Default::default()
+        };
+        let lobe = |theta_deg: f64| {
+            1.0e-4 + (1.0 - 1.0e-4) * (-((theta_deg + THETA_V) / 6.0).powi(2)).exp()
+        };
+        SimCamera::new(cfg, Arc::new(|| -THETA_V), Arc::new(lobe))
+    }
+
+    fn options() -> HdrOptions {
+        let sim = SimCameraConfig::default();
+        let mut o = CameraConfig::default().hdr_options();
+        o.noise.gain_e_per_dn = sim.gain_e_per_dn;
+        o.noise.read_noise_dn = sim.read_noise_dn;
+        o
+    }
+
+    async fn bounded<T>(f: impl std::future::Future<Output = T>) -> T {
+        tokio::time::timeout(Duration::from_secs(60), f)
+            .await
+            .expect("camera call hung")
+    }
+
+    /// libgphoto2's "Directory Browse" driver (port `disk:PATH`) stands in for a camera's storage:
+    /// the backend lists and downloads through the real library, and camera settings it lacks turn
+    /// into clear errors instead of hangs.
+    #[tokio::test]
+    async fn directory_browse_lists_and_downloads_frames_through_the_real_library() {
+        let mut cam = sim_at_specular(21);
+        let dir = tempfile::tempdir().unwrap();
+        let folder = dir.path().join("DCIM").join("100NIKON");
+        std::fs::create_dir_all(&folder).unwrap();
+        let frames: Vec<RawFrame> = [1.0 / 2000.0, 1.0 / 250.0]
+            .iter()
+            .map(|&t| cam.capture(t).unwrap())
+            .collect();
+        for (k, f) in frames.iter().enumerate() {
+            std::fs::write(folder.join(format!("DSC_000{}.DNG", k + 1)), &f.bytes).unwrap();
+        }
+        let target = GphotoTarget::Port {
+            model: "Directory Browse".into(),
+            port: format!("disk:{}", dir.path().display()),
+        };
+        // libgphoto2 calls block: run them off the async runtime, under a deadline.
+        let listed = tokio::time::timeout(
+            Duration::from_secs(60),
+            tokio::task::spawn_blocking(move || {
+                let mut b = GphotoBackend::new(target.clone()).unwrap();
+                let info = b.identify().unwrap();
+                let files = b.list_files().unwrap();
+                let mut got = Vec::new();
+                for (folder, name) in &files {
+                    if name.starts_with("DSC_") {
+                        got.push((name.clone(), b.download(folder, name).unwrap()));
+                    }
+                }
+                let missing = b.download("/DCIM/100NIKON", "DSC_9999.DNG").unwrap_err();
+                (info, files, got, missing, target)
+            }),
+        )
+        .await
+        .expect("libgphoto2 hung")
+        .unwrap();
+        let (info, files, got, missing, target) = listed;
+        assert_eq!(info.model, "Directory Browse");
+        assert!(
+            files
+                .iter()
+                .any(|(f, n)| f.ends_with("DCIM/100NIKON") && n == "DSC_0001.DNG"),
+            "{files:?}"
+        );
+        assert_eq!(got.len(), 2, "{files:?}");
+        for (name, bytes) in &got {
+            let k: usize = name[4..8].parse().unwrap();
+            assert!(
+                bytes == &frames[k - 1].bytes,
+                "{name} downloaded differs from the file"
+            );
+        }
+        assert!(
+            matches!(
+                missing,
+                CameraError::Download { .. } | CameraError::Driver { .. }
+            ),
+            "{missing:?}"
+        );
+        // The downloaded frames go through the HDR pipeline like captures.
+        let downloaded: Vec<RawFrame> = got
+            .iter()
+            .zip(&frames)
+            .map(|((name, bytes), f)| RawFrame {
+                bytes: bytes.clone(),
+                file_name: name.clone(),
+                ..f.clone()
+            })
+            .collect();
+        let (est, _, _) = hdr::measure_with(
+            &downloaded,
+            Some(Roi {
+                x: 112,
+                y: 80,
+                w: 32,
+                h: 32,
+            }),
+            &options(),
+        )
+        .unwrap();
+        assert!(est.phi > 0.0 && est.saturated_pixels == 0);
+
+        // Through the actor: a "camera" without Nikon widgets gives a setting error naming the widget.
+        let handle = CameraHandle::spawn(Box::new(GphotoBackend::new(target).unwrap()));
+        let err = bounded(handle.configure(&CameraConfig::default()))
+            .await
+            .unwrap_err();
+        assert!(
+            matches!(err, CameraError::Setting { ref widget, .. } if widget == "imagequality"),
+            "{err:?}"
+        );
+        let err = bounded(handle.capture(0.01)).await.unwrap_err();
+        assert!(
+            err.to_string().contains("capturetarget") || err.to_string().contains("shutterspeed"),
+            "{err}"
+        );
+    }
 }
