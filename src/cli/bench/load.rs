@@ -5,13 +5,15 @@
 //! a free port, a generated key), create a sample, upload a synthetic rough-surface scan, time
 //! one prediction through the service with no other load, and hammer `GET /api/v1/jobs` and
 //! `GET /api/v1/instrument` from `--clients` client tasks (one keep-alive connection each) for
-//! `--seconds`, first idle, then while predictions run back to back. All of that twice: with
-//! the compute pool as configured, and with the same pool at normal priority
+//! `--seconds`, first idle, then while predictions run back to back. All of that for two
+//! daemons: with the compute pool as configured, and with the same pool at normal priority
 //! (`workers.compute_nice = 0`, `compute_policy = "batch"`: the scheduling predictions had
-//! before the priority change), so
-//! the prediction's slowdown is measured under the same HTTP load. Reports p50 / p99 / max
-//! latency and throughput and the predictions' own times (job started → finished), as a
-//! Markdown table for BENCHMARKS.md.
+//! before the priority change), so the prediction's slowdown is measured under the same HTTP
+//! load; then `--rounds` − 1 more pairs of fresh daemons, in alternating order, with the loaded
+//! phase only, so the slowdown is a mean over paired rounds with an error bar
+//! ([`paired_slowdown`]) and the latency targets hold over every round's requests. Reports
+//! p50 / p99 / max latency and throughput and the predictions' own times (job started →
+//! finished), as a Markdown table for BENCHMARKS.md.
 //!
 //! The children inherit the environment, so `GONIO_WORKERS__COMPUTE_NICE=…`,
 //! `GONIO_WORKERS__COMPUTE_POLICY=idle` or `GONIO_WORKERS__COMPUTE_THREADS=…` change the
@@ -58,6 +60,13 @@ pub struct LoadBench {
     /// Repetitions of the in-process reference prediction (the median is reported).
     #[arg(long, default_value_t = 3)]
     pub repeat: usize,
+    /// Rounds of the slowdown comparison: each round starts a fresh daemon of each setting (the
+    /// order alternating, ABBA…) and times their predictions under the same HTTP load; the
+    /// slowdown is the geometric mean of the rounds' paired ratios, with a one-sided 95 %
+    /// bound from their spread. One round cannot tell the priority change from the 30 %
+    /// daemon-to-daemon swing seen between single runs.
+    #[arg(long, default_value_t = 6)]
+    pub rounds: usize,
     /// The gonio binary to run as the daemon (default: this one).
     #[arg(long)]
     pub binary: Option<PathBuf>,
@@ -337,7 +346,8 @@ async fn predict_once(conn: &mut Conn, sample: i64, theta_l: &[f64]) -> anyhow::
 /// What one daemon gives: its idle prediction, then the two hammered phases.
 struct ServiceFigures {
     service_idle_s: f64,
-    idle: Phase,
+    /// The status requests with no prediction running (the first round only).
+    idle: Option<Phase>,
     loaded: Phase,
     /// Job times of the predictions run during the loaded phase, s.
     times: Vec<f64>,
@@ -356,6 +366,7 @@ fn service_phases(
     gsf: &[u8],
     theta_l: &[f64],
     env: &[(&str, String)],
+    with_idle_phase: bool,
 ) -> anyhow::Result<ServiceFigures> {
     let daemon = spawn_daemon(binary, data, KEY, env)?;
     let addr = daemon.addr;
@@ -408,8 +419,12 @@ fn service_phases(
         eprintln!("service prediction, no HTTP load: {service_idle_s:.3} s");
         let rss_first = proc_status_kib(daemon.child.id(), "VmRSS")?;
 
-        eprintln!("phase 1: {} clients, idle, {} s", b.clients, b.seconds);
-        let idle = hammer(addr, b.clients, b.seconds, b.rate, client_slice).await?;
+        let idle = if with_idle_phase {
+            eprintln!("phase 1: {} clients, idle, {} s", b.clients, b.seconds);
+            Some(hammer(addr, b.clients, b.seconds, b.rate, client_slice).await?)
+        } else {
+            None
+        };
 
         eprintln!(
             "phase 2: {} clients while predictions run, {} s",
@@ -518,16 +533,61 @@ fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode
         Some(p) => p.clone(),
         None => std::env::current_exe().context("locating this binary")?,
     };
-    // The pool as configured (the environment's settings), then the same pool at normal
+    // The pool as configured (the environment's settings) against the same pool at normal
     // priority: the scheduling predictions had before the priority change (rayon's global pool
     // has the same one thread per core), under the same HTTP load, so the slowdown the target
-    // bounds is the change's own and not the load's.
-    let new = service_phases(b, &binary, &dir.join("data"), &gsf, theta_l, &[])?;
+    // bounds is the change's own and not the load's. Single pairs of daemons swung by ±30 %
+    // between runs (BENCHMARKS.md), so each round starts a fresh daemon of each setting, in
+    // alternating order (the first of a pair is not always the same setting), and the
+    // slowdown comes from the rounds' paired ratios.
     let nice0 = [
         ("GONIO_WORKERS__COMPUTE_NICE", "0".to_string()),
         ("GONIO_WORKERS__COMPUTE_POLICY", "batch".to_string()),
     ];
-    let reference = service_phases(b, &binary, &dir.join("data-nice0"), &gsf, theta_l, &nice0)?;
+    let rounds = b.rounds.max(1);
+    let (mut news, mut refs) = (Vec::new(), Vec::new());
+    for r in 0..rounds {
+        let first = r == 0;
+        let run = |configured: bool| {
+            eprintln!(
+                "round {}/{rounds}: {}",
+                r + 1,
+                if configured {
+                    "the configured pool"
+                } else {
+                    "the pool at normal priority"
+                }
+            );
+            let data = dir.join(format!(
+                "data-{r}-{}",
+                if configured { "new" } else { "ref" }
+            ));
+            let env: &[(&str, String)] = if configured { &[] } else { &nice0 };
+            let f = service_phases(b, &binary, &data, &gsf, theta_l, env, first);
+            let _ = std::fs::remove_dir_all(&data);
+            f
+        };
+        let (new, reference) = if r % 2 == 0 {
+            let n = run(true)?;
+            (n, run(false)?)
+        } else {
+            let f = run(false)?;
+            (run(true)?, f)
+        };
+        if new.times.is_empty() || reference.times.is_empty() {
+            bail!(
+                "round {}: no prediction finished within the {} s phase; give --seconds more time",
+                r + 1,
+                b.seconds
+            );
+        }
+        news.push(new);
+        refs.push(reference);
+    }
+    let (new, reference) = (&news[0], &refs[0]);
+    let Some(idle) = new.idle.as_ref() else {
+        bail!("the first round has no idle phase");
+    };
 
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
     println!("| quantity | idle | under compute | under compute, pool at normal priority |");
@@ -551,7 +611,7 @@ fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode
     let row = |name: &str, f: &dyn Fn(&Phase) -> String| {
         println!(
             "| {name} | {} | {} | {} |",
-            f(&new.idle),
+            f(idle),
             f(&new.loaded),
             f(&reference.loaded)
         );
@@ -607,18 +667,161 @@ fn run_in(b: &LoadBench, theta_l: &[f64], dir: &Path) -> anyhow::Result<ExitCode
     };
     println!(
         "| daemon resident memory: after its first prediction → the middle → the last one under load | | {} | {} |",
-        mib(&new),
-        mib(&reference)
+        mib(new),
+        mib(reference)
     );
-    let slowdown = new_s / ref_s - 1.0;
+
+    // Every round's loaded phase together: the latency targets over all of them.
+    let pooled = |figs: &[ServiceFigures]| {
+        let mut all: Vec<Duration> = figs
+            .iter()
+            .flat_map(|f| f.loaded.latencies.iter().copied())
+            .collect();
+        all.sort();
+        let errors: usize = figs.iter().map(|f| f.loaded.errors).sum();
+        (all, errors)
+    };
+    let (all_new, err_new) = pooled(&news);
+    let (all_ref, err_ref) = pooled(&refs);
+    let over = |v: &[Duration]| v.iter().filter(|d| d.as_secs_f64() * 1e3 > 50.0).count();
     println!(
-        "| prediction slowdown from the priority change, under the same load | | {:+.1} % | |",
-        100.0 * slowdown
+        "| all {rounds} rounds' loaded phases: requests, errors, p99, max, over 50 ms | | {}, {err_new}, {:.2} ms, {:.2} ms, {} | {}, {err_ref}, {:.2} ms, {:.2} ms, {} |",
+        all_new.len(),
+        quantile(&all_new, 0.99),
+        quantile(&all_new, 1.0),
+        over(&all_new),
+        all_ref.len(),
+        quantile(&all_ref, 0.99),
+        quantile(&all_ref, 1.0),
+        over(&all_ref)
     );
-    let ok = new.loaded.q(0.99) < 5.0 && new.loaded.over(50.0) == 0 && slowdown <= 0.2;
+    let pairs: Vec<(f64, f64)> = news
+        .iter()
+        .zip(&refs)
+        .map(|(n, r)| (median(n.times.clone()), median(r.times.clone())))
+        .collect();
+    for (k, (n, r)) in pairs.iter().enumerate() {
+        println!(
+            "| round {} ({}): median prediction, configured / normal priority | | {n:.3} s / {r:.3} s ({} / {}) | {:+.1} % |",
+            k + 1,
+            if k % 2 == 0 {
+                "configured first"
+            } else {
+                "normal priority first"
+            },
+            news[k].times.len(),
+            refs[k].times.len(),
+            100.0 * (n / r - 1.0)
+        );
+    }
+    let sd = paired_slowdown(&pairs);
     println!(
-        "| targets (p99 < 5 ms, none over 50 ms, ≤ 20 % slower) | | {} | |",
-        if ok { "met" } else { "NOT met" }
+        "| prediction slowdown from the priority change, under the same load ({rounds} rounds, geometric mean ± se; one-sided 95 % bounds) | | {:+.1} % ± {:.1} % [{:+.1} %, {:+.1} %] | |",
+        100.0 * sd.estimate,
+        100.0 * sd.se,
+        100.0 * sd.lower,
+        100.0 * sd.upper
+    );
+    let latency_ok = quantile(&all_new, 0.99) < 5.0 && over(&all_new) == 0;
+    let slowdown = if sd.upper <= 0.2 {
+        "met"
+    } else if sd.lower > 0.2 {
+        "NOT met"
+    } else {
+        "undecided at this number of rounds"
+    };
+    println!(
+        "| targets: p99 < 5 ms and none over 50 ms (all rounds); ≤ 20 % slower (upper bound) | | latency {}; slowdown {slowdown} | |",
+        if latency_ok { "met" } else { "NOT met" },
     );
     Ok(ExitCode::SUCCESS)
+}
+
+/// The slowdown of one setting against another from paired rounds `(configured, reference)`
+/// of prediction times, s: the geometric mean of the ratios, exp(mean ln(n/r)) − 1, with the
+/// standard error of the mean log ratio over the rounds (mapped through exp at the estimate)
+/// and one-sided 95 % bounds from Student's t with rounds − 1 degrees of freedom. Log ratios,
+/// because a ratio's noise is multiplicative and a round at half the speed must weigh what a
+/// round at twice it does. With one round the bounds are infinite.
+pub struct Slowdown {
+    pub estimate: f64,
+    pub se: f64,
+    pub lower: f64,
+    pub upper: f64,
+}
+
+pub fn paired_slowdown(pairs: &[(f64, f64)]) -> Slowdown {
+    let logs: Vec<f64> = pairs.iter().map(|(n, r)| (n / r).ln()).collect();
+    let n = logs.len() as f64;
+    let mean = logs.iter().sum::<f64>() / n;
+    let estimate = mean.exp() - 1.0;
+    if logs.len() < 2 {
+        return Slowdown {
+            estimate,
+            se: f64::INFINITY,
+            lower: -1.0,
+            upper: f64::INFINITY,
+        };
+    }
+    let var = logs.iter().map(|l| (l - mean).powi(2)).sum::<f64>() / (n - 1.0);
+    let se_log = (var / n).sqrt();
+    let t = super::validate::t95(logs.len() - 1);
+    Slowdown {
+        estimate,
+        se: mean.exp() * se_log,
+        lower: (mean - t * se_log).exp() - 1.0,
+        upper: (mean + t * se_log).exp() - 1.0,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+
+    #[test]
+    fn equal_ratios_give_that_slowdown_with_no_spread() {
+        let s = paired_slowdown(&[(1.1, 1.0), (2.2, 2.0), (0.55, 0.5), (3.3, 3.0)]);
+        assert!((s.estimate - 0.1).abs() < 1e-12, "{}", s.estimate);
+        assert!(s.se.abs() < 1e-12);
+        assert!((s.lower - 0.1).abs() < 1e-12 && (s.upper - 0.1).abs() < 1e-12);
+    }
+
+    #[test]
+    fn two_rounds_give_the_geometric_mean_and_t_with_one_degree_of_freedom() {
+        // ln ratios 0 and 2 ln 1.1: mean ln 1.1, sample sd √2 ln 1.1, se ln 1.1; t₀.₉₅(1) = 6.3138.
+        let s = paired_slowdown(&[(1.0, 1.0), (1.21, 1.0)]);
+        let l = 1.1f64.ln();
+        assert!((s.estimate - 0.1).abs() < 1e-12);
+        assert!((s.se - 1.1 * l).abs() < 1e-12);
+        assert!((s.upper - ((1.0 + 6.3138) * l).exp() + 1.0).abs() < 1e-9);
+        assert!((s.lower - ((1.0 - 6.3138) * l).exp() + 1.0).abs() < 1e-9);
+        let one = paired_slowdown(&[(1.2, 1.0)]);
+        assert!((one.estimate - 0.2).abs() < 1e-12 && one.upper.is_infinite());
+    }
+
+    /// Rounds whose log ratios scatter normally about ln 1.15 (sd 0.2, the ±30 % swing seen):
+    /// the one-sided 95 % upper bound falls below the true slowdown in 5 % of 4000 benches of
+    /// 6 rounds (binomial sd 0.34 %), and the lower bound above it as often.
+    #[test]
+    fn the_bounds_cover_the_true_slowdown_at_their_stated_rate() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(15);
+        let noise = Normal::new(0.0, 0.2).unwrap();
+        let truth = 0.15f64;
+        let (mut above, mut below) = (0, 0);
+        let trials = 4000;
+        for _ in 0..trials {
+            let pairs: Vec<(f64, f64)> = (0..6)
+                .map(|_| ((truth.ln_1p() + noise.sample(&mut rng)).exp(), 1.0))
+                .collect();
+            let s = paired_slowdown(&pairs);
+            above += usize::from(s.upper < truth);
+            below += usize::from(s.lower > truth);
+        }
+        for (name, k) in [("upper below truth", above), ("lower above truth", below)] {
+            let rate = k as f64 / trials as f64;
+            assert!((rate - 0.05).abs() < 0.0125, "{name}: {rate}");
+        }
+    }
 }
