@@ -523,6 +523,7 @@ async fn compute(
     store: &Store,
     pool: &ComputePool,
     id: i64,
+    control: &ControlRx,
 ) -> Result<PredictionResult, (String, bool)> {
     let internal = |e: StoreError| (e.to_string(), matches!(e, StoreError::Db { .. }));
     let row = store.prediction_get(id).await.map_err(internal)?;
@@ -579,20 +580,35 @@ async fn compute(
     }
     let labels: Vec<String> = params.azimuths_deg.iter().map(|a| format!("{a}")).collect();
     let req = params.request();
+    let stop = StopOnCancel(control.clone());
     tokio::task::spawn_blocking(move || -> Result<PredictionResult, String> {
-        pool.install(|| predict_and_write(&sets, &req, &labels))
+        pool.install(|| predict_and_write(&sets, &req, &labels, &stop))
     })
     .await
     .map_err(|e| (format!("prediction worker panicked: {e}"), false))?
     .map_err(|e| (e, false))
 }
 
+/// A cancel sent to the job (`POST /jobs/{id}/cancel`) as the physics' stop signal: the MACF
+/// route asks between its stages and before each jackknife replicate, so a cancelled long
+/// prediction gives its compute threads back within about one stage instead of running to
+/// the end for a result that is thrown away.
+struct StopOnCancel(ControlRx);
+
+impl physics::Progress for StopOnCancel {
+    fn update(&self, _: &str, _: usize, _: usize) {}
+    fn cancelled(&self) -> bool {
+        *self.0.borrow() == Control::Cancel
+    }
+}
+
 fn predict_and_write(
     sets: &[physics::ProfileSet],
     req: &PredictRequest,
     labels: &[String],
+    stop: &StopOnCancel,
 ) -> Result<PredictionResult, String> {
-    let p = physics::predict(sets, req).map_err(|e| e.to_string())?;
+    let p = physics::predict_observed(sets, req, stop).map_err(|e| e.to_string())?;
     let (csv, csv_components) = both_csvs(|out, components| p.write_csv(out, components, labels))?;
     let report = serde_json::to_value(&p.report).map_err(|e| e.to_string())?;
     Ok(PredictionResult {
@@ -616,8 +632,9 @@ fn both_csvs(
     Ok((text(false)?, text(true)?))
 }
 
-/// Runs prediction job `id`. A prediction is one uninterruptible computation: a cancel is
-/// honoured before it starts and after it ends (the result is then discarded).
+/// Runs prediction job `id`. A cancel is honoured before it starts, between the MACF route's
+/// stages ([`StopOnCancel`]) and after it ends (the result is then discarded); the microfacet,
+/// BRDF and kirchhoff2d computations run to their end once started.
 pub async fn run(
     store: &Store,
     pool: &ComputePool,
@@ -628,8 +645,8 @@ pub async fn run(
     if cancelled(control) {
         return (JobOutcome::Cancelled, None);
     }
-    match compute(store, pool, prediction_id).await {
-        Ok(_) if cancelled(control) => (JobOutcome::Cancelled, None),
+    match compute(store, pool, prediction_id, control).await {
+        Ok(_) | Err(_) if cancelled(control) => (JobOutcome::Cancelled, None),
         Ok(r) => (JobOutcome::Succeeded, Some(r)),
         Err((error, transient)) => (JobOutcome::Failed { error, transient }, None),
     }

@@ -957,6 +957,16 @@ async fn every_documented_status_of_every_operation_is_what_the_router_answers()
         200,
     )
     .await;
+    // The cancel stops the computation itself (the MACF route asks between its stages and
+    // replicates), so the job ends as cancelled long before the 160000 directions' prediction
+    // would (minutes of both cores in this build), and the predictions below do not queue
+    // behind a result nobody wants.
+    let cancelled = t
+        .wait(&format!("/api/v1/jobs/{}", slow["job"]["id"]), 120, |v| {
+            ["succeeded", "failed", "cancelled"].contains(&v["state"].as_str().unwrap_or(""))
+        })
+        .await;
+    assert_eq!(cancelled["state"], "cancelled", "{cancelled}");
 
     // Jobs.
     t.row(

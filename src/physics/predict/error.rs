@@ -142,6 +142,9 @@ pub(crate) fn jackknife(
     let mut ignored = Vec::new();
     for (i, &(s, blk)) in blocks.iter().enumerate() {
         progress.update("error estimate", i, b);
+        if progress.cancelled() {
+            return Err("cancelled".into());
+        }
         let r = pooled.macfs(stages.sets, stages.groups, stages.spectra, Some((s, blk)));
         let (_, _, curves) = stages
             .run(&r, CutRule::FixedCuts(main), 1, &mut ignored)

@@ -66,9 +66,15 @@ pub fn predict(sets: &[ProfileSet], req: &PredictRequest) -> Result<Prediction, 
 }
 
 /// Told how far a long prediction has come (from any thread): `what` names the work,
-/// `done` of `total` units are finished.
+/// `done` of `total` units are finished. Also asked, between the MACF route's stages and
+/// before each jackknife replicate, whether the prediction is still wanted: once
+/// [`Progress::cancelled`] says no, the route stops with [`PhysicsError::Cancelled`] instead of
+/// computing to the end (a cancelled job in the service frees its compute threads).
 pub trait Progress: Sync {
     fn update(&self, what: &str, done: usize, total: usize);
+    fn cancelled(&self) -> bool {
+        false
+    }
 }
 
 /// A [`Progress`] that ignores everything.
@@ -382,6 +388,9 @@ fn run_macf(
     let t0 = Instant::now();
     let spectra = sampling::set_spectra(sets_a, k, &geometry.hz_values, &blocks, &opts, progress);
     let t_mpsd = t0.elapsed().as_secs_f64();
+    if progress.cancelled() {
+        return Err(PhysicsError::Cancelled);
+    }
 
     // 3. MACF slices per (hz, group).
     let t0 = Instant::now();
@@ -410,6 +419,9 @@ fn run_macf(
     let p_bar = evaluate::evaluate(&geometry, &macf, &req.azimuths, k, window, &mut warnings);
     let mut curves = assemble::curves(&geometry.angles, &req.azimuths, req.index, &p_bar);
     let t_evaluate = t0.elapsed().as_secs_f64();
+    if progress.cancelled() {
+        return Err(PhysicsError::Cancelled);
+    }
 
     // The error estimate from the same sums: jackknife, Richardson, bandlimit, bounds.
     let t0 = Instant::now();
@@ -443,6 +455,9 @@ fn run_macf(
         },
         progress,
     );
+    if progress.cancelled() {
+        return Err(PhysicsError::Cancelled);
+    }
     if let Some(std) = std {
         for (c, s) in curves.iter_mut().zip(std) {
             c.intensity_std = Some(s);
@@ -992,5 +1007,46 @@ mod tests {
             assert!(note.detail.contains("standard error"), "{}", note.detail);
         }
         assert!(rejected > 0, "no batch left the plateau out");
+    }
+
+    /// A [`Progress`] that counts the jackknife's replicates and says stop at the `stop_at`-th.
+    struct StopAt {
+        stop_at: usize,
+        replicates: std::sync::atomic::AtomicUsize,
+    }
+
+    impl Progress for StopAt {
+        fn update(&self, what: &str, _: usize, _: usize) {
+            if what == "error estimate" {
+                self.replicates
+                    .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            }
+        }
+        fn cancelled(&self) -> bool {
+            self.replicates.load(std::sync::atomic::Ordering::SeqCst) >= self.stop_at
+        }
+    }
+
+    #[test]
+    fn a_cancel_stops_the_route_before_the_next_replicate() {
+        let lines = synth::gaussian_profiles(0.25, 1.5, 64, 1024, 20.0, 5);
+        let set = ProfileSet::new("g", 0.0, "b", 20.0 / 1024.0, &lines).unwrap();
+        let req = request(&[-40.0, -30.0, -24.6, -20.0]);
+        // Not cancelled: every block's replicate runs (16 by default) and the route succeeds.
+        let all = StopAt {
+            stop_at: usize::MAX,
+            replicates: Default::default(),
+        };
+        predict_observed(std::slice::from_ref(&set), &req, &all).unwrap();
+        let n = all.replicates.into_inner();
+        assert_eq!(n, accuracy::DEFAULT_ERROR_BLOCKS, "replicates run");
+        // Cancelled at the third replicate: no fourth starts and the route says so.
+        let three = StopAt {
+            stop_at: 3,
+            replicates: Default::default(),
+        };
+        let err = predict_observed(&[set], &req, &three).unwrap_err();
+        assert!(matches!(err, PhysicsError::Cancelled), "{err}");
+        assert_eq!(three.replicates.into_inner(), 3);
     }
 }

@@ -89,6 +89,9 @@ pub enum PhysicsError {
     Material(#[from] MaterialError),
     #[error(transparent)]
     Microfacet(#[from] MicrofacetError),
+    /// The caller's [`super::Progress::cancelled`] said stop.
+    #[error("cancelled")]
+    Cancelled,
 }
 
 /// Checks the request's numbers before any work: every route relies on them being finite and
