@@ -1,7 +1,8 @@
 //! `gonio bench microfacet`: wall time of the shaped-microfacet fit (thesis ch. 7) per stage,
 //! on synthetic isotropic Gaussian scans measured along two profile directions (β = 0° and
 //! 90°), for the reference size: 16 radii × 16 slants × 2 azimuth hats, 8 hz,
-//! 512 frequency bins. Prints one line per repetition and the best; `--json` writes the best
+//! 512 frequency bins (with two directions the fit raises the hats to 4, one pair at each
+//! direction, thesis §7.1.3: the line says how many were used). Prints one line per repetition and the best; `--json` writes the best
 //! run's stage times and fit figures. Build with `--release`.
 
 use crate::physics::microfacet::{self, Choice, MicrofacetTimings};
@@ -157,8 +158,9 @@ pub fn run(b: MicrofacetBench) -> anyhow::Result<ExitCode> {
         threads: rayon::current_num_threads(),
     };
     println!(
-        "best fit {fit_s:.3} s for {} elements, {} hz, {} bins × {} direction(s) (target < 2 s); condition number {:.3e}, worst residual {:.4}",
+        "best fit {fit_s:.3} s for {} elements (N_α = {}), {} hz, {} bins × {} direction(s) (target < 2 s); condition number {:.3e}, worst residual {:.4}",
         result.dictionary_elements,
+        r.dictionary.n_alpha,
         result.n_hz,
         result.bins,
         result.directions,

@@ -302,7 +302,7 @@ pub fn slices(
 /// level `c`.
 // The slice's inputs, each independent; a struct would only rename them.
 #[allow(clippy::too_many_arguments)]
-fn slice(
+pub(crate) fn slice(
     g: &Group,
     gi: usize,
     r: &[Complex64],

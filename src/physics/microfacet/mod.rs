@@ -170,7 +170,11 @@ pub struct DictionaryReport {
     pub elements: usize,
     pub n_shape: usize,
     pub n_slant: usize,
+    /// N_α the dictionary was built with (see [`azimuth_basis`]).
     pub n_alpha: usize,
+    /// Why N_α differs from the one requested, when it does.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub n_alpha_note: Option<String>,
     pub radii_um: Vec<f64>,
     pub slopes: Vec<f64>,
 }
@@ -274,6 +278,29 @@ pub fn fit(
     let mut warnings = Vec::new();
     let groups = inputs::group(sets)?;
     let hz_values = fit_hz_values(params, hz_lo, hz_hi);
+    // The azimuthal basis for the measured directions (§7.1.3), before any costly stage.
+    let (n_alpha, n_alpha_note) = azimuth_basis(params.n_alpha, &groups);
+    if let Some(note) = &n_alpha_note
+        && n_alpha == params.n_alpha
+    {
+        warnings.push(note.clone());
+    }
+    let params = &Params {
+        n_alpha,
+        ..params.clone()
+    };
+    let elements = params.n_shape * (1 + (params.n_slant - 1) * n_alpha);
+    if elements > params::MAX_ELEMENTS {
+        return Err(MicrofacetError::Incompatible {
+            field: "n_alpha",
+            why: format!(
+                "{} ({}) makes n_shape × (1 + (n_slant − 1) × n_alpha) = {elements} dictionary elements; at most {}: lower n_shape or n_slant",
+                n_alpha,
+                n_alpha_note.as_deref().unwrap_or(""),
+                params::MAX_ELEMENTS
+            ),
+        });
+    }
 
     // Bins: the thesis's |n| < 256, but never beyond the profiles' Nyquist frequency.
     let nyquist = groups.iter().map(|g| g.points / 2).min().unwrap_or(0);
@@ -348,6 +375,111 @@ pub fn fit(
     }
     let t_inputs = t0.elapsed().as_secs_f64();
 
+    fit_slices(
+        Stage1 {
+            wavelength,
+            groups: &groups,
+            slices: &slices,
+            hz_values,
+            bins_half,
+            r_max,
+            r_report,
+            n_alpha_note,
+            warnings,
+            t_start,
+            t_rmax,
+            t_inputs,
+        },
+        params,
+    )
+}
+
+/// The azimuthal basis size the fit uses for `requested` hats and the measured directions
+/// (thesis §7.1.3), with a note when it is not `requested`.
+///
+/// The hats sit at `α_l = 2πl/N_α`. The thesis's rule: the basis must hold the pair centred
+/// at β and β + π of every measured direction β, the two that resolve `prj_β P`; a hat
+/// centred at β + π/2 projects symmetrically along β and resolves nothing there. Its default
+/// N_α = 2 (hats at 0 and π) serves profiles along 0° alone. With profiles along 0° and 90°
+/// it is worse than unresolving: the MPSD of a surface with symmetric height statistics is
+/// centrosymmetric, `P̄(u) = P̄(−u)`, and the only centrosymmetric combination of the hats at
+/// 0 and π is their sum, the constant — the model is isotropic and fits one slope width to two
+/// different projections (the anisotropic Gaussian of issue #12). So for N_α > 1 the size is
+/// raised to the smallest even N_α ≥ `requested` with every β on a hat centre (β N_α/2π an
+/// integer), at most [`params::MAX_ALPHA`]; if there is none the request stands and the note
+/// says which directions are not resolved. N_α = 1 (isotropic by request) is kept.
+pub fn azimuth_basis(requested: usize, groups: &[Group]) -> (usize, Option<String>) {
+    if requested <= 1 {
+        return (requested, None);
+    }
+    let on_centres = |n: usize| {
+        n % 2 == 0
+            && groups.iter().all(|g| {
+                let x = g.beta * n as f64 / std::f64::consts::TAU;
+                (x - x.round()).abs() < 1e-6
+            })
+    };
+    if on_centres(requested) {
+        return (requested, None);
+    }
+    let degrees = groups
+        .iter()
+        .map(|g| format!("{:.4}°", g.beta.to_degrees()))
+        .collect::<Vec<_>>()
+        .join(", ");
+    match (requested..=params::MAX_ALPHA).find(|&n| on_centres(n)) {
+        Some(n) => (
+            n,
+            Some(format!(
+                "n_alpha raised from {requested} to {n}: the azimuth hats must include the pair centred at β and β + π of every profile direction ({degrees}) to resolve its anisotropy (thesis §7.1.3)"
+            )),
+        ),
+        None => (
+            requested,
+            Some(format!(
+                "no n_alpha up to {} puts azimuth hats at β and β + π of every profile direction ({degrees}); anisotropy along the directions off the hat centres is not resolved (thesis §7.1.3)",
+                params::MAX_ALPHA
+            )),
+        ),
+    }
+}
+
+/// What [`fit`] hands from its input stage to the dictionary and solve stages.
+pub(crate) struct Stage1<'a> {
+    pub wavelength: f64,
+    pub groups: &'a [Group],
+    pub slices: &'a [inputs::Slice],
+    pub hz_values: Vec<f64>,
+    /// Bins either side, n = −N..N−1.
+    pub bins_half: usize,
+    pub r_max: f64,
+    pub r_report: RMaxReport,
+    /// Why the fit's N_α (in the params it is given) differs from the one requested.
+    pub n_alpha_note: Option<String>,
+    pub warnings: Vec<String>,
+    pub t_start: Instant,
+    pub t_rmax: f64,
+    pub t_inputs: f64,
+}
+
+/// Stages 2–5 of [`fit`] from the slices: dictionary, projections, regularisers, solve and
+/// model. Split from [`fit`] so tests can feed exact projections (no synthesis noise).
+pub(crate) fn fit_slices(stage: Stage1<'_>, params: &Params) -> Result<Fitted, MicrofacetError> {
+    let Stage1 {
+        wavelength,
+        groups,
+        slices,
+        hz_values,
+        bins_half,
+        r_max,
+        r_report,
+        n_alpha_note,
+        mut warnings,
+        t_start,
+        t_rmax,
+        t_inputs,
+    } = stage;
+    let k = std::f64::consts::TAU / wavelength;
     let t0 = Instant::now();
     let dict = Dictionary::new(
         wavelength,
@@ -356,7 +488,7 @@ pub fn fit(
         params.n_slant,
         params.n_alpha,
     );
-    let (data, rhs) = fit::data_block(&dict, &slices, &groups, k, bins_half);
+    let (data, rhs) = fit::data_block(&dict, slices, groups, k, bins_half);
     let t_projection = t0.elapsed().as_secs_f64();
 
     let t0 = Instant::now();
@@ -547,6 +679,7 @@ pub fn fit(
             n_shape: params.n_shape,
             n_slant: params.n_slant,
             n_alpha: params.n_alpha,
+            n_alpha_note,
             radii_um: dict.radii().to_vec(),
             slopes: dict.slopes().to_vec(),
         },
@@ -723,6 +856,64 @@ mod tests {
         }
         let json = serde_json::to_string(r).unwrap();
         assert!(json.contains("\"condition_number\"") && json.contains("\"kappa_s\""));
+    }
+
+    #[test]
+    fn the_azimuth_hats_sit_at_every_profile_direction_and_its_opposite() {
+        let groups = |deg: &[f64]| -> Vec<Group> {
+            deg.iter()
+                .map(|d| Group {
+                    beta: d.to_radians(),
+                    members: vec![],
+                    dx: 0.1,
+                    lines: 8,
+                    points: 64,
+                })
+                .collect()
+        };
+        // Hats at 2πl/N_α hold β and β + π for every β exactly when N_α is even and each
+        // β N_α/2π an integer: checked here against that definition, by the hat centres.
+        let holds = |n: usize, deg: &[f64]| {
+            let centres: Vec<f64> = (0..n).map(|l| 360.0 * l as f64 / n as f64).collect();
+            deg.iter().all(|b| {
+                [*b, b + 180.0].iter().all(|a| {
+                    centres
+                        .iter()
+                        .any(|c| ((a - c).rem_euclid(360.0)).min((c - a).rem_euclid(360.0)) < 1e-9)
+                })
+            })
+        };
+        for (requested, dirs, want) in [
+            (2, &[0.0][..], 2),
+            (2, &[0.0, 90.0][..], 4),
+            (4, &[0.0, 90.0][..], 4),
+            (3, &[0.0][..], 4),
+            (2, &[0.0, 45.0, 90.0][..], 8),
+            (6, &[0.0, 60.0, 120.0][..], 6),
+            (2, &[90.0][..], 4),
+            (2, &[0.0, 30.0][..], 12),
+        ] {
+            let (n, note) = azimuth_basis(requested, &groups(dirs));
+            assert_eq!(n, want, "{requested} hats, directions {dirs:?}");
+            assert!(holds(n, dirs), "{n} hats miss {dirs:?}");
+            assert!(
+                (requested..n).all(|m| !holds(m, dirs)),
+                "{n} is not the smallest"
+            );
+            assert_eq!(note.is_some(), n != requested);
+            if let Some(note) = note {
+                assert!(
+                    note.contains("§7.1.3") && note.contains(&format!("to {n}")),
+                    "{note}"
+                );
+            }
+        }
+        // Isotropic by request stays isotropic.
+        assert_eq!(azimuth_basis(1, &groups(&[0.0, 90.0])), (1, None));
+        // No hat grid up to MAX_ALPHA holds 0° and 17.3°: the request stands, with a note.
+        let (n, note) = azimuth_basis(2, &groups(&[0.0, 17.3]));
+        assert_eq!(n, 2);
+        assert!(note.unwrap().contains("not resolved"));
     }
 
     #[test]

@@ -81,7 +81,9 @@ pub struct Params {
     pub kappa_a: f64,
     /// Largest facet radius r_max, um; default 3 um, or from the longest straight segment.
     pub r_max: Choice,
-    /// Azimuthal basis size N_α (1: isotropic); default 2.
+    /// Azimuthal basis size N_α (1: isotropic); default 2. For N_α > 1 the fit raises it to
+    /// the smallest even size whose hats sit at every profile direction β and β + π (thesis
+    /// §7.1.3; [`super::azimuth_basis`]): 4 for profiles along 0° and 90°.
     pub n_alpha: usize,
     /// Number of disk radii N_Ω; default 16.
     pub n_shape: usize,
