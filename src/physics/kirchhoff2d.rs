@@ -38,6 +38,9 @@
 //! [`kirchhoff2d_leave_one_map_out`] also returns, for each map in turn, the curves steps 4–6
 //! give from the other maps' windows (mean field and `c` included), reusing step 3's
 //! transforms: the delete-one-map estimates of a jackknife over maps (`gonio bench validate`).
+//! [`Kirchhoff2dStream`] runs the same steps fed one map at a time (each map dropped after its
+//! windows are transformed) and leaves out groups of maps instead: the form `gonio bench
+//! validate --maps 256 --groups 16` needs; both functions above are that stream.
 //!
 //! What the estimate converges to is the expected periodogram of one `Wx × Wy` window, the
 //! quantity the MACF route reports for its window, smoothed over the disk (a relative bias of
@@ -405,7 +408,8 @@ impl Parts {
     }
 }
 
-/// [`kirchhoff2d`]'s body; with `leave_out`, also the curves without each map in turn.
+/// [`kirchhoff2d`]'s body; with `leave_out`, also the curves without each map in turn (each
+/// map its own group of a [`Kirchhoff2dStream`]).
 fn estimate(
     maps: &[Heightfield],
     req: &PredictRequest,
@@ -413,70 +417,202 @@ fn estimate(
     leave_out: bool,
 ) -> Result<(Kirchhoff2dPrediction, Vec<Vec<Kirchhoff2dCurve>>), Kirchhoff2dError> {
     let t_start = Instant::now();
-    request::validate(req)?;
     let (nwx, nwy) = check_maps(maps, opt)?;
-    let (dx, dy) = (maps[0].dx(), maps[0].dy());
-    let (wx_um, wy_um) = (nwx as f64 * dx, nwy as f64 * dy);
-    let mut warnings = Vec::new();
-
-    // 1. Geometry, then the Nyquist refusals.
-    let geometry = angles::geometry(req, &mut warnings)?;
-    let k = TAU / req.wavelength;
-    let (cell_x, cell_y) = (TAU / wx_um, TAU / wy_um);
-    let s = opt.smoothing_cells;
-    let reach = |phi: f64, g: &InPlane| {
-        let u = on_sample(g.frequency(k), phi);
-        u[0].abs() + (s + 1.0) * cell_x < PI / dx && u[1].abs() + (s + 1.0) * cell_y < PI / dy
-    };
-    let (kept, aliased): (Vec<InPlane>, Vec<InPlane>) = geometry
-        .angles
-        .iter()
-        .partition(|g| req.azimuths.iter().all(|&phi| reach(phi, g)));
-    if !aliased.is_empty() {
-        let list: Vec<String> = aliased
-            .iter()
-            .map(|g| format!("{:.6}", g.theta_l.to_degrees()))
-            .collect();
-        let msg = format!(
-            "refused {} angle(s) whose frequency 2k h_xy lies beyond what the maps resolve (Nyquist π/dx = {:.3} rad/um, π/dy = {:.3} rad/um): θl = {}°",
-            aliased.len(),
-            PI / dx,
-            PI / dy,
-            list.join("°, ")
-        );
-        if kept.is_empty() {
-            return Err(PhysicsError::NoUsableAngles(msg).into());
-        }
-        warnings.push(msg);
-    }
-    let mut hz_values: Vec<f64> = kept.iter().map(|g| g.half.hz).collect();
-    hz_values.sort_by(f64::total_cmp);
-    hz_values.dedup();
-
-    // 2. Planes and windows.
-    let t0 = Instant::now();
-    let mut fields = Vec::with_capacity(maps.len());
-    let mut used = Vec::with_capacity(maps.len());
-    let mut windows = Vec::new();
+    let mut stream = Kirchhoff2dStream::with_window(req, opt, &maps[0], nwx, nwy)?;
+    stream.t_start = t_start;
     for (mi, m) in maps.iter().enumerate() {
-        let mut f = m.clone();
-        let plane = if opt.remove_plane {
+        stream.push(m.clone(), mi)?;
+    }
+    let groups = if leave_out { maps.len() } else { 0 };
+    stream.finish_groups(groups)
+}
+
+/// Per hz: the targets, and per used window its sums.
+struct HzAccumulator {
+    hz: f64,
+    targets: Vec<Target>,
+    per_window: Vec<WindowSums>,
+    /// Largest `|Δz|` between neighbours (um), steps above π/(2q), steps.
+    max_dz: f64,
+    above: usize,
+    steps: usize,
+}
+
+/// The 2D route fed one map at a time, so that many maps never need to be in memory together
+/// (`gonio bench validate --maps 256`): each map's plane is removed, its windows transformed
+/// at every hz, and only the per-window sums of steps 3–5 are kept (a complex number and one
+/// sum per target, per window and hz); the map is then dropped. Every map also carries a
+/// group, and [`finish_groups`](Self::finish_groups) gives the curves with each group left out
+/// in turn (delete-a-group jackknife). The window is set by the first map (with
+/// `window_um: None`, a quarter of *its* smaller side); later maps must share its spacing.
+/// [`kirchhoff2d`] is this stream with its window set from all the maps.
+pub struct Kirchhoff2dStream {
+    req: PredictRequest,
+    smoothing: f64,
+    remove_plane: bool,
+    t_start: Instant,
+    warnings: Vec<String>,
+    kept: Vec<InPlane>,
+    first: (String, f64, f64),
+    plans: Plans,
+    cell: [f64; 2],
+    hz: Vec<HzAccumulator>,
+    /// Per used window: (map, group).
+    windows: Vec<(usize, usize)>,
+    used: Vec<MapUsed>,
+    prepare_s: f64,
+    transform_s: f64,
+}
+
+impl Kirchhoff2dStream {
+    /// A stream whose window and spacing the first map sets; `first` is only looked at, push it
+    /// as well.
+    pub fn new(
+        req: &PredictRequest,
+        opt: &Kirchhoff2dOptions,
+        first: &Heightfield,
+    ) -> Result<Self, Kirchhoff2dError> {
+        let (nwx, nwy) = check_maps(std::slice::from_ref(first), opt)?;
+        Self::with_window(req, opt, first, nwx, nwy)
+    }
+
+    fn with_window(
+        req: &PredictRequest,
+        opt: &Kirchhoff2dOptions,
+        first: &Heightfield,
+        nwx: usize,
+        nwy: usize,
+    ) -> Result<Self, Kirchhoff2dError> {
+        let t_start = Instant::now();
+        request::validate(req)?;
+        let (dx, dy) = (first.dx(), first.dy());
+        let (wx_um, wy_um) = (nwx as f64 * dx, nwy as f64 * dy);
+        let mut warnings = Vec::new();
+
+        // 1. Geometry, then the Nyquist refusals.
+        let geometry = angles::geometry(req, &mut warnings)?;
+        let k = TAU / req.wavelength;
+        let (cell_x, cell_y) = (TAU / wx_um, TAU / wy_um);
+        let s = opt.smoothing_cells;
+        let reach = |phi: f64, g: &InPlane| {
+            let u = on_sample(g.frequency(k), phi);
+            u[0].abs() + (s + 1.0) * cell_x < PI / dx && u[1].abs() + (s + 1.0) * cell_y < PI / dy
+        };
+        let (kept, aliased): (Vec<InPlane>, Vec<InPlane>) = geometry
+            .angles
+            .iter()
+            .partition(|g| req.azimuths.iter().all(|&phi| reach(phi, g)));
+        if !aliased.is_empty() {
+            let list: Vec<String> = aliased
+                .iter()
+                .map(|g| format!("{:.6}", g.theta_l.to_degrees()))
+                .collect();
+            let msg = format!(
+                "refused {} angle(s) whose frequency 2k h_xy lies beyond what the maps resolve (Nyquist π/dx = {:.3} rad/um, π/dy = {:.3} rad/um): θl = {}°",
+                aliased.len(),
+                PI / dx,
+                PI / dy,
+                list.join("°, ")
+            );
+            if kept.is_empty() {
+                return Err(PhysicsError::NoUsableAngles(msg).into());
+            }
+            warnings.push(msg);
+        }
+        let mut hz_values: Vec<f64> = kept.iter().map(|g| g.half.hz).collect();
+        hz_values.sort_by(f64::total_cmp);
+        hz_values.dedup();
+        let hz = hz_values
+            .iter()
+            .map(|&hz| HzAccumulator {
+                hz,
+                targets: kept
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, g)| g.half.hz == hz)
+                    .flat_map(|(gi, g)| {
+                        req.azimuths.iter().enumerate().map(move |(ai, &phi)| {
+                            let u = on_sample(g.frequency(k), phi);
+                            let (cells, has_zero) = disk_cells(u, s, nwx, nwy, cell_x, cell_y);
+                            Target {
+                                angle: gi,
+                                azimuth: ai,
+                                u,
+                                cells,
+                                has_zero,
+                            }
+                        })
+                    })
+                    .collect(),
+                per_window: Vec::new(),
+                max_dz: 0.0,
+                above: 0,
+                steps: 0,
+            })
+            .collect();
+        let mut planner = FftPlanner::<f64>::new();
+        Ok(Kirchhoff2dStream {
+            req: req.clone(),
+            smoothing: s,
+            remove_plane: opt.remove_plane,
+            t_start,
+            warnings,
+            kept,
+            first: (first.label.clone(), dx, dy),
+            plans: Plans {
+                nwx,
+                nwy,
+                fx: planner.plan_fft_forward(nwx),
+                fy: planner.plan_fft_forward(nwy),
+                inner_parallel: false,
+            },
+            cell: [cell_x, cell_y],
+            hz,
+            windows: Vec::new(),
+            used: Vec::new(),
+            prepare_s: 0.0,
+            transform_s: 0.0,
+        })
+    }
+
+    /// Steps 2–5 for one more map in `group`: its plane, its windows, their transforms at every
+    /// hz. A map with another spacing than the first is refused; one without a complete window
+    /// is kept in the report (its count of masked windows) and adds nothing.
+    pub fn push(&mut self, mut f: Heightfield, group: usize) -> Result<(), Kirchhoff2dError> {
+        let (first, dx, dy) = &self.first;
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * a.abs().max(b.abs());
+        if !close(f.dx(), *dx) || !close(f.dy(), *dy) {
+            return Err(Kirchhoff2dError::MixedSpacing {
+                first: first.clone(),
+                first_dx: *dx,
+                first_dy: *dy,
+                other: f.label.clone(),
+                other_dx: f.dx(),
+                other_dy: f.dy(),
+            });
+        }
+        // 2. Plane and windows.
+        let t0 = Instant::now();
+        let mi = self.used.len();
+        let plane = if self.remove_plane {
             let p = f.fit_plane();
             f.subtract_plane(p);
             p
         } else {
             [0.0; 3]
         };
+        let mut windows = Vec::new();
+        let (nwx, nwy) = (self.plans.nwx, self.plans.nwy);
         let (ok, masked) = tile(&f, mi, nwx, nwy, &mut windows);
         if masked > 0 {
-            warnings.push(format!(
+            self.warnings.push(format!(
                 "{}: left out {masked} of {} windows holding missing points ({})",
                 f.label,
                 ok + masked,
                 f.missing_summary()
             ));
         }
-        used.push(MapUsed {
+        self.used.push(MapUsed {
             label: f.label.clone(),
             nx: f.nx(),
             ny: f.ny(),
@@ -487,149 +623,166 @@ fn estimate(
             missing: f.missing_summary(),
             plane,
         });
-        fields.push(f);
-    }
-    if windows.is_empty() {
-        return Err(no_complete_window(&fields, nwx, nwy, dx, dy));
-    }
-    if windows.len() == 1 {
-        warnings.push(
-            "a single window: no spread across windows, so no error estimate (intensity_std)"
-                .into(),
-        );
-    }
-    let prepare_s = t0.elapsed().as_secs_f64();
+        self.prepare_s += t0.elapsed().as_secs_f64();
 
-    // 3.–5. Per hz: transforms, disk averages, the coherent part.
-    let t0 = Instant::now();
-    let mut planner = FftPlanner::<f64>::new();
-    let plans = Plans {
-        nwx,
-        nwy,
-        fx: planner.plan_fft_forward(nwx),
-        fy: planner.plan_fft_forward(nwy),
-        inner_parallel: windows.len() < rayon::current_num_threads(),
-    };
-    let n_pts = (nwx * nwy) as f64;
-    // P = |dx dy Σ|²/(Wx Wy) = |Σ|² dx dy / n.
-    let scale = dx * dy / n_pts;
-    let naz = req.azimuths.len();
-    let mut parts = Parts::new(kept.len() * naz);
-    let all = vec![true; windows.len()];
-    // Per left-out map: which windows remain (maps without windows leave all of them).
-    let subsets: Vec<Vec<bool>> = if leave_out {
-        let with_windows = (0..maps.len())
-            .filter(|&mi| windows.iter().any(|w| w.map == mi))
-            .count();
-        if with_windows < 2 {
-            return Err(Kirchhoff2dError::BadOption {
-                field: "maps",
-                why: format!(
-                    "leaving one map out needs at least two maps with complete windows, got {with_windows}"
-                ),
+        // 3. Per hz: modulation, transforms and the disk sums of each window.
+        let t0 = Instant::now();
+        self.plans.inner_parallel = windows.len() < rayon::current_num_threads();
+        let k = TAU / self.req.wavelength;
+        let plans = &self.plans;
+        for acc in &mut self.hz {
+            let q = 2.0 * k * acc.hz;
+            let sums: Vec<WindowSums> = windows
+                .par_iter()
+                .map_init(
+                    || {
+                        (
+                            vec![Complex64::new(0.0, 0.0); nwx * nwy],
+                            vec![Complex64::new(0.0, 0.0); nwx * nwy],
+                        )
+                    },
+                    |(buf, tbuf), w| window_sums(&f, w, q, plans, &acc.targets, buf, tbuf),
+                )
+                .collect();
+            acc.per_window.extend(sums);
+            let (max_dz, above, steps) = phase_sampling(&f, &windows, plans, q);
+            acc.max_dz = acc.max_dz.max(max_dz);
+            acc.above += above;
+            acc.steps += steps;
+        }
+        self.windows.extend(windows.iter().map(|w| (w.map, group)));
+        self.transform_s += t0.elapsed().as_secs_f64();
+        Ok(())
+    }
+
+    /// Steps 4–6 over every window pushed: the prediction, as [`kirchhoff2d`] returns it.
+    pub fn finish(self) -> Result<Kirchhoff2dPrediction, Kirchhoff2dError> {
+        self.finish_groups(0).map(|(p, _)| p)
+    }
+
+    /// Steps 4–6 over every window pushed, and (`groups` > 0) over the windows of every group
+    /// but `g`, for each `g < groups` in turn: `without[g]` is what [`kirchhoff2d`] would give on
+    /// the maps of the other groups alone (a group without windows leaves all of them). At
+    /// least two groups must hold windows when `groups` > 0.
+    pub fn finish_groups(
+        mut self,
+        groups: usize,
+    ) -> Result<(Kirchhoff2dPrediction, Vec<Vec<Kirchhoff2dCurve>>), Kirchhoff2dError> {
+        if self.windows.is_empty() {
+            return Err(Kirchhoff2dError::NoCompleteWindow {
+                wx: self.plans.nwx,
+                wy: self.plans.nwy,
+                window_x_um: self.plans.nwx as f64 * self.first.1,
+                window_y_um: self.plans.nwy as f64 * self.first.2,
+                details: self
+                    .used
+                    .iter()
+                    .map(|m| format!("{} ({} × {}): {}", m.label, m.nx, m.ny, m.missing))
+                    .collect::<Vec<_>>()
+                    .join("; "),
             });
         }
-        (0..maps.len())
-            .map(|mi| windows.iter().map(|w| w.map != mi).collect())
-            .collect()
-    } else {
-        Vec::new()
-    };
-    let mut parts_without: Vec<Parts> = subsets
-        .iter()
-        .map(|_| Parts::new(kept.len() * naz))
-        .collect();
-    let mut hz_reports = Vec::with_capacity(hz_values.len());
-    for &hz in &hz_values {
-        let q = 2.0 * k * hz;
-        let targets: Vec<Target> = kept
-            .iter()
-            .enumerate()
-            .filter(|(_, g)| g.half.hz == hz)
-            .flat_map(|(gi, g)| {
-                req.azimuths.iter().enumerate().map(move |(ai, &phi)| {
-                    let u = on_sample(g.frequency(k), phi);
-                    let (cells, has_zero) = disk_cells(u, s, nwx, nwy, cell_x, cell_y);
-                    Target {
-                        angle: gi,
-                        azimuth: ai,
-                        u,
-                        cells,
-                        has_zero,
-                    }
-                })
-            })
-            .collect();
-        let per_window: Vec<WindowSums> = windows
-            .par_iter()
-            .map_init(
-                || {
-                    (
-                        vec![Complex64::new(0.0, 0.0); nwx * nwy],
-                        vec![Complex64::new(0.0, 0.0); nwx * nwy],
-                    )
-                },
-                |(buf, tbuf), w| window_sums(&fields[w.map], w, q, &plans, &targets, buf, tbuf),
-            )
-            .collect();
-        let (nw, d) = ([nwx, nwy], [dx, dy]);
-        let e = hz_estimate(&per_window, &all, &targets, n_pts, scale);
-        parts.put(&e, &targets, naz, nw, d, scale);
-        for (keep, p) in subsets.iter().zip(&mut parts_without) {
-            let e = hz_estimate(&per_window, keep, &targets, n_pts, scale);
-            p.put(&e, &targets, naz, nw, d, scale);
+        if self.windows.len() == 1 {
+            self.warnings.push(
+                "a single window: no spread across windows, so no error estimate (intensity_std)"
+                    .into(),
+            );
         }
-        let (max_phase_step, fraction_above_half_pi) = phase_sampling(&fields, &windows, &plans, q);
-        hz_reports.push(Kirchhoff2dHz {
-            hz,
-            theta_l_deg: kept
-                .iter()
-                .filter(|g| g.half.hz == hz)
-                .map(|g| g.theta_l.to_degrees())
-                .collect(),
-            coherent_fraction: e.c,
-            max_phase_step,
-            fraction_above_half_pi,
-        });
-    }
-    let transform_s = t0.elapsed().as_secs_f64();
-    phase_warnings(&hz_reports, &mut warnings);
+        let subsets: Vec<Vec<bool>> = if groups > 0 {
+            let with_windows = (0..groups)
+                .filter(|&g| self.windows.iter().any(|w| w.1 == g))
+                .count();
+            if with_windows < 2 {
+                return Err(Kirchhoff2dError::BadOption {
+                    field: "maps",
+                    why: format!(
+                        "leaving one map (group) out needs at least two with complete windows, got {with_windows}"
+                    ),
+                });
+            }
+            (0..groups)
+                .map(|g| self.windows.iter().map(|w| w.1 != g).collect())
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let t0 = Instant::now();
+        let (nwx, nwy) = (self.plans.nwx, self.plans.nwy);
+        let (dx, dy) = (self.first.1, self.first.2);
+        let n_pts = (nwx * nwy) as f64;
+        // P = |dx dy Σ|²/(Wx Wy) = |Σ|² dx dy / n.
+        let scale = dx * dy / n_pts;
+        let req = &self.req;
+        let naz = req.azimuths.len();
+        let kept = &self.kept;
+        let mut parts = Parts::new(kept.len() * naz);
+        let mut parts_without: Vec<Parts> = subsets
+            .iter()
+            .map(|_| Parts::new(kept.len() * naz))
+            .collect();
+        let all = vec![true; self.windows.len()];
+        let k = TAU / req.wavelength;
+        let (nw, d) = ([nwx, nwy], [dx, dy]);
+        let mut hz_reports = Vec::with_capacity(self.hz.len());
+        for acc in &self.hz {
+            let e = hz_estimate(&acc.per_window, &all, &acc.targets, n_pts, scale);
+            parts.put(&e, &acc.targets, naz, nw, d, scale);
+            for (keep, p) in subsets.iter().zip(&mut parts_without) {
+                let e = hz_estimate(&acc.per_window, keep, &acc.targets, n_pts, scale);
+                p.put(&e, &acc.targets, naz, nw, d, scale);
+            }
+            hz_reports.push(Kirchhoff2dHz {
+                hz: acc.hz,
+                theta_l_deg: kept
+                    .iter()
+                    .filter(|g| g.half.hz == acc.hz)
+                    .map(|g| g.theta_l.to_degrees())
+                    .collect(),
+                coherent_fraction: e.c,
+                max_phase_step: 2.0 * k * acc.hz * acc.max_dz,
+                fraction_above_half_pi: acc.above as f64 / acc.steps.max(1) as f64,
+            });
+        }
+        let transform_s = self.transform_s + t0.elapsed().as_secs_f64();
+        phase_warnings(&hz_reports, &mut self.warnings);
 
-    // 6. Eq. 4.6 per part.
-    let curves = parts.curves(&kept, req, windows.len() > 1);
-    let without = subsets
-        .iter()
-        .zip(&parts_without)
-        .map(|(keep, p)| p.curves(&kept, req, keep.iter().filter(|k| **k).count() > 1))
-        .collect();
-    let report = Kirchhoff2dReport {
-        method: "kirchhoff2d",
-        theta_v_deg: req.theta_v.to_degrees(),
-        wavelength_um: req.wavelength,
-        index: [req.index.re, req.index.im],
-        window_um: [wx_um, wy_um],
-        window_points: [nwx, nwy],
-        windows: windows.len(),
-        smoothing_cells: s,
-        smoothing_radius_rad_per_um: s * cell_x,
-        maps: used,
-        hz: hz_reports,
-        warnings,
-        timings: Kirchhoff2dTimings {
-            prepare_s,
-            transform_s,
-            per_hz_s: transform_s / hz_values.len() as f64,
-            total_s: t_start.elapsed().as_secs_f64(),
-        },
-    };
-    Ok((
-        Kirchhoff2dPrediction {
-            theta_l: kept.iter().map(|g| g.theta_l).collect(),
-            curves,
-            report,
-        },
-        without,
-    ))
+        // 6. Eq. 4.6 per part.
+        let curves = parts.curves(kept, req, self.windows.len() > 1);
+        let without = subsets
+            .iter()
+            .zip(&parts_without)
+            .map(|(keep, p)| p.curves(kept, req, keep.iter().filter(|k| **k).count() > 1))
+            .collect();
+        let s = self.smoothing;
+        let report = Kirchhoff2dReport {
+            method: "kirchhoff2d",
+            theta_v_deg: req.theta_v.to_degrees(),
+            wavelength_um: req.wavelength,
+            index: [req.index.re, req.index.im],
+            window_um: [nwx as f64 * dx, nwy as f64 * dy],
+            window_points: [nwx, nwy],
+            windows: self.windows.len(),
+            smoothing_cells: s,
+            smoothing_radius_rad_per_um: s * self.cell[0],
+            maps: self.used,
+            hz: hz_reports,
+            warnings: self.warnings,
+            timings: Kirchhoff2dTimings {
+                prepare_s: self.prepare_s,
+                transform_s,
+                per_hz_s: transform_s / self.hz.len() as f64,
+                total_s: self.t_start.elapsed().as_secs_f64(),
+            },
+        };
+        Ok((
+            Kirchhoff2dPrediction {
+                theta_l: kept.iter().map(|g| g.theta_l).collect(),
+                curves,
+                report,
+            },
+            without,
+        ))
+    }
 }
 
 impl Kirchhoff2dPrediction {
@@ -962,16 +1115,20 @@ fn transpose(a: &[Complex64], out: &mut [Complex64], nx: usize, ny: usize, paral
     }
 }
 
-/// Largest `q |Δz|` between x and y neighbours inside the used windows, and the fraction of
-/// those steps above π/2.
-fn phase_sampling(fields: &[Heightfield], windows: &[Window], plans: &Plans, q: f64) -> (f64, f64) {
+/// Largest `|Δz|` (um) between x and y neighbours inside one map's used windows, the count of
+/// those steps above `π/(2q)` (a phase step above π/2) and the count of steps.
+fn phase_sampling(
+    f: &Heightfield,
+    windows: &[Window],
+    plans: &Plans,
+    q: f64,
+) -> (f64, usize, usize) {
     let (nwx, nwy) = (plans.nwx, plans.nwy);
     let thr = FRAC_PI_2 / q;
-    let (max, above, steps) = windows
+    let (nx, z) = (f.nx(), f.z());
+    windows
         .par_iter()
         .map(|w| {
-            let f = &fields[w.map];
-            let (nx, z) = (f.nx(), f.z());
             let (mut max, mut above, mut steps) = (0.0f64, 0usize, 0usize);
             for j in w.j0..w.j0 + nwy {
                 for i in w.i0..w.i0 + nwx {
@@ -992,8 +1149,7 @@ fn phase_sampling(fields: &[Heightfield], windows: &[Window], plans: &Plans, q: 
             }
             (max, above, steps)
         })
-        .reduce(|| (0.0, 0, 0), |a, b| (a.0.max(b.0), a.1 + b.1, a.2 + b.2));
-    (q * max, above as f64 / steps.max(1) as f64)
+        .reduce(|| (0.0, 0, 0), |a, b| (a.0.max(b.0), a.1 + b.1, a.2 + b.2))
 }
 
 fn phase_warnings(hz: &[Kirchhoff2dHz], warnings: &mut Vec<String>) {
@@ -1449,6 +1605,81 @@ mod tests {
         // One map cannot be left out.
         assert!(matches!(
             kirchhoff2d_leave_one_map_out(&maps[..1], &req, &opt),
+            Err(Kirchhoff2dError::BadOption { field: "maps", .. })
+        ));
+    }
+
+    #[test]
+    fn a_stream_of_maps_in_groups_gives_what_the_other_groups_alone_give() {
+        // Four maps pushed one at a time in two groups (maps 0–1, 2–3), one with a missing
+        // point; the slow reference is a fresh `kirchhoff2d` on all maps, and on the other
+        // group's maps alone, each with its own planes, windows, mean field and coherent part.
+        let spec = RandomSurface {
+            acf: Acf::Gaussian,
+            sigma: 0.05,
+            tx: 0.4,
+            ty: 0.6,
+            angle: 0.0,
+        };
+        let mut maps: Vec<Heightfield> = (0..4)
+            .map(|i| random_surface(&format!("m{i}"), &spec, 48, 48, 0.1, 0.1, 60 + i).unwrap())
+            .collect();
+        let mut z = maps[2].z().to_vec();
+        z[40 * 48 + 3] = f64::NAN;
+        maps[2] = Heightfield::new("m2", 48, 48, 0.1, 0.1, z).unwrap();
+        let req = request(&[-40.0, -24.6, -10.0], &[0.0, 90.0]);
+        let opt = Kirchhoff2dOptions {
+            window_um: Some(1.6),
+            ..Default::default()
+        };
+        let mut stream = Kirchhoff2dStream::new(&req, &opt, &maps[0]).unwrap();
+        for (i, m) in maps.iter().enumerate() {
+            stream.push(m.clone(), i / 2).unwrap();
+        }
+        let (full, without) = stream.finish_groups(2).unwrap();
+        let plain = kirchhoff2d(&maps, &req, &opt).unwrap();
+        assert_eq!(
+            (&full.theta_l, &full.curves),
+            (&plain.theta_l, &plain.curves)
+        );
+        assert_eq!(full.report.hz, plain.report.hz);
+        assert_eq!(full.report.maps, plain.report.maps);
+        assert_eq!(full.report.warnings, plain.report.warnings);
+        assert_eq!(without.len(), 2);
+        for g in 0..2 {
+            let others: Vec<Heightfield> = maps
+                .iter()
+                .enumerate()
+                .filter(|(i, _)| i / 2 != g)
+                .map(|(_, m)| m.clone())
+                .collect();
+            let fresh = kirchhoff2d(&others, &req, &opt).unwrap();
+            for (a, b) in without[g].iter().zip(&fresh.curves) {
+                for (x, y) in [
+                    (&a.intensity, &b.intensity),
+                    (&a.diffuse, &b.diffuse),
+                    (&a.coherent, &b.coherent),
+                    (
+                        a.intensity_std.as_ref().unwrap(),
+                        b.intensity_std.as_ref().unwrap(),
+                    ),
+                ] {
+                    assert_eq!(x.len(), y.len());
+                    for (x, y) in x.iter().zip(y) {
+                        assert!((x - y).abs() <= 1e-12 * y.abs().max(1e-300), "{x} vs {y}");
+                    }
+                }
+            }
+            assert!(without[g][0].intensity != full.curves[0].intensity);
+        }
+        // A map of another spacing is refused by name; one group cannot be left out.
+        let mut stream = Kirchhoff2dStream::new(&req, &opt, &maps[0]).unwrap();
+        let odd = random_surface("odd", &spec, 48, 48, 0.2, 0.1, 9).unwrap();
+        let e = stream.push(odd, 1).unwrap_err();
+        assert!(matches!(e, Kirchhoff2dError::MixedSpacing { ref other, .. } if other == "odd"));
+        stream.push(maps[0].clone(), 0).unwrap();
+        assert!(matches!(
+            stream.finish_groups(2),
             Err(Kirchhoff2dError::BadOption { field: "maps", .. })
         ));
     }
