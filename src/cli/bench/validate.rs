@@ -18,21 +18,27 @@
 //! each map's realization (where its flakes lie, its low-frequency heights, its mean field) is
 //! in both curves and largely cancels in their difference; the truth's noise alone (or the two
 //! sides' noises added as if independent) overstates how far apart the routes can be by
-//! chance. The maps are the independent units, so the standard errors come from a delete-one-
-//! map jackknife of the *paired* comparison: both the route (its prediction from the other
-//! maps' scans) and the truth (from the other maps' windows,
-//! [`kirchhoff2d_leave_one_map_out`]) leave out the same map, and the NRMSE is recomputed from
-//! the two (see [`paired`]). The table gives the pooled NRMSE ± that standard error, the paired
-//! noise (the NRMSE a route equal to the truth in expectation would show), and whether the
-//! issue's 2 % target is met at one-sided 95 % (Student t on maps − 1 degrees of freedom).
-//! Writes `DIR/validate.csv`, `DIR/curves.csv` (per angle: both curves, their coherent parts
-//! and the paired standard error of the difference) and `DIR/summary.md`. Seeds are fixed;
-//! lengths in um, angles in degrees.
+//! chance. The maps are the independent units, so the standard errors come from a delete-a-
+//! group jackknife of the *paired* comparison (`--groups G`: the maps in G contiguous groups of
+//! equal size, by default one map each): both the route (its prediction from the other groups'
+//! scans) and the truth (from the other groups' windows, [`Kirchhoff2dStream::finish_groups`])
+//! leave out the same group, and the NRMSE is recomputed from the two (see [`paired`]). Each
+//! route then costs G + 1 predictions however many maps there are. The table gives the pooled
+//! NRMSE ± that standard error, the paired noise (the NRMSE a route equal to the truth in
+//! expectation would show), and whether the issue's 2 % target is met at one-sided 95 %
+//! (Student t on G − 1 degrees of freedom). Maps are made, scanned and pushed into the 2D
+//! truth one at a time and then dropped, so memory holds only the scans and the per-window
+//! sums (`--maps` up to 256). Writes `DIR/validate.csv`, `DIR/curves.csv` (per angle: both
+//! curves, their coherent parts and the paired standard error of the difference),
+//! `DIR/replicates.csv` (per replicate, angle and azimuth: both curves and the route's
+//! data-dependent decisions at that hz, see [`replicate_lines`]) and `DIR/summary.md`. Seeds
+//! are fixed; lengths in um, angles in degrees.
 
 use super::{INDEX, THETA_V_DEG, WAVELENGTH};
 use crate::afm::batch::remove_tilt;
 use crate::cli::predict::parse_sweep;
-use crate::physics::kirchhoff2d::{Kirchhoff2dOptions, kirchhoff2d_leave_one_map_out};
+use crate::physics::Prediction;
+use crate::physics::kirchhoff2d::{Kirchhoff2dCurve, Kirchhoff2dOptions, Kirchhoff2dStream};
 use crate::physics::synth::{Acf, AfmSimulator, FlakePaint, RandomSurface, random_surfaces};
 use crate::physics::{self, Heightfield, Method, PredictRequest, ProfileSet};
 use anyhow::Context;
@@ -57,11 +63,17 @@ pub struct ValidateBench {
     /// exponential, flakes-3deg, flakes-6deg); all by default.
     #[arg(long)]
     pub cases: Option<String>,
-    /// Maps per case (4, with --quick 2, by default); at least 2, as the ± column comes from
-    /// the spread over maps. Each map adds 16 windows to the 2D truth and 2 × 16 scans
-    /// (2 × 8 with --quick) to the 1D routes.
+    /// Maps per case (4, with --quick 2, by default), 2–256; at least 2, as the ± column
+    /// comes from the spread over maps. Each map adds 16 windows to the 2D truth and 2 × 16
+    /// scans (2 × 8 with --quick) to the 1D routes; maps are made, scanned and transformed
+    /// one at a time, so only their scans and window sums stay in memory.
     #[arg(long)]
     pub maps: Option<usize>,
+    /// Jackknife groups: the maps in G contiguous groups of maps/G, each group left out in turn
+    /// (G − 1 degrees of freedom), so each route costs G + 1 predictions whatever `--maps` is.
+    /// Must divide `--maps`; by default one map per group (G = maps).
+    #[arg(long)]
+    pub groups: Option<usize>,
 }
 
 /// The cases `--cases` names, in the order given; an unknown or repeated name is an error
@@ -95,14 +107,30 @@ fn parse_maps(maps: Option<usize>, quick: bool) -> anyhow::Result<usize> {
             "--maps {n}: at least 2 maps are needed (the ± column is a jackknife over maps)"
         ),
         Some(n) if n > MAX_MAPS => anyhow::bail!(
-            "--maps {n}: at most {MAX_MAPS} (each 2048² map and its copy in the 2D route take 64 MiB)"
+            "--maps {n}: at most {MAX_MAPS} (the scans of each map stay in memory, 2 MiB a map)"
         ),
         Some(n) => Ok(n),
     }
 }
 
-/// Most maps per case `--maps` accepts.
-const MAX_MAPS: usize = 64;
+/// `--groups`, checked against the maps: 2 to `maps`, and dividing `maps` (equal groups, as
+/// the delete-a-group jackknife's formula assumes).
+fn parse_groups(groups: Option<usize>, maps: usize) -> anyhow::Result<usize> {
+    match groups {
+        None => Ok(maps),
+        Some(g) if g < 2 || g > maps => anyhow::bail!(
+            "--groups {g}: must lie in 2..={maps} (--maps), as each group is left out in turn"
+        ),
+        Some(g) if maps % g != 0 => anyhow::bail!(
+            "--groups {g}: must divide --maps {maps} (the jackknife needs groups of equal size)"
+        ),
+        Some(g) => Ok(g),
+    }
+}
+
+/// Most maps per case `--maps` accepts (the scans of 256 maps, 2 × 16 × 32 lines of 512
+/// points each, take 512 MiB; the maps themselves are not kept).
+const MAX_MAPS: usize = 256;
 
 /// What a case's maps are made of.
 #[derive(Clone, Copy, Debug)]
@@ -185,25 +213,47 @@ struct Sizes {
     scans: usize,
 }
 
-fn maps_of(case: &Case, s: &Sizes) -> anyhow::Result<Vec<Heightfield>> {
-    let mut maps = Vec::with_capacity(s.maps);
-    let mut seed = case.seed;
-    while maps.len() < s.maps {
+/// A case's maps in order, one at a time: map `m` of a random surface is half `m % 2` of the
+/// pair seed `case.seed + m/2` gives (the other half is kept for map `m + 1`); of flake paint,
+/// seed `case.seed + m`.
+struct MapSource<'a> {
+    case: &'a Case,
+    s: &'a Sizes,
+    next: usize,
+    spare: Option<Vec<f64>>,
+}
+
+impl<'a> MapSource<'a> {
+    fn new(case: &'a Case, s: &'a Sizes) -> Self {
+        MapSource {
+            case,
+            s,
+            next: 0,
+            spare: None,
+        }
+    }
+
+    fn next_map(&mut self) -> anyhow::Result<Heightfield> {
+        let (case, s, m) = (self.case, self.s, self.next);
+        self.next += 1;
         match case.kind {
             Kind::Random(spec) => {
-                for z in random_surfaces(&spec, s.n, s.n, s.d, s.d, seed)? {
-                    if maps.len() < s.maps {
-                        maps.push(Heightfield::new(case.name, s.n, s.n, s.d, s.d, z)?);
+                let z = match self.spare.take() {
+                    Some(z) => z,
+                    None => {
+                        let seed = case.seed + (m / 2) as u64;
+                        let [a, b] = random_surfaces(&spec, s.n, s.n, s.d, s.d, seed)?;
+                        self.spare = Some(b);
+                        a
                     }
-                }
+                };
+                Ok(Heightfield::new(case.name, s.n, s.n, s.d, s.d, z)?)
             }
-            Kind::Flakes(paint) => {
-                maps.push(paint.generate(s.n, s.n, s.d, s.d, seed)?.heights);
-            }
+            Kind::Flakes(paint) => Ok(paint
+                .generate(s.n, s.n, s.d, s.d, case.seed + m as u64)?
+                .heights),
         }
-        seed += 1;
     }
-    Ok(maps)
 }
 
 /// What the simulated AFM adds to a map's rows.
@@ -227,61 +277,59 @@ const BENCH_EFFECTS: ScanEffects = ScanEffects {
     tilt: true,
 };
 
-/// The simulated AFM batches of every map, per map: one along x, one along y (each its own
-/// head tilt, removed again per batch, when `effects.tilt`).
-fn scan_all(
-    maps: &[Heightfield],
+/// The simulated AFM batches of map `m`: one along x, one along y (each its own head tilt,
+/// removed again per batch, when `effects.tilt`).
+fn scan_map(
+    map: &Heightfield,
+    m: usize,
     s: &Sizes,
     seed: u64,
     effects: ScanEffects,
-) -> anyhow::Result<Vec<Vec<ProfileSet>>> {
-    let mut per_map = Vec::with_capacity(maps.len());
-    for (m, map) in maps.iter().enumerate() {
-        let mut sets = Vec::new();
-        for (k, along_y) in [false, true].into_iter().enumerate() {
-            let afm = AfmSimulator {
-                points: s.line_points,
-                lines: 32,
-                step: 1,
-                line_step: 16,
-                along_y,
-                tip_radius: effects.tip_radius,
-                noise: effects.noise,
-                drift: effects.drift,
-                tilt: match (effects.tilt, along_y) {
-                    (false, _) => [0.0, 0.0],
-                    (true, true) => [-0.0015, 0.002],
-                    (true, false) => [0.002, 0.001],
-                },
-            };
-            let batch = afm.batch(map, s.scans, seed + 10 * m as u64 + k as u64)?;
-            let name = format!("map{m}-{}", if along_y { "y" } else { "x" });
-            let mut scans = Vec::with_capacity(batch.scans.len());
-            for (i, scan) in batch.scans.iter().enumerate() {
-                scans.push(ProfileSet::new(
-                    format!("{name}-{i:02}"),
-                    batch.azimuth,
-                    name.as_str(),
-                    scan.dx,
-                    &scan.lines,
-                )?);
-            }
-            // The batch's head tilt is removed as every upload and `gonio predict` remove it
-            // (`afm::batch::remove_tilt`, one slope per batch): left in, a 0.2 % slope turns the
-            // phase by 2k hz · slope · x along each line and moves the coherent spike off the
-            // specular angle, which the 2D truth (one plane removed per map) does not see.
-            if effects.tilt {
-                remove_tilt(&mut scans);
-            }
-            sets.extend(scans);
+) -> anyhow::Result<Vec<ProfileSet>> {
+    let mut sets = Vec::new();
+    for (k, along_y) in [false, true].into_iter().enumerate() {
+        let afm = AfmSimulator {
+            points: s.line_points,
+            lines: 32,
+            step: 1,
+            line_step: 16,
+            along_y,
+            tip_radius: effects.tip_radius,
+            noise: effects.noise,
+            drift: effects.drift,
+            tilt: match (effects.tilt, along_y) {
+                (false, _) => [0.0, 0.0],
+                (true, true) => [-0.0015, 0.002],
+                (true, false) => [0.002, 0.001],
+            },
+        };
+        let batch = afm.batch(map, s.scans, seed + 10 * m as u64 + k as u64)?;
+        let name = format!("map{m}-{}", if along_y { "y" } else { "x" });
+        let mut scans = Vec::with_capacity(batch.scans.len());
+        for (i, scan) in batch.scans.iter().enumerate() {
+            scans.push(ProfileSet::new(
+                format!("{name}-{i:02}"),
+                batch.azimuth,
+                name.as_str(),
+                scan.dx,
+                &scan.lines,
+            )?);
         }
-        per_map.push(sets);
+        // The batch's head tilt is removed as every upload and `gonio predict` remove it
+        // (`afm::batch::remove_tilt`, one slope per batch): left in, a 0.2 % slope turns the
+        // phase by 2k hz · slope · x along each line and moves the coherent spike off the
+        // specular angle, which the 2D truth (one plane removed per map) does not see.
+        if effects.tilt {
+            remove_tilt(&mut scans);
+        }
+        sets.extend(scans);
     }
-    Ok(per_map)
+    Ok(sets)
 }
 
-/// A route's curve and the truth's on the same angles, from all maps and with each map left
-/// out in turn (`got_without[i]`, `want_without[i]`: map `i` left out on both sides).
+/// A route's curve and the truth's on the same angles, from all maps and with each group of
+/// maps left out in turn (`got_without[g]`, `want_without[g]`: group `g` left out on both
+/// sides; one map per group by default).
 pub struct PairedCurves {
     pub got: Vec<f64>,
     pub want: Vec<f64>,
@@ -290,7 +338,7 @@ pub struct PairedCurves {
 }
 
 /// A paired score: the NRMSE of `scale · got` against `want` over the truth's peak, with its
-/// delete-one-map jackknife.
+/// delete-a-group jackknife.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Paired {
     /// From all maps.
@@ -312,8 +360,12 @@ pub struct Paired {
     pub lower: f64,
 }
 
-/// Delete-one jackknife: standard error `√((n−1)/n Σ (θ_i − θ̄)²)` and the bias-corrected
-/// estimate `n θ̂ − (n−1) θ̄` (Efron & Tibshirani, ch. 10–11).
+/// Delete-one jackknife over n replicates: standard error `√((n−1)/n Σ (θ_i − θ̄)²)` and the
+/// bias-corrected estimate `n θ̂ − (n−1) θ̄` (Efron & Tibshirani, ch. 10–11). With the maps in
+/// n equal groups, each replicate one group left out, the same formulas hold with n the
+/// number of groups (the grouped, delete-a-group jackknife: group means are independent and
+/// identically distributed, so it is the plain jackknife over them; exact for the variance of a
+/// mean of the maps).
 fn jackknife(full: f64, without: &[f64]) -> (f64, f64) {
     let n = without.len() as f64;
     let mean = without.iter().sum::<f64>() / n;
@@ -322,7 +374,7 @@ fn jackknife(full: f64, without: &[f64]) -> (f64, f64) {
 }
 
 /// The paired score of one curve pair (see the module docs). `scale_without[i]` is the scale
-/// refitted with map `i` left out (the common scale is a statistic of the maps too); `t` the
+/// refitted with group `i` left out (the common scale is a statistic of the maps too); `t` the
 /// one-sided quantile of the stated confidence.
 pub fn paired(c: &PairedCurves, scale: f64, scale_without: &[f64], t: f64) -> Paired {
     let n = c.got_without.len();
@@ -461,6 +513,61 @@ fn on_shared_angles(
     (g, w, s, th)
 }
 
+/// Columns of `replicates.csv`.
+const REPLICATES_HEADER: &str = "case,route,replicate,azimuth_deg,theta_l_deg,hz,route_intensity,route_coherent,truth_intensity,coherent_fraction,bandlimit_0_um,plateau_0,tail_mean_0,tail_std_0,bandlimit_1_um,plateau_1,tail_mean_1,tail_std_1\n";
+
+/// Lines of `replicates.csv`: per replicate (`all`, or the group left out), azimuth and angle,
+/// the route's curve and coherent part, the truth's curve, and the route's data-dependent
+/// decisions at that angle's hz (coherent fraction; per MACF slice, in report order, its
+/// bandlimit, plateau kept and tail statistics): where a delete-one prediction jumps, these say
+/// which step moved.
+fn replicate_lines<'a>(
+    out: &mut String,
+    case: &str,
+    route: &str,
+    replicates: impl Iterator<Item = (String, &'a Prediction, &'a Vec<Kirchhoff2dCurve>)>,
+    truth_theta: &[f64],
+) {
+    for (name, p, truth) in replicates {
+        for (ci, curve) in p.curves.iter().enumerate() {
+            for (i, tl) in p.theta_l.iter().enumerate() {
+                let Some(j) = truth_theta.iter().position(|t| (t - tl).abs() < 1e-12) else {
+                    continue;
+                };
+                let deg = tl.to_degrees();
+                let hz = p
+                    .report
+                    .hz
+                    .iter()
+                    .find(|h| h.theta_l_deg.iter().any(|d| (d - deg).abs() < 1e-9));
+                let _ = write!(
+                    out,
+                    "{case},{route},{name},{},{deg:.4},{},{:.6e},{:.6e},{:.6e},{}",
+                    curve.azimuth.to_degrees(),
+                    hz.map_or(String::new(), |h| format!("{:.6}", h.hz)),
+                    curve.intensity[i],
+                    curve.coherent[i],
+                    truth[ci].intensity[j],
+                    hz.map_or(String::new(), |h| format!("{:.6e}", h.coherent_fraction)),
+                );
+                for k in 0..2 {
+                    match hz.and_then(|h| h.slices.get(k)) {
+                        Some(sl) => {
+                            let _ = write!(
+                                out,
+                                ",{:.4},{:.6e},{:.6e},{:.6e}",
+                                sl.bandlimit_um, sl.plateau, sl.tail_mean, sl.tail_std
+                            );
+                        }
+                        None => out.push_str(",,,,"),
+                    }
+                }
+                out.push('\n');
+            }
+        }
+    }
+}
+
 /// Per-angle lines of `curves.csv` for one row.
 struct AngleLines {
     theta_l: Vec<f64>,
@@ -472,6 +579,9 @@ pub fn run(b: ValidateBench) -> anyhow::Result<ExitCode> {
     let theta_l_deg = parse_sweep(&b.theta_l)?;
     let cases = parse_cases(b.cases.as_deref())?;
     let maps = parse_maps(b.maps, b.quick)?;
+    let groups = parse_groups(b.groups, maps)?;
+    // Contiguous groups of maps/groups maps each.
+    let group_of = |m: usize| m / (maps / groups);
     // 0.078125 um spacing resolves 2k h_xy up to π/dx = 40 rad/um, past every swept angle.
     let s = if b.quick {
         Sizes {
@@ -490,7 +600,7 @@ pub fn run(b: ValidateBench) -> anyhow::Result<ExitCode> {
             scans: 16,
         }
     };
-    let t = t95(s.maps - 1);
+    let t = t95(groups - 1);
     let window = s.line_points as f64 * s.d;
     std::fs::create_dir_all(&b.out).with_context(|| format!("creating {}", b.out.display()))?;
     let azimuths = vec![0.0, std::f64::consts::FRAC_PI_2];
@@ -502,35 +612,69 @@ pub fn run(b: ValidateBench) -> anyhow::Result<ExitCode> {
         index: INDEX,
         azimuths: azimuths.clone(),
         interpolation: Default::default(),
-        accuracy: Default::default(),
+        // The routes' own error estimate is not scored here (the bench's ± is the jackknife
+        // over maps) and costs a share of every one of the G + 1 predictions; off, the curves
+        // and the plateau decision are unchanged (it still uses the default blocks of lines).
+        accuracy: crate::physics::Accuracy {
+            error_blocks: 0,
+            ..Default::default()
+        },
         microfacet: Default::default(),
     };
     let t_all = Instant::now();
     let mut rows: Vec<Row> = Vec::new();
     let mut angle_lines: Vec<AngleLines> = Vec::new();
     let mut truth_s = Vec::new();
+    let mut replicates = String::from(REPLICATES_HEADER);
     for case in &cases {
-        let t0 = Instant::now();
-        let maps = maps_of(case, &s).with_context(|| format!("{}: making the maps", case.name))?;
-        let per_map = scan_all(&maps, &s, case.seed * 7, BENCH_EFFECTS)
-            .with_context(|| format!("{}: scanning the maps", case.name))?;
-        let made = t0.elapsed().as_secs_f64();
+        // Map by map: made, scanned, pushed into the 2D truth, dropped; only the scans stay.
         let t0 = Instant::now();
         let opt = Kirchhoff2dOptions {
             window_um: Some(window),
             ..Default::default()
         };
-        let truth = kirchhoff2d_leave_one_map_out(&maps, &request(Method::Macf), &opt)
+        let truth_req = request(Method::Macf);
+        let mut source = MapSource::new(case, &s);
+        let mut stream = None;
+        let mut per_group: Vec<Vec<ProfileSet>> = vec![Vec::new(); groups];
+        let (mut made, mut pushed) = (0.0, 0.0);
+        for m in 0..s.maps {
+            let t1 = Instant::now();
+            let map = source
+                .next_map()
+                .with_context(|| format!("{}: making map {m}", case.name))?;
+            let sets = scan_map(&map, m, &s, case.seed * 7, BENCH_EFFECTS)
+                .with_context(|| format!("{}: scanning map {m}", case.name))?;
+            per_group[group_of(m)].extend(sets);
+            made += t1.elapsed().as_secs_f64();
+            let t1 = Instant::now();
+            let st = match stream.as_mut() {
+                Some(st) => st,
+                None => stream.insert(
+                    Kirchhoff2dStream::new(&truth_req, &opt, &map)
+                        .with_context(|| format!("{}: the 2D route", case.name))?,
+                ),
+            };
+            st.push(map, group_of(m))
+                .with_context(|| format!("{}: the 2D route on map {m}", case.name))?;
+            pushed += t1.elapsed().as_secs_f64();
+        }
+        let Some(stream) = stream else {
+            anyhow::bail!("{}: no maps", case.name);
+        };
+        let t1 = Instant::now();
+        let (truth_full, truth_without) = stream
+            .finish_groups(groups)
             .with_context(|| format!("{}: the 2D route", case.name))?;
-        drop(maps);
-        let t_truth = t0.elapsed().as_secs_f64();
-        let windows = truth.full.report.windows;
+        let t_truth = pushed + t1.elapsed().as_secs_f64();
+        let windows = truth_full.report.windows;
         truth_s.push((case.name, windows, t_truth));
         eprintln!(
-            "{:<16} maps and scans {made:.1} s; 2D truth {windows} windows of {window:.1} um, and each map left out, in {t_truth:.1} s",
-            case.name
+            "{:<16} maps and scans {made:.1} s; 2D truth {windows} windows of {window:.1} um, and each of {groups} groups left out, in {t_truth:.1} s ({:.1} s in all)",
+            case.name,
+            t0.elapsed().as_secs_f64()
         );
-        let all: Vec<ProfileSet> = per_map.iter().flatten().cloned().collect();
+        let all: Vec<ProfileSet> = per_group.iter().flatten().cloned().collect();
         for (route, method) in [("macf", Method::Macf), ("microfacet", Method::Microfacet)] {
             let t0 = Instant::now();
             let p = match physics::predict(&all, &request(method)) {
@@ -541,45 +685,58 @@ pub fn run(b: ValidateBench) -> anyhow::Result<ExitCode> {
                 }
             };
             let wall = t0.elapsed().as_secs_f64();
-            // The same route on the scans of every map but one, each map in turn.
+            // The same route on the scans of every group but one, each group in turn.
             let t0 = Instant::now();
-            let mut without = Vec::with_capacity(s.maps);
-            for i in 0..s.maps {
-                let sets: Vec<ProfileSet> = per_map
+            let mut without = Vec::with_capacity(groups);
+            for g in 0..groups {
+                let sets: Vec<ProfileSet> = per_group
                     .iter()
                     .enumerate()
-                    .filter(|(m, _)| *m != i)
+                    .filter(|(h, _)| *h != g)
                     .flat_map(|(_, v)| v.iter().cloned())
                     .collect();
                 without.push(physics::predict(&sets, &request(method)).with_context(|| {
-                    format!("{} {route}: the prediction without map {i}", case.name)
+                    format!("{} {route}: the prediction without group {g}", case.name)
                 })?);
             }
             let wall_jack = t0.elapsed().as_secs_f64();
+            replicate_lines(
+                &mut replicates,
+                case.name,
+                route,
+                std::iter::once(("all".to_string(), &p, &truth_full.curves)).chain(
+                    without
+                        .iter()
+                        .zip(&truth_without)
+                        .enumerate()
+                        .map(|(g, (pw, tw))| (g.to_string(), pw, tw)),
+                ),
+                &truth_full.theta_l,
+            );
             for (ci, curve) in p.curves.iter().enumerate() {
-                let tc = &truth.full.curves[ci];
+                let tc = &truth_full.curves[ci];
                 let (got, want, noise, theta) = on_shared_angles(
                     &p.theta_l,
                     &curve.intensity,
-                    &truth.full.theta_l,
+                    &truth_full.theta_l,
                     &tc.intensity,
                     tc.intensity_std.as_ref(),
                 );
                 let (mut got_without, mut want_without) = (Vec::new(), Vec::new());
-                for (i, (pw, tw)) in without.iter().zip(&truth.without).enumerate() {
-                    let (g, w, _, th) = on_shared_angles(
+                for (g, (pw, tw)) in without.iter().zip(&truth_without).enumerate() {
+                    let (gw, w, _, th) = on_shared_angles(
                         &pw.theta_l,
                         &pw.curves[ci].intensity,
-                        &truth.full.theta_l,
+                        &truth_full.theta_l,
                         &tw[ci].intensity,
                         None,
                     );
                     anyhow::ensure!(
                         th == theta,
-                        "{} {route}: without map {i} the route kept other angles than with it",
+                        "{} {route}: without group {g} the route kept other angles than with it",
                         case.name
                     );
-                    got_without.push(g);
+                    got_without.push(gw);
                     want_without.push(w);
                 }
                 let pick = |v: &[f64], th: &[f64], of: &[f64]| -> Vec<f64> {
@@ -589,7 +746,7 @@ pub fn run(b: ValidateBench) -> anyhow::Result<ExitCode> {
                 };
                 angle_lines.push(AngleLines {
                     got_coherent: pick(&curve.coherent, &theta, &p.theta_l),
-                    want_coherent: pick(&tc.coherent, &theta, &truth.full.theta_l),
+                    want_coherent: pick(&tc.coherent, &theta, &truth_full.theta_l),
                     theta_l: theta,
                 });
                 let peak = want.iter().cloned().fold(0.0, f64::max);
@@ -602,7 +759,7 @@ pub fn run(b: ValidateBench) -> anyhow::Result<ExitCode> {
                     got_without,
                     want_without,
                 };
-                let ones = vec![1.0; s.maps];
+                let ones = vec![1.0; groups];
                 let g1 = paired(&curves, 1.0, &ones, t);
                 let row = Row {
                     case: case.name.into(),
@@ -618,7 +775,7 @@ pub fn run(b: ValidateBench) -> anyhow::Result<ExitCode> {
                     curves,
                 };
                 eprintln!(
-                    "{:<16} {:<10} φ {:>4.0}° NRMSE {:.4} ± {:.4} (paired noise {:.4}, unpaired {:.4}, truth noise {:.4}) peak {:.4} {:.2} s + {:.1} s without each map",
+                    "{:<16} {:<10} φ {:>4.0}° NRMSE {:.4} ± {:.4} (paired noise {:.4}, unpaired {:.4}, truth noise {:.4}) peak {:.4} {:.2} s + {:.1} s without each group",
                     row.case,
                     row.route,
                     row.azimuth_deg,
@@ -635,13 +792,13 @@ pub fn run(b: ValidateBench) -> anyhow::Result<ExitCode> {
             }
         }
     }
-    // One scale per route over all cases run, refitted with each map left out (map i of every
-    // case: the cases' maps are independent, so this is still a delete-one jackknife).
+    // One scale per route over all cases run, refitted with each group left out (group g of
+    // every case: the cases' maps are independent, so this is still a delete-a-group jackknife).
     let mut scales = Vec::new();
     for route in ["macf", "microfacet"] {
         let of = || rows.iter().filter(|r| r.route == route);
         let g = common_scale(of().map(|r| (&r.curves.got[..], &r.curves.want[..])));
-        let g_without: Vec<f64> = (0..s.maps)
+        let g_without: Vec<f64> = (0..groups)
             .map(|i| {
                 common_scale(
                     of().map(|r| (&r.curves.got_without[i][..], &r.curves.want_without[i][..])),
@@ -681,19 +838,23 @@ pub fn run(b: ValidateBench) -> anyhow::Result<ExitCode> {
     }
     let csv_path = b.out.join("validate.csv");
     std::fs::write(&csv_path, csv).with_context(|| format!("writing {}", csv_path.display()))?;
+    let replicates_path = b.out.join("replicates.csv");
+    std::fs::write(&replicates_path, replicates)
+        .with_context(|| format!("writing {}", replicates_path.display()))?;
     let curves_path = b.out.join("curves.csv");
     std::fs::write(&curves_path, curves_csv(&rows, &angle_lines))
         .with_context(|| format!("writing {}", curves_path.display()))?;
-    let md = summary_md(&rows, &scales, &truth_s, &s, window, &b);
+    let md = summary_md(&rows, &scales, &truth_s, &s, groups, window, &b);
     let md_path = b.out.join("summary.md");
     std::fs::write(&md_path, &md).with_context(|| format!("writing {}", md_path.display()))?;
     print!("{md}");
     eprintln!(
-        "{} curves in {:.1} s; wrote {}, {} and {}",
+        "{} curves in {:.1} s; wrote {}, {}, {} and {}",
         rows.len(),
         t_all.elapsed().as_secs_f64(),
         csv_path.display(),
         curves_path.display(),
+        replicates_path.display(),
         md_path.display()
     );
     Ok(ExitCode::SUCCESS)
@@ -737,6 +898,7 @@ fn summary_md(
     scales: &[(&str, f64, f64)],
     truth: &[(&str, usize, f64)],
     s: &Sizes,
+    groups: usize,
     window: f64,
     b: &ValidateBench,
 ) -> String {
@@ -757,14 +919,15 @@ fn summary_md(
     );
     let _ = writeln!(
         md,
-        "± is the delete-one-map jackknife of the paired comparison ({} maps); \"paired noise\" \
-         is the NRMSE chance alone gives a route equal to the truth in expectation (unpaired: \
+        "± is the delete-a-group jackknife of the paired comparison ({} maps in {groups} groups of \
+         {}); \"paired noise\" is the NRMSE chance alone gives a route equal to the truth in expectation (unpaired: \
          the two sides' errors added as if independent); \"95 % upper\" bounds the true NRMSE \
          (bias-corrected mean square + t·se, t = {:.3} on {} degrees of freedom); \"≤ 2 %\" is \
          met when that bound is within 2 %, not met when the lower bound is past it.\n",
         s.maps,
-        t95(s.maps - 1),
-        s.maps - 1
+        s.maps / groups,
+        t95(groups - 1),
+        groups - 1
     );
     md.push_str("| case | route | φ | NRMSE (G = 1) | paired noise | unpaired noise | 95 % upper | ≤ 2 % | NRMSE (common scale) | peak error | truth noise | route s |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
@@ -797,7 +960,7 @@ fn summary_md(
     for (case, windows, t) in truth {
         let _ = writeln!(
             md,
-            "- 2D truth of {case}: {windows} windows, and each map left out, {t:.1} s"
+            "- 2D truth of {case}: {windows} windows, and each group left out, {t:.1} s"
         );
     }
     // The target per flake case and azimuth: the better route's verdict.
@@ -840,11 +1003,21 @@ mod tests {
     /// delete-one curves means over the others. The peak `f = 1` at one angle carries no noise
     /// (the other angles stay below 0.7), so the normalisation is exact. Known: the pooled
     /// difference has variance `(σ_e² + σ_ε²)/n` per angle whatever `S` is, true MS =
-    /// mean b², and the raw MS is high by the mean of that variance.
-    fn monte_carlo(b_rms: f64, reps: usize, seed: u64) -> (Vec<Paired>, f64, f64, f64) {
+    /// mean b², and the raw MS is high by the mean of that variance. With `groups` < `n` the
+    /// maps form that many contiguous groups of equal size and each group is left out in turn
+    /// (the `--groups` jackknife), which estimates the same variances on `groups − 1` degrees
+    /// of freedom.
+    fn monte_carlo(
+        b_rms: f64,
+        reps: usize,
+        seed: u64,
+        n: usize,
+        groups: usize,
+    ) -> (Vec<Paired>, f64, f64, f64) {
         use rand::SeedableRng;
         use rand_distr::{Distribution, StandardNormal};
-        let (n, k, k0) = (8usize, 25usize, 12usize);
+        assert_eq!(n % groups, 0);
+        let (k, k0) = (25usize, 12usize);
         let f: Vec<f64> = (0..k)
             .map(|j| {
                 if j == k0 {
@@ -868,7 +1041,8 @@ mod tests {
             / k as f64;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let mut g = || -> f64 { StandardNormal.sample(&mut rng) };
-        let t = t95(n - 1);
+        let t = t95(groups - 1);
+        let group_of = |i: usize| i / (n / groups);
         let mut out = Vec::with_capacity(reps);
         for _ in 0..reps {
             let mut route = vec![vec![0.0; k]; n];
@@ -881,8 +1055,10 @@ mod tests {
                 }
             }
             let mean_of = |v: &[Vec<f64>], skip: Option<usize>| -> Vec<f64> {
-                let used: Vec<&Vec<f64>> =
-                    (0..n).filter(|&i| Some(i) != skip).map(|i| &v[i]).collect();
+                let used: Vec<&Vec<f64>> = (0..n)
+                    .filter(|&i| Some(group_of(i)) != skip)
+                    .map(|i| &v[i])
+                    .collect();
                 (0..k)
                     .map(|j| used.iter().map(|c| c[j]).sum::<f64>() / used.len() as f64)
                     .collect()
@@ -890,18 +1066,34 @@ mod tests {
             let c = PairedCurves {
                 got: mean_of(&route, None),
                 want: mean_of(&truth, None),
-                got_without: (0..n).map(|i| mean_of(&route, Some(i))).collect(),
-                want_without: (0..n).map(|i| mean_of(&truth, Some(i))).collect(),
+                got_without: (0..groups).map(|g| mean_of(&route, Some(g))).collect(),
+                want_without: (0..groups).map(|g| mean_of(&truth, Some(g))).collect(),
             };
-            out.push(paired(&c, 1.0, &vec![1.0; n], t));
+            out.push(paired(&c, 1.0, &vec![1.0; groups], t));
         }
         (out, var_d, var_u, b_rms * b_rms)
     }
 
     #[test]
     fn paired_jackknife_sees_only_the_unshared_noise_and_removes_its_bias() {
+        check_paired_jackknife(0.03, 8, 8, 12);
+    }
+
+    #[test]
+    fn grouped_jackknife_estimates_the_same_variance_with_fewer_replicates() {
+        // 32 maps in 8 groups of 4: the known variances are those of 32 maps (a quarter of the
+        // 8-map ones), the jackknife sees them through 8 replicates; half the bias keeps the
+        // raw mean square's excess as large a part of it as in the 8-map test.
+        check_paired_jackknife(0.015, 32, 8, 13);
+        let (ps, ..) = monte_carlo(0.02, 2000, 35, 32, 8);
+        let met = ps.iter().filter(|p| verdict(p, TARGET) == "met").count() as f64 / 2000.0;
+        eprintln!("grouped: P(met | 2 %) {met:.3}");
+        assert!(met <= 0.07, "{met}");
+    }
+
+    fn check_paired_jackknife(b_rms: f64, n: usize, groups: usize, seed: u64) {
         let reps = 4000;
-        let (ps, var_d, var_u, ms_true) = monte_carlo(0.03, reps, 12);
+        let (ps, var_d, var_u, ms_true) = monte_carlo(b_rms, reps, seed, n, groups);
         let mean = |f: &dyn Fn(&Paired) -> f64| ps.iter().map(f).sum::<f64>() / reps as f64;
         // The paired noise estimates the pooled difference's own variance (not the shared
         // part's: that is 22× larger here), the unpaired one adds the shared part twice.
@@ -936,7 +1128,7 @@ mod tests {
         // True NRMSE exactly at the target: "met" must be rare (nominal 5 %, one-sided);
         // at half the target it should be the usual outcome, and "not met" at twice it.
         let count = |b: f64, what: &str| {
-            let (ps, ..) = monte_carlo(b, 2000, 34);
+            let (ps, ..) = monte_carlo(b, 2000, 34, 8, 8);
             ps.iter().filter(|p| verdict(p, TARGET) == what).count() as f64 / ps.len() as f64
         };
         let at = count(0.02, "met");
@@ -1008,9 +1200,24 @@ mod tests {
         assert_eq!(parse_maps(None, false).unwrap(), 4);
         assert_eq!(parse_maps(None, true).unwrap(), 2);
         assert_eq!(parse_maps(Some(16), false).unwrap(), 16);
+        assert_eq!(parse_maps(Some(256), false).unwrap(), 256);
         for bad in [0, 1, MAX_MAPS + 1] {
             let e = parse_maps(Some(bad), false).unwrap_err().to_string();
             assert!(e.starts_with(&format!("--maps {bad}:")), "{e}");
+        }
+        assert_eq!(parse_groups(None, 12).unwrap(), 12);
+        assert_eq!(parse_groups(Some(4), 12).unwrap(), 4);
+        assert_eq!(parse_groups(Some(16), 256).unwrap(), 16);
+        for (bad, maps, says) in [
+            (1, 12, "must lie in 2..=12"),
+            (13, 12, "must lie in 2..=12"),
+            (5, 12, "must divide --maps 12"),
+        ] {
+            let e = parse_groups(Some(bad), maps).unwrap_err().to_string();
+            assert!(
+                e.starts_with(&format!("--groups {bad}:")) && e.contains(says),
+                "{e}"
+            );
         }
     }
 
@@ -1030,7 +1237,8 @@ mod tests {
             line_points: 512,
             scans: 8,
         };
-        let maps = maps_of(&CASES[0], &s).unwrap();
+        let mut source = MapSource::new(&CASES[0], &s);
+        let maps: Vec<Heightfield> = (0..2).map(|_| source.next_map().unwrap()).collect();
         let theta_v = THETA_V_DEG.to_radians();
         let hz = crate::physics::geometry::InPlane::new(theta_v, -theta_v)
             .half
@@ -1063,10 +1271,10 @@ mod tests {
         };
         // The bench's scans with the simulator's effects off, then on.
         let c = |effects| {
-            let sets: Vec<ProfileSet> = scan_all(&maps, &s, 7 * 7101, effects)
-                .unwrap()
-                .into_iter()
-                .flatten()
+            let sets: Vec<ProfileSet> = maps
+                .iter()
+                .enumerate()
+                .flat_map(|(m, map)| scan_map(map, m, &s, 7 * 7101, effects).unwrap())
                 .collect();
             physics::predict(&sets, &req).unwrap().report.hz[0].coherent_fraction
         };
