@@ -121,7 +121,7 @@ fn parse_groups(groups: Option<usize>, maps: usize) -> anyhow::Result<usize> {
         Some(g) if g < 2 || g > maps => anyhow::bail!(
             "--groups {g}: must lie in 2..={maps} (--maps), as each group is left out in turn"
         ),
-        Some(g) if maps % g != 0 => anyhow::bail!(
+        Some(g) if !maps.is_multiple_of(g) => anyhow::bail!(
             "--groups {g}: must divide --maps {maps} (the jackknife needs groups of equal size)"
         ),
         Some(g) => Ok(g),
@@ -1016,7 +1016,7 @@ mod tests {
     ) -> (Vec<Paired>, f64, f64, f64) {
         use rand::SeedableRng;
         use rand_distr::{Distribution, StandardNormal};
-        assert_eq!(n % groups, 0);
+        assert!(n.is_multiple_of(groups));
         let (k, k0) = (25usize, 12usize);
         let f: Vec<f64> = (0..k)
             .map(|j| {
