@@ -1646,7 +1646,7 @@ mod tests {
         assert_eq!(full.report.maps, plain.report.maps);
         assert_eq!(full.report.warnings, plain.report.warnings);
         assert_eq!(without.len(), 2);
-        for g in 0..2 {
+        for (g, left_out) in without.iter().enumerate() {
             let others: Vec<Heightfield> = maps
                 .iter()
                 .enumerate()
@@ -1654,7 +1654,7 @@ mod tests {
                 .map(|(_, m)| m.clone())
                 .collect();
             let fresh = kirchhoff2d(&others, &req, &opt).unwrap();
-            for (a, b) in without[g].iter().zip(&fresh.curves) {
+            for (a, b) in left_out.iter().zip(&fresh.curves) {
                 for (x, y) in [
                     (&a.intensity, &b.intensity),
                     (&a.diffuse, &b.diffuse),

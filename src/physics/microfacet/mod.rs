@@ -413,7 +413,7 @@ pub fn azimuth_basis(requested: usize, groups: &[Group]) -> (usize, Option<Strin
         return (requested, None);
     }
     let on_centres = |n: usize| {
-        n % 2 == 0
+        n.is_multiple_of(2)
             && groups.iter().all(|g| {
                 let x = g.beta * n as f64 / std::f64::consts::TAU;
                 (x - x.round()).abs() < 1e-6
