@@ -1541,6 +1541,43 @@ mod tests {
         );
     }
 
+    /// The leave-out tests' surface: anisotropic Gaussian, σ = 0.05 um, T = 0.4 × 0.6 um.
+    fn small_spec() -> RandomSurface {
+        RandomSurface {
+            acf: Acf::Gaussian,
+            sigma: 0.05,
+            tx: 0.4,
+            ty: 0.6,
+            angle: 0.0,
+        }
+    }
+
+    /// `n` anisotropic Gaussian maps of 48 × 48 points at 0.1 um (seeds from `seed`), map
+    /// `holed` with one missing point at flat index `at`: the leave-out tests' surfaces.
+    fn small_maps_with_a_hole(n: usize, seed: u64, holed: usize, at: usize) -> Vec<Heightfield> {
+        let spec = small_spec();
+        let mut maps: Vec<Heightfield> = (0..n)
+            .map(|i| {
+                random_surface(&format!("m{i}"), &spec, 48, 48, 0.1, 0.1, seed + i as u64).unwrap()
+            })
+            .collect();
+        let mut z = maps[holed].z().to_vec();
+        z[at] = f64::NAN;
+        maps[holed] = Heightfield::new(format!("m{holed}"), 48, 48, 0.1, 0.1, z).unwrap();
+        maps
+    }
+
+    /// Three angles with exact specular, two azimuths, 1.6-um windows.
+    fn small_request() -> (PredictRequest, Kirchhoff2dOptions) {
+        (
+            request(&[-40.0, -24.6, -10.0], &[0.0, 90.0]),
+            Kirchhoff2dOptions {
+                window_um: Some(1.6),
+                ..Default::default()
+            },
+        )
+    }
+
     #[test]
     fn leaving_a_map_out_gives_what_the_other_maps_alone_give() {
         // The jackknife's delete-one curves reuse the per-window transforms of the full run;
@@ -1548,24 +1585,8 @@ mod tests {
         // windows, mean field and coherent part). One map has a missing point, so a masked
         // window is in play; angles include exact specular (the zero cell and the coherent
         // part) and two azimuths.
-        let spec = RandomSurface {
-            acf: Acf::Gaussian,
-            sigma: 0.05,
-            tx: 0.4,
-            ty: 0.6,
-            angle: 0.0,
-        };
-        let mut maps: Vec<Heightfield> = (0..3)
-            .map(|i| random_surface(&format!("m{i}"), &spec, 48, 48, 0.1, 0.1, 40 + i).unwrap())
-            .collect();
-        let mut z = maps[1].z().to_vec();
-        z[5 * 48 + 30] = f64::NAN;
-        maps[1] = Heightfield::new("m1", 48, 48, 0.1, 0.1, z).unwrap();
-        let req = request(&[-40.0, -24.6, -10.0], &[0.0, 90.0]);
-        let opt = Kirchhoff2dOptions {
-            window_um: Some(1.6),
-            ..Default::default()
-        };
+        let maps = small_maps_with_a_hole(3, 40, 1, 5 * 48 + 30);
+        let (req, opt) = small_request();
         let loo = kirchhoff2d_leave_one_map_out(&maps, &req, &opt).unwrap();
         let plain = kirchhoff2d(&maps, &req, &opt).unwrap();
         assert_eq!(
@@ -1614,24 +1635,8 @@ mod tests {
         // Four maps pushed one at a time in two groups (maps 0–1, 2–3), one with a missing
         // point; the slow reference is a fresh `kirchhoff2d` on all maps, and on the other
         // group's maps alone, each with its own planes, windows, mean field and coherent part.
-        let spec = RandomSurface {
-            acf: Acf::Gaussian,
-            sigma: 0.05,
-            tx: 0.4,
-            ty: 0.6,
-            angle: 0.0,
-        };
-        let mut maps: Vec<Heightfield> = (0..4)
-            .map(|i| random_surface(&format!("m{i}"), &spec, 48, 48, 0.1, 0.1, 60 + i).unwrap())
-            .collect();
-        let mut z = maps[2].z().to_vec();
-        z[40 * 48 + 3] = f64::NAN;
-        maps[2] = Heightfield::new("m2", 48, 48, 0.1, 0.1, z).unwrap();
-        let req = request(&[-40.0, -24.6, -10.0], &[0.0, 90.0]);
-        let opt = Kirchhoff2dOptions {
-            window_um: Some(1.6),
-            ..Default::default()
-        };
+        let maps = small_maps_with_a_hole(4, 60, 2, 40 * 48 + 3);
+        let (req, opt) = small_request();
         let mut stream = Kirchhoff2dStream::new(&req, &opt, &maps[0]).unwrap();
         for (i, m) in maps.iter().enumerate() {
             stream.push(m.clone(), i / 2).unwrap();
@@ -1674,7 +1679,7 @@ mod tests {
         }
         // A map of another spacing is refused by name; one group cannot be left out.
         let mut stream = Kirchhoff2dStream::new(&req, &opt, &maps[0]).unwrap();
-        let odd = random_surface("odd", &spec, 48, 48, 0.2, 0.1, 9).unwrap();
+        let odd = random_surface("odd", &small_spec(), 48, 48, 0.2, 0.1, 9).unwrap();
         let e = stream.push(odd, 1).unwrap_err();
         assert!(matches!(e, Kirchhoff2dError::MixedSpacing { ref other, .. } if other == "odd"));
         stream.push(maps[0].clone(), 0).unwrap();
